@@ -1,0 +1,246 @@
+"""The ASiCo brain with Embryo Based Reproduction, for a bank of robots held as arrays.
+
+A bank holds one robot (the distributed runtime: one process, one robot) or many (the embedded
+engine); every row is an independent robot with its own random stream, and no row ever reads
+another row. A robot sees only its own sensor frame, its own reward and, through `judge`, the
+public state (genome, utility, individual) of a peer it met.
+
+Per tick, in this order (the lockstep tick of DESIGN.md section 4):
+1. `judge` once per peer met, with that peer's public state as of the end of the previous tick:
+   the candidate (the crossover of the two) replaces the embryo when the parents' mean utility,
+   times affinity ** k, beats the embryo's pre-utility;
+2. `advance`: energy, age and utility are stepped; a robot that died is replaced by its embryo and
+   gets a new embryo, a mutation of the new body; then each robot computes its action.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from swarm.controller import decode_centres, rbf_turn
+from swarm.genome import GenomeLayout, Genomes
+from swarm.operators import affinity, bipolar_crossover, mutate
+from swarm.params import BrainParams
+from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM
+
+# the zone input: sweep 0, vacuum 1, no zone (single task) 0.5
+ZONE_INPUT = np.array([0.5, 0.0, 1.0])
+ZONE_INPUT[ZONE_SWEEP], ZONE_INPUT[ZONE_VACUUM] = 0.0, 1.0
+RANDOM_BLOCK = 256  # random-policy turns drawn per refill of a robot's buffer
+
+
+def robot_rng(seed: int, index: int) -> np.random.Generator:
+    """A robot's own random stream, derived from the master seed and its index."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, index)))
+
+
+@dataclass(frozen=True)
+class Body:
+    """What the brain needs to know of the world it lives in (from the scenario)."""
+
+    width: float
+    height: float
+    omega_max: float
+    d_max: float
+
+
+@dataclass
+class Birth:
+    tick: int
+    robot: int
+    generation: int
+    parents: tuple[str, str]
+
+
+class Brains:
+    def __init__(self, indices: list[int], params: BrainParams, body: Body, seed: int):
+        self.indices = list(indices)
+        self.n = n = len(self.indices)
+        self.params, self.body = params, body
+        self.genomes = Genomes(GenomeLayout(centres=params.centres, memory_max=params.memory_max))
+        self.rngs = [robot_rng(seed, i) for i in self.indices]
+        g = self.genomes
+        self.genome = np.stack([g.random(rng) for rng in self.rngs])
+        self.embryo = np.stack([self._mutation(k, self.genome[k]) for k in range(n)])
+        self.embryo_parents = [(self.individual_name(k, 0), self.individual_name(k, 0)) for k in range(n)]
+        self.pre_utility = np.zeros(n)
+        self.energy = np.full(n, params.energy_initial)
+        self.age = np.zeros(n, dtype=np.int64)
+        self.lifespan = np.array([self._draw_lifespan(k) for k in range(n)], dtype=np.int64)
+        self.cleaned = np.zeros(n)
+        self.generation = np.zeros(n, dtype=np.int64)
+        self.hist = np.zeros((n, params.memory_max), dtype=np.complex128)  # past positions x + iy
+        self.hist_len = np.zeros(n, dtype=np.int64)
+        self.births: list[Birth] = []
+        self.deaths = 0
+        self.embryo_updates = 0
+        self.judgements = 0
+        self._x = np.zeros((n, g.layout.inputs))
+        self._rows = np.arange(n)
+        self._random_buf = np.zeros((n, RANDOM_BLOCK))
+        self._random_pos = RANDOM_BLOCK
+        self._decode_all()
+
+    # ----------------------------------------------------------------- genomes
+    def individual_name(self, k: int, generation: int | None = None) -> str:
+        gen = int(self.generation[k]) if generation is None else generation
+        return f"r{self.indices[k]}.{gen}"
+
+    def _mutation(self, k: int, g: np.ndarray) -> np.ndarray:
+        p = self.params
+        return mutate(g, self.rngs[k], self.genomes, p.mutation_rate, p.mutation_sigma)
+
+    def _draw_lifespan(self, k: int) -> int:
+        p = self.params
+        factor = self.rngs[k].uniform(1.0 - p.lifespan_jitter, 1.0 + p.lifespan_jitter)
+        return max(p.maturity_age + 1, int(round(p.max_age * factor)))
+
+    def _input_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """x_norm = scale * x_raw + offset puts every controller input on [0, 1] (see INPUTS)."""
+        b, q = self.body, 1.0 / self.params.quadrant_scale
+        scale = np.array([q, q, q, q, 1.0, 0.5, 0.5, 1.0 / b.d_max, 1.0 / b.width, 1.0 / b.height, 1.0, 1.0])
+        offset = np.array([0.0] * 5 + [0.5, 0.5] + [0.0] * 5)
+        return scale, offset
+
+    def _decode_all(self) -> None:
+        g, genome = self.genomes, self.genome
+        self._scale, self._offset = self._input_scale()
+        self.scale_sq = self._scale**2
+        self.c_centres = np.ascontiguousarray(decode_centres(g.centres(genome), self._scale, self._offset))
+        self.c_neg_inv_width = -g.inv_width(genome)
+        self.c_weights = np.ascontiguousarray(g.weights(genome))
+        self.c_bias = g.bias(genome).copy()
+        self.memory = g.memory(genome)
+        self.tool = g.tool(genome)
+        self.affinity_k = g.affinity_exponent(genome).copy()
+
+    def _decode_row(self, k: int) -> None:
+        g, row = self.genomes, self.genome[k]
+        self.c_centres[k] = decode_centres(g.centres(row), self._scale, self._offset)
+        self.c_neg_inv_width[k] = -g.inv_width(row)
+        self.c_weights[k] = g.weights(row)
+        self.c_bias[k] = g.bias(row)
+        self.memory[k] = g.memory(row)
+        self.tool[k] = g.tool(row)
+        self.affinity_k[k] = g.affinity_exponent(row)
+
+    # ----------------------------------------------------------------- public state
+    @property
+    def utility(self) -> np.ndarray:
+        """Cleaned dirt per step of life, NaN until mature."""
+        mature = self.age >= self.params.maturity_age
+        return np.where(mature, self.cleaned / np.maximum(self.age, 1), np.nan)
+
+    def public_utility(self, k: int) -> float | None:
+        age = int(self.age[k])
+        if age < self.params.maturity_age:
+            return None
+        return float(self.cleaned[k] / np.float64(max(age, 1)))
+
+    def public(self, k: int) -> tuple[np.ndarray, float | None, str]:
+        """What a peer may learn of robot k: its genome, its utility (None while immature), its name."""
+        return self.genome[k].copy(), self.public_utility(k), self.individual_name(k)
+
+    # ----------------------------------------------------------------- EBR
+    def judge(self, k: int, peer_genome: np.ndarray, peer_utility: float | None, peer_name: str) -> bool:
+        """Robot k met a peer: keep their crossover as embryo if it beats the current one."""
+        own = self.public_utility(k)
+        if self.params.policy != "evolve" or peer_utility is None or own is None:
+            return False
+        self.judgements += 1
+        value = 0.5 * (own + peer_utility)
+        if self.params.affinity:
+            value *= affinity(self.genome[k], peer_genome, self.genomes) ** float(self.affinity_k[k])
+        if not value > self.pre_utility[k]:
+            return False
+        mine_better = own >= peer_utility
+        better, worse = (self.genome[k], peer_genome) if mine_better else (peer_genome, self.genome[k])
+        p = self.params
+        self.embryo[k] = bipolar_crossover(
+            better, worse, self.rngs[k], self.genomes, bias=p.crossover_bias, spread=p.crossover_spread
+        )
+        self.pre_utility[k] = value
+        self.embryo_parents[k] = (self.individual_name(k), peer_name)
+        self.embryo_updates += 1
+        return True
+
+    def _birth(self, k: int, tick: int) -> None:
+        """The embryo takes over the body; a new embryo is made as a mutation of it."""
+        self.deaths += 1
+        parents = self.embryo_parents[k]
+        self.genome[k] = self.embryo[k]
+        self.generation[k] += 1
+        self._decode_row(k)
+        self.embryo[k] = self._mutation(k, self.genome[k])
+        me = self.individual_name(k)
+        self.embryo_parents[k] = (me, me)
+        self.pre_utility[k] = 0.0
+        self.energy[k] = self.params.energy_initial
+        self.age[k] = 0
+        self.lifespan[k] = self._draw_lifespan(k)
+        self.cleaned[k] = 0.0
+        self.hist_len[k] = 0
+        self.births.append(Birth(tick, self.indices[k], int(self.generation[k]), parents))
+
+    # ----------------------------------------------------------------- tick
+    def advance(
+        self,
+        tick: int,
+        x: np.ndarray,
+        y: np.ndarray,
+        heading: np.ndarray,
+        quadrants: np.ndarray,
+        dirt_here: np.ndarray,
+        collision: np.ndarray,
+        zone: np.ndarray,
+        reward: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Step energy and life with this tick's frame, then return (turn, tool) per robot."""
+        p = self.params
+        self.age += 1
+        self.cleaned += reward
+        if p.policy == "evolve":
+            e = self.energy
+            e += p.energy_gain * reward
+            e -= p.energy_cost
+            np.minimum(e, p.energy_max, out=e)
+            dead = (e <= 0) | (self.age >= self.lifespan)
+            if dead.any():
+                for k in np.flatnonzero(dead):
+                    self._birth(int(k), tick)
+        # memory: the vector from the position `memory` ticks ago (a ring indexed by tick)
+        m = p.memory_max
+        z = x + 1j * y
+        self.hist[:, tick % m] = z
+        hl = self.hist_len
+        hl += 1
+        np.minimum(hl, m, out=hl)
+        lag = np.minimum(self.memory, hl - 1)
+        v = z - self.hist[self._rows, (tick - lag) % m]
+        rel = np.angle(v) - heading
+        xin = self._x
+        xin[:, 0:4] = quadrants
+        xin[:, 4] = np.abs(v) / np.maximum(lag, 1)
+        xin[:, 5] = np.sin(rel)
+        xin[:, 6] = np.cos(rel)
+        xin[:, 7] = dirt_here
+        xin[:, 8] = x
+        xin[:, 9] = y
+        xin[:, 10] = collision
+        xin[:, 11] = ZONE_INPUT[zone]
+        if p.policy == "random":
+            return self._random_turns(), self.tool
+        turn = rbf_turn(xin, self.c_centres, self.scale_sq, self.c_neg_inv_width, self.c_weights, self.c_bias,
+                        self.body.omega_max)
+        return turn, self.tool
+
+    def _random_turns(self) -> np.ndarray:
+        if self._random_pos >= RANDOM_BLOCK:
+            for k, rng in enumerate(self.rngs):
+                self._random_buf[k] = rng.random(RANDOM_BLOCK)
+            self._random_pos = 0
+        u = self._random_buf[:, self._random_pos]
+        self._random_pos += 1
+        return self.body.omega_max * (2.0 * u - 1.0)

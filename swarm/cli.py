@@ -1,0 +1,173 @@
+"""The `swarm` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from swarm import __version__
+from swarm.params import BrainParams, ParamsError
+from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
+
+
+class UsageError(Exception):
+    """A user mistake: printed as one line, exit status 2, no traceback."""
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError("the seed must be a non-negative integer")
+    return value
+
+
+def _param(text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by `swarm sim` and `swarm run`."""
+    p.add_argument("--scenario", default="clean", help=f"a shipped scenario ({', '.join(list_scenarios())}) "
+                   "or a .toml file (default: clean)")
+    p.add_argument("--robots", type=_positive, help="number of robots (default: the scenario's)")
+    p.add_argument("--steps", type=_positive, help="number of ticks (default: the scenario's)")
+    p.add_argument("--seed", type=_seed, default=1, help="master seed (default: 1)")
+    p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<policy>-s<seed>)")
+    p.add_argument("--policy", choices=["evolve", "random"], default="evolve",
+                   help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline)")
+    p.add_argument("--affinity", choices=["on", "off"], default="on", help="use the evolved affinity exponent")
+    p.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUE",
+                   help="override a brain parameter (repeatable), e.g. --param max_age=800")
+    p.add_argument("--log-every", type=_positive, default=100, help="ticks per row of metrics.csv")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, only the summary line")
+
+
+def resolve_run(args: argparse.Namespace):
+    """Scenario, brain parameters, steps and output folder from the flags, with clear errors."""
+    scenario = load_scenario(args.scenario)
+    scenario = scenario.with_overrides(robots=args.robots)
+    base = BrainParams.from_dict(scenario.brain) if scenario.brain else BrainParams()
+    overrides = dict(args.param)
+    overrides.update(policy=args.policy, affinity=args.affinity == "on")
+    try:
+        params = base.with_overrides(**overrides)
+    except TypeError as exc:
+        raise ParamsError(f"bad --param: {exc}") from None
+    steps = args.steps or scenario.steps
+    out = args.out or Path("runs") / f"{scenario.name}-{args.policy}-s{args.seed}"
+    return scenario, params, steps, out
+
+
+def summary_line(summary: dict[str, Any], out: Path) -> str:
+    keys = ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species", "steps_per_second"]
+    parts = [f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}" for k in keys]
+    return f"{summary['scenario']} seed {summary['seed']}: " + " ".join(parts) + f"\nresults in {out}/"
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from swarm.engine import simulate
+    from swarm.progress import ProgressBar
+    from swarm.report import draw_report
+
+    scenario, params, steps, out = resolve_run(args)
+    bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
+    summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
+    draw_report(out)
+    print(summary_line(summary, out))
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from swarm.report import ReportError, draw_report
+
+    if not args.folder.is_dir():
+        raise UsageError(f"{args.folder} is not a folder")
+    try:
+        paths = draw_report(args.folder)
+    except ReportError as exc:
+        raise UsageError(str(exc)) from None
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from swarm.bench import measure
+
+    scenario = load_scenario(args.scenario)
+    try:
+        sizes = [int(x) for x in args.robots.split(",")]
+    except ValueError:
+        raise UsageError(f"--robots wants a comma-separated list of integers, got {args.robots!r}") from None
+    print(f"{'robots':>7} {'arena':>9} {'steps':>6} {'steps/s':>9}")
+    for n in sizes:
+        r = measure(scenario, n, args.steps if n <= 100 else max(50, args.steps // 20), policy=args.policy)
+        print(f"{r['robots']:>7} {r['arena']:>9} {r['steps']:>6} {r['steps_per_second']:>9.0f}", flush=True)
+    return 0
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    for name in list_scenarios():
+        s = load_scenario(name)
+        print(f"{name:<22} {s.width}x{s.height}, {s.robots} robots, {s.steps} steps: {s.description}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="swarm", description="ASiCo swarm: robots that evolve while they work")
+    parser.add_argument("--version", action="version", version=f"swarm {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("sim", help="run world and robots in one process (the embedded engine)")
+    add_run_arguments(p)
+    p.set_defaults(func=cmd_sim)
+    p = sub.add_parser("report", help="redraw the plots of a run folder")
+    p.add_argument("folder", type=Path)
+    p.set_defaults(func=cmd_report)
+    p = sub.add_parser("bench", help="embedded steps per second for several swarm sizes")
+    p.add_argument("--scenario", default="clean")
+    p.add_argument("--robots", default="20,100,1000", help="comma-separated sizes (default 20,100,1000)")
+    p.add_argument("--steps", type=_positive, default=3000, help="timed ticks per size (1000+ robots: /20)")
+    p.add_argument("--policy", choices=["evolve", "random"], default="evolve")
+    p.set_defaults(func=cmd_bench)
+    p = sub.add_parser("scenarios", help="list the shipped scenarios")
+    p.set_defaults(func=cmd_scenarios)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (UsageError, ScenarioError, ParamsError) as exc:
+        print(f"swarm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("swarm: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""The embedded engine: the world and every robot's brain in one process, no network.
+
+It runs exactly the lockstep tick of the distributed runtime (DESIGN.md section 4): at tick t
+every robot first judges the peers it met, as they were at the end of tick t-1, then steps its
+life and acts; then the world moves. Judging touches only the judge's embryo, and public state
+(genome, utility) changes only in `advance`, so reading peers before anyone advances is exactly
+"as of the end of the previous tick".
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from swarm import __version__
+from swarm.brain import Body, Brains
+from swarm.params import BrainParams
+from swarm.recorder import Recorder, RobotsView
+from worldsim.scenario import Scenario
+from worldsim.world import World
+
+Progress = Callable[[int, int, dict[str, Any]], None]
+
+
+def body_of(scenario: Scenario) -> Body:
+    return Body(width=float(scenario.width), height=float(scenario.height),
+                omega_max=scenario.omega_max, d_max=scenario.d_max)
+
+
+def run_config(scenario: Scenario, params: BrainParams, seed: int, steps: int, robots: int,
+               log_every: int, engine: str) -> dict[str, Any]:
+    """Everything a run depends on, written beside its results as config.json."""
+    return {
+        "package": "asico-swarm", "version": __version__, "engine": engine,
+        "seed": seed, "steps": steps, "robots": robots, "log_every": log_every,
+        "policy": params.policy, "scenario": scenario.to_dict(), "brain": params.to_dict(),
+    }
+
+
+def robots_view(brains: Brains) -> RobotsView:
+    return RobotsView(genome=brains.genome, utility=brains.utility, energy=brains.energy, tool=brains.tool,
+                      deaths=brains.deaths, embryo_updates=brains.embryo_updates)
+
+
+class Embedded:
+    """A world and a bank of brains stepped together; `step` is one lockstep tick."""
+
+    def __init__(self, scenario: Scenario, params: BrainParams, seed: int, robots: int | None = None):
+        self.scenario, self.params, self.seed = scenario, params, seed
+        self.world = World(scenario, seed, robots)
+        self.brains = Brains(list(range(self.world.n)), params, body_of(scenario), seed)
+
+    def step(self) -> None:
+        w, b = self.world, self.brains
+        if w.met_count:
+            for i, j in w.met_pairs[: w.met_count].tolist():
+                b.judge(i, b.genome[j], b.public_utility(j), b.individual_name(j))
+        turn, tool = b.advance(
+            w.tick, w.pos[:, 0], w.pos[:, 1], w.heading, w.quadrants, w.dirt_here, w.collision,
+            w.zone_here, w.reward,
+        )
+        w.step(turn, tool)
+
+
+def simulate(scenario: Scenario, params: BrainParams, seed: int, steps: int, robots: int | None = None,
+             out: Path | None = None, log_every: int = 100, progress: Progress | None = None) -> dict[str, Any]:
+    """Run `steps` ticks and return summary.json's contents (and write the folder if `out`)."""
+    sim = Embedded(scenario, params, seed, robots)
+    config = run_config(scenario, params, seed, steps, sim.world.n, log_every, "embedded")
+    rec = Recorder(out, sim.world, steps, log_every, config, sim.brains.genomes)
+    rec.begin(robots_view(sim.brains))
+    for index in range(steps):
+        sim.step()
+        rec.record_tick(index)
+        if rec.wants_interval(index):
+            row = rec.record_interval(index, robots_view(sim.brains))
+            if progress is not None:
+                progress(index + 1, steps, row)
+    summary = rec.finish(robots_view(sim.brains))
+    if out is not None:
+        write_lineage(out / "lineage.csv", sim.brains)
+    return summary
+
+
+def write_lineage(path: Path, brains: Brains) -> None:
+    """Every birth: when, which body, which generation of it, and its two parents."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["tick", "robot", "generation", "parent_a", "parent_b"])
+        for b in brains.births:
+            w.writerow([b.tick, b.robot, b.generation, *b.parents])

@@ -1,0 +1,79 @@
+"""The robots' parameters: energy, life, operators. Plain keywords with defaults; a scenario's
+[brain] table and the CLI may override them."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+POLICIES = ("evolve", "random")
+
+
+class ParamsError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class BrainParams:
+    policy: str = "evolve"
+    # energy: starts at energy_initial, costs energy_cost a step, grows by energy_gain per unit of
+    # dirt cleaned, capped at energy_max; a robot dies at zero energy or at the end of its lifespan
+    energy_initial: float = 300.0
+    energy_max: float = 600.0
+    energy_cost: float = 3.0
+    energy_gain: float = 1.0
+    # lifespan of each life: max_age times a factor drawn in [1 - jitter, 1 + jitter] at birth,
+    # so that deaths do not come in synchronised waves
+    max_age: int = 600
+    lifespan_jitter: float = 0.25
+    # utility (cleaned dirt per step of life) counts, and a robot judges and is judged, from this age
+    maturity_age: int = 100
+    mutation_rate: float = 0.1
+    mutation_sigma: float = 0.1
+    crossover_bias: float = 0.6
+    crossover_spread: float = 0.2
+    affinity: bool = True
+    centres: int = 6
+    memory_max: int = 32
+    quadrant_scale: float = 4.0
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> BrainParams:
+        known = {f.name for f in fields(cls)}
+        unknown = set(raw) - known
+        if unknown:
+            raise ParamsError(f"unknown brain parameters {sorted(unknown)}; known: {sorted(known)}")
+        out = cls(**raw)
+        out.validate()
+        return out
+
+    def with_overrides(self, **changes: Any) -> BrainParams:
+        known = {f.name for f in fields(self)}
+        unknown = set(changes) - known
+        if unknown:
+            raise ParamsError(f"unknown brain parameters {sorted(unknown)}; known: {sorted(known)}")
+        out = replace(self, **{k: v for k, v in changes.items() if v is not None})
+        out.validate()
+        return out
+
+    def validate(self) -> None:
+        problems = []
+        if self.policy not in POLICIES:
+            problems.append(f"policy {self.policy!r} is not one of {POLICIES}")
+        if self.max_age < 1 or self.maturity_age < 0 or self.maturity_age >= self.max_age:
+            problems.append("need 0 <= maturity_age < max_age")
+        if not 0 <= self.lifespan_jitter < 1:
+            problems.append("lifespan_jitter must be in [0, 1)")
+        if not 0 < self.crossover_spread < 0.5:
+            problems.append("crossover_spread must be in (0, 0.5) or crossover would blend")
+        if not 0 <= self.crossover_bias <= 1 or not 0 <= self.mutation_rate <= 1:
+            problems.append("crossover_bias and mutation_rate are probabilities")
+        if self.centres < 1 or self.memory_max < 1:
+            problems.append("centres and memory_max must be at least 1")
+        if self.energy_initial <= 0 or self.energy_max < self.energy_initial:
+            problems.append("need 0 < energy_initial <= energy_max")
+        if problems:
+            raise ParamsError("; ".join(problems))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,33 @@
+"""A one-line progress bar on a terminal; silent in CI, when piped, or with --quiet."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Any, TextIO
+
+
+class ProgressBar:
+    def __init__(self, label: str, enabled: bool | None = None, stream: TextIO = sys.stderr):
+        self.label, self.stream = label, stream
+        if enabled is None:
+            enabled = stream.isatty() and not os.environ.get("CI")
+        self.enabled = enabled
+        self._start = time.perf_counter()
+
+    def __call__(self, done: int, total: int, row: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        frac = done / max(total, 1)
+        elapsed = time.perf_counter() - self._start
+        rate = done / elapsed if elapsed > 0 else 0.0
+        eta = (total - done) / rate if rate > 0 else 0.0
+        bar = "#" * int(frac * 30)
+        self.stream.write(
+            f"\r{self.label} [{bar:<30}] {done}/{total} dirt/cell {row.get('dirt_per_cell', 0):6.2f} "
+            f"species {row.get('species', '-')} {rate:7.0f} steps/s eta {eta:4.0f}s"
+        )
+        if done >= total:
+            self.stream.write("\n")
+        self.stream.flush()

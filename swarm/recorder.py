@@ -1,0 +1,164 @@
+"""Records a run as it goes (the dirt trace, the per-interval table, snapshots) and writes its
+output folder: config.json first, metrics.csv flushed every interval, summary.json at the end, so
+a crash leaves everything up to the last interval on disk. Shared by `swarm sim` and `swarm run`."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm.genome import Genomes
+from swarm.species import species_labels, species_sizes
+from swarm.stats import METRIC_COLUMNS, nan_stats, steady_window_start, steps_to_stable, trace_sha256
+from worldsim.dirt import interval_for_dirt
+from worldsim.world import World
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True, default=_json_default)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def _finite(x: float) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+@dataclass
+class RobotsView:
+    """What the recorder needs to know of the robots at an interval: rows in robot order."""
+
+    genome: np.ndarray
+    utility: np.ndarray
+    energy: np.ndarray
+    tool: np.ndarray
+    deaths: int
+    embryo_updates: int
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Recorder:
+    def __init__(self, out: Path | None, world: World, steps: int, log_every: int, config: dict[str, Any],
+                 genomes: Genomes):
+        self.out, self.world, self.steps = out, world, steps
+        self.log_every = max(1, log_every)
+        self.config, self.genomes = config, genomes
+        self.trace = np.zeros(steps)
+        self.zone_trace: list[tuple[int, float, float]] = []
+        self.window_start = steady_window_start(steps)
+        self._last_deaths = self._last_updates = 0
+        self._started = time.perf_counter()
+        self.rows: list[dict[str, Any]] = []
+        self.start_snapshot: dict[str, np.ndarray] | None = None
+        self._csv = None
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+            write_json_atomic(out / "config.json", config)
+            self._csv_file = open(out / "metrics.csv", "w", newline="")
+            self._csv = csv.DictWriter(self._csv_file, fieldnames=METRIC_COLUMNS)
+            self._csv.writeheader()
+
+    def snapshot(self, robots: RobotsView) -> dict[str, np.ndarray]:
+        labels = species_labels(robots.genome, self.genomes)
+        w = self.world
+        return {"tick": np.array(w.tick), "dirt": w.dirt_grid(), "pos": w.pos.copy(), "species": labels,
+                "tool": robots.tool.copy(), "active": w.active.copy(), "d_max": np.array(w.scenario.d_max)}
+
+    def begin(self, robots: RobotsView) -> None:
+        self.start_snapshot = self.snapshot(robots)
+
+    def record_tick(self, index: int) -> None:
+        """Call after the world stepped to tick index + 1."""
+        self.trace[index] = self.world.total_dirt()
+        if index + 1 == self.window_start:
+            self.world.start_revisit_window()
+
+    def wants_interval(self, index: int) -> bool:
+        return (index + 1) % self.log_every == 0 or index + 1 == self.steps
+
+    def record_interval(self, index: int, robots: RobotsView) -> dict[str, Any]:
+        w = self.world
+        labels = species_labels(robots.genome, self.genomes)
+        umin, umean, umax = nan_stats(robots.utility)
+        zones = w.zone_dirt() if w.scenario.two_task else {"sweep": math.nan, "vacuum": math.nan}
+        row = {
+            "tick": index + 1,
+            "total_dirt": self.trace[index],
+            "dirt_per_cell": self.trace[index] / w.cells,
+            "utility_min": umin, "utility_mean": umean, "utility_max": umax,
+            "energy_mean": float(np.mean(robots.energy)) if robots.energy.size else math.nan,
+            "deaths": robots.deaths - self._last_deaths,
+            "embryo_updates": robots.embryo_updates - self._last_updates,
+            "species": int(labels.max() + 1) if labels.size else 0,
+            "dirt_sweep": zones["sweep"], "dirt_vacuum": zones["vacuum"],
+        }
+        self._last_deaths, self._last_updates = robots.deaths, robots.embryo_updates
+        self.rows.append(row)
+        if self._csv is not None:
+            self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+            self._csv_file.flush()
+        return row
+
+    def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        elapsed = time.perf_counter() - self._started
+        w, s = self.world, self.world.scenario
+        trace = self.trace
+        steady = float(trace[self.window_start :].mean())
+        labels = species_labels(robots.genome, self.genomes)
+        revisit = w.revisit_stats()
+        cells = w.cells
+        summary: dict[str, Any] = {
+            "scenario": s.name,
+            "seed": self.config.get("seed"),
+            "policy": self.config.get("policy"),
+            "robots": w.n,
+            "steps": self.steps,
+            "cells": cells,
+            "initial_dirt_per_cell": float(trace[0]) / cells,
+            "steady_dirt_per_cell": steady / cells,
+            "revisit_interval": _finite(revisit["revisit_interval"]),
+            "dirt_equivalent_interval": _finite(interval_for_dirt(steady / cells, s.d_max, s.tau_c)),
+            "never_cleaned_fraction": revisit["never_cleaned_fraction"],
+            "revisit_limit": cells / (w.n * s.speed),
+            "steps_to_stable": steps_to_stable(trace, steady),
+            "species": int(labels.max() + 1) if labels.size else 0,
+            "species_sizes": species_sizes(labels),
+            "steps_per_second": self.steps / elapsed if elapsed > 0 else None,
+            "wall_seconds": elapsed,
+            "trace_sha256": trace_sha256(trace),
+            "deaths": robots.deaths,
+            "embryo_updates": robots.embryo_updates,
+        }
+        summary.update(extra or {})
+        if self.out is not None:
+            self._csv_file.close()
+            np.save(self.out / "trace.npy", trace)
+            if self.start_snapshot is not None:
+                np.savez_compressed(self.out / "arena_start.npz", **self.start_snapshot)
+            np.savez_compressed(self.out / "arena_end.npz", **self.snapshot(robots))
+            np.savez_compressed(self.out / "genomes_end.npz", genome=robots.genome, utility=robots.utility,
+                                tool=robots.tool, species=labels)
+            write_json_atomic(self.out / "summary.json", summary)
+        return summary

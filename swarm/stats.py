@@ -1,0 +1,46 @@
+"""Run statistics: the per-interval table (a Logbook) and the numbers of summary.json."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+METRIC_COLUMNS = [
+    "tick", "total_dirt", "dirt_per_cell", "utility_min", "utility_mean", "utility_max",
+    "energy_mean", "deaths", "embryo_updates", "species", "dirt_sweep", "dirt_vacuum",
+]
+
+
+def trace_sha256(trace: np.ndarray) -> str:
+    """SHA-256 of the per-tick total dirt as little-endian float64: the run's fingerprint."""
+    return hashlib.sha256(np.ascontiguousarray(trace, dtype="<f8").tobytes()).hexdigest()
+
+
+def steady_window_start(steps: int) -> int:
+    """The last 20% of steps are the steady-state window."""
+    return steps - max(1, steps // 5)
+
+
+def steps_to_stable(trace: np.ndarray, steady: float, window: int = 500, tolerance: float = 0.10) -> int | None:
+    """First tick after which the trailing `window`-step moving average of total dirt stays within
+    `tolerance` of the steady value; None if it never settles."""
+    n = trace.size
+    w = max(1, min(window, n // 2))
+    csum = np.concatenate([[0.0], np.cumsum(trace)])
+    ma = (csum[w:] - csum[:-w]) / w  # ma[k] averages trace[k : k + w], ending at tick k + w
+    outside = np.abs(ma - steady) > tolerance * abs(steady)
+    if not outside.any():
+        return w
+    last = int(np.flatnonzero(outside)[-1])
+    if last == ma.size - 1:
+        return None
+    return last + 1 + w
+
+
+def nan_stats(values: np.ndarray) -> tuple[float, float, float]:
+    v = values[~np.isnan(values)]
+    if v.size == 0:
+        return (math.nan, math.nan, math.nan)
+    return float(v.min()), float(v.mean()), float(v.max())

@@ -1,0 +1,153 @@
+"""Scenarios are data files (TOML) shipped in the package; this module loads and checks them."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+ZONE_ANY, ZONE_SWEEP, ZONE_VACUUM = 0, 1, 2
+ZONE_NAMES = {"any": ZONE_ANY, "sweep": ZONE_SWEEP, "vacuum": ZONE_VACUUM}
+TOOL_SWEEP, TOOL_VACUUM = ZONE_SWEEP, ZONE_VACUUM
+
+
+class ScenarioError(ValueError):
+    """A scenario that does not exist or does not make sense; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class Rect:
+    """Cells x0 <= x < x1, y0 <= y < y1."""
+
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    kind: str = "wall"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str = ""
+    width: int = 44
+    height: int = 36
+    robots: int = 20
+    steps: int = 8000
+    # dirt: d(tau) = d_max * (1 - exp(-(tau / tau_c)^2)), tau = steps since the cell was cleaned
+    d_max: float = 100.0
+    tau_c: float = 398.0
+    initial_age_max: int = 3000
+    # bodies
+    speed: float = 1.0
+    omega_max: float = 0.7853981633974483
+    radius: float = 0.45
+    sense_range: float = 8.0
+    meet_range: float = 2.0
+    zones: tuple[Rect, ...] = ()
+    walls: tuple[Rect, ...] = ()
+    # at this tick every sweep zone becomes vacuum and back (zone-switch scenarios); -1: never
+    zone_switch_at: int = -1
+    # parameters for the robots' side (the swarm package reads these; the world ignores them)
+    brain: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def cells(self) -> int:
+        return self.width * self.height
+
+    @property
+    def two_task(self) -> bool:
+        return any(z.kind in ("sweep", "vacuum") for z in self.zones)
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        changes = {k: v for k, v in changes.items() if v is not None}
+        out = replace(self, **changes)
+        out.validate()
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("zones", "walls"):
+                value = [vars(r).copy() for r in value]
+            out[f.name] = value
+        return out
+
+    def validate(self) -> None:
+        problems = []
+        if not (4 <= self.width <= 4096 and 4 <= self.height <= 4096):
+            problems.append(f"arena {self.width}x{self.height} must be between 4 and 4096 cells a side")
+        if self.robots < 1:
+            problems.append(f"robots must be at least 1 (got {self.robots})")
+        if self.steps < 1:
+            problems.append(f"steps must be at least 1 (got {self.steps})")
+        if self.d_max <= 0 or self.tau_c <= 0:
+            problems.append("d_max and tau_c must be positive")
+        if not 0 < self.radius < 0.5:
+            problems.append("radius must be in (0, 0.5) cells")
+        if not 0 < self.speed <= 1.0:
+            problems.append("speed must be in (0, 1] cells a step")
+        for r in (*self.zones, *self.walls):
+            if not (0 <= r.x0 < r.x1 <= self.width and 0 <= r.y0 < r.y1 <= self.height):
+                problems.append(f"rectangle {r} lies outside the {self.width}x{self.height} arena")
+        for z in self.zones:
+            if z.kind not in ZONE_NAMES:
+                problems.append(f"zone kind {z.kind!r} is not one of {sorted(ZONE_NAMES)}")
+        free = self.cells - sum((w.x1 - w.x0) * (w.y1 - w.y0) for w in self.walls)
+        if self.robots > free // 2:
+            problems.append(f"{self.robots} robots do not fit in {free} free cells (at most {free // 2})")
+        if problems:
+            raise ScenarioError(f"scenario {self.name!r}: " + "; ".join(problems))
+
+
+def _scenario_dir():
+    return resources.files("worldsim") / "scenarios"
+
+
+def list_scenarios() -> list[str]:
+    return sorted(p.name[: -len(".toml")] for p in _scenario_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def _rects(raw: list[dict[str, Any]], default_kind: str) -> tuple[Rect, ...]:
+    out = []
+    for r in raw:
+        try:
+            out.append(Rect(int(r["x0"]), int(r["y0"]), int(r["x1"]), int(r["y1"]), str(r.get("kind", default_kind))))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ScenarioError(f"bad rectangle {r!r}: needs integer x0, y0, x1, y1") from exc
+    return tuple(out)
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """Load a shipped scenario by name, or any TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml" and path.exists():
+        text, name = path.read_text(), path.stem
+    else:
+        entry = _scenario_dir() / f"{name_or_path}.toml"
+        if not entry.is_file():
+            raise ScenarioError(
+                f"unknown scenario {name_or_path!r}; shipped scenarios: {', '.join(list_scenarios())} "
+                "(or give the path of a .toml file)"
+            )
+        text, name = entry.read_text(), name_or_path
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"scenario {name!r} is not valid TOML: {exc}") from exc
+    raw.setdefault("name", name)
+    known = {f.name for f in fields(Scenario)}
+    unknown = set(raw) - known
+    if unknown:
+        raise ScenarioError(f"scenario {name!r}: unknown keys {sorted(unknown)}")
+    raw["zones"] = _rects(raw.get("zones", []), "any")
+    raw["walls"] = _rects(raw.get("walls", []), "wall")
+    try:
+        scenario = Scenario(**raw)
+    except TypeError as exc:
+        raise ScenarioError(f"scenario {name!r}: {exc}") from exc
+    scenario.validate()
+    return scenario

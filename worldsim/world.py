@@ -1,0 +1,186 @@
+"""The world: arena, dirt and bodies, stepped one tick at a time for all robots at once.
+
+Each tick the world hands out what every robot senses and takes back one turn rate and one tool
+per robot. It never sees a genome, a utility or an embryo. The per-tick loops are in `kernels`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from worldsim import kernels
+from worldsim.dirt import DirtField
+from worldsim.scenario import ZONE_ANY, ZONE_NAMES, ZONE_SWEEP, ZONE_VACUUM, Scenario
+
+
+def world_rng(seed: int) -> np.random.Generator:
+    """The world's own random stream, derived from the master seed alone."""
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0,)))
+
+
+@dataclass
+class Frame:
+    """What one robot senses at the start of a tick.
+
+    quadrants: other robots within sense range in each quadrant relative to the heading, counted
+    anticlockwise from straight ahead: 0 front-left, 1 back-left, 2 back-right, 3 front-right.
+    dirt_here: dirt of the robot's cell before this tick's cleaning.
+    reward: the dirt this robot cleaned on its last move (0 if its tool did not match the zone).
+    met: the robots that came within meeting range on the last move.
+    """
+
+    tick: int
+    x: float
+    y: float
+    heading: float
+    quadrants: tuple[int, int, int, int]
+    dirt_here: float
+    collision: bool
+    zone: int
+    reward: float
+    met: list[int]
+
+
+class World:
+    def __init__(self, scenario: Scenario, seed: int, robots: int | None = None):
+        self.scenario = s = scenario
+        self.n = n = robots if robots is not None else s.robots
+        rng = world_rng(seed)
+        self.width, self.height = s.width, s.height
+        wall = np.zeros((s.height, s.width), dtype=bool)
+        for w in s.walls:
+            wall[w.y0 : w.y1, w.x0 : w.x1] = True
+        self.wall = wall
+        zone = np.full((s.height, s.width), ZONE_ANY, dtype=np.int64)
+        for z in s.zones:
+            zone[z.y0 : z.y1, z.x0 : z.x1] = ZONE_NAMES[z.kind]
+        # cell index (y * width + x) -> free-cell index, -1 for walls
+        free = np.flatnonzero(~wall.ravel())
+        self.free_cells = free
+        self.free_index = np.full(s.width * s.height, -1, dtype=np.int64)
+        self.free_index[free] = np.arange(free.size)
+        self.cells = int(free.size)
+        self.zone_of_free = zone.ravel()[free].copy()
+        self.dirt = DirtField(self.cells, s.d_max, s.tau_c, s.initial_age_max, rng)
+        self.tick = 0
+        self.pos, self.heading = self._place_bodies(rng)
+        self.active = np.ones(n, dtype=bool)
+        self.cell = np.array([self._cell(p) for p in self.pos], dtype=np.int64)
+        self.collision = np.zeros(n, dtype=bool)
+        self.moving = np.zeros(n, dtype=bool)
+        self.reward = np.zeros(n)
+        self.dirt_here = self.dirt.at(self.cell, 0)
+        self.quadrants = np.zeros((n, 4), dtype=np.int64)
+        self.near = np.zeros((n, n), dtype=bool)
+        self.met_pairs = np.zeros((n * max(n - 1, 1), 2), dtype=np.int64)
+        self.met_count = 0
+        self._target = np.zeros((n, 2))
+        self.stats_from = -1
+        self.window_cleanings = np.zeros(self.cells, dtype=np.int64)
+        self.window_interval_sum = np.zeros(self.cells, dtype=np.float64)
+        self.window_interval_n = np.zeros(self.cells, dtype=np.int64)
+        self._sense()
+
+    # ----------------------------------------------------------------- bodies
+    def _place_bodies(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Distinct random free cells, a little jitter around their centres, random headings."""
+        if self.n > self.cells:
+            raise ValueError(f"{self.n} robots do not fit in {self.cells} free cells")
+        picks = self.free_cells[rng.choice(self.cells, size=self.n, replace=False)]
+        xs, ys = picks % self.width, picks // self.width
+        jitter = rng.uniform(-0.05, 0.05, size=(self.n, 2))
+        pos = np.column_stack([xs + 0.5, ys + 0.5]).astype(np.float64) + jitter
+        heading = rng.uniform(-np.pi, np.pi, size=self.n)
+        return pos, heading
+
+    def _cell(self, p: np.ndarray) -> int:
+        return kernels.cell_of(float(p[0]), float(p[1]), self.width, self.height, self.free_index)
+
+    def set_active(self, index: int, active: bool) -> None:
+        """Park a robot (it stops, is not sensed by others and blocks no one) or bring it back."""
+        self.active[index] = active
+        if not active:
+            self.near[index, :] = False
+            self.near[:, index] = False
+
+    @property
+    def zone_here(self) -> np.ndarray:
+        return self.zone_of_free[self.cell]
+
+    @property
+    def met(self) -> list[list[int]]:
+        out: list[list[int]] = [[] for _ in range(self.n)]
+        for i, j in self.met_pairs[: self.met_count].tolist():
+            out[i].append(j)
+        return out
+
+    # ----------------------------------------------------------------- tick
+    def frame(self, i: int) -> Frame:
+        """Robot i's sensor frame for the current tick."""
+        pairs = self.met_pairs[: self.met_count]
+        return Frame(
+            tick=self.tick, x=float(self.pos[i, 0]), y=float(self.pos[i, 1]), heading=float(self.heading[i]),
+            quadrants=tuple(int(q) for q in self.quadrants[i]), dirt_here=float(self.dirt_here[i]),
+            collision=bool(self.collision[i]), zone=int(self.zone_of_free[self.cell[i]]),
+            reward=float(self.reward[i]), met=[int(j) for a, j in pairs if a == i],
+        )
+
+    def step(self, turn: np.ndarray, tool: np.ndarray) -> None:
+        """Apply one turn rate and tool per robot (ignored for parked robots), then advance a tick."""
+        s = self.scenario
+        turn = np.ascontiguousarray(turn, dtype=np.float64)
+        tool = np.ascontiguousarray(tool, dtype=np.int64)
+        kernels.move_bodies(self.pos, self.heading, turn, self.active, s.omega_max, s.speed, s.radius,
+                            self.width, self.height, self.free_index, self._target, self.collision)
+        np.logical_and(self.active, ~self.collision, out=self.moving)
+        self.tick += 1
+        if self.tick == s.zone_switch_at:
+            self._switch_zones()
+        counting = 0 <= self.stats_from <= self.tick
+        d = self.dirt
+        kernels.clean_cells(self.pos, self.moving, tool, self.cell, self.tick, self.width, self.height,
+                            self.free_index, self.zone_of_free, d.last_clean, d.cleaned_ever, d.table, d.cap,
+                            self.dirt_here, self.reward, counting, self.window_cleanings,
+                            self.window_interval_sum, self.window_interval_n)
+        self._sense()
+
+    def _switch_zones(self) -> None:
+        z = self.zone_of_free
+        sweep, vacuum = z == ZONE_SWEEP, z == ZONE_VACUUM
+        z[sweep], z[vacuum] = ZONE_VACUUM, ZONE_SWEEP
+
+    def _sense(self) -> None:
+        s = self.scenario
+        self.met_count = kernels.sense(self.pos, self.heading, self.active, s.meet_range, s.sense_range,
+                                       self.near, self.quadrants, self.met_pairs)
+
+    # ----------------------------------------------------------------- measures
+    def total_dirt(self) -> float:
+        d = self.dirt
+        return kernels.total_dirt(d.last_clean, self.tick, d.table, d.cap)
+
+    def zone_dirt(self) -> dict[str, float]:
+        levels = self.dirt.levels(self.tick)
+        sums = np.bincount(self.zone_of_free, weights=levels, minlength=3)
+        return {"any": float(sums[ZONE_ANY]), "sweep": float(sums[ZONE_SWEEP]), "vacuum": float(sums[ZONE_VACUUM])}
+
+    def dirt_grid(self) -> np.ndarray:
+        """Dirt of every cell as a height x width grid (NaN on walls), for pictures."""
+        grid = np.full(self.width * self.height, np.nan)
+        grid[self.free_cells] = self.dirt.levels(self.tick)
+        return grid.reshape(self.height, self.width)
+
+    def start_revisit_window(self) -> None:
+        """From the next tick on, count cleanings and the intervals between them, per cell."""
+        self.stats_from = self.tick + 1
+
+    def revisit_stats(self) -> dict[str, float]:
+        n = self.window_interval_n
+        have = n > 0
+        per_cell = self.window_interval_sum[have] / n[have]
+        return {
+            "revisit_interval": float(per_cell.mean()) if per_cell.size else float("inf"),
+            "never_cleaned_fraction": float((self.window_cleanings == 0).mean()),
+        }
