@@ -98,6 +98,15 @@ class World:
     def _cell(self, p: np.ndarray) -> int:
         return kernels.cell_of(float(p[0]), float(p[1]), self.width, self.height, self.free_index)
 
+    def set_bodies(self, pos: np.ndarray, heading: np.ndarray) -> None:
+        """Put the bodies at given poses (tests, checkpoints) and sense again; cells are not cleaned."""
+        self.pos[:] = pos
+        self.heading[:] = heading
+        self.cell[:] = [self._cell(p) for p in self.pos]
+        self.near[:] = False
+        self.dirt_here = self.dirt.at(self.cell, self.tick)
+        self._sense()
+
     def set_active(self, index: int, active: bool) -> None:
         """Park a robot (it stops, is not sensed by others and blocks no one) or bring it back."""
         self.active[index] = active

@@ -1,0 +1,58 @@
+"""Conformance checks shipped with the package (and used by its own tests), in the spirit of
+PettingZoo's seed test: two runs built from one seed must give identical trajectories, and a bank
+of robots must behave exactly like the same robots each in a bank of their own (which is what
+the distributed runtime runs)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarm.brain import Brains
+from swarm.engine import Embedded, body_of
+from swarm.params import BrainParams
+from swarm.stats import trace_sha256
+from worldsim.scenario import Scenario
+
+
+def dirt_trace(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> np.ndarray:
+    sim = Embedded(scenario, params, seed)
+    trace = np.empty(steps)
+    for t in range(steps):
+        sim.step()
+        trace[t] = sim.world.total_dirt()
+    return trace
+
+
+def check_seed_determinism(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
+    """Two runs from one seed give the same trace; returns its hash."""
+    a = trace_sha256(dirt_trace(scenario, params, seed, steps))
+    b = trace_sha256(dirt_trace(scenario, params, seed, steps))
+    if a != b:
+        raise AssertionError(f"seed {seed}: two runs differ ({a[:12]} vs {b[:12]})")
+    return a
+
+
+def check_bank_equivalence(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> int:
+    """Run the embedded engine and, beside it, one single-robot bank per robot fed the same frames
+    and the same peers; every turn, tool, genome and embryo must match bit for bit. Returns the
+    number of embryo updates seen (so a caller can make sure evolution actually happened)."""
+    sim = Embedded(scenario, params, seed)
+    w, bank = sim.world, sim.brains
+    solo = [Brains([i], params, body_of(scenario), seed) for i in range(w.n)]
+    for _ in range(steps):
+        tick = w.tick
+        pairs = w.met_pairs[: w.met_count].tolist()
+        for i, j in pairs:
+            bank.judge(i, bank.genome[j], bank.public_utility(j), bank.individual_name(j))
+            g, u, name = solo[j].public(0)
+            solo[i].judge(0, g, u, name)
+        args = (w.pos[:, 0], w.pos[:, 1], w.heading, w.quadrants, w.dirt_here, w.collision, w.zone_here, w.reward)
+        turn, tool = bank.advance(tick, *args)
+        for i, b in enumerate(solo):
+            t1, tool1 = b.advance(tick, *(a[i : i + 1] for a in args))
+            if t1[0] != turn[i] or tool1[0] != tool[i]:
+                raise AssertionError(f"tick {tick} robot {i}: bank turn {turn[i]!r}, alone {t1[0]!r}")
+            if not (np.array_equal(b.genome[0], bank.genome[i]) and np.array_equal(b.embryo[0], bank.embryo[i])):
+                raise AssertionError(f"tick {tick} robot {i}: genome or embryo differ")
+        w.step(turn, tool)
+    return bank.embryo_updates

@@ -1,0 +1,14 @@
+import numpy as np
+import pytest
+
+from worldsim.scenario import load_scenario
+
+
+@pytest.fixture
+def clean():
+    return load_scenario("clean")
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(12345)

@@ -1,0 +1,106 @@
+import numpy as np
+import pytest
+
+from swarm.brain import Body, Brains
+from swarm.conformance import check_bank_equivalence
+from swarm.params import BrainParams
+
+BODY = Body(width=44.0, height=36.0, omega_max=np.pi / 4, d_max=100.0)
+
+
+def frame(n, reward=0.0, tick=0):
+    z = np.zeros(n)
+    return dict(tick=tick, x=np.full(n, 10.5), y=np.full(n, 10.5), heading=z, quadrants=np.zeros((n, 4)),
+                dirt_here=z, collision=np.zeros(n, bool), zone=np.zeros(n, dtype=np.int64),
+                reward=np.full(n, reward))
+
+
+def mature_bank(params=None, n=2, reward=10.0):
+    b = Brains(list(range(n)), params or BrainParams(), BODY, seed=9)
+    for t in range(b.params.maturity_age):
+        b.advance(**frame(n, reward, t))
+    assert all(b.public_utility(k) is not None for k in range(n))
+    return b
+
+
+def test_the_embryo_is_replaced_only_by_a_better_candidate():
+    b = mature_bank(BrainParams(affinity=False))
+    embryo = b.embryo[0].copy()
+    b.pre_utility[0] = 50.0
+    genome, utility, name = b.public(1)
+    assert not b.judge(0, genome, 40.0, name)  # mean (10 + 40) / 2 = 25 < 50
+    assert np.array_equal(b.embryo[0], embryo)
+    assert b.judge(0, genome, 100.0, name)  # mean 55 > 50
+    assert not np.array_equal(b.embryo[0], embryo)
+    assert b.pre_utility[0] == pytest.approx(55.0)
+    assert b.embryo_parents[0] == (b.individual_name(0), name)
+
+
+def test_affinity_scales_the_candidate_by_similarity_to_the_power_k():
+    b = mature_bank(BrainParams(affinity=True))
+    b.affinity_k[0] = 3.0
+    peer = b.genomes.random(np.random.default_rng(0))
+    b.judge(0, peer, 10.0, "x")
+    a = 1.0 - np.mean(np.abs(b.genome[0] - peer) / b.genomes.span)
+    assert b.pre_utility[0] == pytest.approx(10.0 * a**3)
+
+
+def test_immature_robots_neither_judge_nor_are_judged():
+    b = Brains([0, 1], BrainParams(), BODY, seed=9)
+    b.advance(**frame(2, 10.0))
+    assert b.public_utility(0) is None
+    assert not b.judge(0, b.genome[1], 100.0, "r1.0")
+    m = mature_bank()
+    assert not m.judge(0, m.genome[1], None, "r1.0")
+
+
+def test_the_body_changes_only_at_death_and_gets_a_mutated_embryo():
+    p = BrainParams(affinity=False, energy_initial=300.0, energy_cost=3.0)
+    b = mature_bank(p, reward=3.0)  # gains exactly its cost: it lives on
+    b.judge(0, b.genome[1], 1000.0, "r1.0")
+    genome, embryo = b.genome[0].copy(), b.embryo[0].copy()
+    b.advance(**frame(2, 3.0, 200))
+    assert np.array_equal(b.genome[0], genome)
+    b.energy[0] = 1.0  # the next step costs 3 with no reward: death by energy
+    r = frame(2, 3.0, 201)
+    r["reward"] = np.array([0.0, 3.0])
+    b.advance(**r)
+    assert np.array_equal(b.genome[0], embryo)
+    assert b.age[0] == 0 and b.energy[0] == p.energy_initial and b.generation[0] == 1
+    assert 0 < np.mean(b.embryo[0] != b.genome[0]) < 0.5  # a mutation of the new body
+    assert b.births[-1].parents == ("r0.0", "r1.0")
+    assert b.deaths == 1
+
+
+def test_death_at_the_end_of_the_lifespan():
+    b = Brains([0], BrainParams(), BODY, seed=1)
+    life = int(b.lifespan[0])
+    for t in range(life - 1):
+        b.advance(**frame(1, 50.0, t))
+    assert b.deaths == 0
+    b.advance(**frame(1, 50.0, life))
+    assert b.deaths == 1
+
+
+def test_each_robot_has_its_own_stream_from_seed_and_index():
+    a = Brains([0, 1, 2], BrainParams(), BODY, seed=4)
+    b = Brains([2], BrainParams(), BODY, seed=4)
+    c = Brains([2], BrainParams(), BODY, seed=5)
+    assert np.array_equal(a.genome[2], b.genome[0])
+    assert not np.array_equal(b.genome[0], c.genome[0])
+    assert not np.array_equal(a.genome[0], a.genome[1])
+
+
+def test_turns_stay_within_omega_max_and_tools_are_valid():
+    b = Brains(list(range(20)), BrainParams(), BODY, seed=2)
+    turn, tool = b.advance(**frame(20, 1.0))
+    assert np.all(np.abs(turn) <= BODY.omega_max)
+    assert set(tool.tolist()) <= {1, 2}
+
+
+@pytest.mark.parametrize("policy", ["evolve", "random"])
+def test_a_bank_of_robots_equals_each_robot_alone(clean, policy):
+    """The embedded engine's batch and the distributed runtime's one-robot bank agree bit for bit."""
+    updates = check_bank_equivalence(clean, BrainParams(policy=policy), seed=11, steps=600)
+    if policy == "evolve":
+        assert updates > 0

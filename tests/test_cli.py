@@ -1,0 +1,65 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+SUMMARY_KEYS = {
+    "scenario", "seed", "robots", "steps", "cells", "initial_dirt_per_cell", "steady_dirt_per_cell",
+    "revisit_interval", "never_cleaned_fraction", "revisit_limit", "steps_to_stable", "species",
+    "species_sizes", "steps_per_second", "trace_sha256",
+}
+
+
+def swarm(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "swarm.cli", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def test_sim_writes_the_whole_output_folder(tmp_path):
+    out = tmp_path / "run"
+    r = swarm("sim", "--steps", "300", "--seed", "5", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    for name in ["config.json", "metrics.csv", "summary.json", "trace.npy", "dirt.png", "arena_start.png",
+                 "arena_end.png", "lineage.csv", "genomes_end.npz"]:
+        assert (out / name).exists(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= set(summary)
+    assert summary["cells"] == 1584 and summary["robots"] == 20 and summary["seed"] == 5
+    config = json.loads((out / "config.json").read_text())
+    assert config["seed"] == 5 and config["version"] and config["brain"]["policy"] == "evolve"
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("tick,total_dirt,dirt_per_cell") and len(rows) == 1 + 3
+    assert r.stdout.count("\n") <= 3  # --quiet: a summary line, no progress bar
+
+
+def test_same_seed_gives_the_same_hash_through_the_cli(tmp_path):
+    hashes = []
+    for name in ["a", "b"]:
+        r = swarm("sim", "--steps", "200", "--seed", "8", "--out", str(tmp_path / name), "--quiet",
+                  "--policy", "random")
+        assert r.returncode == 0, r.stderr
+        hashes.append(json.loads((tmp_path / name / "summary.json").read_text())["trace_sha256"])
+    assert hashes[0] == hashes[1]
+
+
+def test_report_redraws_the_plots(tmp_path):
+    out = tmp_path / "run"
+    assert swarm("sim", "--steps", "100", "--out", str(out), "--quiet").returncode == 0
+    (out / "dirt.png").unlink()
+    r = swarm("report", str(out))
+    assert r.returncode == 0 and (out / "dirt.png").exists()
+
+
+@pytest.mark.parametrize("args,message", [
+    (["sim", "--scenario", "nowhere"], "unknown scenario"),
+    (["sim", "--steps", "0"], "must be at least 1"),
+    (["sim", "--param", "no_such=1"], "unknown brain parameters"),
+    (["sim", "--param", "max_age=-5"], "maturity_age"),
+    (["sim", "--robots", "5000"], "do not fit"),
+    (["report", "/nonexistent/folder"], "is not a folder"),
+])
+def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message):
+    r = swarm(*args)
+    assert r.returncode == 2
+    assert message in r.stderr
+    assert "Traceback" not in r.stderr

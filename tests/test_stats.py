@@ -1,0 +1,27 @@
+import hashlib
+
+import numpy as np
+
+from swarm.stats import steady_window_start, steps_to_stable, trace_sha256
+
+
+def test_trace_hash_is_sha256_of_little_endian_float64():
+    t = np.array([1.5, 2.25, -3.0])
+    assert trace_sha256(t) == hashlib.sha256(t.astype("<f8").tobytes()).hexdigest()
+    assert trace_sha256(t.astype(">f8")) == trace_sha256(t)
+
+
+def test_steps_to_stable_finds_when_the_moving_average_settles():
+    trace = np.concatenate([np.linspace(1000, 100, 3000), np.full(5000, 100.0)])
+    t = steps_to_stable(trace, steady=100.0, window=500)
+    # the 500-step average is within 10% of 100 once it covers values under about 110
+    assert 2900 < t < 3500
+
+
+def test_steps_to_stable_is_none_when_the_trace_never_settles():
+    trace = np.linspace(1000, 0, 8000)
+    assert steps_to_stable(trace, steady=float(trace[-1600:].mean())) is None
+
+
+def test_the_steady_window_is_the_last_fifth():
+    assert steady_window_start(8000) == 6400

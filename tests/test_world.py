@@ -1,0 +1,106 @@
+import math
+
+import numpy as np
+import pytest
+
+from worldsim.scenario import Rect, load_scenario
+from worldsim.world import World
+
+
+def world_with(poses, scenario=None, **overrides):
+    s = scenario or load_scenario("clean")
+    s = s.with_overrides(robots=len(poses), **overrides)
+    w = World(s, seed=3)
+    pos = np.array([[p[0], p[1]] for p in poses], dtype=float)
+    heading = np.array([p[2] for p in poses], dtype=float)
+    w.set_bodies(pos, heading)
+    return w
+
+
+def test_a_move_into_the_arena_wall_does_not_happen_and_sets_the_collision_flag():
+    w = world_with([(0.6, 10.5, math.pi), (20.5, 10.5, 0.0)])
+    w.step(np.zeros(2), np.ones(2, dtype=int))
+    assert w.collision.tolist() == [True, False]
+    assert w.pos[0].tolist() == [0.6, 10.5]
+    assert w.pos[1, 0] == pytest.approx(21.5)
+
+
+def test_a_move_into_a_wall_cell_is_refused():
+    s = load_scenario("clean").with_overrides(walls=(Rect(11, 0, 12, 36),))
+    w = world_with([(10.5, 5.5, 0.0)], scenario=s)
+    w.step(np.zeros(1), np.ones(1, dtype=int))
+    assert w.collision[0] and w.pos[0, 0] == 10.5
+    assert w.cells == 44 * 36 - 36
+
+
+def test_two_robots_moving_into_each_other_both_stop():
+    w = world_with([(10.5, 10.5, 0.0), (12.0, 10.5, math.pi), (30.5, 30.5, 0.0)])
+    w.step(np.zeros(3), np.ones(3, dtype=int))
+    assert w.collision.tolist() == [True, True, False]
+    d = np.hypot(*(w.pos[0] - w.pos[1]))
+    assert d >= 2 * w.scenario.radius
+
+
+def test_no_two_bodies_ever_overlap_on_a_crowded_run():
+    w = World(load_scenario("clean").with_overrides(robots=200), seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        w.step(rng.uniform(-1, 1, w.n), np.ones(w.n, dtype=int))
+        d = np.hypot(w.pos[:, None, 0] - w.pos[None, :, 0], w.pos[:, None, 1] - w.pos[None, :, 1])
+        d[np.diag_indices(w.n)] = np.inf
+        assert d.min() >= 2 * w.scenario.radius - 1e-12
+        assert np.all((w.pos >= w.scenario.radius) & (w.pos[:, :1] <= w.width) & (w.pos[:, 1:] <= w.height))
+
+
+def test_turn_rate_is_clipped_to_omega_max_and_nan_means_no_turn():
+    w = world_with([(20.5, 10.5, 0.0), (5.5, 30.5, 0.0)])
+    w.step(np.array([10.0, np.nan]), np.ones(2, dtype=int))
+    assert w.heading[0] == pytest.approx(w.scenario.omega_max)
+    assert w.heading[1] == 0.0
+
+
+def test_quadrants_count_robots_relative_to_heading():
+    me = (20.5, 20.5, 0.0)
+    others = [(22.5, 21.5, 0), (18.5, 21.5, 0), (18.5, 19.5, 0), (22.5, 19.5, 0), (23.5, 20.0, 0),
+              (20.5, 35.0, 0)]  # the last is beyond the 8-cell sense range
+    w = world_with([me, *others])
+    assert w.quadrants[0].tolist() == [1, 1, 1, 2]  # front-left, back-left, back-right, front-right
+    # facing +y, "ahead" is +y and "left" is -x
+    w2 = world_with([(20.5, 20.5, math.pi / 2), *others])
+    assert w2.quadrants[0].tolist() == [1, 1, 2, 1]
+
+
+def test_entering_a_cell_cleans_it_and_rewards_its_dirt():
+    w = world_with([(10.5, 10.5, 0.0)])
+    target = w.free_index[10 * w.width + 11]
+    expected = w.dirt.at(np.array([target]), 1)[0]
+    w.step(np.zeros(1), np.ones(1, dtype=int))
+    assert w.cell[0] == target
+    assert w.reward[0] == expected > 0
+    assert w.dirt_here[0] == expected
+    assert w.dirt.levels(w.tick)[target] == 0.0
+
+
+def test_a_robot_whose_tool_does_not_match_the_zone_cleans_nothing():
+    s = load_scenario("clean").with_overrides(zones=(Rect(0, 0, 44, 36, "vacuum"),))
+    w = world_with([(10.5, 10.5, 0.0), (10.5, 20.5, 0.0)], scenario=s)
+    w.step(np.zeros(2), np.array([1, 2]))  # sweep tool, vacuum tool
+    assert w.reward[0] == 0.0 and w.reward[1] > 0
+    assert w.zone_here.tolist() == [2, 2]
+
+
+def test_meetings_are_reported_once_when_robots_come_within_range():
+    w = world_with([(10.5, 10.5, 0.0), (14.0, 10.5, math.pi)])
+    assert w.met == [[], []]
+    w.step(np.zeros(2), np.ones(2, dtype=int))  # now 1.5 apart: within the 2-cell meeting range
+    assert w.met == [[1], [0]]
+    w.step(np.array([math.pi / 4, math.pi / 4]), np.ones(2, dtype=int))
+    assert w.met == [[], []]
+
+
+def test_position_and_collision_sensors_in_the_frame():
+    w = world_with([(0.6, 10.5, math.pi)])
+    w.step(np.zeros(1), np.ones(1, dtype=int))
+    f = w.frame(0)
+    assert (f.x, f.y, f.collision, f.tick) == (0.6, 10.5, True, 1)
+    assert f.zone == 0 and f.quadrants == (0, 0, 0, 0)
