@@ -45,6 +45,11 @@ class Body:
     omega_max: float
     d_max: float
 
+    @classmethod
+    def of(cls, scenario) -> Body:
+        return cls(width=float(scenario.width), height=float(scenario.height), omega_max=scenario.omega_max,
+                   d_max=scenario.d_max)
+
 
 @dataclass
 class Birth:

@@ -10,6 +10,7 @@ from typing import Any
 
 from swarm import __version__
 from swarm.params import BrainParams, ParamsError
+from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
 
@@ -100,6 +101,68 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_world(args: argparse.Namespace) -> int:
+    from swarm.processes import world_main
+
+    return world_main(args)
+
+
+def cmd_robot(args: argparse.Namespace) -> int:
+    from swarm.processes import robot_main
+
+    if not args.connect and not args.config:
+        args.connect = ["tcp/127.0.0.1:7447"]
+    return robot_main(args)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from swarm.launcher import LaunchError, run_swarm
+    from swarm.progress import ProgressBar
+    from swarm.report import draw_report
+    from swarm.runconfig import RunSpec
+
+    scenario, params, steps, out = resolve_run(args)
+    if args.out is None:
+        out = Path("runs") / f"{scenario.name}-{args.policy}-s{args.seed}-distributed"
+    spec = RunSpec(scenario, params, args.seed, steps, args.log_every)
+    flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
+    bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet else None)
+    try:
+        summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags,
+                            progress=lambda done, total: bar(done, total, {}))
+    except LaunchError as exc:
+        raise UsageError(str(exc)) from None
+    draw_report(out)
+    print(summary_line(summary, out))
+    return 0
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    import os
+
+    from swarm.sweep import parse_seeds, sweep
+
+    try:
+        seeds = parse_seeds(args.seeds)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    scenario, params, steps, _ = resolve_run(args)
+    out = args.out or Path("runs") / f"sweep-{scenario.name}-{args.policy}-affinity-{args.affinity}"
+    jobs = args.jobs or max(1, min(len(seeds), os.cpu_count() or 1))
+
+    def done(summary: dict[str, Any]) -> None:
+        if not args.quiet:
+            print(summary_line(summary, out / f"seed-{summary['seed']}"), flush=True)
+
+    agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
+    for key in ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species"]:
+        if key in agg:
+            a = agg[key]
+            print(f"{key:>22}: mean {a['mean']:.4g}  std {a['std']:.3g}  min {a['min']:.4g}  max {a['max']:.4g}")
+    print(f"table in {out}/sweep.csv, aggregate in {out}/sweep.json")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from swarm.report import ReportError, draw_report
 
@@ -143,6 +206,32 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run world and robots in one process (the embedded engine)")
     add_run_arguments(p)
     p.set_defaults(func=cmd_sim)
+    from swarm.processes import add_process_arguments, add_robot_arguments, add_world_arguments
+    from swarm.zenoh_transport import add_zenoh_arguments
+
+    p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
+    add_run_arguments(p)
+    p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/")
+    p.add_argument("--deadline", type=float, default=2.0, help="lockstep: seconds to wait for one tick's actions")
+    p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("world", help="the world simulator process")
+    add_run_arguments(p)
+    add_process_arguments(p)
+    add_world_arguments(p)
+    add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"])
+    p.set_defaults(func=cmd_world)
+    p = sub.add_parser("robot", help="one robot process")
+    add_run_arguments(p)
+    add_process_arguments(p)
+    add_robot_arguments(p)
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_robot)
+    p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
+    add_run_arguments(p)
+    p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
+    p.add_argument("--jobs", type=_positive, help="parallel runs (default: one per core)")
+    p.set_defaults(func=cmd_sweep)
     p = sub.add_parser("report", help="redraw the plots of a run folder")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_report)
@@ -161,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, ScenarioError, ParamsError) as exc:
+    except (UsageError, ScenarioError, ParamsError, ZenohConfigError) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -14,10 +14,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from swarm import __version__
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.recorder import Recorder, RobotsView
+from swarm.runconfig import RunSpec
 from worldsim.scenario import Scenario
 from worldsim.world import World
 
@@ -25,18 +25,9 @@ Progress = Callable[[int, int, dict[str, Any]], None]
 
 
 def body_of(scenario: Scenario) -> Body:
-    return Body(width=float(scenario.width), height=float(scenario.height),
-                omega_max=scenario.omega_max, d_max=scenario.d_max)
+    return Body.of(scenario)
 
 
-def run_config(scenario: Scenario, params: BrainParams, seed: int, steps: int, robots: int,
-               log_every: int, engine: str) -> dict[str, Any]:
-    """Everything a run depends on, written beside its results as config.json."""
-    return {
-        "package": "asico-swarm", "version": __version__, "engine": engine,
-        "seed": seed, "steps": steps, "robots": robots, "log_every": log_every,
-        "policy": params.policy, "scenario": scenario.to_dict(), "brain": params.to_dict(),
-    }
 
 
 def robots_view(brains: Brains) -> RobotsView:
@@ -68,7 +59,8 @@ def simulate(scenario: Scenario, params: BrainParams, seed: int, steps: int, rob
              out: Path | None = None, log_every: int = 100, progress: Progress | None = None) -> dict[str, Any]:
     """Run `steps` ticks and return summary.json's contents (and write the folder if `out`)."""
     sim = Embedded(scenario, params, seed, robots)
-    config = run_config(scenario, params, seed, steps, sim.world.n, log_every, "embedded")
+    spec = RunSpec(scenario.with_overrides(robots=sim.world.n), params, seed, steps, log_every)
+    config = spec.to_config("embedded")
     rec = Recorder(out, sim.world, steps, log_every, config, sim.brains.genomes)
     rec.begin(robots_view(sim.brains))
     for index in range(steps):

@@ -37,6 +37,18 @@ class BrainParams:
     memory_max: int = 32
     quadrant_scale: float = 4.0
 
+    def __post_init__(self) -> None:
+        # values from TOML, JSON or the command line: coerce to the declared type, or say which is wrong
+        for f in fields(self):
+            value, kind = getattr(self, f.name), {"float": float, "int": int, "bool": bool, "str": str}[f.type]
+            if kind is bool and not isinstance(value, bool):
+                raise ParamsError(f"{f.name} must be true or false, got {value!r}")
+            if kind in (int, float) and (isinstance(value, bool) or not isinstance(value, int | float)):
+                raise ParamsError(f"{f.name} must be a number, got {value!r}")
+            if kind is int and value != int(value):
+                raise ParamsError(f"{f.name} must be an integer, got {value!r}")
+            object.__setattr__(self, f.name, kind(value))
+
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> BrainParams:
         known = {f.name for f in fields(cls)}

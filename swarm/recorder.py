@@ -59,6 +59,19 @@ class RobotsView:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+def robot_columns(robots: RobotsView, genomes: Genomes) -> dict[str, Any]:
+    """The robots' part of a metrics row (deaths and embryo updates are differenced by the caller)."""
+    labels = species_labels(robots.genome, genomes)
+    umin, umean, umax = nan_stats(robots.utility)
+    return {"utility_min": umin, "utility_mean": umean, "utility_max": umax,
+            "energy_mean": float(np.mean(robots.energy)) if robots.energy.size else math.nan,
+            "species": int(labels.max() + 1) if labels.size else 0}
+
+
+def format_row(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
+
+
 class Recorder:
     def __init__(self, out: Path | None, world: World, steps: int, log_every: int, config: dict[str, Any],
                  genomes: Genomes):
@@ -100,24 +113,20 @@ class Recorder:
 
     def record_interval(self, index: int, robots: RobotsView) -> dict[str, Any]:
         w = self.world
-        labels = species_labels(robots.genome, self.genomes)
-        umin, umean, umax = nan_stats(robots.utility)
         zones = w.zone_dirt() if w.scenario.two_task else {"sweep": math.nan, "vacuum": math.nan}
         row = {
             "tick": index + 1,
             "total_dirt": self.trace[index],
             "dirt_per_cell": self.trace[index] / w.cells,
-            "utility_min": umin, "utility_mean": umean, "utility_max": umax,
-            "energy_mean": float(np.mean(robots.energy)) if robots.energy.size else math.nan,
+            **robot_columns(robots, self.genomes),
             "deaths": robots.deaths - self._last_deaths,
             "embryo_updates": robots.embryo_updates - self._last_updates,
-            "species": int(labels.max() + 1) if labels.size else 0,
             "dirt_sweep": zones["sweep"], "dirt_vacuum": zones["vacuum"],
         }
         self._last_deaths, self._last_updates = robots.deaths, robots.embryo_updates
         self.rows.append(row)
         if self._csv is not None:
-            self._csv.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+            self._csv.writerow(format_row(row))
             self._csv_file.flush()
         return row
 

@@ -76,6 +76,22 @@ class Scenario:
             out[f.name] = value
         return out
 
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> Scenario:
+        """The inverse of to_dict (a run's config.json carries its scenario this way)."""
+        raw = dict(raw)
+        unknown = set(raw) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ScenarioError(f"unknown scenario keys {sorted(unknown)}")
+        raw["zones"] = _rects(raw.get("zones", []), "any")
+        raw["walls"] = _rects(raw.get("walls", []), "wall")
+        try:
+            out = cls(**raw)
+        except TypeError as exc:
+            raise ScenarioError(str(exc)) from None
+        out.validate()
+        return out
+
     def validate(self) -> None:
         problems = []
         if not (4 <= self.width <= 4096 and 4 <= self.height <= 4096):

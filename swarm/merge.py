@@ -1,0 +1,93 @@
+"""Merge a distributed run's parts into one output folder like `swarm sim`'s: the world wrote
+the dirt trace, the world's metrics and pictures; each robot wrote its status rows (robots/<id>/).
+The robots' columns of metrics.csv, the species and the genome counters are filled in here."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm.genome import GenomeLayout, Genomes
+from swarm.recorder import RobotsView, format_row, robot_columns, write_json_atomic
+from swarm.runconfig import RunSpec
+from swarm.species import species_labels, species_sizes
+from swarm.stats import METRIC_COLUMNS
+
+
+def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
+    rows: dict[int, dict[str, Any]] = {}
+    path = folder / "status.jsonl"
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by a crash
+            rows[int(row["tick"])] = row
+    info = json.loads((folder / "robot.json").read_text()) if (folder / "robot.json").exists() else {}
+    return rows, info
+
+
+def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
+    return RobotsView(
+        genome=np.array([r["genome"] for r in rows]).reshape(len(rows), genes),
+        utility=np.array([np.nan if r["utility"] is None else r["utility"] for r in rows]),
+        energy=np.array([r["energy"] for r in rows]), tool=np.array([r["tool"] for r in rows], dtype=np.int64),
+        deaths=sum(r["deaths"] for r in rows), embryo_updates=sum(r["embryo_updates"] for r in rows))
+
+
+def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
+    genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
+    genes = genomes.layout.size
+    robots = {rid: read_robot(out / "robots" / rid) for rid in ids}
+    summary = json.loads((out / "summary.json").read_text())
+
+    def at(tick: int) -> list[dict[str, Any]]:
+        return [rows[tick] for rows, _ in robots.values() if tick in rows]
+
+    # metrics.csv: the robots' columns at each interval
+    with open(out / "metrics.csv", newline="") as fh:
+        metrics = list(csv.DictReader(fh))
+    last_deaths = last_updates = 0
+    for row in metrics:
+        present = at(int(row["tick"]))
+        if not present:
+            continue
+        view = _view(present, genes)
+        row.update(format_row(robot_columns(view, genomes)))
+        row["deaths"], row["embryo_updates"] = view.deaths - last_deaths, view.embryo_updates - last_updates
+        last_deaths, last_updates = view.deaths, view.embryo_updates
+    with open(out / "metrics.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=METRIC_COLUMNS)
+        w.writeheader()
+        w.writerows(metrics)
+
+    # species at the start and the end, into the arena pictures' data
+    first = [min(rows.items())[1] for rows, _ in robots.values() if rows]
+    last = [max(rows.items())[1] for rows, _ in robots.values() if rows]
+    for which, rows in (("start", first), ("end", last)):
+        path = out / f"arena_{which}.npz"
+        if path.exists() and len(rows) == len(ids):
+            snap = dict(np.load(path))
+            view = _view(rows, genes)
+            snap["species"], snap["tool"] = species_labels(view.genome, genomes), view.tool
+            np.savez_compressed(path, **snap)
+    end = _view(last, genes) if last else None
+    labels = species_labels(end.genome, genomes) if end is not None else np.zeros(0, dtype=np.int64)
+    counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
+    summary.update(
+        species=int(labels.max() + 1) if labels.size else 0, species_sizes=species_sizes(labels),
+        deaths=end.deaths if end is not None else 0, embryo_updates=end.embryo_updates if end is not None else 0,
+        robots_reporting=sum(1 for _, info in robots.values() if info),
+        genome_queries_made={rid: c.get("queries_made", 0) for rid, c in counters.items()},
+        genome_queries_served={rid: c.get("queries_served", 0) for rid, c in counters.items()},
+        genome_queries_failed=sum(c.get("queries_failed", 0) for c in counters.values()),
+        genome_peers_answered={rid: info.get("peers_answered", {}) for rid, (_, info) in robots.items()},
+        robot_rejected=sum(c.get("rejected", 0) for c in counters.values()),
+    )
+    write_json_atomic(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,131 @@
+"""Entry points of the distributed runtime's processes: `swarm world` and `swarm robot`.
+
+Each is one asyncio process with its own Zenoh session. SIGTERM and SIGINT stop it cleanly: the
+loop's handlers are installed before the session opens (Zenoh's threads then inherit a process
+that already handles them), the node writes what it must, and the session is closed on the way
+out so no callback keeps the process alive.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from swarm.runconfig import RunSpec, load_run_config
+from swarm.zenoh_transport import tune_runtime
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
+def spec_from_args(args: argparse.Namespace) -> RunSpec:
+    if getattr(args, "run_config", None):
+        return load_run_config(args.run_config)
+    from swarm.cli import resolve_run
+
+    scenario, params, steps, _ = resolve_run(args)
+    return RunSpec(scenario, params, args.seed, steps, args.log_every)
+
+
+async def _serve(node_factory, args: argparse.Namespace) -> Any:
+    from swarm.zenoh_transport import ZenohTransport, config_from_args
+
+    loop = asyncio.get_running_loop()
+    stop_requested = asyncio.Event()
+    node = None
+
+    def on_signal() -> None:
+        stop_requested.set()
+        if node is not None:
+            node.stop()
+
+    for sig in STOP_SIGNALS:
+        loop.add_signal_handler(sig, on_signal)
+    transport = ZenohTransport(config_from_args(args))
+    try:
+        node = node_factory(transport)
+        if stop_requested.is_set():
+            node.stop()
+        return await node.run()
+    finally:
+        transport.close()
+
+
+def world_main(args: argparse.Namespace) -> int:
+    tune_runtime()
+    from swarm.world_node import WorldConfig, WorldNode
+    from worldsim.world import World
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(levelname)s %(message)s")
+    spec = spec_from_args(args)
+    from swarm.genome import GenomeLayout
+
+    genes = GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max).size
+    out = args.out
+    config = spec.to_config("distributed", swarm=args.swarm, mode="realtime" if args.tick_hz else "lockstep",
+                            tick_hz=args.tick_hz, deadline=args.deadline)
+    cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,
+                      start_timeout=args.start_timeout, observe_every=args.observe_every,
+                      log_every=spec.log_every, out=out, config=config)
+
+    def factory(transport):
+        return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genes)
+
+    summary = asyncio.run(_serve(factory, args))
+    if summary is not None and not args.quiet:
+        keys = ["ticks_run", "steps_per_second", "trace_sha256"]
+        print(json.dumps({k: summary.get(k) for k in keys}))
+    return 0
+
+
+def robot_main(args: argparse.Namespace) -> int:
+    tune_runtime()
+    from swarm import wire
+    from swarm.brain import Body, Brains
+    from swarm.robot_node import RobotConfig, RobotNode
+
+    spec = spec_from_args(args)
+    try:
+        index = wire.robot_index(args.id)
+    except ValueError as exc:
+        from swarm.cli import UsageError
+
+        raise UsageError(str(exc)) from None
+    if index >= spec.robots:
+        from swarm.cli import UsageError
+
+        raise UsageError(f"robot {args.id} is outside a swarm of {spec.robots} robots")
+    rid = wire.robot_id(index, spec.robots)
+    brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
+    cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
+                      world_timeout=args.world_timeout)
+    asyncio.run(_serve(lambda transport: RobotNode(transport, brains, cfg), args))
+    return 0
+
+
+def add_process_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/ (default: default)")
+    p.add_argument("--run-config", type=Path, help="take scenario, parameters, seed and steps from a config.json")
+
+
+def add_world_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--deadline", type=float, default=2.0, help="lockstep: seconds to wait for one tick's actions")
+    p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
+    p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for every robot")
+    p.add_argument("--observe-every", type=int, default=10, help="ticks between observer frames")
+
+
+def add_robot_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--id", required=True, help="robot id, r<index> (e.g. r07)")
+    p.add_argument("--state-dir", type=Path, help="folder for this robot's status and counters")
+    p.add_argument("--world-timeout", type=float, default=30.0,
+                   help="exit after this many seconds with no frame and no world")
+
+
+if __name__ == "__main__":
+    sys.exit(0)

@@ -1,0 +1,251 @@
+"""One robot as an asyncio node: the same brain as `swarm sim`, fed over a Transport.
+
+Per `sense` frame of tick t: ask every peer met for its public state as of tick t-1 (directly,
+robot to robot), judge them in the order given, step the brain, store the public state of tick t
+(before answering the world, so a peer asking at t+1 finds it), then put the `act`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm import wire
+from swarm.brain import Brains
+from swarm.transport import Inbox, Query, Transport
+
+PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
+QUERY_TIMEOUT = 2.0  # seconds a genome query may take before the peer is skipped for this meeting
+
+
+@dataclass
+class RobotConfig:
+    rid: str
+    swarm: str = "default"
+    log_every: int = 100
+    state_dir: Path | None = None
+    world_timeout: float = 30.0  # exit when no frame came for this long after the world went away
+
+
+class RobotNode:
+    def __init__(self, transport: Transport, brains: Brains, config: RobotConfig):
+        if brains.n != 1:
+            raise ValueError("a robot node drives exactly one robot")
+        self.t, self.brains, self.cfg = transport, brains, config
+        self.keys = wire.Keys(config.swarm)
+        self.rid = config.rid
+        self.genes = brains.genomes.layout.size
+        self.history: dict[int, tuple[np.ndarray, float | None, str]] = {}
+        self._genome_copy = brains.genome[0].copy()
+        self._generation = -1
+        self.last_tick = -1
+        self.counters = {"frames": 0, "late_frames": 0, "queries_made": 0, "queries_served": 0,
+                         "queries_failed": 0, "queries_missing": 0, "rejected": 0}
+        self.peers_answered: dict[str, int] = {}
+        self.rejects = wire.Rejects()
+        self.stopping = asyncio.Event()
+        self.world_alive = False
+        self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{self.rid}-get")
+        self._handles: list[Any] = []
+
+    # ----------------------------------------------------------------- lifecycle
+    async def run(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.frames = Inbox(loop, maxsize=16)
+        self.queries = Inbox(loop, maxsize=256)
+        self.controls = Inbox(loop, maxsize=16)
+        k, t = self.keys, self.t
+        self._put_act = t.publisher(k.act(self.rid))
+        self._handles += [
+            t.subscribe(k.sense(self.rid), lambda key, payload: self.frames.push_threadsafe(payload)),
+            t.subscribe(k.control, lambda key, payload: self.controls.push_threadsafe(payload)),
+            t.queryable(k.genome(self.rid), self.queries.push_threadsafe),
+            t.liveliness(k.alive_world, lambda key, alive: loop.call_soon_threadsafe(self._world_seen, alive)),
+        ]
+        self._remember(-1)  # the state "at the end of tick -1", for peers met at tick 0
+        # the token goes last: once peers see it, every subscription of ours is up
+        self._handles.append(t.token(k.alive_robot(self.rid)))
+        tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control())]
+        self._append_status(self.status())  # tick 0: the initial genome, for the start picture
+        try:
+            await self._frames_loop()
+        finally:
+            for task in tasks:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.publish_status(final=True)
+            self.save_summary()
+            for h in reversed(self._handles):
+                h.close()
+            self._pool.shutdown(wait=False, cancel_futures=True)
+
+    def stop(self) -> None:
+        self.stopping.set()
+
+    def _world_seen(self, alive: bool) -> None:
+        self.world_alive = alive
+
+    async def _watch_control(self) -> None:
+        while True:
+            raw = await self.controls.get()
+            try:
+                msg = wire.decode_control(raw)
+            except wire.WireError:
+                self._reject("control")
+                continue
+            if msg.cmd == "end":
+                self.stop()
+
+    # ----------------------------------------------------------------- frames
+    async def _frames_loop(self) -> None:
+        stop = asyncio.create_task(self.stopping.wait())
+        try:
+            while not self.stopping.is_set():
+                get = asyncio.create_task(self.frames.get())
+                done, _ = await asyncio.wait({get, stop}, timeout=self.cfg.world_timeout,
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:
+                    get.cancel()
+                    if not done and not self.world_alive:
+                        return  # no world and no frames for a long time: the run is over
+                    continue
+                await self.on_frame(get.result())
+        finally:
+            stop.cancel()
+
+    async def on_frame(self, raw: bytes) -> None:
+        try:
+            frame = wire.decode_sense(raw)
+        except wire.WireError:
+            self._reject("sense")
+            return
+        if frame.robot != self.rid:
+            self._reject("sense")
+            return
+        if frame.tick <= self.last_tick:
+            self.counters["late_frames"] += 1
+            return
+        self.counters["frames"] += 1
+        if frame.met:
+            states = await asyncio.gather(*(self._ask(peer, frame.tick - 1) for peer in frame.met))
+            for state in states:
+                if state is not None:
+                    self.brains.judge(0, state.genome, state.utility, state.individual)
+        turn, tool = self.step(frame)
+        self._remember(frame.tick)
+        self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, float(turn), int(tool))))
+        self.last_tick = frame.tick
+        if (frame.tick + 1) % self.cfg.log_every == 0:
+            self.publish_status()
+
+    def step(self, f: wire.Sense) -> tuple[float, int]:
+        a = np.array
+        turn, tool = self.brains.advance(
+            f.tick, a([f.x]), a([f.y]), a([f.heading]), a([f.quadrants], dtype=np.int64), a([f.dirt_here]),
+            a([f.collision]), a([f.zone], dtype=np.int64), a([f.reward]),
+        )
+        return float(turn[0]), int(tool[0])
+
+    def _remember(self, tick: int) -> None:
+        b = self.brains
+        if int(b.generation[0]) != self._generation:  # a birth: the genome changed
+            self._genome_copy = b.genome[0].copy()
+            self._generation = int(b.generation[0])
+        self.history[tick] = (self._genome_copy, b.public_utility(0), b.individual_name(0))
+        self.history.pop(tick - PUBLIC_HISTORY, None)
+
+    # ----------------------------------------------------------------- peers
+    async def _ask(self, peer: str, tick: int) -> wire.PublicState | None:
+        self.counters["queries_made"] += 1
+        selector = f"{self.keys.genome(peer)}?tick={tick}"
+        loop = asyncio.get_running_loop()
+        try:
+            replies = await loop.run_in_executor(self._pool, self.t.get, selector, QUERY_TIMEOUT)
+        except Exception:  # a transport error is a failed query, never a dead robot
+            replies = []
+        for r in replies:
+            if r.ok is None:
+                continue
+            try:
+                state = wire.decode_public(r.ok, self.genes)
+            except wire.WireError:
+                self._reject("public")
+                continue
+            if state.robot == peer and state.tick == tick:
+                self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
+                return state
+        self.counters["queries_failed"] += 1
+        return None
+
+    async def _serve_queries(self) -> None:
+        while True:
+            q: Query = await self.queries.get()
+            try:
+                tick = wire.parse_query_tick(q.parameters)
+                state = self.history.get(tick)
+                if state is None:
+                    self.counters["queries_missing"] += 1
+                    q.reply_err(f"no public state for tick {tick}".encode())
+                else:
+                    genome, utility, name = state
+                    q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
+                    self.counters["queries_served"] += 1
+            except wire.WireError:
+                self._reject("genome_query")
+                try:
+                    q.reply_err(b"bad query")
+                except Exception:
+                    pass
+            except Exception:
+                self.counters["queries_failed"] += 1
+            finally:
+                q.finish()
+
+    # ----------------------------------------------------------------- reports
+    def _reject(self, kind: str) -> None:
+        self.rejects.reject(kind)
+        self.counters["rejected"] += 1
+
+    def status(self, final: bool = False) -> wire.Status:
+        b = self.brains
+        return wire.Status(robot=self.rid, tick=self.last_tick + 1, utility=b.public_utility(0),
+                           energy=float(b.energy[0]), generation=int(b.generation[0]), tool=int(b.tool[0]),
+                           deaths=b.deaths, embryo_updates=b.embryo_updates, genome=b.genome[0].copy(),
+                           counters=dict(self.counters), final=final)
+
+    def publish_status(self, final: bool = False) -> None:
+        status = self.status(final)
+        try:
+            self.t.put(self.keys.observe_robot(self.rid), wire.encode_status(status))
+        except Exception:
+            pass
+        self._append_status(status)
+
+    def _append_status(self, s: wire.Status) -> None:
+        if self.cfg.state_dir is None:
+            return
+        self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
+        row = {"tick": s.tick, "utility": s.utility, "energy": s.energy, "generation": s.generation,
+               "tool": s.tool, "deaths": s.deaths, "embryo_updates": s.embryo_updates,
+               "genome": s.genome.tolist(), "final": s.final}
+        with open(self.cfg.state_dir / "status.jsonl", "a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+    def save_summary(self) -> None:
+        if self.cfg.state_dir is None:
+            return
+        self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
+        out = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
+               "peers_answered": self.peers_answered, "rejected": dict(self.rejects),
+               "inbox_dropped": {"frames": self.frames.dropped, "queries": self.queries.dropped},
+               "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid()}
+        tmp = self.cfg.state_dir / "robot.json.tmp"
+        tmp.write_text(json.dumps(out, indent=1))
+        os.replace(tmp, self.cfg.state_dir / "robot.json")

@@ -1,0 +1,46 @@
+"""A run's configuration: everything its result depends on, as written to config.json. Robot and
+world processes can be started from such a file (`--run-config`), so every part of a distributed
+run sees exactly the same scenario, parameters and seed."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from swarm import __version__
+from swarm.params import BrainParams, ParamsError
+from worldsim.scenario import Scenario, ScenarioError
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    scenario: Scenario
+    params: BrainParams
+    seed: int
+    steps: int
+    log_every: int = 100
+
+    @property
+    def robots(self) -> int:
+        return self.scenario.robots
+
+    def to_config(self, engine: str, **extra: Any) -> dict[str, Any]:
+        return {
+            "package": "asico-swarm", "version": __version__, "engine": engine,
+            "seed": self.seed, "steps": self.steps, "robots": self.robots, "log_every": self.log_every,
+            "policy": self.params.policy, "scenario": self.scenario.to_dict(), "brain": self.params.to_dict(),
+            **extra,
+        }
+
+
+def load_run_config(path: Path) -> RunSpec:
+    try:
+        raw = json.loads(Path(path).read_text())
+        return RunSpec(scenario=Scenario.from_dict(raw["scenario"]), params=BrainParams.from_dict(raw["brain"]),
+                       seed=int(raw["seed"]), steps=int(raw["steps"]), log_every=int(raw.get("log_every", 100)))
+    except FileNotFoundError:
+        raise ScenarioError(f"run config {path} does not exist") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, ParamsError) as exc:
+        raise ScenarioError(f"run config {path} is not a valid config.json: {exc}") from None

@@ -1,0 +1,83 @@
+"""Many seeds of one configuration: each seed's run in its own folder, one table (sweep.csv) and
+the mean and spread of every number (sweep.json)."""
+
+from __future__ import annotations
+
+import csv
+import math
+import multiprocessing
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm.params import BrainParams
+from swarm.recorder import write_json_atomic
+from worldsim.scenario import Scenario
+
+TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
+              "never_cleaned_fraction", "steps_to_stable", "species", "species_sizes", "steps_per_second",
+              "trace_sha256"]
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'1-10', '3,5,7' or '1-3,9'."""
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"bad seed list {text!r}: use forms like 1-10 or 1,2,5")
+        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    if not seeds:
+        raise ValueError("no seeds given")
+    return seeds
+
+
+def _one(job: tuple[Scenario, BrainParams, int, int, Path]) -> dict[str, Any]:
+    from swarm.engine import simulate
+    from swarm.report import draw_report
+
+    scenario, params, seed, steps, out = job
+    summary = simulate(scenario, params, seed, steps, out=out)
+    draw_report(out)
+    return summary
+
+
+def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {"runs": len(rows)}
+    for key in TABLE_KEYS:
+        values = [r[key] for r in rows if isinstance(r.get(key), int | float) and key != "seed"]
+        values = [v for v in values if v is not None and math.isfinite(v)]
+        if values and key != "trace_sha256":
+            out[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
+                        "min": float(np.min(values)), "max": float(np.max(values)), "n": len(values)}
+    out["stable_runs"] = sum(r.get("steps_to_stable") is not None for r in rows)
+    return out
+
+
+def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int, out: Path, jobs: int,
+          on_done=None) -> dict[str, Any]:
+    out.mkdir(parents=True, exist_ok=True)
+    work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
+    rows: list[dict[str, Any]] = []
+    if jobs <= 1:
+        results = map(_one, work)
+        for r in results:
+            rows.append(r)
+            if on_done:
+                on_done(r)
+    else:
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            for r in pool.imap(_one, work):
+                rows.append(r)
+                if on_done:
+                    on_done(r)
+    with open(out / "sweep.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=TABLE_KEYS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k)) for k in TABLE_KEYS})
+    agg = aggregate(rows)
+    agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds)
+    write_json_atomic(out / "sweep.json", agg)
+    return agg

@@ -1,0 +1,258 @@
+"""The one interface the processes talk through, and an in-memory implementation for unit tests.
+
+Callbacks run on the transport's own threads (Zenoh's); they must stay tiny and never call back
+into the transport. `Inbox` is the bridge into asyncio: its callback hands each item to the loop
+with `call_soon_threadsafe` into a bounded queue (dropping the oldest when full, and counting it).
+The Zenoh implementation is `swarm.zenoh_transport`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from abc import ABC, abstractmethod
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+SampleCallback = Callable[[str, bytes], None]
+AliveCallback = Callable[[str, bool], None]
+
+
+class Closeable(ABC):
+    @abstractmethod
+    def close(self) -> None: ...
+
+
+class Query(ABC):
+    key: str
+    parameters: str
+
+    @abstractmethod
+    def reply(self, key: str, payload: bytes) -> None: ...
+
+    @abstractmethod
+    def reply_err(self, payload: bytes) -> None: ...
+
+    @abstractmethod
+    def finish(self) -> None:
+        """No more replies: the asker's get returns once every queryable finished."""
+
+
+QueryCallback = Callable[[Query], None]
+
+
+@dataclass
+class Reply:
+    key: str
+    ok: bytes | None = None
+    err: bytes | None = None
+
+
+class Transport(ABC):
+    @abstractmethod
+    def put(self, key: str, payload: bytes) -> None: ...
+
+    def publisher(self, key: str) -> Callable[[bytes], None]:
+        """A function that puts on `key` (Zenoh declares a publisher for it)."""
+        return lambda payload: self.put(key, payload)
+
+    @abstractmethod
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable: ...
+
+    @abstractmethod
+    def queryable(self, key_expr: str, callback: QueryCallback) -> Closeable: ...
+
+    @abstractmethod
+    def get(self, selector: str, timeout: float) -> list[Reply]:
+        """Blocking: run it off the event loop."""
+
+    @abstractmethod
+    def token(self, key: str) -> Closeable: ...
+
+    @abstractmethod
+    def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
+        """Calls back (key, True) for every token alive now and appearing later, (key, False) when one goes."""
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def info(self) -> dict[str, Any]:
+        return {}
+
+
+class Inbox:
+    """A bounded asyncio queue fed from transport threads."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, maxsize: int = 1024):
+        self.loop, self.maxsize = loop, maxsize
+        self.items: deque[Any] = deque()
+        self.dropped = 0
+        self._event = asyncio.Event()
+
+    def push_threadsafe(self, item: Any) -> None:
+        try:
+            self.loop.call_soon_threadsafe(self._push, item)
+        except RuntimeError:  # the loop is closed: the process is shutting down
+            pass
+
+    def _push(self, item: Any) -> None:
+        if len(self.items) >= self.maxsize:
+            self.items.popleft()
+            self.dropped += 1
+        self.items.append(item)
+        self._event.set()
+
+    async def get(self) -> Any:
+        while not self.items:
+            self._event.clear()
+            await self._event.wait()
+        return self.items.popleft()
+
+    def get_nowait(self) -> Any | None:
+        return self.items.popleft() if self.items else None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+# ----------------------------------------------------------------------------- key matching
+def key_matches(expr: str, key: str) -> bool:
+    """Zenoh key-expression matching for the forms used here: `*` is one chunk, `**` any number."""
+    return _match(expr.split("/"), key.split("/"))
+
+
+def _match(e: list[str], k: list[str]) -> bool:
+    if not e:
+        return not k
+    if e[0] == "**":
+        return any(_match(e[1:], k[i:]) for i in range(len(k) + 1))
+    if not k:
+        return False
+    return (e[0] == "*" or e[0] == k[0]) and _match(e[1:], k[1:])
+
+
+# ----------------------------------------------------------------------------- in memory
+class MemoryBus:
+    """What a network of in-memory transports shares. Delivery is synchronous, in the caller's thread."""
+
+    def __init__(self) -> None:
+        self.lock = threading.RLock()
+        self.subscribers: list[tuple[str, SampleCallback, MemoryTransport]] = []
+        self.queryables: list[tuple[str, QueryCallback, MemoryTransport]] = []
+        self.tokens: list[tuple[str, MemoryTransport]] = []
+        self.watchers: list[tuple[str, AliveCallback, MemoryTransport]] = []
+        self.dropped: set[MemoryTransport] = set()  # partitioned transports: they send and hear nothing
+
+
+@dataclass
+class _Handle(Closeable):
+    on_close: Callable[[], None]
+    closed: bool = field(default=False)
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.on_close()
+
+
+class _MemoryQuery(Query):
+    def __init__(self, key: str, parameters: str):
+        self.key, self.parameters = key, parameters
+        self.replies: list[Reply] = []
+        self.done = threading.Event()
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.replies.append(Reply(key, ok=bytes(payload)))
+
+    def reply_err(self, payload: bytes) -> None:
+        self.replies.append(Reply(self.key, err=bytes(payload)))
+
+    def finish(self) -> None:
+        self.done.set()
+
+
+class MemoryTransport(Transport):
+    def __init__(self, bus: MemoryBus):
+        self.bus = bus
+        self.closed = False
+
+    def _live(self, other: MemoryTransport) -> bool:
+        return not (other.closed or other in self.bus.dropped or self in self.bus.dropped)
+
+    def put(self, key: str, payload: bytes) -> None:
+        with self.bus.lock:
+            targets = [cb for e, cb, t in self.bus.subscribers if self._live(t) and key_matches(e, key)]
+        for cb in targets:
+            cb(key, bytes(payload))
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
+        entry = (key_expr, callback, self)
+        with self.bus.lock:
+            self.bus.subscribers.append(entry)
+        return _Handle(lambda: self._remove(self.bus.subscribers, entry))
+
+    def queryable(self, key_expr: str, callback: QueryCallback) -> Closeable:
+        entry = (key_expr, callback, self)
+        with self.bus.lock:
+            self.bus.queryables.append(entry)
+        return _Handle(lambda: self._remove(self.bus.queryables, entry))
+
+    def get(self, selector: str, timeout: float) -> list[Reply]:
+        key, _, parameters = selector.partition("?")
+        with self.bus.lock:
+            targets = [cb for e, cb, t in self.bus.queryables if self._live(t) and key_matches(e, key)]
+        queries = []
+        for cb in targets:
+            q = _MemoryQuery(key, parameters)
+            queries.append(q)
+            cb(q)
+        out: list[Reply] = []
+        for q in queries:
+            if q.done.wait(timeout):
+                out.extend(q.replies)
+        return out
+
+    def token(self, key: str) -> Closeable:
+        entry = (key, self)
+        with self.bus.lock:
+            self.bus.tokens.append(entry)
+            watchers = [cb for e, cb, t in self.bus.watchers if self._live(t) and key_matches(e, key)]
+        for cb in watchers:
+            cb(key, True)
+        return _Handle(lambda: self._drop_token(entry))
+
+    def _drop_token(self, entry: tuple[str, MemoryTransport]) -> None:
+        self._remove(self.bus.tokens, entry)
+        with self.bus.lock:
+            watchers = [cb for e, cb, t in self.bus.watchers if not t.closed and key_matches(e, entry[0])]
+        for cb in watchers:
+            cb(entry[0], False)
+
+    def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
+        entry = (key_expr, callback, self)
+        with self.bus.lock:
+            self.bus.watchers.append(entry)
+            present = [k for k, t in self.bus.tokens if self._live(t) and key_matches(key_expr, k)]
+        for k in present:
+            callback(k, True)
+        return _Handle(lambda: self._remove(self.bus.watchers, entry))
+
+    def _remove(self, items: list, entry: Any) -> None:
+        with self.bus.lock:
+            if entry in items:
+                items.remove(entry)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        with self.bus.lock:
+            mine = [e for e in self.bus.tokens if e[1] is self]
+        for e in mine:
+            self._drop_token(e)
+        self.closed = True
+        with self.bus.lock:
+            self.bus.subscribers = [s for s in self.bus.subscribers if s[2] is not self]
+            self.bus.queryables = [s for s in self.bus.queryables if s[2] is not self]
+            self.bus.watchers = [s for s in self.bus.watchers if s[2] is not self]

@@ -1,0 +1,392 @@
+"""The wire format: every key expression and every payload of the distributed runtime.
+
+Nobody else builds a key string or packs a payload. Payloads are msgpack maps carrying the
+protocol version `v`; arrays travel as {"dtype", "shape", "data"} with raw little-endian bytes.
+Every decoder caps the size, unpacks with bounded lengths, checks the schema (types, finite
+floats, bounded arrays) and raises WireError on anything else; callers count and drop those.
+See docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+PROTOCOL_VERSION = 1
+PREFIX = "asico"
+MAX_SMALL = 64 * 1024  # sense, act, public state, status, control
+MAX_LARGE = 4 * 1024 * 1024  # world observation frames (every body's pose)
+MAX_ARRAY_ITEMS = 1_000_000
+ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+SWARM_NAME = ROBOT_ID
+ALLOWED_DTYPES = {"<f8", "<i8", "|b1", "<f4", "<i4"}
+
+
+class WireError(ValueError):
+    """A payload that is not what its key promises; the reason is the message."""
+
+
+# ----------------------------------------------------------------------------- keys
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one swarm: everything lives under asico/<swarm>/."""
+
+    swarm: str
+
+    def __post_init__(self) -> None:
+        if not SWARM_NAME.match(self.swarm):
+            raise ValueError(f"swarm name {self.swarm!r} must be 1-64 letters, digits, '-' or '_'")
+
+    @property
+    def root(self) -> str:
+        return f"{PREFIX}/{self.swarm}"
+
+    def sense(self, robot: str) -> str:
+        return f"{self.root}/robot/{robot}/sense"
+
+    def act(self, robot: str) -> str:
+        return f"{self.root}/robot/{robot}/act"
+
+    @property
+    def all_acts(self) -> str:
+        return f"{self.root}/robot/*/act"
+
+    def genome(self, robot: str) -> str:
+        return f"{self.root}/robot/{robot}/genome"
+
+    def alive_robot(self, robot: str) -> str:
+        return f"{self.root}/alive/robot/{robot}"
+
+    @property
+    def alive_robots(self) -> str:
+        return f"{self.root}/alive/robot/*"
+
+    @property
+    def alive_world(self) -> str:
+        return f"{self.root}/alive/world"
+
+    @property
+    def observe_world(self) -> str:
+        return f"{self.root}/observe/world"
+
+    def observe_robot(self, robot: str) -> str:
+        return f"{self.root}/observe/robot/{robot}"
+
+    @property
+    def observe_robots(self) -> str:
+        return f"{self.root}/observe/robot/*"
+
+    @property
+    def control(self) -> str:
+        return f"{self.root}/control"
+
+    def robot_of(self, key: str) -> str:
+        """The robot id in a key such as asico/<swarm>/robot/<id>/act or .../alive/robot/<id>."""
+        parts = key.split("/")
+        for i, part in enumerate(parts[:-1]):
+            if part == "robot" and ROBOT_ID.match(parts[i + 1]):
+                return parts[i + 1]
+        raise WireError(f"no robot id in key {key!r}")
+
+
+def robot_id(index: int, robots: int) -> str:
+    """r00..r19 for 20 robots, r000..r999 for 1000: ids sort like indices."""
+    return f"r{index:0{max(2, len(str(robots - 1)))}d}"
+
+
+def robot_index(rid: str) -> int:
+    if not (rid.startswith("r") and rid[1:].isdigit()):
+        raise ValueError(f"robot id {rid!r} is not r<number>")
+    return int(rid[1:])
+
+
+# ----------------------------------------------------------------------------- arrays
+def pack_array(a: np.ndarray) -> dict[str, Any]:
+    a = np.ascontiguousarray(a)
+    dt = a.dtype.newbyteorder("<") if a.dtype.byteorder not in ("|", "<", "=") else a.dtype
+    a = a.astype(dt, copy=False)
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def unpack_array(obj: Any, what: str) -> np.ndarray:
+    if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
+        raise WireError(f"{what}: an array is a map of dtype, shape and data")
+    dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
+    if dtype not in ALLOWED_DTYPES:
+        raise WireError(f"{what}: dtype {dtype!r} not allowed")
+    if not isinstance(shape, list) or len(shape) > 4 or not all(isinstance(d, int) and 0 <= d for d in shape):
+        raise WireError(f"{what}: bad shape {shape!r}")
+    count = math.prod(shape)
+    if count > MAX_ARRAY_ITEMS or not isinstance(data, bytes) or len(data) != count * np.dtype(dtype).itemsize:
+        raise WireError(f"{what}: {len(data) if isinstance(data, bytes) else '?'} bytes do not make shape {shape}")
+    return np.frombuffer(data, dtype=dtype).reshape(shape)
+
+
+# ----------------------------------------------------------------------------- decoding helpers
+def _unpack(raw: bytes | bytearray | memoryview, cap: int) -> dict[str, Any]:
+    if not isinstance(raw, bytes | bytearray | memoryview):
+        raise WireError("payload is not bytes")
+    if len(raw) > cap:
+        raise WireError(f"payload of {len(raw)} bytes over the {cap}-byte cap")
+    try:
+        obj = msgpack.unpackb(bytes(raw), raw=False, strict_map_key=True,
+                              max_str_len=cap, max_bin_len=cap, max_array_len=MAX_ARRAY_ITEMS,
+                              max_map_len=256)
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
+        raise WireError(f"not msgpack: {type(exc).__name__}") from None
+    if not isinstance(obj, dict):
+        raise WireError("payload is not a map")
+    if obj.get("v") != PROTOCOL_VERSION:
+        raise WireError(f"protocol version {obj.get('v')!r}, expected {PROTOCOL_VERSION}")
+    return obj
+
+
+def _get(obj: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str) -> Any:
+    if name not in obj:
+        raise WireError(f"{what}: missing {name!r}")
+    value = obj[name]
+    if kind in (int, float) or kind == (int, float):
+        if isinstance(value, bool):
+            raise WireError(f"{what}: {name!r} is a bool")
+    if not isinstance(value, kind):
+        raise WireError(f"{what}: {name!r} is {type(value).__name__}")
+    return value
+
+
+def _num(obj: dict[str, Any], name: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    value = float(_get(obj, name, (int, float), what))
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise WireError(f"{what}: {name!r}={value!r} out of range")
+    return value
+
+
+def _int(obj: dict[str, Any], name: str, what: str, lo: int = 0, hi: int = 2**62) -> int:
+    value = _get(obj, name, int, what)
+    if not lo <= value <= hi:
+        raise WireError(f"{what}: {name!r}={value!r} out of range")
+    return value
+
+
+def _rid(obj: dict[str, Any], name: str, what: str) -> str:
+    value = _get(obj, name, str, what)
+    if not ROBOT_ID.match(value):
+        raise WireError(f"{what}: bad robot id {value!r}")
+    return value
+
+
+def _opt_num(obj: dict[str, Any], name: str, what: str) -> float | None:
+    if obj.get(name) is None:
+        return None
+    return _num(obj, name, what)
+
+
+def _pack(d: dict[str, Any]) -> bytes:
+    return msgpack.packb({"v": PROTOCOL_VERSION, **d}, use_bin_type=True)
+
+
+# ----------------------------------------------------------------------------- messages
+@dataclass
+class Sense:
+    """World -> robot, one per tick: the robot's sensor frame (worldsim.world.Frame) plus its id."""
+
+    robot: str
+    tick: int
+    x: float
+    y: float
+    heading: float
+    quadrants: tuple[int, int, int, int]
+    dirt_here: float
+    collision: bool
+    zone: int
+    reward: float
+    met: list[str]
+
+
+def encode_sense(m: Sense) -> bytes:
+    return _pack({"t": "sense", "robot": m.robot, "tick": m.tick, "x": m.x, "y": m.y, "heading": m.heading,
+                  "quadrants": list(m.quadrants), "dirt": m.dirt_here, "collision": m.collision, "zone": m.zone,
+                  "reward": m.reward, "met": list(m.met)})
+
+
+def decode_sense(raw: bytes) -> Sense:
+    o, w = _unpack(raw, MAX_SMALL), "sense"
+    quadrants = _get(o, "quadrants", list, w)
+    if len(quadrants) != 4 or not all(isinstance(q, int) and not isinstance(q, bool) and 0 <= q < 2**31
+                                      for q in quadrants):
+        raise WireError("sense: quadrants must be 4 non-negative integers")
+    met = _get(o, "met", list, w)
+    if len(met) > 10_000 or not all(isinstance(m, str) and ROBOT_ID.match(m) for m in met):
+        raise WireError("sense: met must be a list of robot ids")
+    return Sense(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), x=_num(o, "x", w), y=_num(o, "y", w),
+                 heading=_num(o, "heading", w, -4.0, 4.0), quadrants=tuple(quadrants),
+                 dirt_here=_num(o, "dirt", w, 0.0), collision=_get(o, "collision", bool, w),
+                 zone=_int(o, "zone", w, 0, 2), reward=_num(o, "reward", w, 0.0), met=met)
+
+
+@dataclass
+class Act:
+    """Robot -> world, one per tick: the turn rate (rad/step) and the tool (1 sweep, 2 vacuum)."""
+
+    robot: str
+    tick: int
+    turn: float
+    tool: int
+
+
+def encode_act(m: Act) -> bytes:
+    return _pack({"t": "act", "robot": m.robot, "tick": m.tick, "turn": m.turn, "tool": m.tool})
+
+
+def decode_act(raw: bytes) -> Act:
+    o, w = _unpack(raw, MAX_SMALL), "act"
+    return Act(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), turn=_num(o, "turn", w, -10.0, 10.0),
+               tool=_int(o, "tool", w, 1, 2))
+
+
+@dataclass
+class PublicState:
+    """Robot -> robot, the reply to a genome query: the robot's public state at the end of a tick."""
+
+    robot: str
+    tick: int
+    genome: np.ndarray
+    utility: float | None
+    individual: str
+
+
+def encode_public(m: PublicState) -> bytes:
+    return _pack({"t": "public", "robot": m.robot, "tick": m.tick, "genome": pack_array(m.genome.astype("<f8")),
+                  "utility": m.utility, "individual": m.individual})
+
+
+def decode_public(raw: bytes, genes: int | None = None) -> PublicState:
+    o, w = _unpack(raw, MAX_SMALL), "public"
+    genome = unpack_array(_get(o, "genome", dict, w), "public.genome")
+    if genome.dtype.str != "<f8" or genome.ndim != 1 or (genes is not None and genome.size != genes):
+        raise WireError(f"public: genome must be {genes or 'n'} float64 values")
+    if not np.all(np.isfinite(genome)):
+        raise WireError("public: genome has non-finite genes")
+    individual = _get(o, "individual", str, w)
+    if len(individual) > 128:
+        raise WireError("public: individual name too long")
+    return PublicState(robot=_rid(o, "robot", w), tick=_int(o, "tick", w, -1), genome=genome,
+                       utility=_opt_num(o, "utility", w), individual=individual)
+
+
+@dataclass
+class Status:
+    """Robot -> observers, every log interval and at the end: how the robot is doing."""
+
+    robot: str
+    tick: int
+    utility: float | None
+    energy: float
+    generation: int
+    tool: int
+    deaths: int
+    embryo_updates: int
+    genome: np.ndarray
+    counters: dict[str, int] = field(default_factory=dict)
+    final: bool = False
+
+
+def encode_status(m: Status) -> bytes:
+    return _pack({"t": "status", "robot": m.robot, "tick": m.tick, "utility": m.utility, "energy": m.energy,
+                  "generation": m.generation, "tool": m.tool, "deaths": m.deaths, "embryo_updates": m.embryo_updates,
+                  "genome": pack_array(m.genome.astype("<f8")), "counters": dict(m.counters), "final": m.final})
+
+
+def decode_status(raw: bytes) -> Status:
+    o, w = _unpack(raw, MAX_SMALL), "status"
+    counters = _get(o, "counters", dict, w)
+    if len(counters) > 64 or not all(isinstance(k, str) and isinstance(v, int) for k, v in counters.items()):
+        raise WireError("status: counters must map names to integers")
+    genome = unpack_array(_get(o, "genome", dict, w), "status.genome")
+    if genome.ndim != 1 or genome.dtype.str != "<f8":
+        raise WireError("status: genome must be a float64 vector")
+    return Status(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), utility=_opt_num(o, "utility", w),
+                  energy=_num(o, "energy", w), generation=_int(o, "generation", w), tool=_int(o, "tool", w, 0, 2),
+                  deaths=_int(o, "deaths", w), embryo_updates=_int(o, "embryo_updates", w), genome=genome,
+                  counters=counters, final=_get(o, "final", bool, w))
+
+
+@dataclass
+class WorldFrame:
+    """World -> observers, every few ticks: the state of the world as a viewer needs it."""
+
+    tick: int
+    steps: int
+    total_dirt: float
+    cells: int
+    width: int
+    height: int
+    robots: list[str]
+    pos: np.ndarray
+    active: np.ndarray
+    dirt_sweep: float | None = None
+    dirt_vacuum: float | None = None
+    mode: str = "lockstep"
+
+
+def encode_world(m: WorldFrame) -> bytes:
+    return _pack({"t": "world", "tick": m.tick, "steps": m.steps, "total_dirt": m.total_dirt, "cells": m.cells,
+                  "width": m.width, "height": m.height, "robots": m.robots, "pos": pack_array(m.pos),
+                  "active": pack_array(m.active), "dirt_sweep": m.dirt_sweep, "dirt_vacuum": m.dirt_vacuum,
+                  "mode": m.mode})
+
+
+def decode_world(raw: bytes) -> WorldFrame:
+    o, w = _unpack(raw, MAX_LARGE), "world"
+    robots = _get(o, "robots", list, w)
+    if not all(isinstance(r, str) and ROBOT_ID.match(r) for r in robots):
+        raise WireError("world: robots must be robot ids")
+    pos = unpack_array(_get(o, "pos", dict, w), "world.pos")
+    active = unpack_array(_get(o, "active", dict, w), "world.active")
+    if pos.shape != (len(robots), 2) or active.shape != (len(robots),):
+        raise WireError("world: pos and active must have one row per robot")
+    return WorldFrame(tick=_int(o, "tick", w), steps=_int(o, "steps", w), total_dirt=_num(o, "total_dirt", w, 0.0),
+                      cells=_int(o, "cells", w), width=_int(o, "width", w), height=_int(o, "height", w),
+                      robots=robots, pos=pos, active=active, dirt_sweep=_opt_num(o, "dirt_sweep", w),
+                      dirt_vacuum=_opt_num(o, "dirt_vacuum", w), mode=_get(o, "mode", str, w))
+
+
+@dataclass
+class Control:
+    """World -> everyone: `start` (all robots are here, tick 0 follows) and `end` (the run is over)."""
+
+    cmd: str
+    tick: int
+
+
+def encode_control(m: Control) -> bytes:
+    return _pack({"t": "control", "cmd": m.cmd, "tick": m.tick})
+
+
+def decode_control(raw: bytes) -> Control:
+    o, w = _unpack(raw, MAX_SMALL), "control"
+    cmd = _get(o, "cmd", str, w)
+    if cmd not in ("start", "end"):
+        raise WireError(f"control: unknown command {cmd!r}")
+    return Control(cmd=cmd, tick=_int(o, "tick", w))
+
+
+def parse_query_tick(parameters: str) -> int:
+    """The `tick=<n>` parameter of a genome query's selector."""
+    for part in parameters.split(";") if parameters else []:
+        name, _, value = part.partition("=")
+        if name == "tick" and value.lstrip("-").isdigit() and len(value) < 20:
+            return int(value)
+    raise WireError(f"genome query without a valid tick parameter: {parameters[:80]!r}")
+
+
+class Rejects(Counter):
+    """Counts of dropped payloads, by key kind."""
+
+    def reject(self, kind: str) -> None:
+        self[kind] += 1

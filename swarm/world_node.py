@@ -1,0 +1,254 @@
+"""The world simulator as an asyncio node: the pure `worldsim.world.World` served over a Transport.
+
+It learns the swarm from liveliness tokens (a robot appearing gets its body, one vanishing is
+parked and stops being waited for), sends every live robot its frame each tick, and applies the
+actions it gets back: in lockstep it waits for every live robot up to a deadline; in real time it
+ticks at a fixed rate with each robot's latest action. It never reads a genome: it subscribes to
+acts and liveliness only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarm import wire
+from swarm.recorder import Recorder, RobotsView
+from swarm.transport import Transport
+from worldsim.world import World
+
+log = logging.getLogger("swarm.world")
+
+
+@dataclass
+class WorldConfig:
+    steps: int
+    swarm: str = "default"
+    deadline: float = 2.0  # lockstep: seconds to wait for the actions of one tick
+    tick_hz: float | None = None  # real time when set
+    start_timeout: float = 120.0  # seconds to wait for every expected robot before starting
+    observe_every: int = 10
+    log_every: int = 100
+    out: Path | None = None
+    config: dict[str, Any] = field(default_factory=dict)
+
+
+class WorldNode:
+    def __init__(self, transport: Transport, world: World, cfg: WorldConfig, genes: int):
+        self.t, self.world, self.cfg = transport, world, cfg
+        self.keys = wire.Keys(cfg.swarm)
+        self.n = world.n
+        self.ids = [wire.robot_id(i, self.n) for i in range(self.n)]
+        self.index = {rid: i for i, rid in enumerate(self.ids)}
+        self.present: set[int] = set()
+        self.turn = np.zeros(self.n)
+        self.tool = np.ones(self.n, dtype=np.int64)
+        self.act_tick = np.full(self.n, -1, dtype=np.int64)
+        self.pending: set[int] = set()
+        self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
+                         "robots_joined": 0, "robots_left": 0}
+        self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
+        self.rejects = wire.Rejects()
+        self.tick_wait: list[float] = []
+        self.lateness: list[float] = []
+        self.stopping = asyncio.Event()
+        self.empty_robots = RobotsView(genome=np.zeros((0, genes)), utility=np.zeros(0), energy=np.zeros(0),
+                                       tool=np.zeros(0, dtype=np.int64), deaths=0, embryo_updates=0)
+
+    def stop(self) -> None:
+        self.stopping.set()
+
+    # ----------------------------------------------------------------- inbound (on the loop)
+    def _on_alive(self, key: str, alive: bool) -> None:
+        self.received_by_kind["alive"] += 1
+        try:
+            i = self.index.get(self.keys.robot_of(key))
+        except wire.WireError:
+            i = None
+        if i is None:
+            self.counters["acts_unknown_robot"] += 1
+            return
+        if alive and i not in self.present:
+            self.present.add(i)
+            self.counters["robots_joined"] += 1
+        elif not alive and i in self.present:
+            self.present.discard(i)
+            self.counters["robots_left"] += 1
+            self.world.set_active(i, False)
+            self._settle(i)
+
+    def _on_act(self, key: str, payload: bytes) -> None:
+        self.received_by_kind["act"] += 1
+        try:
+            act = wire.decode_act(payload)
+            if self.keys.robot_of(key) != act.robot:
+                raise wire.WireError("act: robot id differs from its key")
+        except wire.WireError:
+            self.rejects.reject("act")
+            return
+        i = self.index.get(act.robot)
+        if i is None:
+            self.counters["acts_unknown_robot"] += 1
+            return
+        if act.tick > self.act_tick[i]:
+            self.act_tick[i] = act.tick
+            self.turn[i], self.tool[i] = act.turn, act.tool
+        if act.tick == self.world.tick:
+            self.counters["acts"] += 1
+            self._settle(i)
+        else:
+            self.counters["acts_late"] += 1
+
+    def _settle(self, i: int) -> None:
+        if i in self.pending:
+            self.pending.discard(i)
+            if not self.pending:
+                self._all_in.set()
+
+    # ----------------------------------------------------------------- run
+    async def run(self) -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        self._all_in = asyncio.Event()
+        k, t = self.keys, self.t
+        handles = [
+            t.liveliness(k.alive_robots, lambda key, alive: loop.call_soon_threadsafe(self._on_alive, key, alive)),
+            t.subscribe(k.all_acts, lambda key, payload: loop.call_soon_threadsafe(self._on_act, key, payload)),
+            t.token(k.alive_world),
+        ]
+        self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
+        self._observe = t.publisher(k.observe_world)
+        try:
+            await self._wait_for_robots()
+            self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
+                                     _NoGenomes(self.empty_robots.genome.shape[1]))
+            self.recorder.begin(self.empty_robots)
+            t.put(k.control, wire.encode_control(wire.Control("start", self.world.tick)))
+            started = time.perf_counter()
+            if self.cfg.tick_hz:
+                await self._realtime()
+            else:
+                await self._lockstep()
+            elapsed = time.perf_counter() - started
+            t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
+            return self._finish(elapsed)
+        finally:
+            for h in reversed(handles):
+                h.close()
+
+    async def _wait_for_robots(self) -> None:
+        deadline = time.monotonic() + self.cfg.start_timeout
+        while len(self.present) < self.n and time.monotonic() < deadline and not self.stopping.is_set():
+            await asyncio.sleep(0.05)
+        if len(self.present) < self.n:
+            missing = [self.ids[i] for i in range(self.n) if i not in self.present]
+            log.warning("starting without %d robots: %s", len(missing), ", ".join(missing[:10]))
+        for i in range(self.n):
+            self.world.set_active(i, i in self.present)
+
+    def _sync_active(self) -> None:
+        w = self.world
+        for i in range(self.n):
+            want = i in self.present
+            if bool(w.active[i]) != want:
+                w.set_active(i, want)
+
+    def _send_frames(self) -> None:
+        w = self.world
+        pairs = w.met_pairs[: w.met_count].tolist()
+        met: dict[int, list[str]] = {}
+        for a, b in pairs:
+            met.setdefault(a, []).append(self.ids[b])
+        tick = w.tick
+        pos, heading, quad, dirt = w.pos.tolist(), w.heading.tolist(), w.quadrants.tolist(), w.dirt_here.tolist()
+        coll, zone, reward = w.collision.tolist(), w.zone_here.tolist(), w.reward.tolist()
+        for i in np.flatnonzero(w.active).tolist():
+            msg = wire.Sense(self.ids[i], tick, pos[i][0], pos[i][1], heading[i], tuple(quad[i]), dirt[i], coll[i],
+                             zone[i], reward[i], met.get(i, []))
+            self._sense_pubs[i](wire.encode_sense(msg))
+            self.counters["frames_sent"] += 1
+
+    def _advance(self, index: int) -> None:
+        self.world.step(self.turn, self.tool)
+        self.turn[:] = 0.0  # a robot that does not answer the next tick keeps its heading
+        rec = self.recorder
+        rec.record_tick(index)
+        if rec.wants_interval(index):
+            rec.record_interval(index, self.empty_robots)
+        if (index + 1) % self.cfg.observe_every == 0 or index + 1 == self.cfg.steps:
+            self._publish_observation()
+
+    async def _lockstep(self) -> None:
+        for index in range(self.cfg.steps):
+            if self.stopping.is_set():
+                break
+            self._sync_active()
+            self.pending = set(np.flatnonzero(self.world.active).tolist())
+            self._all_in.clear()
+            began = time.perf_counter()
+            self._send_frames()
+            if self.pending:
+                try:
+                    await asyncio.wait_for(self._all_in.wait(), self.cfg.deadline)
+                except TimeoutError:
+                    self.counters["acts_missing"] += len(self.pending)
+            self.tick_wait.append(time.perf_counter() - began)
+            self._advance(index)
+
+    async def _realtime(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = 1.0 / float(self.cfg.tick_hz)
+        due = loop.time()
+        for index in range(self.cfg.steps):
+            if self.stopping.is_set():
+                break
+            self._sync_active()
+            tick = self.world.tick
+            self.pending = set(np.flatnonzero(self.world.active).tolist())
+            self._send_frames()
+            due += period
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            self.lateness.append(max(0.0, loop.time() - due))
+            for i in self.pending:
+                if self.act_tick[i] < tick:
+                    self.counters["acts_missing"] += 1
+            self._advance(index)
+
+    def _publish_observation(self) -> None:
+        w = self.world
+        zones = w.zone_dirt() if w.scenario.two_task else {"sweep": None, "vacuum": None}
+        frame = wire.WorldFrame(tick=w.tick, steps=self.cfg.steps, total_dirt=w.total_dirt(), cells=w.cells,
+                                width=w.width, height=w.height, robots=self.ids, pos=w.pos, active=w.active,
+                                dirt_sweep=zones["sweep"], dirt_vacuum=zones["vacuum"],
+                                mode="realtime" if self.cfg.tick_hz else "lockstep")
+        self._observe(wire.encode_world(frame))
+
+    def _finish(self, elapsed: float) -> dict[str, Any]:
+        ticks = len(self.tick_wait) or len(self.lateness)
+        extra: dict[str, Any] = {"mode": "realtime" if self.cfg.tick_hz else "lockstep",
+                                 "world_counters": dict(self.counters), "world_received": dict(self.received_by_kind),
+                                 "world_rejected": dict(self.rejects), "ticks_run": ticks,
+                                 "steps_per_second": ticks / elapsed if elapsed > 0 else None}
+        if self.tick_wait:
+            waits = np.array(self.tick_wait)
+            extra.update(tick_wait_p50_ms=float(np.percentile(waits, 50) * 1e3),
+                         tick_wait_p99_ms=float(np.percentile(waits, 99) * 1e3),
+                         tick_wait_max_ms=float(waits.max() * 1e3))
+        if self.lateness:
+            late = np.array(self.lateness)
+            extra.update(tick_hz=self.cfg.tick_hz, lateness_p50_ms=float(np.percentile(late, 50) * 1e3),
+                         lateness_p99_ms=float(np.percentile(late, 99) * 1e3),
+                         missing_fraction=self.counters["acts_missing"] / max(1, ticks * self.n))
+        return self.recorder.finish(self.empty_robots, extra)
+
+
+class _NoGenomes:
+    """The world records without genomes: species are filled in later from the robots' reports."""
+
+    def __init__(self, genes: int):
+        self.span = np.ones(genes)

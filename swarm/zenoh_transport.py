@@ -1,0 +1,171 @@
+"""The Transport over Zenoh (eclipse-zenoh 1.10), and the one helper that turns the standard flags
+(--mode, -e/--connect, -l/--listen, -c/--config, --cfg KEY:VALUE) into a Zenoh config.
+
+Callbacks are `Callback(..., indirect=False)`: they run on Zenoh's receive thread, so they only
+copy bytes out and hand them on (see transport.Inbox); they never call back into Zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Reply, SampleCallback, Transport
+
+# One app worker thread and replies handled on the app thread: on 2 cores this halves the
+# per-message CPU cost and doubles lockstep throughput (measured by bench/bench_distributed.py).
+DEFAULT_RUNTIME = "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), net: (handover: app), " \
+                  "acc: (handover: app))"
+
+
+class ZenohConfigError(ValueError):
+    pass
+
+
+def tune_runtime() -> None:
+    """Call before importing zenoh (the runtime reads ZENOH_RUNTIME once); a user's setting wins."""
+    os.environ.setdefault("ZENOH_RUNTIME", DEFAULT_RUNTIME)
+
+
+def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | None = None) -> None:
+    g = p.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=None, help="zenoh mode (default peer)")
+    g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+    g.add_argument("-l", "--listen", action="append", default=None, metavar="ENDPOINT",
+                   help=f"endpoint to listen on (repeatable; default {listen_default or ['tcp/127.0.0.1:0']})")
+    g.add_argument("-c", "--config", type=Path, metavar="FILE.json5", help="a zenoh JSON5 config file")
+    g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
+                   help="set one config key to a JSON5 value, e.g. --cfg 'transport/link/tx/lease:2000'")
+    g.add_argument("--multicast-scouting", action="store_true", help="turn multicast scouting on (off by default)")
+    g.add_argument("--lease-ms", type=int, default=None, help="link lease in ms (how fast a silent peer is dropped)")
+    p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"])
+
+
+def config_from_args(args: argparse.Namespace):
+    """A zenoh.Config from the flags: file first, then flags, then --cfg (last word wins)."""
+    import zenoh
+
+    try:
+        if args.config:
+            if not args.config.is_file():
+                raise ZenohConfigError(f"zenoh config file {args.config} does not exist")
+            conf = zenoh.Config.from_file(str(args.config))
+        else:
+            conf = zenoh.Config()
+        if args.mode or not args.config:
+            conf.insert_json5("mode", json.dumps(args.mode or "peer"))
+        if not args.config or args.multicast_scouting:
+            conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
+        listen = args.listen if args.listen is not None else (None if args.config else args._listen_default)
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+        if args.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+        if args.lease_ms:
+            conf.insert_json5("transport/link/tx/lease", str(int(args.lease_ms)))
+        for item in args.cfg:
+            key, sep, value = item.partition(":")
+            if not sep or not key:
+                raise ZenohConfigError(f"--cfg {item!r} is not KEY:VALUE")
+            conf.insert_json5(key, value)
+    except ZenohConfigError:
+        raise
+    except Exception as exc:  # zenoh reports bad keys and values as generic errors
+        raise ZenohConfigError(f"bad zenoh configuration: {exc}") from None
+    return conf
+
+
+class _Handle(Closeable):
+    def __init__(self, entity: Any):
+        self.entity = entity
+
+    def close(self) -> None:
+        if self.entity is not None:
+            try:
+                self.entity.undeclare()
+            except Exception:
+                pass
+            self.entity = None
+
+
+class _ZenohQuery(Query):
+    def __init__(self, query: Any):
+        self.query = query
+        self.key = str(query.key_expr)
+        self.parameters = str(query.parameters)
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.query.reply(key, payload)
+
+    def reply_err(self, payload: bytes) -> None:
+        self.query.reply_err(payload)
+
+    def finish(self) -> None:
+        self.query.drop()
+
+
+class ZenohTransport(Transport):
+    def __init__(self, config: Any):
+        import zenoh
+
+        self.zenoh = zenoh
+        self.session = zenoh.open(config)
+        self._publishers: list[Any] = []
+
+    def put(self, key: str, payload: bytes) -> None:
+        self.session.put(key, payload)
+
+    def publisher(self, key: str):
+        pub = self.session.declare_publisher(key)
+        self._publishers.append(pub)
+        return pub.put
+
+    def subscribe(self, key_expr: str, callback: SampleCallback) -> Closeable:
+        def on_sample(sample: Any) -> None:
+            callback(str(sample.key_expr), sample.payload.to_bytes())
+
+        return _Handle(self.session.declare_subscriber(key_expr, self.zenoh.handlers.Callback(on_sample, indirect=False)))
+
+    def queryable(self, key_expr: str, callback: QueryCallback) -> Closeable:
+        def on_query(query: Any) -> None:
+            callback(_ZenohQuery(query))
+
+        return _Handle(self.session.declare_queryable(key_expr, self.zenoh.handlers.Callback(on_query, indirect=False)))
+
+    def get(self, selector: str, timeout: float) -> list[Reply]:
+        out: list[Reply] = []
+        for r in self.session.get(selector, timeout=timeout):
+            if r.ok is not None:
+                out.append(Reply(str(r.ok.key_expr), ok=r.ok.payload.to_bytes()))
+            elif r.err is not None:
+                out.append(Reply(selector, err=r.err.payload.to_bytes()))
+        return out
+
+    def token(self, key: str) -> Closeable:
+        return _Handle(self.session.liveliness().declare_token(key))
+
+    def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
+        put = self.zenoh.SampleKind.PUT
+
+        def on_sample(sample: Any) -> None:
+            callback(str(sample.key_expr), sample.kind == put)
+
+        handler = self.zenoh.handlers.Callback(on_sample, indirect=False)
+        return _Handle(self.session.liveliness().declare_subscriber(key_expr, handler, history=True))
+
+    def info(self) -> dict[str, Any]:
+        i = self.session.info
+        return {"zid": str(i.zid()), "peers": [str(z) for z in i.peers_zid()], "routers": [str(z) for z in i.routers_zid()]}
+
+    def close(self) -> None:
+        for pub in self._publishers:
+            try:
+                pub.undeclare()
+            except Exception:
+                pass
+        self._publishers.clear()
+        self.session.close()
