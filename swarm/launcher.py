@@ -141,6 +141,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                                              "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
                                              "--state-dir", str(out / "robots" / rid)))
                   for rid in ids]
+        write_json_atomic(out / "processes.json", {"endpoint": endpoint, "swarm": swarm,
+                                                   "pids": {c.name: c.proc.pid for c in sup.children}})
         last_sample = 0.0
         while world.proc.poll() is None:
             time.sleep(0.1)

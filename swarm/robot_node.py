@@ -189,7 +189,9 @@ class RobotNode:
             q: Query = await self.queries.get()
             try:
                 tick = wire.parse_query_tick(q.parameters)
-                state = self.history.get(tick)
+                if tick is None and self.history:
+                    tick = max(self.history)
+                state = self.history.get(tick) if tick is not None else None
                 if state is None:
                     self.counters["queries_missing"] += 1
                     q.reply_err(f"no public state for tick {tick}".encode())

@@ -376,13 +376,17 @@ def decode_control(raw: bytes) -> Control:
     return Control(cmd=cmd, tick=_int(o, "tick", w))
 
 
-def parse_query_tick(parameters: str) -> int:
-    """The `tick=<n>` parameter of a genome query's selector."""
+def parse_query_tick(parameters: str) -> int | None:
+    """The `tick=<n>` parameter of a genome query's selector; None (the latest state) without one."""
+    if len(parameters) > 256:
+        raise WireError("genome query parameters too long")
     for part in parameters.split(";") if parameters else []:
         name, _, value = part.partition("=")
-        if name == "tick" and value.lstrip("-").isdigit() and len(value) < 20:
-            return int(value)
-    raise WireError(f"genome query without a valid tick parameter: {parameters[:80]!r}")
+        if name == "tick":
+            if value.lstrip("-").isdigit() and len(value) < 20:
+                return int(value)
+            raise WireError(f"genome query with a bad tick: {value[:40]!r}")
+    return None
 
 
 class Rejects(Counter):

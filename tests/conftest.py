@@ -12,3 +12,8 @@ def clean():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))

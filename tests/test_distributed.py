@@ -1,0 +1,109 @@
+"""The distributed runtime as users run it: real processes, each with its own Zenoh session, on loopback."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+from procs import pid_alive, read_json, running, swarm_cmd, ticks_done, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+def test_run_equals_sim_over_21_processes(tmp_path):
+    args = ["--scenario", "clean", "--robots", "20", "--steps", "2000", "--seed", "7", "--quiet"]
+    sim = subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), capture_output=True, timeout=300)
+    assert sim.returncode == 0, sim.stderr
+    run = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "run")), capture_output=True, timeout=600)
+    assert run.returncode == 0, run.stderr
+    s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s_run["processes"] == 21
+    assert s_run["trace_sha256"] == s_sim["trace_sha256"]
+    assert s_run["species_sizes"] == s_sim["species_sizes"]
+    # genomes went robot to robot: every query made was served by a peer, and the world saw none
+    made, served = s_run["genome_queries_made"], s_run["genome_queries_served"]
+    assert sum(made.values()) > 0 and sum(made.values()) == sum(served.values())
+    assert s_run["genome_queries_failed"] == 0
+    assert set(s_run["world_received"]) == {"act", "alive"}
+    assert all(code == 0 for code in s_run["robot_exit_codes"].values())
+    pids = json.loads((tmp_path / "run" / "processes.json").read_text())["pids"]
+    assert len(set(pids.values())) == 21  # 21 distinct OS processes
+    assert not any(pid_alive(p) for p in pids.values())
+
+
+def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path):
+    out = tmp_path / "run"
+    deadline = 1.0  # seconds; the world waits this long at most for a missing action
+    with running("run", "--robots", "8", "--steps", "1500", "--seed", "3", "--deadline", str(deadline),
+                 "--out", str(out), "--quiet", log=tmp_path / "run.log") as proc:
+        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 300, 120, "300 ticks")
+        os.kill(procs["pids"]["r05"], signal.SIGKILL)
+        assert proc.wait(300) == 0, (tmp_path / "run.log").read_text()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["ticks_run"] == 1500
+    assert s["world_counters"]["robots_left"] == 1
+    assert s["tick_wait_max_ms"] <= deadline * 1000 + 250  # 250 ms: scheduling slack on a loaded 2-core box
+    assert s["robot_exit_codes"]["r05"] == -signal.SIGKILL
+
+
+def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
+    out = tmp_path / "run"
+    with running("run", "--robots", "6", "--steps", "100000", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log") as proc:
+        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, 120, "100 ticks")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+        assert wait_for(lambda: not any(pid_alive(p) for p in procs["pids"].values()), 5, "children to exit")
+        assert time.monotonic() - t0 < 5
+
+
+CLIENT = textwrap.dedent('''
+    # An independent client, written from docs/protocol.md alone: plain zenoh and msgpack.
+    import json, sys, time
+    import msgpack, zenoh
+    endpoint, swarm = sys.argv[1], sys.argv[2]
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    frames = []
+    with zenoh.open(conf) as session:
+        sub = session.declare_subscriber(f"asico/{swarm}/observe/world",
+                                         lambda s: frames.append(msgpack.unpackb(s.payload.to_bytes())))
+        end = time.time() + 30
+        while not frames and time.time() < end:
+            time.sleep(0.05)
+        frame = frames[0]
+        replies = []
+        for reply in session.get(f"asico/{swarm}/robot/r02/genome", timeout=5):
+            if reply.ok is not None:
+                replies.append(msgpack.unpackb(reply.ok.payload.to_bytes()))
+        sub.undeclare()
+    g = replies[0]["genome"]
+    print(json.dumps({"v": frame["v"], "t": frame["t"], "tick": frame["tick"], "robots": len(frame["robots"]),
+                      "reply_t": replies[0]["t"], "robot": replies[0]["robot"], "dtype": g["dtype"],
+                      "shape": g["shape"], "bytes": len(g["data"])}))
+''')
+
+
+def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
+    out = tmp_path / "run"
+    (tmp_path / "client.py").write_text(CLIENT)
+    with running("run", "--robots", "5", "--steps", "100000", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log"):
+        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, 120, "100 ticks")
+        r = subprocess.run([sys.executable, str(tmp_path / "client.py"), procs["endpoint"], procs["swarm"]],
+                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    got = json.loads(r.stdout)
+    assert (got["v"], got["t"], got["robots"], got["reply_t"], got["robot"]) == (1, "world", 5, "public", "r02")
+    assert got["dtype"] == "<f8" and got["bytes"] == 8 * got["shape"][0]

@@ -1,0 +1,98 @@
+"""World and robot node logic over the in-memory transport: no network, no processes."""
+
+import asyncio
+
+import numpy as np
+
+from swarm import wire
+from swarm.brain import Body, Brains
+from swarm.engine import simulate
+from swarm.genome import GenomeLayout
+from swarm.params import BrainParams
+from swarm.robot_node import RobotConfig, RobotNode
+from swarm.runconfig import RunSpec
+from swarm.transport import MemoryBus, MemoryTransport, key_matches
+from swarm.world_node import WorldConfig, WorldNode
+from worldsim.world import World
+
+
+def test_key_matching_follows_zenoh_wildcards():
+    assert key_matches("asico/s/robot/*/act", "asico/s/robot/r01/act")
+    assert not key_matches("asico/s/robot/*/act", "asico/s/robot/r01/sense")
+    assert key_matches("asico/**", "asico/s/robot/r01/act")
+    assert not key_matches("asico/s/*", "asico/s/robot/r01")
+
+
+async def _run(scenario, params, seed, steps, tmp_path, kill=None):
+    bus = MemoryBus()
+    spec = RunSpec(scenario, params, seed, steps)
+    genes = GenomeLayout().size
+    world_cfg = WorldConfig(steps=steps, deadline=0.5, start_timeout=5, out=tmp_path / "world",
+                            config=spec.to_config("memory"))
+    world = WorldNode(MemoryTransport(bus), World(scenario, seed), world_cfg, genes)
+    robots = []
+    for i in range(scenario.robots):
+        rid = wire.robot_id(i, scenario.robots)
+        robots.append(RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), seed),
+                                RobotConfig(rid=rid, state_dir=tmp_path / rid, world_timeout=2)))
+    robot_tasks = [asyncio.create_task(r.run()) for r in robots]
+    world_task = asyncio.create_task(world.run())
+    if kill is not None:
+        tick, index = kill
+        while world.world.tick < tick:
+            await asyncio.sleep(0.001)
+        robot_tasks[index].cancel()
+        robots[index].t.close()  # its token vanishes, as when a process dies
+    summary = await world_task
+    await asyncio.gather(*robot_tasks, return_exceptions=True)
+    return summary, world, robots
+
+
+def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean, tmp_path):
+    scenario = clean.with_overrides(robots=6)
+    params = BrainParams()
+    embedded = simulate(scenario, params, seed=4, steps=400)
+    summary, world, robots = asyncio.run(_run(scenario, params, 4, 400, tmp_path))
+    assert summary["trace_sha256"] == embedded["trace_sha256"]
+    assert world.counters["acts_missing"] == 0 and world.counters["acts"] == 6 * 400
+    assert sum(r.counters["queries_made"] for r in robots) > 0
+    assert sum(r.counters["queries_failed"] for r in robots) == 0
+    served = sum(r.counters["queries_served"] for r in robots)
+    assert served == sum(r.counters["queries_made"] for r in robots)
+    assert set(world.received_by_kind) == {"act", "alive"}  # the world never saw a genome
+
+
+def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path):
+    scenario = clean.with_overrides(robots=4)
+    summary, world, robots = asyncio.run(_run(scenario, BrainParams(), 2, 200, tmp_path, kill=(50, 1)))
+    assert summary["ticks_run"] == 200
+    assert not world.world.active[1] and world.counters["robots_left"] == 1
+    assert world.counters["acts_missing"] <= 1  # at most the tick it vanished in
+    assert max(world.tick_wait) < 0.5 + 0.2  # never stalls past one deadline
+
+
+def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
+    bus = MemoryBus()
+    scenario = clean.with_overrides(robots=1)
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 1),
+                     RobotConfig(rid="r00", world_timeout=0.5))
+    attacker = MemoryTransport(bus)
+    keys = wire.Keys("default")
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(0.05)
+        for junk in [b"", b"\x00garbage", np.arange(5).tobytes(), wire.encode_act(wire.Act("r00", 0, 0.0, 1))]:
+            attacker.put(keys.sense("r00"), junk)
+            attacker.put(keys.control, junk)
+        replies = await asyncio.get_running_loop().run_in_executor(
+            None, attacker.get, keys.genome("r00") + "?tick=nonsense", 1.0)
+        await asyncio.sleep(0.05)
+        node.stop()
+        await task
+        return replies
+
+    replies = asyncio.run(go())
+    assert node.rejects["sense"] == 4 and node.rejects["control"] == 4
+    assert node.rejects["genome_query"] == 1 and replies and replies[0].err is not None
+    assert node.counters["frames"] == 0
