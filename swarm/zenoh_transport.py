@@ -128,13 +128,15 @@ class ZenohTransport(Transport):
         def on_sample(sample: Any) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
-        return _Handle(self.session.declare_subscriber(key_expr, self.zenoh.handlers.Callback(on_sample, indirect=False)))
+        handler = self.zenoh.handlers.Callback(on_sample, indirect=False)
+        return _Handle(self.session.declare_subscriber(key_expr, handler))
 
     def queryable(self, key_expr: str, callback: QueryCallback) -> Closeable:
         def on_query(query: Any) -> None:
             callback(_ZenohQuery(query))
 
-        return _Handle(self.session.declare_queryable(key_expr, self.zenoh.handlers.Callback(on_query, indirect=False)))
+        handler = self.zenoh.handlers.Callback(on_query, indirect=False)
+        return _Handle(self.session.declare_queryable(key_expr, handler))
 
     def get(self, selector: str, timeout: float) -> list[Reply]:
         out: list[Reply] = []
@@ -159,7 +161,8 @@ class ZenohTransport(Transport):
 
     def info(self) -> dict[str, Any]:
         i = self.session.info
-        return {"zid": str(i.zid()), "peers": [str(z) for z in i.peers_zid()], "routers": [str(z) for z in i.routers_zid()]}
+        return {"zid": str(i.zid()), "peers": [str(z) for z in i.peers_zid()],
+                "routers": [str(z) for z in i.routers_zid()]}
 
     def close(self) -> None:
         for pub in self._publishers:

@@ -1,7 +1,12 @@
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from worldsim.scenario import load_scenario
+
+sys.path.insert(0, str(Path(__file__).parent))  # tests/procs.py
 
 
 @pytest.fixture
@@ -12,8 +17,3 @@ def clean():
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)
-
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).parent))
