@@ -137,6 +137,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_watch(args: argparse.Namespace) -> int:
+    from swarm.watch import watch
+
+    if not args.connect and not args.config:
+        args.connect = ["tcp/127.0.0.1:7447"]
+    return watch(args)
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     import os
 
@@ -227,6 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
     add_robot_arguments(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_robot)
+    p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)")
+    p.add_argument("--swarm", default="default", help="swarm name (default: default)")
+    p.add_argument("--interval", type=float, default=0.5, help="seconds between refreshes")
+    p.add_argument("--seconds", type=float, help="stop after this long")
+    p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit")
+    add_zenoh_arguments(p)
+    p.set_defaults(func=cmd_watch)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
     add_run_arguments(p)
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")

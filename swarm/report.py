@@ -98,3 +98,28 @@ def draw_report(folder: Path) -> list[Path]:
         if (folder / f"arena_{which}.npz").exists():
             out.append(plot_arena(folder, which))
     return out
+
+
+def plot_sweep(folder: Path, seeds: list[int], title: str) -> Path:
+    """Every seed's total dirt (thin) and their mean (bold), like the paper's Fig. 2 left."""
+    plt = _plt()
+    paths = [folder / f"seed-{s}" / "trace.npy" for s in seeds]
+    traces = [np.load(p) for p in paths if p.exists()]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for t in traces:
+        ax.plot(np.arange(1, t.size + 1), t, color="firebrick", lw=0.5, alpha=0.35)
+    if traces:
+        n = min(t.size for t in traces)
+        mean = np.mean([t[:n] for t in traces], axis=0)
+        ax.plot(np.arange(1, n + 1), mean, color="darkred", lw=1.8, label=f"mean of {len(traces)} seeds")
+        ax.legend(loc="upper right")
+    ax.set_xlabel("step")
+    ax.set_ylabel("total dirt")
+    ax.set_title(title)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = folder / "sweep_dirt.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

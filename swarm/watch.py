@@ -1,0 +1,127 @@
+"""`swarm watch`: a refreshing terminal view of a running swarm, from the observer stream only.
+
+It subscribes to asico/<swarm>/observe/world and asico/<swarm>/observe/robot/*, so it can run on
+any host that reaches the swarm and never slows the run down.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from swarm import wire
+from swarm.genome import GenomeLayout, Genomes
+from swarm.species import species_labels
+
+GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+
+
+class Watcher:
+    def __init__(self, transport, swarm: str):
+        self.keys = wire.Keys(swarm)
+        self.lock = threading.Lock()
+        self.world: wire.WorldFrame | None = None
+        self.robots: dict[str, wire.Status] = {}
+        self.rejected = 0
+        self.history: list[tuple[int, float]] = []
+        self._handles = [transport.subscribe(self.keys.observe_world, self._on_world),
+                         transport.subscribe(self.keys.observe_robots, self._on_robot)]
+
+    def _on_world(self, key: str, payload: bytes) -> None:
+        try:
+            frame = wire.decode_world(payload)
+        except wire.WireError:
+            self.rejected += 1
+            return
+        with self.lock:
+            self.world = frame
+            self.history.append((frame.tick, frame.total_dirt))
+            del self.history[:-200]
+
+    def _on_robot(self, key: str, payload: bytes) -> None:
+        try:
+            status = wire.decode_status(payload)
+        except wire.WireError:
+            self.rejected += 1
+            return
+        with self.lock:
+            self.robots[status.robot] = status
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()
+
+    def render(self, width: int = 44) -> str:
+        with self.lock:
+            world, robots, history = self.world, dict(self.robots), list(self.history)
+        if world is None:
+            return f"waiting for the world on {self.keys.observe_world} ..."
+        labels = {}
+        if robots:
+            ids = sorted(robots)
+            genomes = [robots[r].genome for r in ids]
+            if len({g.size for g in genomes}) == 1:
+                g = Genomes(GenomeLayout())
+                if genomes[0].size == g.layout.size:
+                    labels = dict(zip(ids, species_labels(np.stack(genomes), g).tolist(), strict=True))
+        lines = [f"swarm {self.keys.swarm}  {world.mode}  tick {world.tick}/{world.steps}  "
+                 f"total dirt {world.total_dirt:,.0f} ({world.total_dirt / world.cells:.1f} a cell)  "
+                 f"robots {int(world.active.sum())}/{len(world.robots)} live  "
+                 f"species {len(set(labels.values())) if labels else '?'}"]
+        if len(history) > 1:
+            lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
+        scale = max(1, int(np.ceil(world.width / width)))
+        w, h = world.width // scale + 1, world.height // scale + 1
+        grid = [[" "] * w for _ in range(h)]
+        for rid, (x, y), live in zip(world.robots, world.pos.tolist(), world.active.tolist(), strict=True):
+            cx, cy = min(int(x // scale), w - 1), min(int(y // scale), h - 1)
+            grid[cy][cx] = GLYPHS[labels.get(rid, 0) % len(GLYPHS)] if live else "."
+        lines.append("+" + "-" * w + "+")
+        lines += ["|" + "".join(row) + "|" for row in reversed(grid)]
+        lines.append("+" + "-" * w + "+  letters: species, '.': parked")
+        lines.append(f"{'robot':<6} {'species':>7} {'tool':>6} {'gen':>4} {'utility':>8} {'energy':>7} {'queries':>8}")
+        for rid in sorted(robots)[:40]:
+            s = robots[rid]
+            util = f"{s.utility:8.2f}" if s.utility is not None else "       -"
+            tool = {1: "sweep", 2: "vacuum"}.get(s.tool, "?")
+            lines.append(f"{rid:<6} {labels.get(rid, '?'):>7} {tool:>6} {s.generation:>4} {util} {s.energy:7.0f} "
+                         f"{s.counters.get('queries_made', 0):>8}")
+        return "\n".join(lines)
+
+
+def sparkline(values: list[float]) -> str:
+    bars = " ▁▂▃▄▅▆▇█"
+    lo, hi = min(values), max(values)
+    span = hi - lo or 1.0
+    return "".join(bars[int((v - lo) / span * (len(bars) - 1))] for v in values) + f"  {values[-1]:,.0f}"
+
+
+def watch(args: Any) -> int:
+    from swarm.zenoh_transport import ZenohTransport, config_from_args, tune_runtime
+
+    tune_runtime()
+    transport = ZenohTransport(config_from_args(args))
+    watcher = Watcher(transport, args.swarm)
+    interactive = sys.stdout.isatty() and not args.once
+    end = time.monotonic() + args.seconds if args.seconds else None
+    try:
+        while True:
+            time.sleep(args.interval)
+            view = watcher.render()
+            if args.once:
+                if watcher.world is not None or (end and time.monotonic() > end):
+                    print(view)
+                    return 0 if watcher.world is not None else 1
+                continue
+            print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)
+            if end and time.monotonic() > end:
+                return 0
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        watcher.close()
+        transport.close()
