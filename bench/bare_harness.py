@@ -1,0 +1,140 @@
+"""A bare Zenoh lockstep harness with the runtime's message pattern and no algorithm.
+
+One world process and N robot processes, each its own Zenoh session through swarm's transport and
+the same asyncio bridge as the runtime. Per tick the world puts one sense-sized payload on each
+robot's sense key, each robot puts an act-sized payload back, and the world waits for all N.
+`python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from swarm import wire
+from swarm.launcher import Supervisor, free_port
+from swarm.transport import Inbox
+from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
+
+SENSE = wire.encode_sense(wire.Sense("r00", 0, 10.0, 10.0, 0.5, (0, 1, 0, 2), 40.0, False, 0, 30.0, []))
+ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
+
+
+async def robot(args) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    t = ZenohTransport(config_from_args(args))
+    keys = wire.Keys("bench")
+    inbox = Inbox(loop, 16)
+    # keep every handle: Zenoh undeclares an entity whose Python object is collected
+    handles = [t.subscribe(keys.sense(args.id), lambda key, payload: inbox.push_threadsafe(payload))]
+    put = t.publisher(keys.act(args.id))
+    handles.append(t.token(keys.alive_robot(args.id)))
+    try:
+        while not stop.is_set():
+            get = asyncio.create_task(inbox.get())
+            waiter = asyncio.create_task(stop.wait())
+            done, _ = await asyncio.wait({get, waiter}, return_when=asyncio.FIRST_COMPLETED)
+            waiter.cancel()
+            if get in done:
+                get.result()
+                put(ACT)
+            else:
+                get.cancel()
+    finally:
+        for h in handles:
+            h.close()
+        t.close()
+
+
+async def world(args) -> dict:
+    loop = asyncio.get_running_loop()
+    t = ZenohTransport(config_from_args(args))
+    keys = wire.Keys("bench")
+    ids = [wire.robot_id(i, args.robots) for i in range(args.robots)]
+    present: set[str] = set()
+    pending: set[str] = set()
+    all_in = asyncio.Event()
+
+    def on_act(key: str, payload: bytes) -> None:
+        rid = keys.robot_of(key)
+        if rid in pending:
+            pending.discard(rid)
+            if not pending:
+                all_in.set()
+
+    handles = [  # kept: Zenoh undeclares an entity whose Python object is collected
+        t.liveliness(keys.alive_robots, lambda k, alive: loop.call_soon_threadsafe(present.add, keys.robot_of(k))),
+        t.subscribe(keys.all_acts, lambda key, payload: loop.call_soon_threadsafe(on_act, key, payload)),
+    ]
+    pubs = [t.publisher(keys.sense(r)) for r in ids]
+    try:
+        while len(present) < len(ids):
+            await asyncio.sleep(0.05)
+
+        async def tick() -> None:
+            pending.update(ids)
+            all_in.clear()
+            for p in pubs:
+                p(SENSE)
+            await asyncio.wait_for(all_in.wait(), 10.0)
+
+        for _ in range(100):  # warm up the links
+            await tick()
+        start = time.perf_counter()
+        for _ in range(args.ticks):
+            await tick()
+        elapsed = time.perf_counter() - start
+        return {"robots": args.robots, "ticks": args.ticks, "steps_per_second": args.ticks / elapsed}
+    finally:
+        for h in handles:
+            h.close()
+        t.close()
+
+
+def measure(robots: int, ticks: int) -> dict:
+    """Spawn the bare world and robots, return the world's figures."""
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    here = os.path.abspath(__file__)
+    sup = Supervisor(logs=__import__("pathlib").Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}")
+    try:
+        for i in range(robots):
+            sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), "-e", endpoint])
+        out = subprocess.run([sys.executable, here, "world", "--robots", str(robots), "--ticks", str(ticks),
+                              "-l", endpoint], capture_output=True, text=True, timeout=120 + ticks)
+        if out.returncode != 0:
+            raise RuntimeError(out.stderr[-2000:])
+        return json.loads(out.stdout.strip().splitlines()[-1])
+    finally:
+        sup.stop_all()
+
+
+def main() -> int:
+    tune_runtime()
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("role", nargs="?", choices=["world", "robot", "bench"], default="bench")
+    p.add_argument("--robots", type=int, default=20)
+    p.add_argument("--ticks", type=int, default=2000)
+    p.add_argument("--id", default="r00")
+    add_zenoh_arguments(p)
+    args = p.parse_args()
+    if args.role == "robot":
+        asyncio.run(robot(args))
+    elif args.role == "world":
+        print(json.dumps(asyncio.run(world(args))))
+    else:
+        print(json.dumps(measure(args.robots, args.ticks)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

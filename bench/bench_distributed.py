@@ -1,0 +1,62 @@
+"""Lockstep steps per second of the distributed runtime for 20, 50 and 100 robot processes, beside
+the bare harness (same message pattern, no algorithm) measured in the same run, and the resident
+memory of the robot processes.
+
+    python bench/bench_distributed.py                  # 20,50,100 robots, 2000 ticks
+    python bench/bench_distributed.py --robots 20 --ticks 300   # the CI smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from bare_harness import measure as measure_bare  # noqa: E402
+
+from swarm.launcher import run_swarm  # noqa: E402
+from swarm.params import BrainParams  # noqa: E402
+from swarm.runconfig import RunSpec  # noqa: E402
+from worldsim.scenario import load_scenario  # noqa: E402
+
+
+def measure_full(robots: int, ticks: int, seed: int = 1) -> dict:
+    spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run_swarm(spec, Path(tmp) / "run")
+    return {"steps_per_second": s["steps_per_second"], "robot_rss_mb_max": s["robot_rss_mb_max"],
+            "robot_rss_mb_mean": s["robot_rss_mb_mean"], "world_rss_mb": s["world_rss_mb"],
+            "tick_wait_p50_ms": s["tick_wait_p50_ms"], "tick_wait_p99_ms": s["tick_wait_p99_ms"],
+            "acts_missing": s["world_counters"]["acts_missing"]}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robots", default="20,50,100")
+    p.add_argument("--ticks", type=int, default=2000)
+    p.add_argument("--json", type=Path, help="also write the rows to this file")
+    args = p.parse_args()
+    rows = []
+    print(f"{'robots':>6} {'bare st/s':>10} {'full st/s':>10} {'ratio':>6} {'p50 ms':>7} {'p99 ms':>7} "
+          f"{'robot RSS MB (max/mean)':>24} {'world RSS':>9}")
+    for n in [int(x) for x in args.robots.split(",")]:
+        bare = measure_bare(n, args.ticks)
+        full = measure_full(n, args.ticks)
+        row = {"robots": n, "bare_steps_per_second": bare["steps_per_second"], **full,
+               "ratio": full["steps_per_second"] / bare["steps_per_second"]}
+        rows.append(row)
+        print(f"{n:>6} {row['bare_steps_per_second']:>10.0f} {row['steps_per_second']:>10.0f} {row['ratio']:>6.2f} "
+              f"{row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
+              f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f}",
+              flush=True)
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
