@@ -61,6 +61,8 @@ class RobotNode:
         self.frames = Inbox(loop, maxsize=16)
         self.queries = Inbox(loop, maxsize=256)
         self.controls = Inbox(loop, maxsize=16)
+        if self.stopping.is_set():
+            self.frames.put_many([None])
         k, t = self.keys, self.t
         self._put_act = t.publisher(k.act(self.rid))
         self._handles += [
@@ -72,7 +74,8 @@ class RobotNode:
         self._remember(-1)  # the state "at the end of tick -1", for peers met at tick 0
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))
-        tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control())]
+        tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control()),
+                 asyncio.create_task(self._watch_world())]
         self._append_status(self.status())  # tick 0: the initial genome, for the start picture
         try:
             await self._frames_loop()
@@ -88,6 +91,9 @@ class RobotNode:
 
     def stop(self) -> None:
         self.stopping.set()
+        frames = getattr(self, "frames", None)
+        if frames is not None:
+            frames.put_many([None])
 
     def _world_seen(self, alive: bool) -> None:
         self.world_alive = alive
@@ -105,20 +111,24 @@ class RobotNode:
 
     # ----------------------------------------------------------------- frames
     async def _frames_loop(self) -> None:
-        stop = asyncio.create_task(self.stopping.wait())
-        try:
-            while not self.stopping.is_set():
-                get = asyncio.create_task(self.frames.get())
-                done, _ = await asyncio.wait({get, stop}, timeout=self.cfg.world_timeout,
-                                             return_when=asyncio.FIRST_COMPLETED)
-                if get not in done:
-                    get.cancel()
-                    if not done and not self.world_alive:
-                        return  # no world and no frames for a long time: the run is over
-                    continue
-                await self.on_frame(get.result())
-        finally:
-            stop.cancel()
+        """Frames in order until stopped (a None in the inbox); nothing else on this hot path."""
+        while True:
+            raw = await self.frames.get()
+            if raw is None:
+                return
+            await self.on_frame(raw)
+
+    async def _watch_world(self) -> None:
+        """Stop when there has been no world and no frame for `world_timeout` seconds."""
+        last_frames, quiet_since = -1, asyncio.get_running_loop().time()
+        while True:
+            await asyncio.sleep(min(1.0, self.cfg.world_timeout / 4))
+            now = asyncio.get_running_loop().time()
+            if self.counters["frames"] != last_frames or self.world_alive:
+                last_frames, quiet_since = self.counters["frames"], now
+            elif now - quiet_since > self.cfg.world_timeout:
+                self.stop()
+                return
 
     async def on_frame(self, raw: bytes) -> None:
         try:

@@ -82,32 +82,69 @@ class Transport(ABC):
         return {}
 
 
+class Feed:
+    """Items pushed from transport threads, handed to the event loop in batches.
+
+    A push appends to a thread-safe deque and, unless a drain is already scheduled, schedules one
+    with `call_soon_threadsafe`: a burst of N samples costs one loop wake-up, not N. The drain runs
+    on the loop and gives the items, in order, to `on_items`.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, on_items: Callable[[list[Any]], None]):
+        self.loop, self.on_items = loop, on_items
+        self._incoming: deque[Any] = deque()
+        self._scheduled = False
+
+    def push_threadsafe(self, item: Any) -> None:
+        self._incoming.append(item)
+        if not self._scheduled:
+            self._scheduled = True
+            try:
+                self.loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # the loop is closed: the process is shutting down
+                pass
+
+    def _drain(self) -> None:
+        self._scheduled = False
+        items = []
+        while self._incoming:
+            items.append(self._incoming.popleft())
+        if items:
+            self.on_items(items)
+
+
 class Inbox:
-    """A bounded asyncio queue fed from transport threads."""
+    """A bounded queue for the event loop, fed from transport threads (through a Feed); when full it
+    drops the oldest item and counts it."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop, maxsize: int = 1024):
         self.loop, self.maxsize = loop, maxsize
         self.items: deque[Any] = deque()
         self.dropped = 0
-        self._event = asyncio.Event()
+        self._waiter: asyncio.Future | None = None
+        self._feed = Feed(loop, self.put_many)
 
     def push_threadsafe(self, item: Any) -> None:
-        try:
-            self.loop.call_soon_threadsafe(self._push, item)
-        except RuntimeError:  # the loop is closed: the process is shutting down
-            pass
+        self._feed.push_threadsafe(item)
 
-    def _push(self, item: Any) -> None:
-        if len(self.items) >= self.maxsize:
-            self.items.popleft()
-            self.dropped += 1
-        self.items.append(item)
-        self._event.set()
+    def put_many(self, items: list[Any]) -> None:
+        """On the loop."""
+        for item in items:
+            if len(self.items) >= self.maxsize:
+                self.items.popleft()
+                self.dropped += 1
+            self.items.append(item)
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
 
     async def get(self) -> Any:
         while not self.items:
-            self._event.clear()
-            await self._event.wait()
+            self._waiter = self.loop.create_future()
+            try:
+                await self._waiter
+            finally:
+                self._waiter = None
         return self.items.popleft()
 
     def get_nowait(self) -> Any | None:

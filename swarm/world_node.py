@@ -20,7 +20,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.recorder import Recorder, RobotsView
-from swarm.transport import Transport
+from swarm.transport import Feed, Transport
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
@@ -65,6 +65,13 @@ class WorldNode:
         self.stopping.set()
 
     # ----------------------------------------------------------------- inbound (on the loop)
+    def _on_items(self, items: list[tuple[str, Any]]) -> None:
+        for key, value in items:
+            if isinstance(value, bool):
+                self._on_alive(key, value)
+            else:
+                self._on_act(key, value)
+
     def _on_alive(self, key: str, alive: bool) -> None:
         self.received_by_kind["alive"] += 1
         try:
@@ -116,9 +123,10 @@ class WorldNode:
         loop = asyncio.get_running_loop()
         self._all_in = asyncio.Event()
         k, t = self.keys, self.t
+        feed = Feed(loop, self._on_items)  # acts and liveliness, in arrival order, one wake-up per burst
         handles = [
-            t.liveliness(k.alive_robots, lambda key, alive: loop.call_soon_threadsafe(self._on_alive, key, alive)),
-            t.subscribe(k.all_acts, lambda key, payload: loop.call_soon_threadsafe(self._on_act, key, payload)),
+            t.liveliness(k.alive_robots, lambda key, alive: feed.push_threadsafe((key, alive))),
+            t.subscribe(k.all_acts, lambda key, payload: feed.push_threadsafe((key, payload))),
             t.token(k.alive_world),
         ]
         self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
