@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 ARGS   ?=
 
-.PHONY: run test bench lint clean
+.PHONY: run sim test bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -13,14 +13,20 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# the main job: the world and 20 robot processes over Zenoh (a peer mesh on loopback)
 run: $(STAMP)
-	$(BIN)/swarm sim --scenario clean --out runs/clean $(ARGS)
+	$(BIN)/swarm run --scenario clean --out runs/clean $(ARGS)
+
+# the same scenario in the embedded engine (one process, no network): identical trace, seconds
+sim: $(STAMP)
+	$(BIN)/swarm sim --scenario clean --out runs/clean-sim $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_embedded.py
+	$(BIN)/python bench/bench_distributed.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

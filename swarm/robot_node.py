@@ -10,7 +10,6 @@ from __future__ import annotations
 import asyncio
 import json
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,7 +51,6 @@ class RobotNode:
         self.rejects = wire.Rejects()
         self.stopping = asyncio.Event()
         self.world_alive = False
-        self._pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix=f"{self.rid}-get")
         self._handles: list[Any] = []
 
     # ----------------------------------------------------------------- lifecycle
@@ -87,7 +85,6 @@ class RobotNode:
             self.save_summary()
             for h in reversed(self._handles):
                 h.close()
-            self._pool.shutdown(wait=False, cancel_futures=True)
 
     def stop(self) -> None:
         self.stopping.set()
@@ -176,11 +173,21 @@ class RobotNode:
         self.counters["queries_made"] += 1
         selector = f"{self.keys.genome(peer)}?tick={tick}"
         loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        replies: list = []  # filled on a transport thread, read only once `done` is set
+
+        def finished() -> None:
+            try:
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+            except RuntimeError:
+                pass
+
         try:
-            replies = await loop.run_in_executor(self._pool, self.t.get, selector, QUERY_TIMEOUT)
-        except Exception:  # a transport error is a failed query, never a dead robot
-            replies = []
-        for r in replies:
+            self.t.query(selector, QUERY_TIMEOUT, replies.append, finished)
+            await asyncio.wait_for(done, QUERY_TIMEOUT + 1.0)
+        except Exception:  # a transport error or a lost query is a failed query, never a dead robot
+            pass
+        for r in list(replies):
             if r.ok is None:
                 continue
             try:

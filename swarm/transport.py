@@ -68,6 +68,19 @@ class Transport(ABC):
     def get(self, selector: str, timeout: float) -> list[Reply]:
         """Blocking: run it off the event loop."""
 
+    def query(self, selector: str, timeout: float, on_reply: Callable[[Reply], None],
+              on_done: Callable[[], None]) -> None:
+        """Non-blocking get: replies, then done, are called back on a transport thread."""
+
+        def run() -> None:
+            try:
+                for r in self.get(selector, timeout):
+                    on_reply(r)
+            finally:
+                on_done()
+
+        threading.Thread(target=run, daemon=True).start()
+
     @abstractmethod
     def token(self, key: str) -> Closeable: ...
 

@@ -57,6 +57,7 @@ class WorldNode:
         self.rejects = wire.Rejects()
         self.tick_wait: list[float] = []
         self.lateness: list[float] = []
+        self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), for diagnosis
         self.stopping = asyncio.Event()
         self.empty_robots = RobotsView(genome=np.zeros((0, genes)), utility=np.zeros(0), energy=np.zeros(0),
                                        tool=np.zeros(0, dtype=np.int64), deaths=0, embryo_updates=0)
@@ -205,6 +206,7 @@ class WorldNode:
                     await asyncio.wait_for(self._all_in.wait(), self.cfg.deadline)
                 except TimeoutError:
                     self.counters["acts_missing"] += len(self.pending)
+                    self.missing_ticks.append((self.world.tick, len(self.pending)))
             self.tick_wait.append(time.perf_counter() - began)
             self._advance(index)
 
@@ -222,9 +224,10 @@ class WorldNode:
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
             self.lateness.append(max(0.0, loop.time() - due))
-            for i in self.pending:
-                if self.act_tick[i] < tick:
-                    self.counters["acts_missing"] += 1
+            missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
+            if missed:
+                self.counters["acts_missing"] += missed
+                self.missing_ticks.append((tick, missed))
             self._advance(index)
 
     def _publish_observation(self) -> None:
@@ -241,7 +244,8 @@ class WorldNode:
         extra: dict[str, Any] = {"mode": "realtime" if self.cfg.tick_hz else "lockstep",
                                  "world_counters": dict(self.counters), "world_received": dict(self.received_by_kind),
                                  "world_rejected": dict(self.rejects), "ticks_run": ticks,
-                                 "steps_per_second": ticks / elapsed if elapsed > 0 else None}
+                                 "steps_per_second": ticks / elapsed if elapsed > 0 else None,
+                                 "missing_ticks": self.missing_ticks[:100]}
         if self.tick_wait:
             waits = np.array(self.tick_wait)
             extra.update(tick_wait_p50_ms=float(np.percentile(waits, 50) * 1e3),

@@ -147,6 +147,16 @@ class ZenohTransport(Transport):
                 out.append(Reply(selector, err=r.err.payload.to_bytes()))
         return out
 
+    def query(self, selector: str, timeout: float, on_reply, on_done) -> None:
+        def on_zenoh_reply(r: Any) -> None:
+            if r.ok is not None:
+                on_reply(Reply(str(r.ok.key_expr), ok=r.ok.payload.to_bytes()))
+            elif r.err is not None:
+                on_reply(Reply(selector, err=r.err.payload.to_bytes()))
+
+        handler = self.zenoh.handlers.Callback(on_zenoh_reply, on_done, indirect=False)
+        self.session.get(selector, handler, timeout=timeout)
+
     def token(self, key: str) -> Closeable:
         return _Handle(self.session.liveliness().declare_token(key))
 

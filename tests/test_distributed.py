@@ -110,3 +110,15 @@ def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
     got = json.loads(r.stdout)
     assert (got["v"], got["t"], got["robots"], got["reply_t"], got["robot"]) == (1, "world", 5, "public", "r02")
     assert got["dtype"] == "<f8" and got["bytes"] == 8 * got["shape"][0]
+
+
+def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_path):
+    out = tmp_path / "rt"
+    r = subprocess.run(swarm_cmd("run", "--robots", "5", "--steps", "100", "--tick-hz", "20", "--out", str(out),
+                                 "--quiet"), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["mode"] == "realtime" and s["ticks_run"] == 100
+    assert s["steps_per_second"] <= 20 * 1.05  # real time never runs ahead of the clock
+    assert 0 <= s["missing_fraction"] <= 1 and s["lateness_p99_ms"] >= s["lateness_p50_ms"] >= 0
+    assert s["world_counters"]["acts"] + s["world_counters"]["acts_missing"] >= 5 * 100 * 0.9

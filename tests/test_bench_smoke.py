@@ -1,0 +1,27 @@
+"""CI smoke runs of the benchmarks: they must run and print their tables; speed is not asserted here
+(a noisy 2-core machine would make that flaky). The figures come from the full runs in the README."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_embedded_bench_prints_steps_per_second():
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_embedded.py"), "--robots", "20,100",
+                        "--steps", "200"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = [line.split() for line in r.stdout.splitlines()[1:]]
+    assert [row[0] for row in rows] == ["20", "100"] and all(float(row[3]) > 0 for row in rows)
+
+
+@pytest.mark.slow
+def test_distributed_bench_prints_both_harnesses(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",
+                        "--ticks", "200"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    row = r.stdout.splitlines()[1].split()
+    assert row[0] == "5" and float(row[1]) > 0 and float(row[2]) > 0
