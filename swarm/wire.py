@@ -193,7 +193,7 @@ def _pack(d: dict[str, Any]) -> bytes:
 # ----------------------------------------------------------------------------- messages
 @dataclass
 class Sense:
-    """World -> robot, one per tick: the robot's sensor frame (worldsim.world.Frame) plus its id."""
+    """World -> robot, one per tick: the robot's sensor frame (see worldsim.world and docs/protocol.md)."""
 
     robot: str
     tick: int

@@ -101,6 +101,5 @@ def test_meetings_are_reported_once_when_robots_come_within_range():
 def test_position_and_collision_sensors_in_the_frame():
     w = world_with([(0.6, 10.5, math.pi)])
     w.step(np.zeros(1), np.ones(1, dtype=int))
-    f = w.frame(0)
-    assert (f.x, f.y, f.collision, f.tick) == (0.6, 10.5, True, 1)
-    assert f.zone == 0 and f.quadrants == (0, 0, 0, 0)
+    assert (w.pos[0, 0], w.pos[0, 1], bool(w.collision[0]), w.tick) == (0.6, 10.5, True, 1)
+    assert w.zone_here[0] == 0 and w.quadrants[0].tolist() == [0, 0, 0, 0]

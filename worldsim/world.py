@@ -1,12 +1,13 @@
 """The world: arena, dirt and bodies, stepped one tick at a time for all robots at once.
 
-Each tick the world hands out what every robot senses and takes back one turn rate and one tool
-per robot. It never sees a genome, a utility or an embryo. The per-tick loops are in `kernels`.
+Each tick the world holds what every robot senses (row i is robot i: pose, quadrant counts
+relative to the heading, counted anticlockwise from ahead as front-left, back-left, back-right,
+front-right; the dirt of its cell before this tick's cleaning; the collision flag; its zone; the
+dirt it cleaned on its last move; the robots it met) and takes back one turn rate and one tool per
+robot. It never sees a genome, a utility or an embryo. The per-tick loops are in `kernels`.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,29 +19,6 @@ from worldsim.scenario import ZONE_ANY, ZONE_NAMES, ZONE_SWEEP, ZONE_VACUUM, Sce
 def world_rng(seed: int) -> np.random.Generator:
     """The world's own random stream, derived from the master seed alone."""
     return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0,)))
-
-
-@dataclass
-class Frame:
-    """What one robot senses at the start of a tick.
-
-    quadrants: other robots within sense range in each quadrant relative to the heading, counted
-    anticlockwise from straight ahead: 0 front-left, 1 back-left, 2 back-right, 3 front-right.
-    dirt_here: dirt of the robot's cell before this tick's cleaning.
-    reward: the dirt this robot cleaned on its last move (0 if its tool did not match the zone).
-    met: the robots that came within meeting range on the last move.
-    """
-
-    tick: int
-    x: float
-    y: float
-    heading: float
-    quadrants: tuple[int, int, int, int]
-    dirt_here: float
-    collision: bool
-    zone: int
-    reward: float
-    met: list[int]
 
 
 class World:
@@ -126,16 +104,6 @@ class World:
         return out
 
     # ----------------------------------------------------------------- tick
-    def frame(self, i: int) -> Frame:
-        """Robot i's sensor frame for the current tick."""
-        pairs = self.met_pairs[: self.met_count]
-        return Frame(
-            tick=self.tick, x=float(self.pos[i, 0]), y=float(self.pos[i, 1]), heading=float(self.heading[i]),
-            quadrants=tuple(int(q) for q in self.quadrants[i]), dirt_here=float(self.dirt_here[i]),
-            collision=bool(self.collision[i]), zone=int(self.zone_of_free[self.cell[i]]),
-            reward=float(self.reward[i]), met=[int(j) for a, j in pairs if a == i],
-        )
-
     def step(self, turn: np.ndarray, tool: np.ndarray) -> None:
         """Apply one turn rate and tool per robot (ignored for parked robots), then advance a tick."""
         s = self.scenario
