@@ -24,10 +24,10 @@ class ProgressBar:
         rate = done / elapsed if elapsed > 0 else 0.0
         eta = (total - done) / rate if rate > 0 else 0.0
         bar = "#" * int(frac * 30)
-        self.stream.write(
-            f"\r{self.label} [{bar:<30}] {done}/{total} dirt/cell {row.get('dirt_per_cell', 0):6.2f} "
-            f"species {row.get('species', '-')} {rate:7.0f} steps/s eta {eta:4.0f}s"
-        )
+        extra = ""
+        if "dirt_per_cell" in row:
+            extra = f" dirt/cell {row['dirt_per_cell']:6.2f} species {row.get('species', '-')}"
+        self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total}{extra} {rate:7.0f} steps/s eta {eta:4.0f}s")
         if done >= total:
             self.stream.write("\n")
         self.stream.flush()
