@@ -103,7 +103,7 @@ def robot_main(args: argparse.Namespace) -> int:
     rid = wire.robot_id(index, spec.robots)
     brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
-                      world_timeout=args.world_timeout)
+                      world_timeout=args.world_timeout, query_timeout=args.query_timeout)
     asyncio.run(_serve(lambda transport: RobotNode(transport, brains, cfg), args))
     return 0
 
@@ -123,6 +123,8 @@ def add_world_arguments(p: argparse.ArgumentParser) -> None:
 def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id, r<index> (e.g. r07)")
     p.add_argument("--state-dir", type=Path, help="folder for this robot's status and counters")
+    p.add_argument("--query-timeout", type=float, default=0.5,
+                   help="seconds to wait for a peer's genome before skipping that meeting")
     p.add_argument("--world-timeout", type=float, default=30.0,
                    help="exit after this many seconds with no frame and no world")
 

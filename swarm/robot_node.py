@@ -21,7 +21,6 @@ from swarm.brain import Brains
 from swarm.transport import Inbox, Query, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
-QUERY_TIMEOUT = 2.0  # seconds a genome query may take before the peer is skipped for this meeting
 
 
 @dataclass
@@ -31,6 +30,9 @@ class RobotConfig:
     log_every: int = 100
     state_dir: Path | None = None
     world_timeout: float = 30.0  # exit when no frame came for this long after the world went away
+    # seconds a genome query may take before the peer is skipped for this meeting (and counted as
+    # failed): well under the world's deadline, so one unreachable peer never stalls the tick
+    query_timeout: float = 0.5
 
 
 class RobotNode:
@@ -183,8 +185,8 @@ class RobotNode:
                 pass
 
         try:
-            self.t.query(selector, QUERY_TIMEOUT, replies.append, finished)
-            await asyncio.wait_for(done, QUERY_TIMEOUT + 1.0)
+            self.t.query(selector, self.cfg.query_timeout, replies.append, finished)
+            await asyncio.wait_for(done, self.cfg.query_timeout + 1.0)
         except Exception:  # a transport error or a lost query is a failed query, never a dead robot
             pass
         for r in list(replies):
