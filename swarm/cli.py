@@ -78,6 +78,9 @@ def resolve_run(args: argparse.Namespace):
     except TypeError as exc:
         raise ParamsError(f"bad --param: {exc}") from None
     steps = args.steps or scenario.steps
+    if scenario.zone_switch_at >= steps:
+        scenario = scenario.with_overrides(zone_switch_at=steps // 2)
+        print(f"note: the zones switch at step {steps // 2}, half of --steps", file=sys.stderr)
     out = args.out or Path("runs") / f"{scenario.name}-{args.policy}-s{args.seed}"
     return scenario, params, steps, out
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from swarm.genome import GenomeLayout, Genomes
-from swarm.recorder import RobotsView, format_row, robot_columns, write_json_atomic
+from swarm.recorder import RobotsView, format_row, robot_columns, tool_counts, write_json_atomic
 from swarm.runconfig import RunSpec
 from swarm.species import species_labels, species_sizes
 from swarm.stats import METRIC_COLUMNS
@@ -79,6 +79,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     end = _view(last, genes) if last else None
     labels = species_labels(end.genome, genomes) if end is not None else np.zeros(0, dtype=np.int64)
     counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
+    if spec.scenario.two_task and end is not None:
+        summary["tool_counts"] = tool_counts(end.tool)
     summary.update(
         species=int(labels.max() + 1) if labels.size else 0, species_sizes=species_sizes(labels),
         deaths=end.deaths if end is not None else 0, embryo_updates=end.embryo_updates if end is not None else 0,

@@ -19,6 +19,7 @@ from swarm.genome import Genomes
 from swarm.species import species_labels, species_sizes
 from swarm.stats import METRIC_COLUMNS, nan_stats, steady_window_start, steps_to_stable, trace_sha256
 from worldsim.dirt import interval_for_dirt
+from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM, ZONE_SWEEP, ZONE_VACUUM
 from worldsim.world import World
 
 
@@ -72,6 +73,20 @@ def format_row(row: dict[str, Any]) -> dict[str, Any]:
     return {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
 
 
+def tool_counts(tools: np.ndarray) -> dict[str, int]:
+    return {"sweep": int((tools == TOOL_SWEEP).sum()), "vacuum": int((tools == TOOL_VACUUM).sum())}
+
+
+def recovery_steps(trace: np.ndarray, switch: int, window: int = 500, tolerance: float = 0.10) -> int | None:
+    """Steps from the zone switch until the moving average of total dirt is back, for good, within
+    `tolerance` of its steady level before the switch (the last 20% of the steps before it)."""
+    before = trace[switch - max(1, switch // 5) : switch]
+    after = trace[switch:]
+    if before.size == 0 or after.size < 2:
+        return None
+    return steps_to_stable(after, float(before.mean()), window=window, tolerance=tolerance)
+
+
 class Recorder:
     def __init__(self, out: Path | None, world: World, steps: int, log_every: int, config: dict[str, Any],
                  genomes: Genomes):
@@ -97,7 +112,8 @@ class Recorder:
         labels = species_labels(robots.genome, self.genomes)
         w = self.world
         return {"tick": np.array(w.tick), "dirt": w.dirt_grid(), "pos": w.pos.copy(), "species": labels,
-                "tool": robots.tool.copy(), "active": w.active.copy(), "d_max": np.array(w.scenario.d_max)}
+                "tool": robots.tool.copy(), "active": w.active.copy(), "d_max": np.array(w.scenario.d_max),
+                "two_task": np.array(w.scenario.two_task)}
 
     def begin(self, robots: RobotsView) -> None:
         self.start_snapshot = self.snapshot(robots)
@@ -130,6 +146,21 @@ class Recorder:
             self._csv_file.flush()
         return row
 
+    def _two_task_figures(self, robots: RobotsView) -> dict[str, Any]:
+        """Tool counts, per-zone steady dirt and, after a zone switch, the steps to recover."""
+        w, s = self.world, self.world.scenario
+        out: dict[str, Any] = {}
+        if s.two_task:
+            out["tool_counts"] = tool_counts(robots.tool)
+            rows = [r for r in self.rows if r["tick"] > self.window_start]
+            for zone, code in (("sweep", ZONE_SWEEP), ("vacuum", ZONE_VACUUM)):
+                cells = int((w.zone_of_free == code).sum())
+                values = [r[f"dirt_{zone}"] for r in rows]
+                out[f"steady_dirt_{zone}_per_cell"] = float(np.mean(values)) / cells if values and cells else None
+        if 0 < s.zone_switch_at < self.steps:
+            out["recovery_steps"] = recovery_steps(self.trace, s.zone_switch_at)
+        return out
+
     def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         elapsed = time.perf_counter() - self._started
         w, s = self.world, self.world.scenario
@@ -160,6 +191,7 @@ class Recorder:
             "deaths": robots.deaths,
             "embryo_updates": robots.embryo_updates,
         }
+        summary.update(self._two_task_figures(robots))
         summary.update(extra or {})
         if self.out is not None:
             self._csv_file.close()

@@ -70,10 +70,17 @@ def plot_arena(folder: Path, which: str) -> Path:
     cmap.set_bad("dimgray")
     ax.imshow(shade, origin="lower", cmap=cmap, vmin=0, vmax=d_max, extent=(0, w, 0, h))
     palette = plt.get_cmap("tab10")
-    colours = [palette(int(s) % 10) for s in species]
+    colours = np.array([palette(int(s) % 10) for s in species]).reshape(-1, 4)
     active = snap["active"] if "active" in snap else np.ones(len(pos), bool)
-    ax.scatter(pos[active, 0], pos[active, 1], s=60, c=[c for c, a in zip(colours, active, strict=True) if a],
-               edgecolors="black", linewidths=0.8)
+    tools = snap["tool"] if "tool" in snap else np.ones(len(pos), dtype=int)
+    two_tools = bool(snap["two_task"]) if "two_task" in snap else False
+    for tool, marker, label in ((1, "o", "sweep tool"), (2, "s", "vacuum tool")):
+        sel = active & (tools == tool) if two_tools else (active if tool == 1 else np.zeros_like(active))
+        if sel.any():
+            ax.scatter(pos[sel, 0], pos[sel, 1], s=60, c=colours[sel], marker=marker, edgecolors="black",
+                       linewidths=0.8, label=label if two_tools else None)
+    if two_tools:
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
     n_species = int(species.max() + 1) if species.size else 0
     ax.set_title(f"step {int(snap['tick'])}: {n_species} species, mean dirt {np.nanmean(dirt):.1f} a cell")
     ax.set_xlim(0, w)

@@ -16,8 +16,10 @@ from swarm.recorder import write_json_atomic
 from worldsim.scenario import Scenario
 
 TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
-              "never_cleaned_fraction", "steps_to_stable", "species", "species_sizes", "steps_per_second",
-              "trace_sha256"]
+              "never_cleaned_fraction", "steps_to_stable", "species", "species_sizes", "tool_sweep", "tool_vacuum",
+              "two_tools", "steady_dirt_sweep_per_cell", "steady_dirt_vacuum_per_cell", "recovery_steps",
+              "steps_per_second", "trace_sha256"]
+MIN_TOOL_GROUP = 3  # "two species" in a two-task world: each tool carried by at least this many robots
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -40,6 +42,10 @@ def _one(job: tuple[Scenario, BrainParams, int, int, Path]) -> dict[str, Any]:
     scenario, params, seed, steps, out = job
     summary = simulate(scenario, params, seed, steps, out=out)
     draw_report(out)
+    if "tool_counts" in summary:
+        tools = summary["tool_counts"]
+        summary.update(tool_sweep=tools["sweep"], tool_vacuum=tools["vacuum"],
+                       two_tools=int(min(tools.values()) >= MIN_TOOL_GROUP))
     return summary
 
 
@@ -52,6 +58,10 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
             out[key] = {"mean": float(np.mean(values)), "std": float(np.std(values)),
                         "min": float(np.min(values)), "max": float(np.max(values)), "n": len(values)}
     out["stable_runs"] = sum(r.get("steps_to_stable") is not None for r in rows)
+    if any("two_tools" in r for r in rows):
+        out["runs_with_two_tools"] = sum(r.get("two_tools", 0) for r in rows)
+    if any("recovery_steps" in r for r in rows):
+        out["recovered_runs"] = sum(r.get("recovery_steps") is not None for r in rows)
     return out
 
 

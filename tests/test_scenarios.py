@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from swarm.engine import simulate
+from swarm.params import BrainParams
+from swarm.recorder import recovery_steps
+from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, list_scenarios, load_scenario
+from worldsim.world import World
+
+
+@pytest.mark.parametrize("name", list_scenarios())
+def test_every_shipped_scenario_loads_and_steps(name):
+    s = load_scenario(name)
+    w = World(s, seed=1)
+    w.step(np.zeros(w.n), np.ones(w.n, dtype=np.int64))
+    assert w.tick == 1 and w.n == s.robots == 20
+
+
+def test_the_two_task_worlds_have_both_zones_and_the_separate_one_a_door():
+    sep, adj = load_scenario("two-zones-separate"), load_scenario("two-zones-adjacent")
+    for s in (sep, adj):
+        zones = World(s, 1).zone_of_free
+        assert (zones == ZONE_SWEEP).sum() > 600 and (zones == ZONE_VACUUM).sum() > 600
+    assert World(sep, 1).cells == 1584 - 2 * 32  # a two-cell wall with a 4-cell door
+    assert World(adj, 1).cells == 1584
+
+
+def test_zones_swap_at_the_switch_tick():
+    s = load_scenario("zone-switch").with_overrides(zone_switch_at=3)
+    w = World(s, 1)
+    before = w.zone_of_free.copy()
+    for _ in range(3):
+        w.step(np.zeros(w.n), np.ones(w.n, dtype=np.int64))
+    assert np.array_equal(w.zone_of_free[before == ZONE_SWEEP], np.full((before == ZONE_SWEEP).sum(), ZONE_VACUUM))
+
+
+def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
+    s = load_scenario("zone-switch").with_overrides(zone_switch_at=500)
+    summary = simulate(s, BrainParams(), seed=2, steps=1000)
+    assert sum(summary["tool_counts"].values()) == 20
+    assert summary["steady_dirt_sweep_per_cell"] > 0 and summary["steady_dirt_vacuum_per_cell"] > 0
+    assert "recovery_steps" in summary
+
+
+def test_recovery_is_the_settling_time_back_to_the_level_before_the_switch():
+    trace = np.concatenate([np.full(1000, 100.0), np.linspace(100, 300, 200), np.linspace(300, 100, 800),
+                            np.full(2000, 100.0)])
+    r = recovery_steps(trace, 1000)
+    assert 900 < r < 1600
+    assert recovery_steps(np.concatenate([np.full(1000, 100.0), np.full(1000, 300.0)]), 1000) is None
