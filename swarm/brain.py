@@ -152,6 +152,8 @@ class Brains:
     def judge(self, k: int, peer_genome: np.ndarray, peer_utility: float | None, peer_name: str) -> bool:
         """Robot k met a peer: keep their crossover as embryo if it beats the current one."""
         own = self.public_utility(k)
+        if own is None and self.params.immature_judges:
+            own = 0.0
         if self.params.policy != "evolve" or peer_utility is None or own is None:
             return False
         self.judgements += 1

@@ -28,6 +28,10 @@ class BrainParams:
     lifespan_jitter: float = 0.25
     # utility (cleaned dirt per step of life) counts, and a robot judges and is judged, from this age
     maturity_age: int = 100
+    # an immature robot judges its meetings with its own utility counted as 0, so a robot that dies
+    # before maturity (a bad one) still carries a better peer's genes into its body; False: only
+    # mature robots judge
+    immature_judges: bool = True
     mutation_rate: float = 0.1
     mutation_sigma: float = 0.1
     crossover_bias: float = 0.6

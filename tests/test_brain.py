@@ -45,13 +45,20 @@ def test_affinity_scales_the_candidate_by_similarity_to_the_power_k():
     assert b.pre_utility[0] == pytest.approx(10.0 * a**3)
 
 
-def test_immature_robots_neither_judge_nor_are_judged():
-    b = Brains([0, 1], BrainParams(), BODY, seed=9)
-    b.advance(**frame(2, 10.0))
-    assert b.public_utility(0) is None
-    assert not b.judge(0, b.genome[1], 100.0, "r1.0")
+def test_immature_robots_are_never_judged_and_judge_only_when_allowed():
+    strict = Brains([0, 1], BrainParams(immature_judges=False), BODY, seed=9)
+    strict.advance(**frame(2, 10.0))
+    assert strict.public_utility(0) is None
+    assert not strict.judge(0, strict.genome[1], 100.0, "r1.0")
     m = mature_bank()
-    assert not m.judge(0, m.genome[1], None, "r1.0")
+    assert not m.judge(0, m.genome[1], None, "r1.0")  # an immature peer is never taken
+
+
+def test_an_immature_robot_judges_with_its_own_utility_counted_as_zero():
+    b = Brains([0, 1], BrainParams(affinity=False), BODY, seed=9)
+    b.advance(**frame(2, 10.0))
+    assert b.judge(0, b.genome[1], 100.0, "r1.0")
+    assert b.pre_utility[0] == pytest.approx(50.0)  # (0 + 100) / 2
 
 
 def test_the_body_changes_only_at_death_and_gets_a_mutated_embryo():
