@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 
 from swarm.genome import GenomeLayout, Genomes
-from swarm.recorder import RobotsView, format_row, robot_columns, tool_counts, write_json_atomic
+from swarm.recorder import RobotsView, format_row, labels_of, robot_columns, tool_counts, write_json_atomic
 from swarm.runconfig import RunSpec
-from swarm.species import species_labels, species_sizes
+from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
 
 
@@ -43,6 +43,7 @@ def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
 def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
     genes = genomes.layout.size
+    two_task = spec.scenario.two_task
     robots = {rid: read_robot(out / "robots" / rid) for rid in ids}
     summary = json.loads((out / "summary.json").read_text())
 
@@ -58,7 +59,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         if not present:
             continue
         view = _view(present, genes)
-        row.update(format_row(robot_columns(view, genomes)))
+        row.update(format_row(robot_columns(view, genomes, two_task)))
         row["deaths"], row["embryo_updates"] = view.deaths - last_deaths, view.embryo_updates - last_updates
         last_deaths, last_updates = view.deaths, view.embryo_updates
     with open(out / "metrics.csv", "w", newline="") as fh:
@@ -74,10 +75,10 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         if path.exists() and len(rows) == len(ids):
             snap = dict(np.load(path))
             view = _view(rows, genes)
-            snap["species"], snap["tool"] = species_labels(view.genome, genomes), view.tool
+            snap["species"], snap["tool"] = labels_of(view, genomes, two_task), view.tool
             np.savez_compressed(path, **snap)
     end = _view(last, genes) if last else None
-    labels = species_labels(end.genome, genomes) if end is not None else np.zeros(0, dtype=np.int64)
+    labels = labels_of(end, genomes, two_task) if end is not None else np.zeros(0, dtype=np.int64)
     counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
     if spec.scenario.two_task and end is not None:
         summary["tool_counts"] = tool_counts(end.tool)

@@ -60,9 +60,13 @@ class RobotsView:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def robot_columns(robots: RobotsView, genomes: Genomes) -> dict[str, Any]:
+def labels_of(robots: RobotsView, genomes: Genomes, two_task: bool) -> np.ndarray:
+    return species_labels(robots.genome, genomes, tools=robots.tool if two_task else None)
+
+
+def robot_columns(robots: RobotsView, genomes: Genomes, two_task: bool = False) -> dict[str, Any]:
     """The robots' part of a metrics row (deaths and embryo updates are differenced by the caller)."""
-    labels = species_labels(robots.genome, genomes)
+    labels = labels_of(robots, genomes, two_task)
     umin, umean, umax = nan_stats(robots.utility)
     return {"utility_min": umin, "utility_mean": umean, "utility_max": umax,
             "energy_mean": float(np.mean(robots.energy)) if robots.energy.size else math.nan,
@@ -109,7 +113,7 @@ class Recorder:
             self._csv.writeheader()
 
     def snapshot(self, robots: RobotsView) -> dict[str, np.ndarray]:
-        labels = species_labels(robots.genome, self.genomes)
+        labels = labels_of(robots, self.genomes, self.world.scenario.two_task)
         w = self.world
         return {"tick": np.array(w.tick), "dirt": w.dirt_grid(), "pos": w.pos.copy(), "species": labels,
                 "tool": robots.tool.copy(), "active": w.active.copy(), "d_max": np.array(w.scenario.d_max),
@@ -134,7 +138,7 @@ class Recorder:
             "tick": index + 1,
             "total_dirt": self.trace[index],
             "dirt_per_cell": self.trace[index] / w.cells,
-            **robot_columns(robots, self.genomes),
+            **robot_columns(robots, self.genomes, w.scenario.two_task),
             "deaths": robots.deaths - self._last_deaths,
             "embryo_updates": robots.embryo_updates - self._last_updates,
             "dirt_sweep": zones["sweep"], "dirt_vacuum": zones["vacuum"],
@@ -166,7 +170,7 @@ class Recorder:
         w, s = self.world, self.world.scenario
         trace = self.trace
         steady = float(trace[self.window_start :].mean())
-        labels = species_labels(robots.genome, self.genomes)
+        labels = labels_of(robots, self.genomes, s.two_task)
         revisit = w.revisit_stats()
         cells = w.cells
         summary: dict[str, Any] = {

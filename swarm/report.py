@@ -118,7 +118,16 @@ def plot_sweep(folder: Path, seeds: list[int], title: str) -> Path:
     if traces:
         n = min(t.size for t in traces)
         mean = np.mean([t[:n] for t in traces], axis=0)
-        ax.plot(np.arange(1, n + 1), mean, color="darkred", lw=1.8, label=f"mean of {len(traces)} seeds")
+        ax.plot(np.arange(1, n + 1), mean, color="darkred", lw=1.8, label=f"total, mean of {len(traces)} seeds")
+        seed_dirs = [folder / f"seed-{s}" for s in seeds]
+        zone_rows = [read_metrics(d) for d in seed_dirs if (d / "metrics.csv").exists()]
+        zone_rows = [m for m in zone_rows if m and not np.all(np.isnan(m["dirt_sweep"]))]
+        if zone_rows:
+            k = min(m["tick"].size for m in zone_rows)
+            ticks = zone_rows[0]["tick"][:k]
+            for zone, colour in (("sweep", "tab:blue"), ("vacuum", "tab:green")):
+                ax.plot(ticks, np.mean([m[f"dirt_{zone}"][:k] for m in zone_rows], axis=0), color=colour, lw=1.4,
+                        label=f"{zone} zone, mean")
         ax.legend(loc="upper right")
     ax.set_xlabel("step")
     ax.set_ylabel("total dirt")

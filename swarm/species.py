@@ -27,8 +27,11 @@ def _linked(pop: np.ndarray, genomes: Genomes, threshold: float) -> np.ndarray:
     return out
 
 
-def species_labels(pop: np.ndarray, genomes: Genomes, threshold: float = SPECIES_THRESHOLD) -> np.ndarray:
-    """Label per genome, 0 for the largest species, 1 for the next, and so on."""
+def species_labels(pop: np.ndarray, genomes: Genomes, threshold: float = SPECIES_THRESHOLD,
+                   tools: np.ndarray | None = None) -> np.ndarray:
+    """Label per genome, 0 for the largest species, 1 for the next, and so on. With `tools` (two-task
+    worlds), robots of one genome cluster that carry different tools are different species: the
+    tool is one gene, so it barely moves the distance, yet it decides what a robot can clean."""
     n = len(pop)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
@@ -46,6 +49,9 @@ def species_labels(pop: np.ndarray, genomes: Genomes, threshold: float = SPECIES
                 labels[j] = current
                 frontier.append(int(j))
         current += 1
+    if tools is not None and len(tools) == n:
+        _, labels = np.unique(np.stack([labels, np.asarray(tools)], axis=1), axis=0, return_inverse=True)
+        labels = labels.reshape(-1)
     sizes = np.bincount(labels)
     order = np.argsort(-sizes, kind="stable")
     rank = np.empty_like(order)
