@@ -82,13 +82,23 @@ def tool_counts(tools: np.ndarray) -> dict[str, int]:
 
 
 def recovery_steps(trace: np.ndarray, switch: int, window: int = 500, tolerance: float = 0.10) -> int | None:
-    """Steps from the zone switch until the moving average of total dirt is back, for good, within
-    `tolerance` of its steady level before the switch (the last 20% of the steps before it)."""
+    """Steps from the zone switch until total dirt is back within `tolerance` of its steady level
+    before the switch (the mean of the last 20% of the steps before it), on the trailing `window`-step
+    moving average: the first return into that band after the switch pushed dirt out of it. 0 if it
+    never left the band; None if it never came back."""
     before = trace[switch - max(1, switch // 5) : switch]
-    after = trace[switch:]
-    if before.size == 0 or after.size < 2:
+    if before.size == 0 or switch >= trace.size:
         return None
-    return steps_to_stable(after, float(before.mean()), window=window, tolerance=tolerance)
+    level = float(before.mean()) * (1.0 + tolerance)
+    w = max(1, min(window, switch))
+    csum = np.concatenate([[0.0], np.cumsum(trace)])
+    ticks = np.arange(switch, trace.size)
+    ma = (csum[ticks + 1] - csum[ticks + 1 - w]) / w  # trailing average ending at each tick
+    out = np.flatnonzero(ma > level)
+    if out.size == 0:
+        return 0
+    back = np.flatnonzero(ma[out[0]:] <= level)
+    return int(out[0] + back[0]) if back.size else None
 
 
 class Recorder:

@@ -42,9 +42,10 @@ def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
     assert "recovery_steps" in summary
 
 
-def test_recovery_is_the_settling_time_back_to_the_level_before_the_switch():
+def test_recovery_is_the_time_back_to_the_level_before_the_switch():
     trace = np.concatenate([np.full(1000, 100.0), np.linspace(100, 300, 200), np.linspace(300, 100, 800),
                             np.full(2000, 100.0)])
     r = recovery_steps(trace, 1000)
-    assert 900 < r < 1600
+    assert 800 < r < 1500  # the dirt is back near 110 at about 1000 + 200 + 720; the average lags a little
     assert recovery_steps(np.concatenate([np.full(1000, 100.0), np.full(1000, 300.0)]), 1000) is None
+    assert recovery_steps(np.full(3000, 100.0), 1000) == 0
