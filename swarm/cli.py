@@ -87,7 +87,12 @@ def resolve_run(args: argparse.Namespace):
 
 def summary_line(summary: dict[str, Any], out: Path) -> str:
     keys = ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species", "steps_per_second"]
-    parts = [f"{k}={summary[k]:.4g}" if isinstance(summary[k], float) else f"{k}={summary[k]}" for k in keys]
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"
+        return str(v)
+
+    parts = [f"{k}={fmt(summary[k])}" for k in keys]
     return f"{summary['scenario']} seed {summary['seed']}: " + " ".join(parts) + f"\nresults in {out}/"
 
 

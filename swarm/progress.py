@@ -27,7 +27,8 @@ class ProgressBar:
         extra = ""
         if "dirt_per_cell" in row:
             extra = f" dirt/cell {row['dirt_per_cell']:6.2f} species {row.get('species', '-')}"
-        self.stream.write(f"\r{self.label} [{bar:<30}] {done}/{total}{extra} {rate:7.0f} steps/s eta {eta:4.0f}s")
+        line = f"{self.label} [{bar:<30}] {done}/{total}{extra} {rate:7.0f} steps/s eta {eta:4.0f}s"
+        self.stream.write(f"\r{line}\x1b[K")  # erase what a longer previous line left
         if done >= total:
             self.stream.write("\n")
         self.stream.flush()
