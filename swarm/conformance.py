@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarm.brain import Brains
-from swarm.engine import Embedded, body_of
+from swarm.brain import Body, Brains
+from swarm.engine import Embedded
 from swarm.params import BrainParams
 from swarm.stats import trace_sha256
 from worldsim.scenario import Scenario
@@ -38,7 +38,7 @@ def check_bank_equivalence(scenario: Scenario, params: BrainParams, seed: int, s
     number of embryo updates seen (so a caller can make sure evolution actually happened)."""
     sim = Embedded(scenario, params, seed)
     w, bank = sim.world, sim.brains
-    solo = [Brains([i], params, body_of(scenario), seed) for i in range(w.n)]
+    solo = [Brains([i], params, Body.of(scenario), seed) for i in range(w.n)]
     for _ in range(steps):
         tick = w.tick
         pairs = w.met_pairs[: w.met_count].tolist()

@@ -24,10 +24,6 @@ from worldsim.world import World
 Progress = Callable[[int, int, dict[str, Any]], None]
 
 
-def body_of(scenario: Scenario) -> Body:
-    return Body.of(scenario)
-
-
 
 
 def robots_view(brains: Brains) -> RobotsView:
@@ -41,7 +37,7 @@ class Embedded:
     def __init__(self, scenario: Scenario, params: BrainParams, seed: int, robots: int | None = None):
         self.scenario, self.params, self.seed = scenario, params, seed
         self.world = World(scenario, seed, robots)
-        self.brains = Brains(list(range(self.world.n)), params, body_of(scenario), seed)
+        self.brains = Brains(list(range(self.world.n)), params, Body.of(scenario), seed)
 
     def step(self) -> None:
         w, b = self.world, self.brains

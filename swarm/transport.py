@@ -91,9 +91,6 @@ class Transport(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
-    def info(self) -> dict[str, Any]:
-        return {}
-
 
 class Feed:
     """Items pushed from transport threads, handed to the event loop in batches.
@@ -159,12 +156,6 @@ class Inbox:
             finally:
                 self._waiter = None
         return self.items.popleft()
-
-    def get_nowait(self) -> Any | None:
-        return self.items.popleft() if self.items else None
-
-    def __len__(self) -> int:
-        return len(self.items)
 
 
 # ----------------------------------------------------------------------------- key matching

@@ -169,11 +169,6 @@ class ZenohTransport(Transport):
         handler = self.zenoh.handlers.Callback(on_sample, indirect=False)
         return _Handle(self.session.liveliness().declare_subscriber(key_expr, handler, history=True))
 
-    def info(self) -> dict[str, Any]:
-        i = self.session.info
-        return {"zid": str(i.zid()), "peers": [str(z) for z in i.peers_zid()],
-                "routers": [str(z) for z in i.routers_zid()]}
-
     def close(self) -> None:
         for pub in self._publishers:
             try:
