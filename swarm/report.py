@@ -42,17 +42,20 @@ def plot_dirt(folder: Path) -> Path:
     if metrics and not np.all(np.isnan(metrics.get("dirt_sweep", [np.nan]))):
         ax.plot(metrics["tick"], metrics["dirt_sweep"], color="tab:blue", lw=1, label="sweep zone")
         ax.plot(metrics["tick"], metrics["dirt_vacuum"], color="tab:green", lw=1, label="vacuum zone")
-    ax.set_xlabel("step")
-    ax.set_ylabel("total dirt")
     title = f"{summary.get('scenario', '')} seed {summary.get('seed', '')} ({summary.get('policy', '')})"
     if "steady_dirt_per_cell" in summary:
         title += f": steady {summary['steady_dirt_per_cell']:.1f} a cell"
+    ax.legend(loc="upper right")
+    return _save_dirt_plot(plt, fig, ax, title, folder / "dirt.png")
+
+
+def _save_dirt_plot(plt, fig, ax, title: str, path: Path) -> Path:
+    ax.set_xlabel("step")
+    ax.set_ylabel("total dirt")
     ax.set_title(title)
     ax.set_ylim(bottom=0)
-    ax.legend(loc="upper right")
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    path = folder / "dirt.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -129,13 +132,4 @@ def plot_sweep(folder: Path, seeds: list[int], title: str) -> Path:
                 ax.plot(ticks, np.mean([m[f"dirt_{zone}"][:k] for m in zone_rows], axis=0), color=colour, lw=1.4,
                         label=f"{zone} zone, mean")
         ax.legend(loc="upper right")
-    ax.set_xlabel("step")
-    ax.set_ylabel("total dirt")
-    ax.set_title(title)
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = folder / "sweep_dirt.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save_dirt_plot(plt, fig, ax, title, folder / "sweep_dirt.png")

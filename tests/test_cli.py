@@ -57,9 +57,14 @@ def test_report_redraws_the_plots(tmp_path):
     (["sim", "--param", "max_age=-5"], "maturity_age"),
     (["sim", "--robots", "5000"], "do not fit"),
     (["report", "/nonexistent/folder"], "is not a folder"),
+    (["sim", "--scenario", "BAD_TYPE_TOML"], "must be an integer"),
+    (["sim", "--scenario", "BAD_KEY_TOML"], "unknown scenario keys"),
 ])
-def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message):
-    r = swarm(*args)
+def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
+    (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
+    (tmp_path / "bad_key.toml").write_text("wdth = 40\n")
+    files = {"BAD_TYPE_TOML": str(tmp_path / "bad_type.toml"), "BAD_KEY_TOML": str(tmp_path / "bad_key.toml")}
+    r = swarm(*[files.get(a, a) for a in args])
     assert r.returncode == 2
     assert message in r.stderr
     assert "Traceback" not in r.stderr

@@ -53,6 +53,22 @@ class Scenario:
     # parameters for the robots' side (the swarm package reads these; the world ignores them)
     brain: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # values from TOML or JSON: coerce numbers to the declared type, or say which field is wrong
+        kinds = {"int": int, "float": float, "str": str}
+        for f in fields(self):
+            kind, value = kinds.get(f.type), getattr(self, f.name)
+            if kind is None:
+                continue
+            if kind is str:
+                if not isinstance(value, str):
+                    raise ScenarioError(f"scenario field {f.name} must be text, got {value!r}")
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float) or (kind is int and value != int(value)):
+                raise ScenarioError(f"scenario field {f.name} must be {'an integer' if kind is int else 'a number'}, "
+                                    f"got {value!r}")
+            object.__setattr__(self, f.name, kind(value))
+
     @property
     def cells(self) -> int:
         return self.width * self.height
@@ -155,15 +171,8 @@ def load_scenario(name_or_path: str) -> Scenario:
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"scenario {name!r} is not valid TOML: {exc}") from exc
     raw.setdefault("name", name)
-    known = {f.name for f in fields(Scenario)}
-    unknown = set(raw) - known
-    if unknown:
-        raise ScenarioError(f"scenario {name!r}: unknown keys {sorted(unknown)}")
-    raw["zones"] = _rects(raw.get("zones", []), "any")
-    raw["walls"] = _rects(raw.get("walls", []), "wall")
     try:
-        scenario = Scenario(**raw)
-    except TypeError as exc:
-        raise ScenarioError(f"scenario {name!r}: {exc}") from exc
-    scenario.validate()
-    return scenario
+        return Scenario.from_dict(raw)
+    except ScenarioError as exc:
+        message = str(exc)
+        raise ScenarioError(message if message.startswith("scenario ") else f"scenario {name!r}: {message}") from None
