@@ -58,7 +58,7 @@ async def _serve(node_factory, args: argparse.Namespace) -> Any:
 
 def world_main(args: argparse.Namespace) -> int:
     tune_runtime()
-    from swarm.world_node import WorldConfig, WorldNode
+    from swarm.world_service import WorldConfig, WorldNode
     from worldsim.world import World
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(levelname)s %(message)s")
@@ -87,7 +87,7 @@ def robot_main(args: argparse.Namespace) -> int:
     tune_runtime()
     from swarm import wire
     from swarm.brain import Body, Brains
-    from swarm.robot_node import RobotConfig, RobotNode
+    from swarm.robot_service import RobotConfig, RobotNode
 
     spec = spec_from_args(args)
     try:

@@ -9,10 +9,10 @@ from swarm.brain import Body, Brains
 from swarm.engine import simulate
 from swarm.genome import GenomeLayout
 from swarm.params import BrainParams
-from swarm.robot_node import RobotConfig, RobotNode
+from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport, key_matches
-from swarm.world_node import WorldConfig, WorldNode
+from swarm.world_service import WorldConfig, WorldNode
 from worldsim.world import World
 
 
