@@ -151,7 +151,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                 sup.sample_memory()
                 last_sample = now
                 if progress is not None:
-                    progress(_ticks_done(out), spec.steps)
+                    progress(ticks_done(out), spec.steps)
         if world.proc.returncode != 0:
             raise LaunchError(f"the world exited with status {world.proc.returncode}; see {world.log}")
         # the robots got `control end`: give them a moment to write their state and leave
@@ -172,7 +172,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     return summary
 
 
-def _ticks_done(out: Path) -> int:
+def ticks_done(out: Path) -> int:
+    """The last tick written to a run's metrics.csv (0 before the first interval)."""
     try:
         with open(out / "metrics.csv") as fh:
             lines = fh.read().splitlines()

@@ -63,9 +63,9 @@ def world_main(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(levelname)s %(message)s")
     spec = spec_from_args(args)
-    from swarm.genome import GenomeLayout
+    from swarm.genome import GenomeLayout, Genomes
 
-    genes = GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max).size
+    genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
     out = args.out
     config = spec.to_config("distributed", swarm=args.swarm, mode="realtime" if args.tick_hz else "lockstep",
                             tick_hz=args.tick_hz, deadline=args.deadline)
@@ -74,7 +74,7 @@ def world_main(args: argparse.Namespace) -> int:
                       log_every=spec.log_every, out=out, config=config)
 
     def factory(transport):
-        return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genes)
+        return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
     summary = asyncio.run(_serve(factory, args))
     if summary is not None and not args.quiet:

@@ -17,7 +17,14 @@ import numpy as np
 
 from swarm.genome import Genomes
 from swarm.species import species_labels, species_sizes
-from swarm.stats import METRIC_COLUMNS, nan_stats, steady_window_start, steps_to_stable, trace_sha256
+from swarm.stats import (
+    METRIC_COLUMNS,
+    nan_stats,
+    steady_window_start,
+    steps_to_stable,
+    trace_sha256,
+    trailing_mean,
+)
 from worldsim.dirt import interval_for_dirt
 from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM, ZONE_SWEEP, ZONE_VACUUM
 from worldsim.world import World
@@ -91,9 +98,7 @@ def recovery_steps(trace: np.ndarray, switch: int, window: int = 500, tolerance:
         return None
     level = float(before.mean()) * (1.0 + tolerance)
     w = max(1, min(window, switch))
-    csum = np.concatenate([[0.0], np.cumsum(trace)])
-    ticks = np.arange(switch, trace.size)
-    ma = (csum[ticks + 1] - csum[ticks + 1 - w]) / w  # trailing average ending at each tick
+    ma = trailing_mean(trace, w)[switch - w + 1 :]  # ma[i]: the average ending at tick switch + i
     out = np.flatnonzero(ma > level)
     if out.size == 0:
         return 0

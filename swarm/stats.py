@@ -23,13 +23,18 @@ def steady_window_start(steps: int) -> int:
     return steps - max(1, steps // 5)
 
 
+def trailing_mean(trace: np.ndarray, window: int) -> np.ndarray:
+    """Element k is the mean of trace[k : k + window] (the average that ends at index k + window - 1)."""
+    csum = np.concatenate([[0.0], np.cumsum(trace)])
+    return (csum[window:] - csum[:-window]) / window
+
+
 def steps_to_stable(trace: np.ndarray, steady: float, window: int = 500, tolerance: float = 0.10) -> int | None:
     """First tick after which the trailing `window`-step moving average of total dirt stays within
     `tolerance` of the steady value; None if it never settles."""
     n = trace.size
     w = max(1, min(window, n // 2))
-    csum = np.concatenate([[0.0], np.cumsum(trace)])
-    ma = (csum[w:] - csum[:-w]) / w  # ma[k] averages trace[k : k + w], ending at tick k + w
+    ma = trailing_mean(trace, w)  # ma[k] averages trace[k : k + w], ending at tick k + w
     outside = np.abs(ma - steady) > tolerance * abs(steady)
     if not outside.any():
         return w

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from swarm import wire
+from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView
 from swarm.transport import Feed, Transport
 from worldsim.world import World
@@ -40,7 +41,7 @@ class WorldConfig:
 
 
 class WorldNode:
-    def __init__(self, transport: Transport, world: World, cfg: WorldConfig, genes: int):
+    def __init__(self, transport: Transport, world: World, cfg: WorldConfig, genomes: Genomes):
         self.t, self.world, self.cfg = transport, world, cfg
         self.keys = wire.Keys(cfg.swarm)
         self.n = world.n
@@ -59,8 +60,10 @@ class WorldNode:
         self.lateness: list[float] = []
         self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), for diagnosis
         self.stopping = asyncio.Event()
-        self.empty_robots = RobotsView(genome=np.zeros((0, genes)), utility=np.zeros(0), energy=np.zeros(0),
-                                       tool=np.zeros(0, dtype=np.int64), deaths=0, embryo_updates=0)
+        self.genomes = genomes  # for the recorder's shape only: the world never sees a genome
+        self.empty_robots = RobotsView(genome=np.zeros((0, genomes.layout.size)), utility=np.zeros(0),
+                                       energy=np.zeros(0), tool=np.zeros(0, dtype=np.int64), deaths=0,
+                                       embryo_updates=0)
 
     def stop(self) -> None:
         self.stopping.set()
@@ -135,7 +138,7 @@ class WorldNode:
         try:
             await self._wait_for_robots()
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
-                                     _NoGenomes(self.empty_robots.genome.shape[1]))
+                                     self.genomes)
             self.recorder.begin(self.empty_robots)
             t.put(k.control, wire.encode_control(wire.Control("start", self.world.tick)))
             started = time.perf_counter()
@@ -258,9 +261,3 @@ class WorldNode:
                          missing_fraction=self.counters["acts_missing"] / max(1, ticks * self.n))
         return self.recorder.finish(self.empty_robots, extra)
 
-
-class _NoGenomes:
-    """The world records without genomes: species are filled in later from the robots' reports."""
-
-    def __init__(self, genes: int):
-        self.span = np.ones(genes)

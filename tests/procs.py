@@ -12,6 +12,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from swarm.launcher import ticks_done  # noqa: F401  (re-exported for the tests)
+
 
 def swarm_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *args]
@@ -44,14 +46,6 @@ def read_json(path: Path):
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-
-
-def ticks_done(out: Path) -> int:
-    try:
-        lines = (out / "metrics.csv").read_text().splitlines()
-        return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
-    except (OSError, ValueError, IndexError):
-        return 0
 
 
 def pid_alive(pid: int) -> bool:

@@ -7,7 +7,7 @@ import numpy as np
 from swarm import wire
 from swarm.brain import Body, Brains
 from swarm.engine import simulate
-from swarm.genome import GenomeLayout
+from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
@@ -26,10 +26,10 @@ def test_key_matching_follows_zenoh_wildcards():
 async def _run(scenario, params, seed, steps, tmp_path, kill=None):
     bus = MemoryBus()
     spec = RunSpec(scenario, params, seed, steps)
-    genes = GenomeLayout().size
+    genomes = Genomes(GenomeLayout())
     world_cfg = WorldConfig(steps=steps, deadline=0.5, start_timeout=5, out=tmp_path / "world",
                             config=spec.to_config("memory"))
-    world = WorldNode(MemoryTransport(bus), World(scenario, seed), world_cfg, genes)
+    world = WorldNode(MemoryTransport(bus), World(scenario, seed), world_cfg, genomes)
     robots = []
     for i in range(scenario.robots):
         rid = wire.robot_id(i, scenario.robots)
