@@ -243,6 +243,53 @@ class Brains:
                         self.body.omega_max)
         return turn, self.tool
 
+    def advance_one(self, tick: int, x: float, y: float, heading: float, quadrants, dirt_here: float,
+                    collision: bool, zone: int, reward: float) -> tuple[float, int]:
+        """`advance` for a bank of one robot (a robot process), with Python scalars.
+
+        A robot process steps one robot per frame, where numpy's per-call overhead on arrays of
+        length 1 is most of the cost. This does the same arithmetic in the same order on floats
+        (IEEE-identical), and the same numpy ufuncs for every transcendental, so its result is
+        bit-identical to `advance`; `swarm.conformance` checks it against a bank over a whole run.
+        """
+        if self.n != 1:
+            raise ValueError("advance_one drives a bank of exactly one robot")
+        p = self.params
+        age = int(self.age[0]) + 1
+        self.age[0] = age
+        self.cleaned[0] += reward
+        if p.policy == "evolve":
+            e = float(self.energy[0]) + p.energy_gain * reward
+            e = min(e - p.energy_cost, p.energy_max)
+            self.energy[0] = e
+            if e <= 0 or age >= self.lifespan[0]:
+                self._birth(0, tick)
+        m = p.memory_max
+        z = complex(x, y)
+        hist = self.hist[0]
+        hist[tick % m] = z
+        hl = min(int(self.hist_len[0]) + 1, m)
+        self.hist_len[0] = hl
+        lag = min(int(self.memory[0]), hl - 1)
+        v = z - complex(hist[(tick - lag) % m])
+        rel = np.arctan2(v.imag, v.real) - heading
+        row = self._x[0]
+        row[0:4] = quadrants
+        row[4] = np.abs(v) / max(lag, 1)
+        row[5] = np.sin(rel)
+        row[6] = np.cos(rel)
+        row[7] = dirt_here
+        row[8] = x
+        row[9] = y
+        row[10] = collision
+        row[11] = ZONE_INPUT[zone]
+        tool = int(self.tool[0])
+        if p.policy == "random":
+            return float(self._random_turns()[0]), tool
+        turn = rbf_turn(self._x, self.c_centres, self.scale_sq, self.c_neg_inv_width, self.c_weights, self.c_bias,
+                        self.body.omega_max)
+        return float(turn[0]), tool
+
     def _random_turns(self) -> np.ndarray:
         if self._random_pos >= RANDOM_BLOCK:
             for k, rng in enumerate(self.rngs):

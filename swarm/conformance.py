@@ -49,9 +49,12 @@ def check_bank_equivalence(scenario: Scenario, params: BrainParams, seed: int, s
         args = (w.pos[:, 0], w.pos[:, 1], w.heading, w.quadrants, w.dirt_here, w.collision, w.zone_here, w.reward)
         turn, tool = bank.advance(tick, *args)
         for i, b in enumerate(solo):
-            t1, tool1 = b.advance(tick, *(a[i : i + 1] for a in args))
-            if t1[0] != turn[i] or tool1[0] != tool[i]:
-                raise AssertionError(f"tick {tick} robot {i}: bank turn {turn[i]!r}, alone {t1[0]!r}")
+            # what a robot process gets from its sense frame: Python scalars
+            frame = (float(w.pos[i, 0]), float(w.pos[i, 1]), float(w.heading[i]), tuple(w.quadrants[i].tolist()),
+                     float(w.dirt_here[i]), bool(w.collision[i]), int(w.zone_here[i]), float(w.reward[i]))
+            t1, tool1 = b.advance_one(tick, *frame)
+            if t1 != turn[i] or tool1 != tool[i]:
+                raise AssertionError(f"tick {tick} robot {i}: bank turn {turn[i]!r}, alone {t1!r}")
             if not (np.array_equal(b.genome[0], bank.genome[i]) and np.array_equal(b.embryo[0], bank.embryo[i])):
                 raise AssertionError(f"tick {tick} robot {i}: genome or embryo differ")
         w.step(turn, tool)

@@ -149,18 +149,14 @@ class RobotNode:
                     self.brains.judge(0, state.genome, state.utility, state.individual)
         turn, tool = self.step(frame)
         self._remember(frame.tick)
-        self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, float(turn), int(tool))))
+        self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
         self.last_tick = frame.tick
         if (frame.tick + 1) % self.cfg.log_every == 0:
             self.publish_status()
 
     def step(self, f: wire.Sense) -> tuple[float, int]:
-        a = np.array
-        turn, tool = self.brains.advance(
-            f.tick, a([f.x]), a([f.y]), a([f.heading]), a([f.quadrants], dtype=np.int64), a([f.dirt_here]),
-            a([f.collision]), a([f.zone], dtype=np.int64), a([f.reward]),
-        )
-        return float(turn[0]), int(tool[0])
+        return self.brains.advance_one(f.tick, f.x, f.y, f.heading, f.quadrants, f.dirt_here, f.collision, f.zone,
+                                       f.reward)
 
     def _remember(self, tick: int) -> None:
         b = self.brains

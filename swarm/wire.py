@@ -148,20 +148,29 @@ def _unpack(raw: bytes | bytearray | memoryview, cap: int) -> dict[str, Any]:
 
 
 def _get(obj: dict[str, Any], name: str, kind: type | tuple[type, ...], what: str) -> Any:
-    if name not in obj:
-        raise WireError(f"{what}: missing {name!r}")
-    value = obj[name]
-    if kind in (int, float) or kind == (int, float):
-        if isinstance(value, bool):
-            raise WireError(f"{what}: {name!r} is a bool")
-    if not isinstance(value, kind):
-        raise WireError(f"{what}: {name!r} is {type(value).__name__}")
-    return value
+    """obj[name] if its exact type is `kind` (msgpack gives exact types; a bool is never a number)."""
+    try:
+        value = obj[name]
+    except KeyError:
+        raise WireError(f"{what}: missing {name!r}") from None
+    t = type(value)
+    if t is kind or (type(kind) is tuple and t in kind):
+        return value
+    raise WireError(f"{what}: {name!r} is {t.__name__}")
 
 
 def _num(obj: dict[str, Any], name: str, what: str, lo: float = -math.inf, hi: float = math.inf) -> float:
-    value = float(_get(obj, name, (int, float), what))
-    if not math.isfinite(value) or not lo <= value <= hi:
+    try:
+        value = obj[name]
+    except KeyError:
+        raise WireError(f"{what}: missing {name!r}") from None
+    t = type(value)
+    if t is int:
+        value = float(value)
+    elif t is not float:
+        raise WireError(f"{what}: {name!r} is {t.__name__}")
+    # value - value is 0.0 exactly for every finite float, NaN for inf and NaN
+    if not (lo <= value <= hi and value - value == 0.0):
         raise WireError(f"{what}: {name!r}={value!r} out of range")
     return value
 
@@ -173,9 +182,13 @@ def _int(obj: dict[str, Any], name: str, what: str, lo: int = 0, hi: int = 2**62
     return value
 
 
+def _is_rid(value: Any) -> bool:
+    return type(value) is str and ROBOT_ID.match(value) is not None
+
+
 def _rid(obj: dict[str, Any], name: str, what: str) -> str:
     value = _get(obj, name, str, what)
-    if not ROBOT_ID.match(value):
+    if ROBOT_ID.match(value) is None:
         raise WireError(f"{what}: bad robot id {value!r}")
     return value
 
@@ -217,11 +230,10 @@ def encode_sense(m: Sense) -> bytes:
 def decode_sense(raw: bytes) -> Sense:
     o, w = _unpack(raw, MAX_SMALL), "sense"
     quadrants = _get(o, "quadrants", list, w)
-    if len(quadrants) != 4 or not all(isinstance(q, int) and not isinstance(q, bool) and 0 <= q < 2**31
-                                      for q in quadrants):
+    if len(quadrants) != 4 or not all(type(q) is int and 0 <= q < 2**31 for q in quadrants):
         raise WireError("sense: quadrants must be 4 non-negative integers")
     met = _get(o, "met", list, w)
-    if len(met) > 10_000 or not all(isinstance(m, str) and ROBOT_ID.match(m) for m in met):
+    if met and (len(met) > 10_000 or not all(map(_is_rid, met))):
         raise WireError("sense: met must be a list of robot ids")
     return Sense(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), x=_num(o, "x", w), y=_num(o, "y", w),
                  heading=_num(o, "heading", w, -4.0, 4.0), quadrants=tuple(quadrants),
@@ -344,7 +356,7 @@ def encode_world(m: WorldFrame) -> bytes:
 def decode_world(raw: bytes) -> WorldFrame:
     o, w = _unpack(raw, MAX_LARGE), "world"
     robots = _get(o, "robots", list, w)
-    if not all(isinstance(r, str) and ROBOT_ID.match(r) for r in robots):
+    if not all(map(_is_rid, robots)):
         raise WireError("world: robots must be robot ids")
     pos = unpack_array(_get(o, "pos", dict, w), "world.pos")
     active = unpack_array(_get(o, "active", dict, w), "world.active")

@@ -47,6 +47,7 @@ class WorldNode:
         self.n = world.n
         self.ids = [wire.robot_id(i, self.n) for i in range(self.n)]
         self.index = {rid: i for i, rid in enumerate(self.ids)}
+        self.act_key_index = {self.keys.act(rid): i for i, rid in enumerate(self.ids)}
         self.present: set[int] = set()
         self.turn = np.zeros(self.n)
         self.tool = np.ones(self.n, dtype=np.int64)
@@ -98,14 +99,15 @@ class WorldNode:
         self.received_by_kind["act"] += 1
         try:
             act = wire.decode_act(payload)
-            if self.keys.robot_of(key) != act.robot:
-                raise wire.WireError("act: robot id differs from its key")
         except wire.WireError:
             self.rejects.reject("act")
             return
-        i = self.index.get(act.robot)
+        i = self.act_key_index.get(key)
         if i is None:
             self.counters["acts_unknown_robot"] += 1
+            return
+        if act.robot != self.ids[i]:  # an act for one robot published on another's key
+            self.rejects.reject("act")
             return
         if act.tick > self.act_tick[i]:
             self.act_tick[i] = act.tick

@@ -4,6 +4,7 @@ import pytest
 from swarm.brain import Body, Brains
 from swarm.conformance import check_bank_equivalence
 from swarm.params import BrainParams
+from worldsim.scenario import load_scenario
 
 BODY = Body(width=44.0, height=36.0, omega_max=np.pi / 4, d_max=100.0)
 
@@ -105,9 +106,12 @@ def test_turns_stay_within_omega_max_and_tools_are_valid():
     assert set(tool.tolist()) <= {1, 2}
 
 
-@pytest.mark.parametrize("policy", ["evolve", "random"])
-def test_a_bank_of_robots_equals_each_robot_alone(clean, policy):
-    """The embedded engine's batch and the distributed runtime's one-robot bank agree bit for bit."""
-    updates = check_bank_equivalence(clean, BrainParams(policy=policy), seed=11, steps=600)
+@pytest.mark.parametrize("scenario,policy", [("clean", "evolve"), ("clean", "random"),
+                                             ("two-zones-adjacent", "evolve")])
+def test_a_bank_of_robots_equals_each_robot_alone(scenario, policy):
+    """The embedded engine's batch and the distributed runtime's one-robot scalar path agree bit for bit
+    (over 1500 ticks: past the first deaths and births, so new genomes are decoded and compared too)."""
+    sc = load_scenario(scenario)
+    updates = check_bank_equivalence(sc, BrainParams(policy=policy), seed=11, steps=1500)
     if policy == "evolve":
         assert updates > 0
