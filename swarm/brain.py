@@ -15,6 +15,7 @@ Per tick, in this order (the lockstep tick of DESIGN.md section 4):
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -190,6 +191,40 @@ class Brains:
         self.cleaned[k] = 0.0
         self.hist_len[k] = 0
         self.births.append(Birth(tick, self.indices[k], int(self.generation[k]), parents))
+
+    # ----------------------------------------------------------------- persistence
+    STATE_ARRAYS = ("genome", "embryo", "pre_utility", "energy", "age", "lifespan", "cleaned", "generation", "hist",
+                    "hist_len", "_random_buf")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """Everything the bank's future depends on, as arrays (random streams and lineage included):
+        a bank rebuilt with `load_state` from it continues bit for bit like this one."""
+        out = {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
+        meta = {"indices": self.indices, "embryo_parents": self.embryo_parents, "deaths": self.deaths,
+                "embryo_updates": self.embryo_updates, "judgements": self.judgements,
+                "random_pos": self._random_pos, "rngs": [r.bit_generator.state for r in self.rngs],
+                "births": [[b.tick, b.robot, b.generation, *b.parents] for b in self.births]}
+        out["meta"] = np.array(json.dumps(meta))
+        return out
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        meta = json.loads(str(state["meta"]))
+        if meta["indices"] != self.indices:
+            raise ValueError(f"state of robots {meta['indices']} loaded into a bank of {self.indices}")
+        for name in self.STATE_ARRAYS:
+            value = np.asarray(state[name])
+            target = getattr(self, name)
+            if value.shape != target.shape or value.dtype != target.dtype:
+                raise ValueError(f"state field {name}: {value.dtype}{value.shape}, "
+                                 f"expected {target.dtype}{target.shape}")
+            target[...] = value
+        self.embryo_parents = [tuple(p) for p in meta["embryo_parents"]]
+        self.deaths, self.embryo_updates, self.judgements = meta["deaths"], meta["embryo_updates"], meta["judgements"]
+        self._random_pos = meta["random_pos"]
+        for rng, st in zip(self.rngs, meta["rngs"], strict=True):
+            rng.bit_generator.state = st
+        self.births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in meta["births"]]
+        self._decode_all()
 
     # ----------------------------------------------------------------- tick
     def advance(

@@ -10,6 +10,7 @@ from typing import Any
 
 from swarm import __version__
 from swarm.params import BrainParams, ParamsError
+from swarm.persist import StateError
 from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
@@ -124,25 +125,50 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from swarm.launcher import LaunchError, run_swarm
+    from swarm import wire
+    from swarm.launcher import LaunchError, Network, run_swarm
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
     from swarm.runconfig import RunSpec
+    from swarm.supervisor import RestartPolicy
+    from swarm.zenoh_transport import child_zenoh_flags
 
     scenario, params, steps, out = resolve_run(args)
     if args.out is None:
         out = Path("runs") / f"{scenario.name}-{args.policy}-s{args.seed}-distributed"
     spec = RunSpec(scenario, params, args.seed, steps, args.log_every)
+    ids = None
+    if args.ids:
+        if args.only == "world":
+            raise UsageError("--ids picks robots: use it with --only robots (or all)")
+        try:
+            ids = wire.parse_robot_ids(args.ids, spec.robots)
+        except ValueError as exc:
+            raise UsageError(f"--ids: {exc}") from None
     flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
-    bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet else None)
+    net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
+                  zenoh_flags=tuple(child_zenoh_flags(args)))
+    policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
+                           window=args.restart_window)
+    bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
-        summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags,
-                            progress=lambda done, total: bar(done, total, {}))
+        summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
+                            policy=policy, progress=lambda done, total: bar(done, total, {}))
     except LaunchError as exc:
         raise UsageError(str(exc)) from None
+    if args.only == "robots":
+        print(f"robots {ids[0] if ids else ''}..: restarts={summary['restarts']} dead={summary['dead']} "
+              f"exit codes={sorted(set(summary['robot_exit_codes'].values()), key=str)}")
+        return 0
     draw_report(out)
     print(summary_line(summary, out))
     return 0
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from swarm.processes import router_main
+
+    return router_main(args)
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -230,7 +256,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/")
     p.add_argument("--deadline", type=float, default=2.0, help="lockstep: seconds to wait for one tick's actions")
     p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
+    p.add_argument("--only", choices=["all", "world", "robots"], default="all",
+                   help="run only this part here (the others run on other hosts; default: all)")
+    p.add_argument("--ids", help="with --only robots: which robots, e.g. r00-r09 or r00,r03 (default: all)")
+    p.add_argument("--robot-listen", default="tcp/127.0.0.1:0", metavar="ENDPOINT",
+                   help="where each robot listens for its peers; across hosts tcp/<this host's address>:0")
+    p.add_argument("--restart", choices=["on-failure", "never"], default="on-failure",
+                   help="restart a process that fails (default: on-failure)")
+    p.add_argument("--max-restarts", type=_positive, default=5, help="restarts per process within --restart-window")
+    p.add_argument("--restart-window", type=float, default=60.0, help="seconds (default: 60)")
+    add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:<a free port>"])
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("router", help="a Zenoh router (for sites where not every host reaches every other)")
+    add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"])
+    p.add_argument("--status-every", type=float, default=0.0, help="print the connected peers every N seconds")
+    p.set_defaults(func=cmd_router, mode_default="router")
     p = sub.add_parser("world", help="the world simulator process")
     add_run_arguments(p)
     add_process_arguments(p)
@@ -273,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UsageError, ScenarioError, ParamsError, ZenohConfigError) as exc:
+    except (UsageError, ScenarioError, ParamsError, ZenohConfigError, StateError) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

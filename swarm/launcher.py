@@ -1,17 +1,15 @@
-"""`swarm run`: the world and N robots as separate OS processes on this host, supervised.
+"""`swarm run`: the world and N robots as separate OS processes, supervised (see swarm.supervisor).
 
-Children are spawned (never forked from a process holding a session), each in its own session
-and process group, with a parent-death signal so none outlives a killed launcher. Ctrl-C or
-SIGTERM stops them all: SIGTERM first, SIGKILL for whatever is left after a grace period.
+A run can be split across hosts: `--only world` on one host, `--only robots --ids r00-r09` on
+others, joined by `--connect`. The robot ids, the swarm name and the seed fix the result, not
+where each process runs. The parts write into their output folder: the world its trace, metrics
+and pictures, each robot its own `robots/<id>/` folder; the world's part merges what it finds.
 """
 
 from __future__ import annotations
 
-import ctypes
-import os
 import signal
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -21,9 +19,10 @@ from typing import Any
 from swarm import wire
 from swarm.recorder import write_json_atomic
 from swarm.runconfig import RunSpec
+from swarm.supervisor import GRACE_SECONDS, RestartPolicy, Supervisor, rss_mb  # noqa: F401  (re-exported)
 
-GRACE_SECONDS = 3.0  # SIGTERM to SIGKILL; together with the poll interval, every child is gone within 5 s
-PR_SET_PDEATHSIG = 1
+PARTS = ("all", "world", "robots")
+ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
 
 
 class LaunchError(RuntimeError):
@@ -36,75 +35,41 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+@dataclass(frozen=True)
+class Network:
+    """Where the parts of a run meet: the zenoh endpoints and flags of `swarm run`."""
 
+    world_listen: tuple[str, ...] = ()  # default: tcp/127.0.0.1:<a free port>
+    connect: tuple[str, ...] = ()  # where robots connect (default: the world's listen endpoints)
+    robot_listen: str = "tcp/127.0.0.1:0"  # across hosts: tcp/<this host's address>:0
+    zenoh_flags: tuple[str, ...] = ()  # -c FILE, --cfg KEY:VALUE, --lease-ms, --mode: for every child
 
-def rss_mb(pid: int) -> float | None:
-    try:
-        with open(f"/proc/{pid}/status") as fh:
-            for line in fh:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        return None
-    return None
+    def resolved(self) -> Network:
+        listen = self.world_listen or (f"tcp/127.0.0.1:{free_port()}",)
+        connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
+        return Network(listen, connect, self.robot_listen, self.zenoh_flags)
 
 
 @dataclass
-class Child:
-    name: str
-    proc: subprocess.Popen
-    log: Path
-    rss_max: float = 0.0
+class Part:
+    """What one `swarm run` process is responsible for."""
 
+    only: str = "all"
+    ids: list[str] = field(default_factory=list)
 
-@dataclass
-class Supervisor:
-    logs: Path
-    children: list[Child] = field(default_factory=list)
+    @property
+    def runs_world(self) -> bool:
+        return self.only in ("all", "world")
 
-    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> Child:
-        self.logs.mkdir(parents=True, exist_ok=True)
-        log = self.logs / f"{name}.log"
-        with open(log, "wb") as fh:
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, preexec_fn=_die_with_parent, env=env)
-        child = Child(name, proc, log)
-        self.children.append(child)
-        return child
+    @property
+    def runs_robots(self) -> bool:
+        return self.only in ("all", "robots")
 
-    def sample_memory(self) -> None:
-        for c in self.children:
-            if c.proc.poll() is None:
-                c.rss_max = max(c.rss_max, rss_mb(c.proc.pid) or 0.0)
-
-    def alive(self) -> list[Child]:
-        return [c for c in self.children if c.proc.poll() is None]
-
-    def wait_all(self, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        while self.alive() and time.monotonic() < end:
-            time.sleep(0.05)
-        return not self.alive()
-
-    def stop_all(self, grace: float = GRACE_SECONDS) -> None:
-        for c in self.alive():
-            _signal_group(c.proc, signal.SIGTERM)
-        if not self.wait_all(grace):
-            for c in self.alive():
-                _signal_group(c.proc, signal.SIGKILL)
-            self.wait_all(1.0)
-
-
-def _signal_group(proc: subprocess.Popen, sig: int) -> None:
-    try:
-        os.killpg(proc.pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
+    @property
+    def name(self) -> str:
+        if self.only == "robots":
+            return f"robots-{self.ids[0]}-{self.ids[-1]}" if self.ids else "robots"
+        return self.only
 
 
 def _python_cli(*args: str) -> list[str]:
@@ -112,20 +77,30 @@ def _python_cli(*args: str) -> list[str]:
 
 
 def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: list[str] | None = None,
-              progress=None, robot_ids: list[str] | None = None) -> dict[str, Any]:
-    """Run a whole swarm on this host; returns the merged summary."""
-    from swarm.merge import merge_run
-
+              progress=None, robot_ids: list[str] | None = None, only: str = "all", net: Network | None = None,
+              policy: RestartPolicy | None = None) -> dict[str, Any]:
+    """Run a swarm, or one part of it; returns the merged summary (the robots' part: its own report)."""
+    if only not in PARTS:
+        raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
+    all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    part = Part(only, (robot_ids or all_ids) if only != "world" else [])
+    net = (net or Network()).resolved()
+    policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("summary.json", "metrics.csv", "trace.npy"):
-        (out / stale).unlink(missing_ok=True)
+    if part.runs_world:
+        for stale in ("summary.json", "metrics.csv", "trace.npy", "world_checkpoint.npz"):
+            (out / stale).unlink(missing_ok=True)
+    for rid in part.ids:  # a fresh run: robots must not resume an older run's state
+        for stale in ("brain.npz", "status.jsonl", "robot.json"):
+            (out / "robots" / rid / stale).unlink(missing_ok=True)
     run_config = out / "run_config.json"
     write_json_atomic(run_config, spec.to_config("distributed", swarm=swarm))
-    ids = robot_ids or [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    sup = Supervisor(out / "logs")
     started = time.perf_counter()
+    sup = Supervisor(out / "logs", policy)
+    pids_file = out / ("processes.json" if only == "all" else f"processes-{part.name}.json")
+    write_pids = lambda: write_json_atomic(pids_file, {  # noqa: E731
+        "endpoint": net.connect[0], "swarm": swarm, "part": part.name,
+        "pids": {c.name: c.proc.pid for c in sup.children}, "supervision": sup.report()})
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
     def interrupted(signum, frame):
@@ -133,43 +108,69 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
 
     for s in previous:
         signal.signal(s, interrupted)
+    world = None
     try:
-        world = sup.spawn("world", _python_cli("world", "--run-config", str(run_config), "--out", str(out),
-                                               "--swarm", swarm, "--listen", endpoint, "--quiet",
-                                               *(world_flags or [])))
-        robots = [sup.spawn(rid, _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                                             "--connect", endpoint, "--listen", "tcp/127.0.0.1:0",
-                                             "--state-dir", str(out / "robots" / rid)))
-                  for rid in ids]
-        write_json_atomic(out / "processes.json", {"endpoint": endpoint, "swarm": swarm,
-                                                   "pids": {c.name: c.proc.pid for c in sup.children}})
-        last_sample = 0.0
-        while world.proc.poll() is None:
-            time.sleep(0.1)
-            now = time.monotonic()
-            if now - last_sample > 1.0:
-                sup.sample_memory()
-                last_sample = now
-                if progress is not None:
-                    progress(ticks_done(out), spec.steps)
-        if world.proc.returncode != 0:
+        if part.runs_world:
+            argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
+                               *[f for e in net.world_listen for f in ("--listen", e)], "--quiet",
+                               *net.zenoh_flags, *(world_flags or []))
+            world = sup.spawn("world", argv, argv + ["--resume"])
+        robots = []
+        for rid in part.ids:
+            argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
+                               *[f for e in net.connect for f in ("--connect", e)], "--listen", net.robot_listen,
+                               "--state-dir", str(out / "robots" / rid), *net.zenoh_flags)
+            robots.append(sup.spawn(rid, argv, argv + ["--resume"]))
+        sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
+        write_pids()
+        _supervise_until_done(sup, world, robots, out, spec, progress)
+        if world is not None and world.proc.returncode != 0:
             raise LaunchError(f"the world exited with status {world.proc.returncode}; see {world.log}")
-        # the robots got `control end`: give them a moment to write their state and leave
-        sup.wait_all(5.0)
+        if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
+            sup.wait_all(5.0)
+        elif only == "world":
+            _wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
     finally:
         sup.stop_all()
+        write_pids()
         for s, handler in previous.items():
             signal.signal(s, handler)
-    summary = merge_run(out, spec, ids)
     rss = [c.rss_max for c in robots if c.rss_max > 0]
-    summary.update(
-        engine="distributed", processes=1 + len(robots), wall_seconds_total=time.perf_counter() - started,
-        robot_exit_codes={c.name: c.proc.returncode for c in robots},
-        world_rss_mb=world.rss_max or None,
-        robot_rss_mb_max=max(rss) if rss else None, robot_rss_mb_mean=sum(rss) / len(rss) if rss else None,
-    )
+    report = dict(processes=len(sup.children), wall_seconds_total=time.perf_counter() - started,
+                  robot_exit_codes={c.name: c.proc.returncode for c in robots},
+                  robot_rss_mb_max=max(rss) if rss else None, robot_rss_mb_mean=sum(rss) / len(rss) if rss else None,
+                  supervision=sup.report(), supervision_events=sup.events,
+                  restarts=sum(len(c.restarts) for c in sup.children),
+                  dead=[c.name for c in sup.children if c.dead])
+    if not part.runs_world:
+        write_json_atomic(out / f"{part.name}.json", report)
+        return report
+    from swarm.merge import merge_run
+
+    summary = merge_run(out, spec, all_ids)
+    summary.update(engine="distributed", world_rss_mb=world.rss_max or None, **report)
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def _supervise_until_done(sup: Supervisor, world, robots, out: Path, spec: RunSpec, progress) -> None:
+    """Poll until the world is done (or, for a robots-only part, every robot is)."""
+    last_sample = 0.0
+    while not (world.done if world is not None else all(c.done for c in robots)):
+        time.sleep(0.1)
+        sup.supervise()
+        now = time.monotonic()
+        if now - last_sample > 1.0:
+            sup.sample_memory()
+            last_sample = now
+            if progress is not None and world is not None:
+                progress(ticks_done(out), spec.steps)
+
+
+def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not all((out / "robots" / rid / "robot.json").exists() for rid in ids):
+        time.sleep(0.1)
 
 
 def ticks_done(out: Path) -> int:

@@ -14,6 +14,7 @@ import json
 import logging
 import signal
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +72,8 @@ def world_main(args: argparse.Namespace) -> int:
                             tick_hz=args.tick_hz, deadline=args.deadline)
     cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,
                       start_timeout=args.start_timeout, observe_every=args.observe_every,
-                      log_every=spec.log_every, out=out, config=config)
+                      log_every=spec.log_every, out=out, config=config, checkpoint_every=args.checkpoint_every,
+                      resume=args.resume)
 
     def factory(transport):
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
@@ -103,8 +105,38 @@ def robot_main(args: argparse.Namespace) -> int:
     rid = wire.robot_id(index, spec.robots)
     brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
-                      world_timeout=args.world_timeout, query_timeout=args.query_timeout)
+                      world_timeout=args.world_timeout, query_timeout=args.query_timeout,
+                      persist_every=args.persist_every, resume=args.resume)
     asyncio.run(_serve(lambda transport: RobotNode(transport, brains, cfg), args))
+    return 0
+
+
+def router_main(args: argparse.Namespace) -> int:
+    """A Zenoh router from the same library, until SIGTERM/SIGINT; prints its id and, with
+    --status-every, the peers and routers it is linked to."""
+    tune_runtime()
+    from swarm.zenoh_transport import config_from_args
+
+    stop = {"now": False}
+
+    def on_signal(signum, frame) -> None:
+        stop["now"] = True
+
+    for sig in STOP_SIGNALS:  # before the session opens: Zenoh's threads inherit the handlers
+        signal.signal(sig, on_signal)
+    import zenoh
+
+    conf = config_from_args(args)
+    with zenoh.open(conf) as session:
+        info = session.info
+        print(json.dumps({"router": str(info.zid()), "listen": args.listen or args._listen_default}), flush=True)
+        last = time.monotonic()
+        while not stop["now"]:
+            time.sleep(0.1)
+            if args.status_every and time.monotonic() - last >= args.status_every:
+                last = time.monotonic()
+                print(json.dumps({"routers": [str(z) for z in info.routers_zid()],
+                                  "peers": [str(z) for z in info.peers_zid()]}), flush=True)
     return 0
 
 
@@ -118,6 +150,9 @@ def add_world_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
     p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for every robot")
     p.add_argument("--observe-every", type=int, default=10, help="ticks between observer frames")
+    p.add_argument("--checkpoint-every", type=int, default=100,
+                   help="ticks between world checkpoints in --out (0: none; default 100)")
+    p.add_argument("--resume", action="store_true", help="carry on from the checkpoint in --out, if there is one")
 
 
 def add_robot_arguments(p: argparse.ArgumentParser) -> None:
@@ -127,6 +162,10 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a peer's genome before skipping that meeting")
     p.add_argument("--world-timeout", type=float, default=30.0,
                    help="exit after this many seconds with no frame and no world")
+    p.add_argument("--persist-every", type=int, default=50,
+                   help="ticks between saves of the whole brain state in --state-dir (and at every birth; 0: none)")
+    p.add_argument("--resume", action="store_true",
+                   help="carry on from the brain state saved in --state-dir, if there is one")
 
 
 if __name__ == "__main__":

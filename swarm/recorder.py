@@ -137,6 +137,27 @@ class Recorder:
     def begin(self, robots: RobotsView) -> None:
         self.start_snapshot = self.snapshot(robots)
 
+    def state(self) -> dict[str, np.ndarray]:
+        """What a restarted world needs to carry on recording (for a world checkpoint)."""
+        out = {"rec.trace": self.trace.copy(),
+               "rec.meta": np.array(json.dumps({"rows": self.rows, "last": [self._last_deaths, self._last_updates]},
+                                               default=_json_default))}
+        for k, v in (self.start_snapshot or {}).items():
+            out[f"rec.start.{k}"] = np.asarray(v)
+        return out
+
+    def restore(self, state: dict[str, np.ndarray]) -> None:
+        """Carry on from a checkpoint: the trace and rows so far, metrics.csv rewritten up to there."""
+        self.trace[...] = state["rec.trace"]
+        meta = json.loads(str(state["rec.meta"]))
+        self.rows = meta["rows"]
+        self._last_deaths, self._last_updates = meta["last"]
+        self.start_snapshot = {k.removeprefix("rec.start."): v for k, v in state.items() if k.startswith("rec.start.")}
+        if self._csv is not None:
+            for row in self.rows:
+                self._csv.writerow(format_row(row))
+            self._csv_file.flush()
+
     def record_tick(self, index: int) -> None:
         """Call after the world stepped to tick index + 1."""
         self.trace[index] = self.world.total_dirt()

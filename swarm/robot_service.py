@@ -18,9 +18,11 @@ import numpy as np
 
 from swarm import wire
 from swarm.brain import Brains
+from swarm.persist import StateError, load_npz, save_npz_atomic
 from swarm.transport import Inbox, Query, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
+BRAIN_STATE = "brain.npz"
 
 
 @dataclass
@@ -33,6 +35,8 @@ class RobotConfig:
     # seconds a genome query may take before the peer is skipped for this meeting (and counted as
     # failed): well under the world's deadline, so one unreachable peer never stalls the tick
     query_timeout: float = 0.5
+    persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
+    resume: bool = False  # carry on from state_dir/brain.npz when there is one
 
 
 class RobotNode:
@@ -54,6 +58,9 @@ class RobotNode:
         self.stopping = asyncio.Event()
         self.world_alive = False
         self._handles: list[Any] = []
+        self.resumes = 0  # restarts of this robot that carried on from its saved state
+        self.saves = 0
+        self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -71,18 +78,21 @@ class RobotNode:
             t.queryable(k.genome(self.rid), self.queries.push_threadsafe),
             t.liveliness(k.alive_world, lambda key, alive: loop.call_soon_threadsafe(self._world_seen, alive)),
         ]
-        self._remember(-1)  # the state "at the end of tick -1", for peers met at tick 0
+        if self.cfg.resume:
+            self._resume()
+        self._remember(self.last_tick)  # the state "at the end of tick -1" (or the resumed tick), for peers
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))
         tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control()),
                  asyncio.create_task(self._watch_world())]
-        self._append_status(self.status())  # tick 0: the initial genome, for the start picture
+        self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
         try:
             await self._frames_loop()
         finally:
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
+            self.persist()
             self.publish_status(final=True)
             self.save_summary()
             for h in reversed(self._handles):
@@ -96,6 +106,37 @@ class RobotNode:
 
     def _world_seen(self, alive: bool) -> None:
         self.world_alive = alive
+        if not alive:
+            self._accept_any_tick = True
+
+    # ----------------------------------------------------------------- persistence
+    @property
+    def state_path(self) -> Path | None:
+        return self.cfg.state_dir / BRAIN_STATE if self.cfg.state_dir is not None else None
+
+    def persist(self) -> None:
+        """Save the whole brain state and this node's counters, atomically (see swarm.persist)."""
+        if self.state_path is None:
+            return
+        node = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
+                "peers_answered": self.peers_answered, "rejected": dict(self.rejects), "resumes": self.resumes}
+        save_npz_atomic(self.state_path, {**self.brains.state(), "node": np.array(json.dumps(node))})
+        self.saves += 1
+
+    def _resume(self) -> None:
+        path = self.state_path
+        if path is None or not path.exists():
+            return
+        state = load_npz(path)  # a StateError here stops the robot: its supervisor decides what next
+        node = json.loads(str(state["node"]))
+        if node["robot"] != self.rid:
+            raise StateError(f"{path} holds the state of {node['robot']}, not {self.rid}")
+        self.brains.load_state(state)
+        self.last_tick = node["last_tick"]
+        self.counters.update(node["counters"])
+        self.peers_answered.update(node["peers_answered"])
+        self.rejects.update(node["rejected"])
+        self.resumes = node["resumes"] + 1
 
     async def _watch_control(self) -> None:
         while True:
@@ -138,19 +179,24 @@ class RobotNode:
         if frame.robot != self.rid:
             self._reject("sense")
             return
-        if frame.tick <= self.last_tick:
+        if frame.tick <= self.last_tick and not self._accept_any_tick:
             self.counters["late_frames"] += 1
             return
+        self._accept_any_tick = False
         self.counters["frames"] += 1
         if frame.met:
             states = await asyncio.gather(*(self._ask(peer, frame.tick - 1) for peer in frame.met))
             for state in states:
                 if state is not None:
                     self.brains.judge(0, state.genome, state.utility, state.individual)
+        generation = int(self.brains.generation[0])
         turn, tool = self.step(frame)
+        self.last_tick = frame.tick
+        every = self.cfg.persist_every
+        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1) % every == 0):
+            self.persist()  # before the act goes out: a birth is on disk before anyone can see it
         self._remember(frame.tick)
         self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
-        self.last_tick = frame.tick
         if (frame.tick + 1) % self.cfg.log_every == 0:
             self.publish_status()
 
@@ -245,13 +291,13 @@ class RobotNode:
             pass
         self._append_status(status)
 
-    def _append_status(self, s: wire.Status) -> None:
+    def _append_status(self, s: wire.Status, resumed: bool = False) -> None:
         if self.cfg.state_dir is None:
             return
         self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
         row = {"tick": s.tick, "utility": s.utility, "energy": s.energy, "generation": s.generation,
                "tool": s.tool, "deaths": s.deaths, "embryo_updates": s.embryo_updates,
-               "genome": s.genome.tolist(), "final": s.final}
+               "genome": s.genome.tolist(), "final": s.final, "resumed": resumed}
         with open(self.cfg.state_dir / "status.jsonl", "a") as fh:
             fh.write(json.dumps(row) + "\n")
 
@@ -262,7 +308,8 @@ class RobotNode:
         out = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
                "peers_answered": self.peers_answered, "rejected": dict(self.rejects),
                "inbox_dropped": {"frames": self.frames.dropped, "queries": self.queries.dropped},
-               "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid()}
+               "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
+               "resumes": self.resumes, "saves": self.saves}
         tmp = self.cfg.state_dir / "robot.json.tmp"
         tmp.write_text(json.dumps(out, indent=1))
         os.replace(tmp, self.cfg.state_dir / "robot.json")

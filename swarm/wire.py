@@ -24,6 +24,7 @@ MAX_SMALL = 64 * 1024  # sense, act, public state, status, control
 MAX_LARGE = 4 * 1024 * 1024  # world observation frames (every body's pose)
 MAX_ARRAY_ITEMS = 1_000_000
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+QUERY_TICK = re.compile(r"^-?[0-9]{1,18}$")  # ASCII digits only: str.isdigit() also takes '²' and '١'
 SWARM_NAME = ROBOT_ID
 ALLOWED_DTYPES = {"<f8", "<i8", "|b1", "<f4", "<i4"}
 
@@ -87,17 +88,39 @@ class Keys:
         return f"{self.root}/control"
 
     def robot_of(self, key: str) -> str:
-        """The robot id in a key such as asico/<swarm>/robot/<id>/act or .../alive/robot/<id>."""
-        parts = key.split("/")
-        for i, part in enumerate(parts[:-1]):
-            if part == "robot" and ROBOT_ID.match(parts[i + 1]):
+        """The robot id in a key such as asico/<swarm>/robot/<id>/act or .../alive/robot/<id>.
+
+        Read after this swarm's root, so a swarm named `robot` or a key of another swarm is not misread."""
+        prefix = self.root + "/"
+        parts = key[len(prefix):].split("/") if key.startswith(prefix) else []
+        for i, part in enumerate(parts[:2]):  # robot/<id>/..., alive/robot/<id>, observe/robot/<id>
+            if part == "robot" and i + 1 < len(parts) and ROBOT_ID.match(parts[i + 1]):
                 return parts[i + 1]
-        raise WireError(f"no robot id in key {key!r}")
+        raise WireError(f"no robot id in key {key[:100]!r}")
 
 
 def robot_id(index: int, robots: int) -> str:
     """r00..r19 for 20 robots, r000..r999 for 1000: ids sort like indices."""
     return f"r{index:0{max(2, len(str(robots - 1)))}d}"
+
+
+def parse_robot_ids(text: str, robots: int) -> list[str]:
+    """`r00-r09`, `r00,r05,r07`, `0-9` or a mix, as robot ids of a swarm of `robots`, in order."""
+    ids: list[int] = []
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        lo, sep, hi = item.partition("-")
+        try:
+            a = int(lo.removeprefix("r"))
+            b = int(hi.removeprefix("r")) if sep else a
+        except ValueError:
+            raise ValueError(f"{item!r} is not a robot id or a range such as r00-r09") from None
+        if not 0 <= a <= b < robots:
+            last = robot_id(robots - 1, robots)
+            raise ValueError(f"{item!r} is outside a swarm of {robots} robots ({robot_id(0, robots)}..{last})")
+        ids.extend(range(a, b + 1))
+    if not ids:
+        raise ValueError("no robot ids given")
+    return [robot_id(i, robots) for i in sorted(set(ids))]
 
 
 def robot_index(rid: str) -> int:
@@ -118,9 +141,9 @@ def unpack_array(obj: Any, what: str) -> np.ndarray:
     if not isinstance(obj, dict) or set(obj) != {"dtype", "shape", "data"}:
         raise WireError(f"{what}: an array is a map of dtype, shape and data")
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
-    if dtype not in ALLOWED_DTYPES:
+    if type(dtype) is not str or dtype not in ALLOWED_DTYPES:
         raise WireError(f"{what}: dtype {dtype!r} not allowed")
-    if not isinstance(shape, list) or len(shape) > 4 or not all(isinstance(d, int) and 0 <= d for d in shape):
+    if not isinstance(shape, list) or len(shape) > 4 or not all(type(d) is int and 0 <= d for d in shape):
         raise WireError(f"{what}: bad shape {shape!r}")
     count = math.prod(shape)
     if count > MAX_ARRAY_ITEMS or not isinstance(data, bytes) or len(data) != count * np.dtype(dtype).itemsize:
@@ -129,7 +152,7 @@ def unpack_array(obj: Any, what: str) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- decoding helpers
-def _unpack(raw: bytes | bytearray | memoryview, cap: int) -> dict[str, Any]:
+def _unpack(raw: bytes | bytearray | memoryview, cap: int, kind: str) -> dict[str, Any]:
     if not isinstance(raw, bytes | bytearray | memoryview):
         raise WireError("payload is not bytes")
     if len(raw) > cap:
@@ -142,8 +165,11 @@ def _unpack(raw: bytes | bytearray | memoryview, cap: int) -> dict[str, Any]:
         raise WireError(f"not msgpack: {type(exc).__name__}") from None
     if not isinstance(obj, dict):
         raise WireError("payload is not a map")
-    if obj.get("v") != PROTOCOL_VERSION:
-        raise WireError(f"protocol version {obj.get('v')!r}, expected {PROTOCOL_VERSION}")
+    version = obj.get("v")
+    if type(version) is not int or version != PROTOCOL_VERSION:  # True and 1.0 are not version 1
+        raise WireError(f"protocol version {version!r}, expected {PROTOCOL_VERSION}")
+    if obj.get("t") != kind:  # another message's fields may fit: the type says what it is
+        raise WireError(f"payload type {obj.get('t')!r}, expected {kind!r}")
     return obj
 
 
@@ -228,7 +254,7 @@ def encode_sense(m: Sense) -> bytes:
 
 
 def decode_sense(raw: bytes) -> Sense:
-    o, w = _unpack(raw, MAX_SMALL), "sense"
+    o, w = _unpack(raw, MAX_SMALL, "sense"), "sense"
     quadrants = _get(o, "quadrants", list, w)
     if len(quadrants) != 4 or not all(type(q) is int and 0 <= q < 2**31 for q in quadrants):
         raise WireError("sense: quadrants must be 4 non-negative integers")
@@ -256,7 +282,7 @@ def encode_act(m: Act) -> bytes:
 
 
 def decode_act(raw: bytes) -> Act:
-    o, w = _unpack(raw, MAX_SMALL), "act"
+    o, w = _unpack(raw, MAX_SMALL, "act"), "act"
     return Act(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), turn=_num(o, "turn", w, -10.0, 10.0),
                tool=_int(o, "tool", w, 1, 2))
 
@@ -278,7 +304,7 @@ def encode_public(m: PublicState) -> bytes:
 
 
 def decode_public(raw: bytes, genes: int | None = None) -> PublicState:
-    o, w = _unpack(raw, MAX_SMALL), "public"
+    o, w = _unpack(raw, MAX_SMALL, "public"), "public"
     genome = unpack_array(_get(o, "genome", dict, w), "public.genome")
     if genome.dtype.str != "<f8" or genome.ndim != 1 or (genes is not None and genome.size != genes):
         raise WireError(f"public: genome must be {genes or 'n'} float64 values")
@@ -315,13 +341,13 @@ def encode_status(m: Status) -> bytes:
 
 
 def decode_status(raw: bytes) -> Status:
-    o, w = _unpack(raw, MAX_SMALL), "status"
+    o, w = _unpack(raw, MAX_SMALL, "status"), "status"
     counters = _get(o, "counters", dict, w)
-    if len(counters) > 64 or not all(isinstance(k, str) and isinstance(v, int) for k, v in counters.items()):
+    if len(counters) > 64 or not all(type(k) is str and type(v) is int for k, v in counters.items()):
         raise WireError("status: counters must map names to integers")
     genome = unpack_array(_get(o, "genome", dict, w), "status.genome")
-    if genome.ndim != 1 or genome.dtype.str != "<f8":
-        raise WireError("status: genome must be a float64 vector")
+    if genome.ndim != 1 or genome.dtype.str != "<f8" or not np.all(np.isfinite(genome)):
+        raise WireError("status: genome must be a vector of finite float64 values")
     return Status(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), utility=_opt_num(o, "utility", w),
                   energy=_num(o, "energy", w), generation=_int(o, "generation", w), tool=_int(o, "tool", w, 0, 2),
                   deaths=_int(o, "deaths", w), embryo_updates=_int(o, "embryo_updates", w), genome=genome,
@@ -354,7 +380,7 @@ def encode_world(m: WorldFrame) -> bytes:
 
 
 def decode_world(raw: bytes) -> WorldFrame:
-    o, w = _unpack(raw, MAX_LARGE), "world"
+    o, w = _unpack(raw, MAX_LARGE, "world"), "world"
     robots = _get(o, "robots", list, w)
     if not all(map(_is_rid, robots)):
         raise WireError("world: robots must be robot ids")
@@ -362,10 +388,15 @@ def decode_world(raw: bytes) -> WorldFrame:
     active = unpack_array(_get(o, "active", dict, w), "world.active")
     if pos.shape != (len(robots), 2) or active.shape != (len(robots),):
         raise WireError("world: pos and active must have one row per robot")
+    if pos.dtype.str != "<f8" or active.dtype.str != "|b1" or not np.all(np.isfinite(pos)):
+        raise WireError("world: pos must be finite float64 values and active booleans")
+    mode = _get(o, "mode", str, w)
+    if mode not in ("lockstep", "realtime"):
+        raise WireError(f"world: unknown mode {mode[:20]!r}")
     return WorldFrame(tick=_int(o, "tick", w), steps=_int(o, "steps", w), total_dirt=_num(o, "total_dirt", w, 0.0),
                       cells=_int(o, "cells", w), width=_int(o, "width", w), height=_int(o, "height", w),
                       robots=robots, pos=pos, active=active, dirt_sweep=_opt_num(o, "dirt_sweep", w),
-                      dirt_vacuum=_opt_num(o, "dirt_vacuum", w), mode=_get(o, "mode", str, w))
+                      dirt_vacuum=_opt_num(o, "dirt_vacuum", w), mode=mode)
 
 
 @dataclass
@@ -381,7 +412,7 @@ def encode_control(m: Control) -> bytes:
 
 
 def decode_control(raw: bytes) -> Control:
-    o, w = _unpack(raw, MAX_SMALL), "control"
+    o, w = _unpack(raw, MAX_SMALL, "control"), "control"
     cmd = _get(o, "cmd", str, w)
     if cmd not in ("start", "end"):
         raise WireError(f"control: unknown command {cmd!r}")
@@ -395,7 +426,7 @@ def parse_query_tick(parameters: str) -> int | None:
     for part in parameters.split(";") if parameters else []:
         name, _, value = part.partition("=")
         if name == "tick":
-            if value.lstrip("-").isdigit() and len(value) < 20:
+            if QUERY_TICK.match(value):
                 return int(value)
             raise WireError(f"genome query with a bad tick: {value[:40]!r}")
     return None

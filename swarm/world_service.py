@@ -10,6 +10,7 @@ acts and liveliness only.
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -20,11 +21,13 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import Genomes
+from swarm.persist import StateError, load_npz, save_npz_atomic
 from swarm.recorder import Recorder, RobotsView
 from swarm.transport import Feed, Transport
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
+CHECKPOINT = "world_checkpoint.npz"
 
 
 @dataclass
@@ -38,6 +41,8 @@ class WorldConfig:
     log_every: int = 100
     out: Path | None = None
     config: dict[str, Any] = field(default_factory=dict)
+    checkpoint_every: int = 100  # ticks between world checkpoints (0: none); needs `out`
+    resume: bool = False  # carry on from out/world_checkpoint.npz when there is one
 
 
 class WorldNode:
@@ -61,6 +66,8 @@ class WorldNode:
         self.lateness: list[float] = []
         self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), for diagnosis
         self.stopping = asyncio.Event()
+        self.resumes = 0  # how many times this run's world was restarted from a checkpoint
+        self.checkpoints = 0
         self.genomes = genomes  # for the recorder's shape only: the world never sees a genome
         self.empty_robots = RobotsView(genome=np.zeros((0, genomes.layout.size)), utility=np.zeros(0),
                                        energy=np.zeros(0), tool=np.zeros(0, dtype=np.int64), deaths=0,
@@ -142,18 +149,55 @@ class WorldNode:
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
                                      self.genomes)
             self.recorder.begin(self.empty_robots)
+            first = self._resume() if self.cfg.resume else 0
             t.put(k.control, wire.encode_control(wire.Control("start", self.world.tick)))
             started = time.perf_counter()
             if self.cfg.tick_hz:
-                await self._realtime()
+                await self._realtime(first)
             else:
-                await self._lockstep()
+                await self._lockstep(first)
             elapsed = time.perf_counter() - started
             t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
             return self._finish(elapsed)
         finally:
             for h in reversed(handles):
                 h.close()
+
+    # ----------------------------------------------------------------- checkpoints
+    @property
+    def checkpoint_path(self) -> Path | None:
+        return self.cfg.out / CHECKPOINT if self.cfg.out is not None else None
+
+    def _checkpoint(self) -> None:
+        node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
+                "missing_ticks": self.missing_ticks[:100], "resumes": self.resumes}
+        state = {**self.world.state(), **self.recorder.state(), "node.turn": self.turn, "node.tool": self.tool,
+                 "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
+        save_npz_atomic(self.checkpoint_path, state)
+        self.checkpoints += 1
+
+    def _resume(self) -> int:
+        """Load the last checkpoint, if any; returns the index of the first tick still to run."""
+        path = self.checkpoint_path
+        if path is None or not path.exists():
+            return 0
+        try:
+            state = load_npz(path)
+            self.world.load_state(state)
+            self.recorder.restore(state)
+        except (StateError, KeyError, ValueError) as exc:
+            log.error("cannot resume from %s (%s): starting over", path, exc)
+            return 0
+        node = json.loads(str(state["node.meta"]))
+        self.counters.update(node["counters"])
+        self.received_by_kind.update(node["received_by_kind"])
+        self.rejects.update(node["rejects"])
+        self.missing_ticks = [tuple(m) for m in node["missing_ticks"]]
+        self.resumes = node["resumes"] + 1
+        self.turn[:], self.tool[:], self.act_tick[:] = state["node.turn"], state["node.tool"], state["node.act_tick"]
+        self._sync_active()
+        log.info("resumed from %s at tick %d", path, self.world.tick)
+        return self.world.tick
 
     async def _wait_for_robots(self) -> None:
         deadline = time.monotonic() + self.cfg.start_timeout
@@ -196,9 +240,12 @@ class WorldNode:
             rec.record_interval(index, self.empty_robots)
         if (index + 1) % self.cfg.observe_every == 0 or index + 1 == self.cfg.steps:
             self._publish_observation()
+        every = self.cfg.checkpoint_every
+        if every and self.cfg.out is not None and (index + 1) % every == 0 and index + 1 < self.cfg.steps:
+            self._checkpoint()
 
-    async def _lockstep(self) -> None:
-        for index in range(self.cfg.steps):
+    async def _lockstep(self, first: int = 0) -> None:
+        for index in range(first, self.cfg.steps):
             if self.stopping.is_set():
                 break
             self._sync_active()
@@ -215,11 +262,11 @@ class WorldNode:
             self.tick_wait.append(time.perf_counter() - began)
             self._advance(index)
 
-    async def _realtime(self) -> None:
+    async def _realtime(self, first: int = 0) -> None:
         loop = asyncio.get_running_loop()
         period = 1.0 / float(self.cfg.tick_hz)
         due = loop.time()
-        for index in range(self.cfg.steps):
+        for index in range(first, self.cfg.steps):
             if self.stopping.is_set():
                 break
             self._sync_active()
@@ -250,7 +297,8 @@ class WorldNode:
                                  "world_counters": dict(self.counters), "world_received": dict(self.received_by_kind),
                                  "world_rejected": dict(self.rejects), "ticks_run": ticks,
                                  "steps_per_second": ticks / elapsed if elapsed > 0 else None,
-                                 "missing_ticks": self.missing_ticks[:100]}
+                                 "missing_ticks": self.missing_ticks[:100], "world_resumes": self.resumes,
+                                 "world_checkpoints": self.checkpoints}
         if self.tick_wait:
             waits = np.array(self.tick_wait)
             extra.update(tick_wait_p50_ms=float(np.percentile(waits, 50) * 1e3),

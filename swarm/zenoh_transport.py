@@ -45,6 +45,22 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | 
     p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"])
 
 
+def child_zenoh_flags(args: argparse.Namespace) -> list[str]:
+    """The zenoh flags of a launcher that every child it starts gets too (not its endpoints)."""
+    flags: list[str] = []
+    if args.mode:
+        flags += ["--mode", args.mode]
+    if args.config:
+        flags += ["--config", str(args.config)]
+    for item in args.cfg:
+        flags += ["--cfg", item]
+    if args.multicast_scouting:
+        flags.append("--multicast-scouting")
+    if args.lease_ms:
+        flags += ["--lease-ms", str(args.lease_ms)]
+    return flags
+
+
 def config_from_args(args: argparse.Namespace):
     """A zenoh.Config from the flags: file first, then flags, then --cfg (last word wins)."""
     import zenoh
@@ -57,7 +73,7 @@ def config_from_args(args: argparse.Namespace):
         else:
             conf = zenoh.Config()
         if args.mode or not args.config:
-            conf.insert_json5("mode", json.dumps(args.mode or "peer"))
+            conf.insert_json5("mode", json.dumps(args.mode or getattr(args, "mode_default", "peer")))
         if not args.config or args.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
         listen = args.listen if args.listen is not None else (None if args.config else args._listen_default)

@@ -115,3 +115,51 @@ def test_a_bank_of_robots_equals_each_robot_alone(scenario, policy):
     updates = check_bank_equivalence(sc, BrainParams(policy=policy), seed=11, steps=1500)
     if policy == "evolve":
         assert updates > 0
+
+
+@pytest.mark.parametrize("policy", ["evolve", "random"])
+def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, policy):
+    """Persistence (a restarted robot resumes): save mid-run through a real file, load into a fresh bank
+    built with another seed, and both banks give identical turns, genomes and lineage from then on."""
+    from swarm.persist import load_npz, save_npz_atomic
+
+    sc = load_scenario("clean")
+    params = BrainParams(policy=policy)
+    rng = np.random.default_rng(5)
+
+    def frames(t):
+        return dict(tick=t, x=rng.uniform(1, 40, 1), y=rng.uniform(1, 30, 1), heading=rng.uniform(-3, 3, 1),
+                    quadrants=rng.integers(0, 3, (1, 4)), dirt_here=rng.uniform(0, 90, 1),
+                    collision=rng.random(1) < 0.2, zone=np.zeros(1, dtype=np.int64), reward=rng.uniform(0, 5, 1))
+
+    a = Brains([4], params, Body.of(sc), seed=3)
+    peer = Brains([9], params, Body.of(sc), seed=3)
+    for t in range(900):
+        if t % 7 == 0:
+            a.judge(0, *peer.public(0))
+        a.advance(**frames(t))
+    save_npz_atomic(tmp_path / "brain.npz", a.state())
+    b = Brains([4], params, Body.of(sc), seed=99)
+    b.load_state(load_npz(tmp_path / "brain.npz"))
+    assert a.generation[0] == b.generation[0] and (policy == "random" or a.generation[0] > 0)
+    for t in range(900, 1800):
+        f = frames(t)
+        if t % 7 == 0:
+            g = peer.public(0)
+            a.judge(0, *g)
+            b.judge(0, *g)
+        ta, _ = a.advance(**f)
+        tb, _ = b.advance(**f)
+        assert ta[0] == tb[0], f"tick {t}"
+    assert np.array_equal(a.genome, b.genome) and np.array_equal(a.embryo, b.embryo)
+    def lineage(bank):
+        return [(x.tick, x.generation, x.parents) for x in bank.births]
+
+    assert lineage(a) == lineage(b)
+
+
+def test_loading_another_robots_state_is_refused():
+    sc = load_scenario("clean")
+    a = Brains([1], BrainParams(), Body.of(sc), seed=1)
+    with pytest.raises(ValueError, match="robots"):
+        Brains([2], BrainParams(), Body.of(sc), seed=1).load_state(a.state())

@@ -40,7 +40,7 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path):
     out = tmp_path / "run"
     deadline = 1.0  # seconds; the world waits this long at most for a missing action
     with running("run", "--robots", "8", "--steps", "1500", "--seed", "3", "--deadline", str(deadline),
-                 "--out", str(out), "--quiet", log=tmp_path / "run.log") as proc:
+                 "--restart", "never", "--out", str(out), "--quiet", log=tmp_path / "run.log") as proc:
         procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
         wait_for(lambda: ticks_done(out) >= 300, 120, "300 ticks")
         os.kill(procs["pids"]["r05"], signal.SIGKILL)

@@ -103,3 +103,24 @@ def test_position_and_collision_sensors_in_the_frame():
     w.step(np.zeros(1), np.ones(1, dtype=int))
     assert (w.pos[0, 0], w.pos[0, 1], bool(w.collision[0]), w.tick) == (0.6, 10.5, True, 1)
     assert w.zone_here[0] == 0 and w.quadrants[0].tolist() == [0, 0, 0, 0]
+
+
+def test_a_world_rebuilt_from_a_checkpoint_continues_bit_for_bit():
+    """World checkpoints (a killed world restarts): save across a zone switch, load into a fresh world
+    built from another seed, and both give the same dirt, poses and meetings from then on."""
+    sc = load_scenario("zone-switch").with_overrides(zone_switch_at=150)
+    rng = np.random.default_rng(2)
+    a = World(sc, seed=4)
+    for _ in range(200):
+        a.step(rng.uniform(-0.5, 0.5, a.n), rng.integers(1, 3, a.n))
+    a.set_active(3, False)
+    state = {k: v.copy() for k, v in a.state().items()}
+    b = World(sc, seed=77)
+    b.load_state(state)
+    for _ in range(300):
+        turn, tool = rng.uniform(-0.5, 0.5, a.n), rng.integers(1, 3, a.n)
+        a.step(turn, tool)
+        b.step(turn, tool)
+        assert a.total_dirt() == b.total_dirt()
+        assert np.array_equal(a.pos, b.pos) and a.met_count == b.met_count
+    assert a.tick == b.tick == 500 and not b.active[3]

@@ -1,0 +1,168 @@
+"""Child processes of `swarm run`, supervised: spawned (never forked from a process holding a
+session), each in its own session and process group, with a parent-death signal so none outlives a
+killed launcher, and restarted on failure within a budget.
+
+Restart policy: a child that exits with a non-zero status (or is killed by a signal) while the run
+is going is started again after a backoff (doubling from `backoff` up to `backoff_max`), with its
+`resume` command line (which tells it to pick up its persisted state). At most `max_restarts`
+restarts within `window` seconds; past that budget the child is marked dead and left alone, so a
+process that cannot start is not retried forever. A child that exits with status 0 is done.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+GRACE_SECONDS = 3.0  # SIGTERM to SIGKILL; together with the poll interval, every child is gone within 5 s
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+def rss_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    on_failure: bool = True
+    max_restarts: int = 5
+    window: float = 60.0  # seconds over which restarts are counted against max_restarts
+    backoff: float = 0.2  # seconds before the first restart: a killed robot is back well within 5 s
+    backoff_max: float = 4.0
+
+    @classmethod
+    def never(cls) -> RestartPolicy:
+        return cls(on_failure=False)
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    resume_argv: list[str]
+    log: Path
+    proc: subprocess.Popen
+    rss_max: float = 0.0
+    restarts: list[float] = field(default_factory=list)  # monotonic times of each restart
+    exits: list[int] = field(default_factory=list)  # every exit status seen, in order
+    due: float | None = None  # when a pending restart is due
+    dead: bool = False  # past its restart budget
+    env: dict[str, str] | None = None
+
+    @property
+    def done(self) -> bool:
+        """Exited for good: status 0, or dead, or failed with no restart pending."""
+        return self.proc.poll() is not None and self.due is None
+
+
+@dataclass
+class Supervisor:
+    logs: Path
+    policy: RestartPolicy = field(default_factory=RestartPolicy.never)
+    children: list[Child] = field(default_factory=list)
+    on_change: Callable[[], None] | None = None  # called after every (re)spawn, e.g. to rewrite processes.json
+    events: list[dict] = field(default_factory=list)
+    stopping: bool = False
+
+    def spawn(self, name: str, argv: list[str], resume_argv: list[str] | None = None,
+              env: dict[str, str] | None = None) -> Child:
+        self.logs.mkdir(parents=True, exist_ok=True)
+        log = self.logs / f"{name}.log"
+        child = Child(name, argv, resume_argv or argv, log, self._popen(argv, log, "wb", env), env=env)
+        self.children.append(child)
+        self._changed()
+        return child
+
+    @staticmethod
+    def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None) -> subprocess.Popen:
+        with open(log, mode) as fh:
+            return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    start_new_session=True, preexec_fn=_die_with_parent, env=env)
+
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            self.on_change()
+
+    def supervise(self) -> None:
+        """Notice failed children and restart them within the policy; call this often."""
+        now = time.monotonic()
+        for c in self.children:
+            code = c.proc.poll()
+            if code is None or c.dead or self.stopping:
+                continue
+            if c.due is None:
+                if len(c.exits) < len(c.restarts) + 1:
+                    c.exits.append(code)
+                if code == 0 or not self.policy.on_failure:
+                    continue
+                recent = [t for t in c.restarts if now - t < self.policy.window]
+                if len(recent) >= self.policy.max_restarts:
+                    c.dead = True
+                    self.events.append({"t": time.time(), "child": c.name, "event": "dead", "status": code})
+                    continue
+                c.due = now + min(self.policy.backoff * 2 ** len(recent), self.policy.backoff_max)
+                self.events.append({"t": time.time(), "child": c.name, "event": "failed", "status": code})
+            elif now >= c.due:
+                with open(c.log, "ab") as fh:
+                    fh.write(f"\n--- supervisor: restart {len(c.restarts) + 1} after status {code}\n".encode())
+                c.proc = self._popen(c.resume_argv, c.log, "ab", c.env)
+                c.restarts.append(now)
+                c.due = None
+                self.events.append({"t": time.time(), "child": c.name, "event": "restarted", "pid": c.proc.pid})
+                self._changed()
+
+    def sample_memory(self) -> None:
+        for c in self.children:
+            if c.proc.poll() is None:
+                c.rss_max = max(c.rss_max, rss_mb(c.proc.pid) or 0.0)
+
+    def alive(self) -> list[Child]:
+        return [c for c in self.children if c.proc.poll() is None]
+
+    def wait_all(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while self.alive() and time.monotonic() < end:
+            time.sleep(0.05)
+        return not self.alive()
+
+    def stop_all(self, grace: float = GRACE_SECONDS) -> None:
+        self.stopping = True
+        for c in self.children:
+            c.due = None
+        for c in self.alive():
+            signal_group(c.proc, signal.SIGTERM)
+        if not self.wait_all(grace):
+            for c in self.alive():
+                signal_group(c.proc, signal.SIGKILL)
+            self.wait_all(1.0)
+
+    def report(self) -> dict[str, dict]:
+        return {c.name: {"restarts": len(c.restarts), "dead": c.dead, "exit": c.proc.returncode,
+                         "exits": c.exits} for c in self.children}
+
+
+def signal_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
