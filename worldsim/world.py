@@ -133,6 +133,34 @@ class World:
         self.met_count = kernels.sense(self.pos, self.heading, self.active, s.meet_range, s.sense_range,
                                        self.near, self.quadrants, self.met_pairs)
 
+    # ----------------------------------------------------------------- checkpoints
+    STATE_ARRAYS = ("pos", "heading", "active", "cell", "collision", "moving", "reward", "dirt_here", "quadrants",
+                    "near", "met_pairs", "zone_of_free", "window_cleanings", "window_interval_sum",
+                    "window_interval_n")
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The world's whole state as arrays: a world built from the same scenario and given this with
+        `load_state` continues bit for bit like this one (a checkpoint)."""
+        out = {f"world.{name}": getattr(self, name).copy() for name in self.STATE_ARRAYS}
+        out["world.last_clean"] = self.dirt.last_clean.copy()
+        out["world.cleaned_ever"] = self.dirt.cleaned_ever.copy()
+        out["world.scalars"] = np.array([self.tick, self.met_count, self.stats_from, self.n], dtype=np.int64)
+        return out
+
+    def load_state(self, state: dict[str, np.ndarray]) -> None:
+        tick, met_count, stats_from, n = (int(v) for v in state["world.scalars"])
+        if n != self.n:
+            raise ValueError(f"a checkpoint of {n} robots loaded into a world of {self.n}")
+        for name in self.STATE_ARRAYS:
+            value = np.asarray(state[f"world.{name}"])
+            target = getattr(self, name)
+            if value.shape != target.shape:
+                raise ValueError(f"checkpoint field {name} has shape {value.shape}, expected {target.shape}")
+            target[...] = value
+        self.dirt.last_clean[...] = state["world.last_clean"]
+        self.dirt.cleaned_ever[...] = state["world.cleaned_ever"]
+        self.tick, self.met_count, self.stats_from = tick, met_count, stats_from
+
     # ----------------------------------------------------------------- measures
     def total_dirt(self) -> float:
         d = self.dirt
