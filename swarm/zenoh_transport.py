@@ -130,6 +130,9 @@ class ZenohTransport(Transport):
 
         self.zenoh = zenoh
         self.session = zenoh.open(config)
+        # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
+        # queryable on a robot's genome key could silently replace the real reply with its own.
+        self._every_reply = zenoh.ConsolidationMode.NONE
         self._publishers: list[Any] = []
 
     def put(self, key: str, payload: bytes) -> None:
@@ -156,7 +159,7 @@ class ZenohTransport(Transport):
 
     def get(self, selector: str, timeout: float) -> list[Reply]:
         out: list[Reply] = []
-        for r in self.session.get(selector, timeout=timeout):
+        for r in self.session.get(selector, timeout=timeout, consolidation=self._every_reply):
             if r.ok is not None:
                 out.append(Reply(str(r.ok.key_expr), ok=r.ok.payload.to_bytes()))
             elif r.err is not None:
@@ -171,7 +174,7 @@ class ZenohTransport(Transport):
                 on_reply(Reply(selector, err=r.err.payload.to_bytes()))
 
         handler = self.zenoh.handlers.Callback(on_zenoh_reply, on_done, indirect=False)
-        self.session.get(selector, handler, timeout=timeout)
+        self.session.get(selector, handler, timeout=timeout, consolidation=self._every_reply)
 
     def token(self, key: str) -> Closeable:
         return _Handle(self.session.liveliness().declare_token(key))
