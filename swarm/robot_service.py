@@ -231,7 +231,8 @@ class RobotNode:
             await asyncio.wait_for(done, self.cfg.query_timeout + 1.0)
         except Exception:  # a transport error or a lost query is a failed query, never a dead robot
             pass
-        for r in list(replies):
+        found = None
+        for r in list(replies):  # every reply is checked, so each bad one is counted
             if r.ok is None:
                 continue
             try:
@@ -239,11 +240,15 @@ class RobotNode:
             except wire.WireError:
                 self._reject("public")
                 continue
-            if state.robot == peer and state.tick == tick:
-                self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
-                return state
-        self.counters["queries_failed"] += 1
-        return None
+            if state.robot != peer or state.tick != tick:  # not the state asked for
+                self._reject("public")
+            elif found is None:
+                found = state
+        if found is None:
+            self.counters["queries_failed"] += 1
+        else:
+            self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
+        return found
 
     async def _serve_queries(self) -> None:
         while True:
