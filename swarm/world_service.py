@@ -92,6 +92,8 @@ class WorldNode:
             i = None
         if i is None:
             self.counters["acts_unknown_robot"] += 1
+            if alive:  # a token with a bad or unknown robot key: counted once, when it appears
+                self.rejects.reject("alive")
             return
         if alive and i not in self.present:
             self.present.add(i)
@@ -112,8 +114,12 @@ class WorldNode:
         i = self.act_key_index.get(key)
         if i is None:
             self.counters["acts_unknown_robot"] += 1
+            self.rejects.reject("act")
             return
         if act.robot != self.ids[i]:  # an act for one robot published on another's key
+            self.rejects.reject("act")
+            return
+        if act.tick > self.world.tick:  # no frame of that tick was sent: it would block the robot's real acts
             self.rejects.reject("act")
             return
         if act.tick > self.act_tick[i]:
