@@ -1,11 +1,19 @@
 import argparse
+import configparser
+import json
+import shlex
 from pathlib import Path
 
 import pytest
+import zenoh
 
+from swarm.cli import build_parser
 from swarm.zenoh_transport import ZenohConfigError, add_zenoh_arguments, config_from_args
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
+CONFIGS = sorted(DEPLOY.rglob("*.json5"))
+UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
+TLS_CONFIGS = {"peer-mtls.json5", "peer-mtls-acl.example.json5", "router.json5", "client.json5"}
 
 
 def parse(*argv):
@@ -23,10 +31,26 @@ def test_standard_flags_become_a_config():
     assert conf.get_json("transport/link/tx/lease") == "2000"
 
 
-@pytest.mark.parametrize("path", sorted(DEPLOY.glob("*.json5")), ids=lambda p: p.name)
+def test_deploy_ships_every_config_the_docs_name():
+    names = {p.name for p in CONFIGS}
+    assert {"peer-loopback.json5", "peer-userpass.json5"} | TLS_CONFIGS <= names
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_every_shipped_config_loads(path):
-    conf = parse("-c", str(path))
-    assert conf.get_json("mode")
+    """Each file loads as Zenoh reads it (Config.from_file) and through our -c flag, in the mode its name says."""
+    conf = zenoh.Config.from_file(str(path))
+    mode = json.loads(conf.get_json("mode"))
+    assert json.loads(parse("-c", str(path)).get_json("mode")) == mode
+    assert mode == {"router.json5": "router", "client.json5": "client"}.get(path.name, "peer")
+    acl = json.loads(conf.get_json("access_control"))
+    if path.name in TLS_CONFIGS:  # TLS only, both sides show a certificate: nobody joins over plain tcp
+        assert json.loads(conf.get_json("transport/link/protocols")) == ["tls"]
+        assert json.loads(conf.get_json("transport/link/tls/enable_mtls")) is True
+    if "acl" in path.name:  # a generated policy: on, and deny what it does not name
+        assert acl["enabled"] is True and acl["default_permission"] == "deny" and acl["subjects"]
+    else:
+        assert acl["enabled"] is False
 
 
 @pytest.mark.parametrize("argv,message", [
@@ -37,3 +61,39 @@ def test_every_shipped_config_loads(path):
 def test_bad_zenoh_flags_are_user_errors(argv, message):
     with pytest.raises(ZenohConfigError, match=message):
         parse(*argv)
+
+
+def exec_start(unit: Path, instance: str) -> list[str]:
+    """The unit's ExecStart as systemd would split it: continuation lines joined, %i and %% replaced."""
+    parser = configparser.ConfigParser(interpolation=None, strict=True)
+    parser.optionxform = str  # systemd keys are case-sensitive
+    parser.read_string(unit.read_text())
+    assert parser["Unit"]["Description"] and parser["Install"]["WantedBy"]
+    line = parser["Service"]["ExecStart"].replace("\\\n", " ")
+    line = line.replace("%i", instance).replace("%%", "\0")
+    assert "%" not in line, "a systemd specifier the test does not know"
+    return [word.replace("\0", "%") for word in shlex.split(line)]
+
+
+def test_deploy_ships_the_three_units():
+    assert [u.name for u in UNITS] == ["swarm-robot@.service", "swarm-router.service", "swarm-world.service"]
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
+def test_systemd_unit_runs_a_command_line_the_cli_accepts(unit):
+    """ExecStart parses with swarm's own parser, and its zenoh flags build a config from the deploy/ template
+    that the unit's /etc/asico copy is made from, so a misspelt --cfg key fails here and not on a robot."""
+    instance = "r07" if "@" in unit.name else ""
+    argv = exec_start(unit, instance)
+    assert argv[0].endswith("/swarm")
+    args = build_parser().parse_args(argv[1:])
+    assert args.command == unit.name.removeprefix("swarm-").split("@")[0].removesuffix(".service")
+    assert args.config is not None and str(args.config).startswith("/etc/asico/")
+    args.config = DEPLOY / ("router.json5" if args.command == "router" else "peer-mtls.json5")
+    conf = config_from_args(args)
+    if args.command != "router":  # world and robots name their own certificate: it is who they are
+        who = "r07" if args.command == "robot" else "world"
+        for key in ["listen_certificate", "listen_private_key", "connect_certificate", "connect_private_key"]:
+            assert f"/etc/asico/tls/{who}/" in conf.get_json(f"transport/link/tls/{key}")
+    if args.command == "robot":
+        assert args.id == "r07" and args.state_dir == Path("/var/lib/asico/r07")
