@@ -328,7 +328,6 @@ def test_the_sender_policy_alone_does_not_protect_the_receiver(spawn, ca: Path, 
 
 
 # ----------------------------------------------------------------------------- router per host
-@pytest.mark.slow
 def test_router_checks_its_clients(spawn, ca: Path, tmp_path: Path) -> None:
     """`swarm router` with the generated policy; world and robots are its clients (deploy/client.json5)."""
     config = make_acl(tmp_path / "router.json5", "--robots", str(ROBOTS), "--swarm", SWARM, "--relay", "router",
@@ -383,7 +382,8 @@ def test_userpass_admits_only_the_right_password(spawn, user: str | None, passwo
     dial = ["-l", "tcp/127.0.0.1:0", "-e", f"tcp/127.0.0.1:{port}"]
     r00 = spawn("r00", *userpass("r00", example_password("r00")), *dial, "--sub", sense)
     bad = spawn("bad", *userpass(user, password), *dial, "--sub", sense, "--put", sense)
-    bad_client = spawn("bad-client", *userpass(user, password), "--mode", "client", "-e", f"tcp/127.0.0.1:{port}")
+    bad_client = spawn("bad-client", *userpass(user, password), "--mode", "client", "-e", f"tcp/127.0.0.1:{port}",
+                       "--cfg", "listen/endpoints:[]")
     r00.wait(sample(sense, "world"), "sense frame for the right password")  # the positive control
     first = bad_client.wait(lambda e: e["ev"] in ("ready", "error"), "session or error", START_S)[0]
     assert first["ev"] == "error", first
