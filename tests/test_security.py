@@ -327,6 +327,30 @@ def test_the_sender_policy_alone_does_not_protect_the_receiver(spawn, ca: Path, 
     r00.wait(sample(sense, "r01"), "r01's frame (the policy on the sender does not stop it)")
 
 
+def test_egress_rules_bind_the_sender_that_loads_them(spawn, ca: Path, tmp_path: Path) -> None:
+    """The other side of where Zenoh enforces: an egress deny rule stops the (honest) sender that has it.
+
+    Useful as a safety net against one's own mistakes, never against a forger, who would not load it.
+    """
+    sense = KEYS.sense("r00")
+    no_sense_out = ('access_control: {enabled: true, default_permission: "allow", '
+                    'rules: [{id: "no-sense-out", permission: "deny", flows: ["egress"], messages: ["put"], '
+                    f'key_exprs: ["{sense}"]}}], subjects: [{{id: "anyone"}}], '
+                    'policies: [{rules: ["no-sense-out"], subjects: ["anyone"]}]},')
+    text = (DEPLOY / "peer-mtls.json5").read_text()
+    config = tmp_path / "egress-deny.json5"
+    config.write_text("\n".join(no_sense_out if line.strip().startswith("// ACCESS_CONTROL") else line
+                                for line in text.splitlines()))
+    world, dial = world_and(spawn, DEPLOY / "peer-mtls.json5", ca, ["--put", sense])
+    r00 = spawn("r00", *dial, *tls(ca, "r00"), "--sub", sense)
+    r01 = spawn("r01", *dial, "-c", str(config), *tls(ca, "r01"), "--put", sense)
+    r00.wait(sample(sense, "world"), "sense frame from the world")
+    r01.wait(matching(sense), "a route from r01 to r00's subscriber")  # the rule does not hide the route...
+    c0 = r00.count(sample(sense, "world"))
+    r00.wait(sample(sense, "world"), "more frames from the world", n=c0 + AFTER)
+    assert r00.count(sample(sense, "r01")) == 0  # ...it drops the puts on their way out
+
+
 # ----------------------------------------------------------------------------- router per host
 def test_router_checks_its_clients(spawn, ca: Path, tmp_path: Path) -> None:
     """`swarm router` with the generated policy; world and robots are its clients (deploy/client.json5)."""
