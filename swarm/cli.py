@@ -165,6 +165,30 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_chaos(args: argparse.Namespace) -> int:
+    from swarm import wire
+    from swarm.chaos import ChaosRun, make_schedule
+
+    run_args = [a for a in args.run_args if a != "--"]
+    probe = build_parser().parse_args(["run", *run_args])  # the swarm's own flags, checked before anything starts
+    scenario = load_scenario(probe.scenario).with_overrides(robots=probe.robots)
+    ids = [wire.robot_id(i, scenario.robots) for i in range(scenario.robots)]
+    try:
+        kill_world_at = tuple(float(x) for x in args.kill_world_at.split(",") if x) if args.kill_world_at else ()
+    except ValueError:
+        raise UsageError(f"--kill-world-at {args.kill_world_at!r} is not a list of seconds") from None
+    schedule = make_schedule(args.seed, args.duration, ids, kill_every=args.kill_every, pause_every=args.pause_every,
+                             pause_seconds=args.pause_seconds, kill_world_at=kill_world_at)
+    out = args.out or Path("runs") / f"chaos-s{args.seed}"
+    print(f"chaos: {len(schedule)} faults over {args.duration:.0f} s (schedule in {out}/chaos_schedule.json)")
+    report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline).run(args.duration)
+    for name, ok in report["ok"].items():
+        print(f"  {'ok  ' if ok else 'FAIL'} {name}")
+    print(f"kills {report['kills']}, back within {max((b for b in report['back_seconds'] if b), default=0):.2f} s, "
+          f"restarts {report['restarts']}, ticks {report['ticks_run']}; report in {out}/chaos_report.json")
+    return 0 if report["passed"] else 1
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from swarm.processes import router_main
 
@@ -267,6 +291,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart-window", type=float, default=60.0, help="seconds (default: 60)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:<a free port>"])
     p.set_defaults(func=cmd_run)
+    p = sub.add_parser("chaos", help="run a swarm under a seeded fault schedule and check nothing is lost",
+                       description="swarm chaos [flags] -- [swarm run flags]: kills, pauses and restarts processes "
+                       "of a running swarm on a schedule drawn from --seed, then checks the run lost nothing.")
+    p.add_argument("--seed", type=_seed, default=1, help="seed of the fault schedule (default 1)")
+    p.add_argument("--duration", type=float, default=120.0, help="seconds of faults (default 120)")
+    p.add_argument("--kill-every", type=float, default=10.0, help="SIGKILL a random robot every N s (0: never)")
+    p.add_argument("--pause-every", type=float, default=0.0, help="SIGSTOP a random robot every N s (0: never)")
+    p.add_argument("--pause-seconds", type=float, default=15.0, help="how long a pause lasts")
+    p.add_argument("--kill-world-at", default="", help="SIGKILL the world at these seconds, e.g. 30,90")
+    p.add_argument("--back-within", type=float, default=5.0, help="seconds a killed robot may take to be back")
+    p.add_argument("--out", type=Path, help="output folder (default runs/chaos-s<seed>)")
+    p.add_argument("run_args", nargs=argparse.REMAINDER, help="-- then the flags of swarm run")
+    p.set_defaults(func=cmd_chaos)
     p = sub.add_parser("router", help="a Zenoh router (for sites where not every host reaches every other)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"])
     p.add_argument("--status-every", type=float, default=0.0, help="print the connected peers every N seconds")

@@ -88,7 +88,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
     if part.runs_world:
-        for stale in ("summary.json", "metrics.csv", "trace.npy", "world_checkpoint.npz"):
+        for stale in ("summary.json", "metrics.csv", "trace.npy", "world_checkpoint.npz", "membership.jsonl"):
             (out / stale).unlink(missing_ok=True)
     for rid in part.ids:  # a fresh run: robots must not resume an older run's state
         for stale in ("brain.npz", "status.jsonl", "robot.json"):

@@ -139,7 +139,7 @@ class Recorder:
 
     def state(self) -> dict[str, np.ndarray]:
         """What a restarted world needs to carry on recording (for a world checkpoint)."""
-        out = {"rec.trace": self.trace.copy(),
+        out = {"rec.trace": self.trace[: self.world.tick].copy(),  # the ticks recorded so far
                "rec.meta": np.array(json.dumps({"rows": self.rows, "last": [self._last_deaths, self._last_updates]},
                                                default=_json_default))}
         for k, v in (self.start_snapshot or {}).items():
@@ -148,7 +148,8 @@ class Recorder:
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         """Carry on from a checkpoint: the trace and rows so far, metrics.csv rewritten up to there."""
-        self.trace[...] = state["rec.trace"]
+        done = state["rec.trace"]
+        self.trace[: done.size] = done
         meta = json.loads(str(state["rec.meta"]))
         self.rows = meta["rows"]
         self._last_deaths, self._last_updates = meta["last"]

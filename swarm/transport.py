@@ -89,6 +89,11 @@ class Transport(ABC):
         """Calls back (key, True) for every token alive now and appearing later, (key, False) when one goes."""
 
     @abstractmethod
+    def alive_now(self, key_expr: str, timeout: float, on_key: Callable[[str], None],
+                  on_done: Callable[[], None]) -> None:
+        """Non-blocking liveliness query: every token alive now, then done, called back on a transport thread."""
+
+    @abstractmethod
     def close(self) -> None: ...
 
 
@@ -279,6 +284,14 @@ class MemoryTransport(Transport):
         for k in present:
             callback(k, True)
         return _Handle(lambda: self._remove(self.bus.watchers, entry))
+
+    def alive_now(self, key_expr: str, timeout: float, on_key: Callable[[str], None],
+                  on_done: Callable[[], None]) -> None:
+        with self.bus.lock:
+            present = [k for k, t in self.bus.tokens if self._live(t) and key_matches(key_expr, k)]
+        for k in present:
+            on_key(k)
+        on_done()
 
     def _remove(self, items: list, entry: Any) -> None:
         with self.bus.lock:

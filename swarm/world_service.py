@@ -28,6 +28,8 @@ from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
 CHECKPOINT = "world_checkpoint.npz"
+MEMBERSHIP = "membership.jsonl"
+RECONCILE_SECONDS = 0.5  # how often the world checks the liveliness stream against a liveliness query
 
 
 @dataclass
@@ -42,6 +44,7 @@ class WorldConfig:
     out: Path | None = None
     config: dict[str, Any] = field(default_factory=dict)
     checkpoint_every: int = 100  # ticks between world checkpoints (0: none); needs `out`
+    checkpoint_min_seconds: float = 1.0  # and at most one a second: a fast run does not spend its time on them
     resume: bool = False  # carry on from out/world_checkpoint.npz when there is one
 
 
@@ -59,7 +62,7 @@ class WorldNode:
         self.act_tick = np.full(self.n, -1, dtype=np.int64)
         self.pending: set[int] = set()
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
-                         "robots_joined": 0, "robots_left": 0}
+                         "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0, "ticks_held": 0}
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         self.tick_wait: list[float] = []
@@ -68,6 +71,7 @@ class WorldNode:
         self.stopping = asyncio.Event()
         self.resumes = 0  # how many times this run's world was restarted from a checkpoint
         self.checkpoints = 0
+        self._last_checkpoint = -float("inf")
         self.genomes = genomes  # for the recorder's shape only: the world never sees a genome
         self.empty_robots = RobotsView(genome=np.zeros((0, genomes.layout.size)), utility=np.zeros(0),
                                        energy=np.zeros(0), tool=np.zeros(0, dtype=np.int64), deaths=0,
@@ -98,11 +102,21 @@ class WorldNode:
         if alive and i not in self.present:
             self.present.add(i)
             self.counters["robots_joined"] += 1
+            self._log_membership(i, True)
         elif not alive and i in self.present:
             self.present.discard(i)
             self.counters["robots_left"] += 1
             self.world.set_active(i, False)
             self._settle(i)
+            self._log_membership(i, False)
+
+    def _log_membership(self, i: int, joined: bool) -> None:
+        """One line per join or leave in out/membership.jsonl (appended, so it outlives a world restart)."""
+        if self.cfg.out is None:
+            return
+        line = json.dumps({"t": time.time(), "tick": self.world.tick, "robot": self.ids[i], "joined": joined})
+        with open(self.cfg.out / MEMBERSHIP, "a") as fh:
+            fh.write(line + "\n")
 
     def _on_act(self, key: str, payload: bytes) -> None:
         self.received_by_kind["act"] += 1
@@ -150,6 +164,7 @@ class WorldNode:
         ]
         self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
         self._observe = t.publisher(k.observe_world)
+        reconcile = asyncio.create_task(self._reconcile_membership(feed))
         try:
             await self._wait_for_robots()
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
@@ -166,6 +181,7 @@ class WorldNode:
             t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
             return self._finish(elapsed)
         finally:
+            reconcile.cancel()
             for h in reversed(handles):
                 h.close()
 
@@ -204,6 +220,31 @@ class WorldNode:
         self._sync_active()
         log.info("resumed from %s at tick %d", path, self.world.tick)
         return self.world.tick
+
+    async def _reconcile_membership(self, feed: Feed) -> None:
+        """Ask which robot tokens are alive, now and then, and take back any robot the liveliness
+        stream lost. Zenoh 1.10 with our one-worker runtime can report a burst of spurious token
+        deletions (and miss the puts that follow) when a peer that was paused past its lease comes
+        back; without this, the world would park live robots for good (found by `swarm chaos`)."""
+        k, loop = self.keys, asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(RECONCILE_SECONDS)
+            seen: list[str] = []
+            done = asyncio.Event()
+            try:
+                self.t.alive_now(k.alive_robots, RECONCILE_SECONDS, seen.append,
+                                 lambda done=done: loop.call_soon_threadsafe(done.set))
+                await asyncio.wait_for(done.wait(), RECONCILE_SECONDS * 4)
+            except Exception:  # a failed query changes nothing: the stream's own events still count
+                continue
+            for key in list(seen):
+                try:
+                    i = self.index.get(k.robot_of(key))
+                except wire.WireError:
+                    continue
+                if i is not None and i not in self.present:
+                    self.counters["robots_reconciled"] += 1
+                    feed.push_threadsafe((key, True))
 
     async def _wait_for_robots(self) -> None:
         deadline = time.monotonic() + self.cfg.start_timeout
@@ -248,13 +289,22 @@ class WorldNode:
             self._publish_observation()
         every = self.cfg.checkpoint_every
         if every and self.cfg.out is not None and (index + 1) % every == 0 and index + 1 < self.cfg.steps:
-            self._checkpoint()
+            now = time.monotonic()
+            if now - self._last_checkpoint >= self.cfg.checkpoint_min_seconds:
+                self._checkpoint()
+                self._last_checkpoint = now
 
     async def _lockstep(self, first: int = 0) -> None:
         for index in range(first, self.cfg.steps):
             if self.stopping.is_set():
                 break
             self._sync_active()
+            if not self.present:  # nobody to wait for: hold the clock until a robot is back
+                self.counters["ticks_held"] += 1
+                await self._wait_for_any_robot()
+                if self.stopping.is_set():
+                    break
+                self._sync_active()
             self.pending = set(np.flatnonzero(self.world.active).tolist())
             self._all_in.clear()
             began = time.perf_counter()
@@ -267,6 +317,11 @@ class WorldNode:
                     self.missing_ticks.append((self.world.tick, len(self.pending)))
             self.tick_wait.append(time.perf_counter() - began)
             self._advance(index)
+
+    async def _wait_for_any_robot(self) -> None:
+        log.warning("tick %d: no robot is here; the world waits for one", self.world.tick)
+        while not self.present and not self.stopping.is_set():
+            await asyncio.sleep(0.05)
 
     async def _realtime(self, first: int = 0) -> None:
         loop = asyncio.get_running_loop()
@@ -304,6 +359,7 @@ class WorldNode:
                                  "world_rejected": dict(self.rejects), "ticks_run": ticks,
                                  "steps_per_second": ticks / elapsed if elapsed > 0 else None,
                                  "missing_ticks": self.missing_ticks[:100], "world_resumes": self.resumes,
+                                 "final_tick": self.world.tick,
                                  "world_checkpoints": self.checkpoints}
         if self.tick_wait:
             waits = np.array(self.tick_wait)
@@ -313,7 +369,7 @@ class WorldNode:
         if self.lateness:
             late = np.array(self.lateness)
             extra.update(tick_hz=self.cfg.tick_hz, lateness_p50_ms=float(np.percentile(late, 50) * 1e3),
-                         lateness_p99_ms=float(np.percentile(late, 99) * 1e3),
+                         lateness_p99_ms=float(np.percentile(late, 99) * 1e3), lateness_max_ms=float(late.max() * 1e3),
                          missing_fraction=self.counters["acts_missing"] / max(1, ticks * self.n))
         return self.recorder.finish(self.empty_robots, extra)
 

@@ -188,6 +188,14 @@ class ZenohTransport(Transport):
         handler = self.zenoh.handlers.Callback(on_sample, indirect=False)
         return _Handle(self.session.liveliness().declare_subscriber(key_expr, handler, history=True))
 
+    def alive_now(self, key_expr: str, timeout: float, on_key, on_done) -> None:
+        def on_zenoh_reply(r: Any) -> None:
+            if r.ok is not None:
+                on_key(str(r.ok.key_expr))
+
+        handler = self.zenoh.handlers.Callback(on_zenoh_reply, on_done, indirect=False)
+        self.session.liveliness().get(key_expr, handler, timeout=timeout)
+
     def close(self) -> None:
         for pub in self._publishers:
             try:

@@ -1,0 +1,318 @@
+"""`swarm chaos`: run a swarm under a seeded schedule of faults and check that it loses nothing.
+
+The schedule is a pure function of its seed and settings (the same seed gives the same schedule):
+SIGKILL a random robot every K seconds, SIGSTOP/SIGCONT a robot for a while, SIGKILL the world,
+and, given a network adapter (the network-namespace test harness has one), partition a host or
+drop a fraction of its packets. The harness starts `swarm run` (supervised: killed processes are
+restarted and resume from their saved state), carries the schedule out against the pids in
+processes.json, logs every fault to `chaos_log.jsonl`, then stops the swarm with SIGTERM (timing
+how long each process takes to exit) and checks, from the run's own files:
+
+- the world never waited longer than its action deadline for one tick (lockstep);
+- each killed robot was back (its liveliness token seen by the world) within `back_within` seconds;
+- 0 genomes lost: a restarted robot resumed with exactly the genome it had last saved;
+- every robot's lineage is unbroken (generations 1, 2, 3... each born of the one before);
+- a paused robot was marked absent, and back soon after SIGCONT; the run completed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from swarm.persist import StateError, load_npz
+
+SLACK_MS = 250.0  # scheduling slack on a loaded 2-core machine, on top of the world's deadline
+
+
+@dataclass(frozen=True)
+class Fault:
+    at: float  # seconds after the swarm started working
+    kind: str  # kill-robot | pause-robot | kill-world | partition-host | packet-loss
+    target: str  # a robot id, "world" or a host name
+    seconds: float = 0.0  # how long a pause, partition or loss lasts
+    amount: float = 0.0  # the fraction of packets lost
+
+
+def make_schedule(seed: int, duration: float, robots: list[str], kill_every: float = 0.0, pause_every: float = 0.0,
+                  pause_seconds: float = 15.0, kill_world_at: tuple[float, ...] = (), hosts: tuple[str, ...] = (),
+                  partition_every: float = 0.0, partition_seconds: float = 15.0, loss_every: float = 0.0,
+                  loss: float = 0.1, loss_seconds: float = 10.0) -> list[Fault]:
+    """The faults of one chaos run, from its seed alone."""
+    rng = random.Random(seed)
+    faults: list[Fault] = []
+
+    def every(period: float, make) -> None:
+        if period > 0:
+            t = period
+            while t < duration:
+                faults.append(make(t))
+                t += period
+
+    every(kill_every, lambda t: Fault(round(t, 3), "kill-robot", rng.choice(robots)))
+    every(pause_every, lambda t: Fault(round(t + rng.uniform(1.0, 3.0), 3), "pause-robot", rng.choice(robots),
+                                       pause_seconds))  # a little off the kill grid: one fault never hides another
+    faults += [Fault(float(t), "kill-world", "world") for t in kill_world_at if t < duration]
+    if hosts:
+        every(partition_every, lambda t: Fault(round(t, 3), "partition-host", rng.choice(hosts), partition_seconds))
+        every(loss_every, lambda t: Fault(round(t, 3), "packet-loss", rng.choice(hosts), loss_seconds, loss))
+    return sorted(faults, key=lambda f: (f.at, f.kind, f.target))
+
+
+class Network(Protocol):
+    """What the harness needs for network faults (tests/netns.py provides one)."""
+
+    def partition(self, host: str) -> None: ...
+    def heal(self, host: str) -> None: ...
+    def packet_loss(self, host: str, fraction: float) -> None: ...
+
+
+@dataclass
+class ChaosRun:
+    out: Path
+    run_args: list[str]  # the `swarm run` flags (scenario, robots, steps, seed, deadline...)
+    schedule: list[Fault]
+    network: Network | None = None
+    back_within: float = 5.0  # seconds a killed robot may take to be back
+    deadline: float = 2.0  # the world's lockstep deadline, for the stall check
+    log: list[dict[str, Any]] = field(default_factory=list)
+    command: list[str] | None = None  # how to start the swarm (default: `swarm run`), e.g. inside a namespace
+    paused: dict[Fault, int] = field(default_factory=dict)  # the pid each pause stopped, to continue that process
+
+    def _event(self, **event: Any) -> dict[str, Any]:
+        event.setdefault("t", time.time())
+        self.log.append(event)
+        with open(self.out / "chaos_log.jsonl", "a") as fh:
+            fh.write(json.dumps(event) + "\n")
+        return event
+
+    def pids(self) -> dict[str, int]:
+        return json.loads((self.out / "processes.json").read_text())["pids"]
+
+    # ----------------------------------------------------------------- running
+    def run(self, duration: float) -> dict[str, Any]:
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "chaos_log.jsonl").unlink(missing_ok=True)
+        (self.out / "chaos_schedule.json").write_text(json.dumps([asdict(f) for f in self.schedule], indent=1))
+        argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
+                                "--quiet"]
+        with open(self.out / "chaos_swarm.log", "wb") as fh:
+            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            self._wait_started(proc)
+            t0 = time.monotonic()
+            self._event(event="started", pids=self.pids())
+            pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
+            while pending or time.monotonic() - t0 < duration:
+                if proc.poll() is not None:
+                    self._event(event="swarm exited early", status=proc.returncode)
+                    break
+                pending.sort(key=lambda p: p[0])
+                if pending and time.monotonic() - t0 >= pending[0][0]:
+                    at, phase, fault = pending.pop(0)
+                    end = self._apply(fault) if phase == "begin" else self._undo(fault)
+                    if end:
+                        pending.append((at + fault.seconds, "end", fault))
+                time.sleep(0.02)
+            exits = self._stop_all(proc)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
+        report = self.check(exits, proc.returncode)
+        (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
+        return report
+
+    def _wait_started(self, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and proc.poll() is None:
+            if (self.out / "processes.json").exists() and (self.out / "metrics.csv").exists():
+                return
+            time.sleep(0.1)
+        raise RuntimeError(f"the swarm did not start; see {self.out / 'chaos_swarm.log'}")
+
+    def _apply(self, f: Fault) -> bool:
+        """Begin a fault; True when it has an end to undo later."""
+        if f.kind in ("kill-robot", "kill-world"):
+            pid = self.pids()[f.target]
+            _signal(pid, signal.SIGKILL)
+            _wait_gone(pid, 2.0)
+            self._event(event=f.kind, target=f.target, pid=pid, saved=self._saved(f.target))
+            return False
+        if f.kind == "pause-robot":
+            pid = self.pids()[f.target]
+            _signal(pid, signal.SIGSTOP)
+            self._event(event="pause", target=f.target, pid=pid)
+            self.paused[f] = pid
+            return True
+        if self.network is None:
+            self._event(event="skipped", kind=f.kind, target=f.target, why="no network adapter")
+            return False
+        if f.kind == "partition-host":
+            self.network.partition(f.target)
+        else:
+            self.network.packet_loss(f.target, f.amount)
+        self._event(event=f.kind, target=f.target, seconds=f.seconds, amount=f.amount)
+        return True
+
+    def _undo(self, f: Fault) -> bool:
+        if f.kind == "pause-robot":
+            _signal(self.paused.pop(f), signal.SIGCONT)
+            self._event(event="continue", target=f.target)
+        elif self.network is not None:
+            self.network.heal(f.target)
+            self._event(event="heal", target=f.target, kind=f.kind)
+        return False
+
+    def _saved(self, target: str) -> dict[str, Any] | None:
+        """The brain state a killed robot saved last: what it must resume with."""
+        if target == "world":
+            return None
+        try:
+            state = load_npz(self.out / "robots" / target / "brain.npz")
+        except StateError:
+            return None
+        meta = json.loads(str(state["meta"]))
+        return {"genome_sha256": genome_sha(state["genome"][0]), "generation": int(state["generation"][0]),
+                "births": len(meta["births"])}
+
+    def _stop_all(self, proc: subprocess.Popen) -> dict[str, float | None]:
+        """SIGTERM every robot, then the world; seconds each took to exit (None: still there after 10 s)."""
+        exits: dict[str, float | None] = {}
+        pids = self.pids()
+        robots = {name: pid for name, pid in pids.items() if name != "world"}
+        for group in (robots, {"world": pids["world"]}):
+            t0 = time.monotonic()
+            for pid in group.values():
+                _signal(pid, signal.SIGCONT)  # a paused process cannot handle SIGTERM
+                _signal(pid, signal.SIGTERM)
+            for name, pid in group.items():
+                exits[name] = time.monotonic() - t0 if _wait_gone(pid, 10.0) else None
+        self._event(event="stopped", exit_seconds=exits)
+        proc.wait(60)
+        return exits
+
+    # ----------------------------------------------------------------- checks
+    def check(self, exits: dict[str, float | None], status: int | None) -> dict[str, Any]:
+        summary = _read_json(self.out / "summary.json") or {}
+        members = _read_jsonl(self.out / "membership.jsonl")
+        kills = [e for e in self.log if e["event"] == "kill-robot"]
+        back = []
+        for k in kills:
+            joins = [m["t"] for m in members if m["robot"] == k["target"] and m["joined"] and m["t"] > k["t"]]
+            back.append(round(joins[0] - k["t"], 3) if joins else None)
+        pauses = []
+        for p in (e for e in self.log if e["event"] == "pause"):
+            cont = next((e["t"] for e in self.log if e["event"] == "continue" and e["target"] == p["target"]
+                         and e["t"] > p["t"]), None)
+            left = next((m["t"] for m in members if m["robot"] == p["target"] and not m["joined"] and m["t"] > p["t"]),
+                        None)
+            rejoin = next((m["t"] for m in members if m["robot"] == p["target"] and m["joined"] and cont
+                           and m["t"] > cont), None)
+            pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
+                           "back_after_continue": rejoin and cont and round(rejoin - cont, 3)})
+        genomes = self._genome_checks(kills)
+        lineage = {rid: problems for rid, problems in self._lineage_checks().items() if problems}
+        # lockstep: the longest wait for one tick's actions; real time: the latest a tick ran
+        stall = summary.get("tick_wait_max_ms", summary.get("lateness_max_ms"))
+        report = {
+            "swarm_status": status, "ticks_run": summary.get("ticks_run"), "final_tick": summary.get("final_tick"),
+            "world_resumes": summary.get("world_resumes"),
+            "restarts": summary.get("restarts"), "dead": summary.get("dead"), "tick_wait_max_ms": stall,
+            "kills": len(kills), "back_seconds": back, "pauses": pauses, "genomes_checked": len(genomes),
+            "genomes_lost": [g for g in genomes if not g["same"]], "lineage_problems": lineage,
+            "exit_seconds": exits,
+        }
+        report["ok"] = {
+            "completed": status == 0 and bool(summary),
+            "never_stalled": stall is not None and stall <= self.deadline * 1000 + SLACK_MS,
+            "killed_robots_back": all(b is not None and b <= self.back_within for b in back),
+            "no_genome_lost": not report["genomes_lost"] and len(genomes) == sum(1 for k in kills if k["saved"]),
+            "lineage_unbroken": not lineage,
+            "exits_within_2s": all(v is not None and v <= 2.0 for v in exits.values()),
+        }
+        report["passed"] = all(report["ok"].values())
+        return report
+
+    def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""
+        out = []
+        for rid in sorted({k["target"] for k in kills}):
+            resumed = [r for r in _read_jsonl(self.out / "robots" / rid / "status.jsonl") if r.get("resumed")]
+            mine = [k for k in kills if k["target"] == rid and k["saved"]]
+            for n, k in enumerate(mine):
+                row = resumed[n] if n < len(resumed) else None
+                got = genome_sha(np.array(row["genome"])) if row else None
+                out.append({"robot": rid, "kill_t": k["t"], "saved": k["saved"]["genome_sha256"], "resumed": got,
+                            "same": got == k["saved"]["genome_sha256"]})
+        return out
+
+    def _lineage_checks(self) -> dict[str, list[str]]:
+        problems: dict[str, list[str]] = {}
+        for folder in sorted((self.out / "robots").glob("*")):
+            info = _read_json(folder / "robot.json") or {}
+            index = int(folder.name.removeprefix("r"))
+            issues = []
+            for n, (tick, generation, mother, _father) in enumerate(info.get("births", []), start=1):
+                if generation != n:
+                    issues.append(f"birth {n} has generation {generation}")
+                if mother != f"r{index}.{generation - 1}":
+                    issues.append(f"generation {generation} (tick {tick}) was carried by {mother}")
+            problems[folder.name] = issues
+        return problems
+
+
+def genome_sha(genome: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(genome, dtype="<f8").tobytes()).hexdigest()
+
+
+def _signal(pid: int, sig: int) -> None:
+    try:
+        os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _wait_gone(pid: int, timeout: float) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                if fh.read().rsplit(")", 1)[-1].split()[0] == "Z":
+                    return True
+        except OSError:
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        return []
+    out = []
+    for line in lines:
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
