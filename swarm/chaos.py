@@ -191,6 +191,7 @@ class ChaosRun:
         """SIGTERM every robot, then the world; seconds each took to exit (None: still there after 10 s)."""
         exits: dict[str, float | None] = {}
         pids = self.pids()
+        self._event(event="stopping")
         robots = {name: pid for name, pid in pids.items() if name != "world"}
         for group in (robots, {"world": pids["world"]}):
             t0 = time.monotonic()
@@ -223,6 +224,12 @@ class ChaosRun:
             pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
                            "back_after_continue": rejoin and cont and round(rejoin - cont, 3)})
         genomes = self._genome_checks(kills)
+        stopping = next((e["t"] for e in self.log if e["event"] == "stopping"), float("inf"))
+        last_seen: dict[str, bool] = {}
+        for m in members:
+            if m["t"] < stopping:  # before the harness itself stopped the robots
+                last_seen[m["robot"]] = m["joined"]
+        missing_at_end = sorted(r for r, here in last_seen.items() if not here)
         lineage = {rid: problems for rid, problems in self._lineage_checks().items() if problems}
         # lockstep: the longest wait for one tick's actions; real time: the latest a tick ran
         stall = summary.get("tick_wait_max_ms", summary.get("lateness_max_ms"))
@@ -232,7 +239,7 @@ class ChaosRun:
             "restarts": summary.get("restarts"), "dead": summary.get("dead"), "tick_wait_max_ms": stall,
             "kills": len(kills), "back_seconds": back, "pauses": pauses, "genomes_checked": len(genomes),
             "genomes_lost": [g for g in genomes if not g["same"]], "lineage_problems": lineage,
-            "exit_seconds": exits,
+            "exit_seconds": exits, "missing_at_end": missing_at_end,
         }
         report["ok"] = {
             "completed": status == 0 and bool(summary),
@@ -240,6 +247,7 @@ class ChaosRun:
             "killed_robots_back": all(b is not None and b <= self.back_within for b in back),
             "no_genome_lost": not report["genomes_lost"] and len(genomes) == sum(1 for k in kills if k["saved"]),
             "lineage_unbroken": not lineage,
+            "every_robot_there_at_the_end": bool(last_seen) and not missing_at_end,
             "exits_within_2s": all(v is not None and v <= 2.0 for v in exits.values()),
         }
         report["passed"] = all(report["ok"].values())

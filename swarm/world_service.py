@@ -223,9 +223,9 @@ class WorldNode:
 
     async def _reconcile_membership(self, feed: Feed) -> None:
         """Ask which robot tokens are alive, now and then, and take back any robot the liveliness
-        stream lost. Zenoh 1.10 with our one-worker runtime can report a burst of spurious token
-        deletions (and miss the puts that follow) when a peer that was paused past its lease comes
-        back; without this, the world would park live robots for good (found by `swarm chaos`)."""
+        stream lost. A safety net: with our one-worker runtime, Zenoh 1.10 was seen to report a burst
+        of token deletions and puts for live peers when a peer paused past its lease came back; if a
+        put of such a burst were ever missed, a live robot would otherwise stay parked for good."""
         k, loop = self.keys, asyncio.get_running_loop()
         while True:
             await asyncio.sleep(RECONCILE_SECONDS)
