@@ -1,0 +1,44 @@
+"""Chaos over real processes: a supervised swarm under a seeded fault schedule loses nothing."""
+
+import json
+
+import pytest
+
+from swarm.chaos import ChaosRun, Fault, make_schedule
+
+ROBOTS = [f"r{i:02d}" for i in range(6)]
+
+
+def test_the_schedule_is_a_function_of_its_seed():
+    kw = dict(duration=120, robots=ROBOTS, kill_every=10, pause_every=40, kill_world_at=(60,), hosts=("h2", "h3"),
+              partition_every=50)
+    a, b, c = make_schedule(7, **kw), make_schedule(7, **kw), make_schedule(8, **kw)
+    assert a == b and a != c
+    kills = [f for f in a if f.kind == "kill-robot"]
+    assert [f.at for f in kills] == [10.0 * k for k in range(1, 12)]
+    assert {f.kind for f in a} == {"kill-robot", "pause-robot", "kill-world", "partition-host"}
+    assert all(f.target in ROBOTS for f in a if f.kind in ("kill-robot", "pause-robot"))
+
+
+@pytest.mark.slow
+def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
+    """50 s: a robot SIGKILLed every 8 s, one paused for 6 s, the world SIGKILLed once; then SIGTERM."""
+    lease_ms = 2000  # low, so a paused robot is noticed within the test (the default is 10 s)
+    deadline = 1.0  # seconds the lockstep world waits for a tick's actions
+    schedule = make_schedule(11, 50, ROBOTS, kill_every=8) + [
+        Fault(20.0, "pause-robot", "r02", seconds=6.0),  # longer than the lease: the robot must be seen to leave
+        Fault(35.0, "kill-world", "world"),
+    ]
+    swarm = ["--robots", "6", "--steps", "1000000", "--seed", "4", "--deadline", str(deadline),
+             "--lease-ms", str(lease_ms)]
+    run = ChaosRun(tmp_path / "chaos", swarm, sorted(schedule, key=lambda f: f.at), deadline=deadline)
+    report = run.run(50)
+    detail = json.dumps({k: report[k] for k in ("back_seconds", "pauses", "exit_seconds", "tick_wait_max_ms",
+                                                "genomes_lost", "lineage_problems", "missing_at_end")})
+    assert report["passed"], f"{report['ok']} {detail}"
+    assert report["kills"] == 6 and report["genomes_checked"] == 6, detail
+    assert report["world_resumes"] == 1 and report["restarts"] == 7
+    (pause,) = report["pauses"]
+    assert pause["absent_after"] <= lease_ms / 1000 + 0.5, detail  # 0.5 s: the lease's own check interval
+    assert pause["back_after_continue"] <= 1.0, detail
+    assert report["final_tick"] > report["ticks_run"] > 0  # the restarted world carried on from its checkpoint
