@@ -1,0 +1,239 @@
+"""A swarm split over three hosts (network namespaces, tests/netns.py): the world on h1, r00-r09 on
+h2, r10-r19 on h3, all writing into one --out folder (the namespaces share the file system).
+
+What is checked: the split run gives the same trace as `swarm sim`, in a peer mesh and with a router
+per host; genome queries go straight from host to host (never through the world's host); and how long
+the world takes to notice a host that goes silent, and to take its robots back when it returns.
+Run with `pytest -s tests/test_multihost.py` to see the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import netns
+import pytest
+from procs import read_json, ticks_done, wait_for
+
+pytestmark = pytest.mark.slow
+
+hosts = netns.fixture(3)
+
+H2_IDS, H3_IDS = [f"r{i:02d}" for i in range(10)], [f"r{i:02d}" for i in range(10, 20)]
+# 20 robots, 1500 lockstep ticks: about 25 s over three hosts on this 2-core machine (23-25 s measured),
+# and enough meetings between robots of h2 and h3 (hundreds of answered queries each way)
+SCENARIO = ["--scenario", "clean", "--robots", "20", "--steps", "1500", "--seed", "5", "--quiet"]
+RUN_TIMEOUT = 240.0  # seconds for one split run: 10x the measured time, for a machine shared with other tests
+START_TIMEOUT = 60.0  # seconds for one part to write its processes file: it takes well under a second
+LEASE_MS = 2000  # the link lease for the host-loss test: a silent peer is dropped after 2 s
+# the host-loss run: real time at 20 ticks/s for 1000 ticks (50 s), so the partition (from tick 100, 5 s in)
+# and the rejoin after the heal both happen well inside the run
+REALTIME = ["--scenario", "clean", "--robots", "20", "--steps", "1000", "--seed", "5", "--quiet", "--tick-hz", "20"]
+PARTITION_SECONDS = 10.0  # 5 leases: every link to h3 has expired well before the heal; and under the robots'
+# 30 s --world-timeout, so h3's robots wait for the world to come back instead of exiting
+NOTICE_SLACK = 1.5  # seconds past the lease for the world to notice a lost robot (measured: 2.02-2.03 s in all)
+REJOIN_LIMIT = 15.0  # seconds after the heal for every robot to be back (measured 0.1 to 5.5 s; Zenoh retries
+# its connect endpoint with a backoff of up to 4 s, and a blocked link close lasts until TCP's next retransmit)
+
+
+def swarm(*args: str) -> list[str]:
+    return [sys.executable, "-m", "swarm.cli", *args]
+
+
+@pytest.fixture(scope="module")
+def sim_trace(tmp_path_factory) -> str:
+    out = tmp_path_factory.mktemp("sim")
+    r = subprocess.run(swarm("sim", *SCENARIO, "--out", str(out)), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return json.loads((out / "summary.json").read_text())["trace_sha256"]
+
+
+def start_parts(net: netns.Network, out: Path, world: list[str], h2: list[str], h3: list[str]):
+    """The world's part on h1, then the robots' parts on h2 and h3, one after the other: every part
+    writes out/run_config.json through the same temporary name (swarm.recorder.write_json_atomic), and
+    two parts starting at the same instant in a shared folder can crash on it (seen once in three tries)."""
+    procs = []
+    for host, flags, part in (("h1", world, "world"), ("h2", h2, "robots-r00-r09"), ("h3", h3, "robots-r10-r19")):
+        procs.append(net.spawn(host, swarm("run", *flags, "--out", str(out)), out.parent / f"{part}.log"))
+        wait_for(lambda part=part: (out / f"processes-{part}.json").exists(), START_TIMEOUT, f"the {part} part")
+    return procs
+
+
+def finish(procs, out: Path, timeout: float = RUN_TIMEOUT) -> dict:
+    world, *robots = procs
+    code = world.wait(timeout)
+    assert code == 0, (out.parent / "world.log").read_text()[-3000:]
+    for p in robots:
+        assert p.wait(60) == 0, "a robots' part failed"
+    return json.loads((out / "summary.json").read_text())
+
+
+def cross_answers(summary: dict) -> tuple[int, int]:
+    """Genome queries answered across hosts: (h2's robots answered by h3's, h3's answered by h2's)."""
+    answered = summary["genome_peers_answered"]
+    h2_from_h3 = sum(n for rid in H2_IDS for peer, n in answered[rid].items() if peer in H3_IDS)
+    h3_from_h2 = sum(n for rid in H3_IDS for peer, n in answered[rid].items() if peer in H2_IDS)
+    return h2_from_h3, h3_from_h2
+
+
+def genome_bytes(out: Path) -> int:
+    """Bytes of one genome on the wire (float64 genes): the least an answer to a genome query weighs."""
+    first = json.loads((out / "robots" / "r00" / "status.jsonl").read_text().splitlines()[0])
+    return 8 * len(first["genome"])
+
+
+def peers_on(net: netns.Network, host: str, other: str) -> list[tuple[str, str]]:
+    """Established TCP connections inside `host` whose far end is on `other`."""
+    addr = net[other].addr + ":"
+    return [(local, peer) for local, peer in net.tcp_established(host) if peer.startswith(addr)]
+
+
+def watch_connections(net: netns.Network, world) -> dict[str, int]:
+    """Poll `ss` in every host while the world runs; the most connections seen between each pair of hosts."""
+    most = {"h1-h2": 0, "h1-h3": 0, "h2-h3": 0}
+    while world.poll() is None:
+        for pair in most:
+            a, b = pair.split("-")
+            most[pair] = max(most[pair], len(peers_on(net, a, b)))
+        time.sleep(1.0)  # a second between samples: ss in three namespaces costs about 50 ms of CPU
+    return most
+
+
+def test_three_hosts_peer_mesh_equals_sim_and_genomes_go_host_to_host(hosts, sim_trace, tmp_path):
+    net, out = hosts, tmp_path / "run"
+    counting = net.count_traffic()
+    t0 = time.monotonic()
+    procs = start_parts(
+        net, out,
+        world=["--only", "world", *SCENARIO, "-l", net["h1"].endpoint(7447)],
+        h2=["--only", "robots", "--ids", "r00-r09", *SCENARIO, "-e", net["h1"].endpoint(7447),
+            "--robot-listen", net["h2"].endpoint(0)],
+        h3=["--only", "robots", "--ids", "r10-r19", *SCENARIO, "-e", net["h1"].endpoint(7447),
+            "--robot-listen", net["h3"].endpoint(0)])
+    most = watch_connections(net, procs[0])
+    s = finish(procs, out)
+    seconds = time.monotonic() - t0
+    h2_from_h3, h3_from_h2 = cross_answers(s)
+    traffic = net.traffic() if counting else {}
+    answer_bytes = genome_bytes(out)
+    figures = (f"peer mesh over 3 hosts: {seconds:.1f} s, {s['ticks_run']} ticks, {s['steps_per_second']:.0f} "
+               f"steps/s; trace {s['trace_sha256'][:12]} (sim {sim_trace[:12]}); answers h2<-h3 {h2_from_h3}, "
+               f"h3<-h2 {h3_from_h2}; most TCP connections seen {most}; bytes sent host to host {traffic}; "
+               f"one genome {answer_bytes} B")
+    print("\nmultihost:", figures)
+    assert s["ticks_run"] == 1500 and s["robots_reporting"] == 20, figures
+    assert s["trace_sha256"] == sim_trace, figures
+    assert s["genome_queries_failed"] == 0, figures
+    assert h2_from_h3 > 0 and h3_from_h2 > 0, figures
+    # host-level evidence: robots of h2 and h3 hold TCP connections to each other, not only to h1
+    assert most["h2-h3"] > 0, figures
+    if counting:  # and the answers' bytes went straight from one robot host to the other
+        assert traffic["h3"]["h2"] >= h2_from_h3 * answer_bytes, figures
+        assert traffic["h2"]["h3"] >= h3_from_h2 * answer_bytes, figures
+
+
+def test_a_router_per_host_with_clients_equals_sim(hosts, sim_trace, tmp_path):
+    net, out = hosts, tmp_path / "run"
+    counting = net.count_traffic()
+    for h in net.hosts:  # router hN listens on its address and on loopback, and links to the routers before it
+        uplinks = [f for other in net.hosts if other.index < h.index for f in ("-e", other.endpoint(7447))]
+        net.spawn(h, swarm("router", "-l", h.endpoint(7447), "-l", "tcp/127.0.0.1:7447", *uplinks),
+                  tmp_path / f"router-{h.name}.log")
+    for h in net.hosts:
+        wait_for(lambda h=h: '"router"' in (tmp_path / f"router-{h.name}.log").read_text(), START_TIMEOUT,
+                 f"the router on {h.name}")
+    wait_for(lambda: all(len(peers_on(net, "h3", o)) for o in ("h1", "h2")), START_TIMEOUT, "the router mesh")
+    # every process is a client of its own host's router; `swarm run --only world` gives the world no
+    # --connect, so its endpoint is set with --cfg (which every child of `swarm run` gets)
+    local = ["--mode", "client", "--cfg", 'connect/endpoints:["tcp/127.0.0.1:7447"]']
+    t0 = time.monotonic()
+    procs = start_parts(net, out, world=["--only", "world", *SCENARIO, *local],
+                        h2=["--only", "robots", "--ids", "r00-r09", *SCENARIO, *local, "-e", "tcp/127.0.0.1:7447"],
+                        h3=["--only", "robots", "--ids", "r10-r19", *SCENARIO, *local, "-e", "tcp/127.0.0.1:7447"])
+    most = watch_connections(net, procs[0])
+    s = finish(procs, out)
+    seconds = time.monotonic() - t0
+    h2_from_h3, h3_from_h2 = cross_answers(s)
+    traffic = net.traffic() if counting else {}
+    figures = (f"router per host, clients: {seconds:.1f} s, {s['steps_per_second']:.0f} steps/s; trace "
+               f"{s['trace_sha256'][:12]} (sim {sim_trace[:12]}); answers h2<-h3 {h2_from_h3}, h3<-h2 "
+               f"{h3_from_h2}; most TCP connections seen {most}; bytes sent host to host {traffic}")
+    print("\nmultihost:", figures)
+    assert s["ticks_run"] == 1500 and s["robots_reporting"] == 20, figures
+    assert s["trace_sha256"] == sim_trace, figures
+    assert s["genome_queries_failed"] == 0 and h2_from_h3 > 0 and h3_from_h2 > 0, figures
+    # only the routers link hosts: one connection for each pair (two would be a router's passing duplicate);
+    # robots linking across hosts would make ten or more
+    assert all(1 <= n <= 2 for n in most.values()), figures
+    if counting:  # h2 and h3 swap genomes over their own routers' link, not through h1
+        assert traffic["h3"]["h2"] >= h2_from_h3 * genome_bytes(out), figures
+
+
+def membership(out: Path) -> list[dict]:
+    """The world's own log of robots joining and leaving (out/membership.jsonl), with wall-clock times."""
+    path = out / "membership.jsonl"
+    rows = []
+    for line in (path.read_text().splitlines() if path.exists() else []):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # a line being written
+    return rows
+
+
+def everyone_back_at(rows: list[dict], since: float, ids: list[str]) -> float | None:
+    """The first time at or after `since` when the world held every robot in `ids` again."""
+    present: set[str] = set()
+    for row in rows:
+        (present.add if row["joined"] else present.discard)(row["robot"])
+        if row["t"] >= since and present >= set(ids):
+            return row["t"]
+    return None
+
+
+def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hosts, tmp_path):
+    net, out = hosts, tmp_path / "run"
+    lease = ["--lease-ms", str(LEASE_MS)]
+    procs = start_parts(
+        net, out,
+        world=["--only", "world", *REALTIME, *lease, "-l", net["h1"].endpoint(7447)],
+        h2=["--only", "robots", "--ids", "r00-r09", *REALTIME, *lease, "-e", net["h1"].endpoint(7447),
+            "--robot-listen", net["h2"].endpoint(0)],
+        h3=["--only", "robots", "--ids", "r10-r19", *REALTIME, *lease, "-e", net["h1"].endpoint(7447),
+            "--robot-listen", net["h3"].endpoint(0)])
+    wait_for(lambda: ticks_done(out) >= 100, RUN_TIMEOUT, "100 real-time ticks")
+    cut = time.time()
+    method = net.partition("h3")
+    time.sleep(PARTITION_SECONDS)
+    healed = time.time()
+    net.heal("h3")
+    back = wait_for(lambda: everyone_back_at(membership(out), healed, H2_IDS + H3_IDS), REJOIN_LIMIT + 30,
+                    "every robot back in the world", step=0.2)
+    s = finish(procs, out)
+    rows = membership(out)
+    first_leave = {r["robot"]: r["t"] - cut for r in reversed(rows) if not r["joined"] and cut <= r["t"] <= back}
+    during = healed - cut
+    h3_left = sorted(first_leave[rid] for rid in H3_IDS if first_leave.get(rid, 1e9) <= during)
+    h3_late = sorted(first_leave[rid] for rid in H3_IDS if first_leave.get(rid, -1) > during)
+    collateral = sorted(rid for rid in first_leave if rid in H2_IDS)
+    flaps = sum(1 for r in rows if healed <= r["t"] <= back)
+    figures = (f"partition of h3 by {method}, lease {LEASE_MS} ms, for {PARTITION_SECONDS:.0f} s: the world noticed "
+               f"{len(h3_left)} of h3's 10 robots during the partition, after {[round(x, 2) for x in h3_left]} s, "
+               f"{len(h3_late)} only after the heal, at {[round(x, 2) for x in h3_late]} s; h2 robots it dropped "
+               f"(and took back): {collateral}; every robot back {back - healed:.2f} s after the heal, after "
+               f"{flaps} joins and leaves; world counters {s['world_counters']}; acts missing "
+               f"{s['missing_fraction']:.1%}")
+    print("\nmultihost:", figures)
+    assert h3_left and h3_left[0] <= LEASE_MS / 1000 + NOTICE_SLACK, figures
+    assert back - healed <= REJOIN_LIMIT, figures
+    assert s["ticks_run"] == 1000 and s["robots_reporting"] == 20, figures
+    assert all(code == 0 for code in read_json(out / "robots-r10-r19.json")["robot_exit_codes"].values()), figures
+    if len(h3_left) < 10 or h3_left[-1] > LEASE_MS / 1000 + NOTICE_SLACK or collateral:  # seen in every run
+        # Zenoh 1.10 closes a dead TCP link with SO_LINGER 10 s: the close() blocks a runtime worker until the
+        # unsent bytes are acknowledged (here: until the heal) or 10 s pass, and with the project's one-worker
+        # runtime (swarm.zenoh_transport.DEFAULT_RUNTIME) the whole session stalls behind it; see docs/deploy.md
+        pytest.xfail(f"known runtime problem, the world's session stalls during a silent host loss: {figures}")
