@@ -146,8 +146,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(f"--ids: {exc}") from None
     flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
+    if args.router and args.only != "all":
+        raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
-                  zenoh_flags=tuple(child_zenoh_flags(args)))
+                  zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
                            window=args.restart_window)
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
@@ -285,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ids", help="with --only robots: which robots, e.g. r00-r09 or r00,r03 (default: all)")
     p.add_argument("--robot-listen", default="tcp/127.0.0.1:0", metavar="ENDPOINT",
                    help="where each robot listens for its peers; across hosts tcp/<this host's address>:0")
+    p.add_argument("--router", action="store_true",
+                   help="a Zenoh router on --listen, the world and robots its clients (for large swarms)")
     p.add_argument("--restart", choices=["on-failure", "never"], default="on-failure",
                    help="restart a process that fails (default: on-failure)")
     p.add_argument("--max-restarts", type=_positive, default=5, help="restarts per process within --restart-window")

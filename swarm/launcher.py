@@ -43,11 +43,22 @@ class Network:
     connect: tuple[str, ...] = ()  # where robots connect (default: the world's listen endpoints)
     robot_listen: str = "tcp/127.0.0.1:0"  # across hosts: tcp/<this host's address>:0
     zenoh_flags: tuple[str, ...] = ()  # -c FILE, --cfg KEY:VALUE, --lease-ms, --mode: for every child
+    router: bool = False  # a Zenoh router on world_listen, the world and every robot its clients
 
     def resolved(self) -> Network:
         listen = self.world_listen or (f"tcp/127.0.0.1:{free_port()}",)
         connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
-        return Network(listen, connect, self.robot_listen, self.zenoh_flags)
+        return Network(listen, connect, self.robot_listen, self.zenoh_flags, self.router)
+
+    def world_flags(self) -> list[str]:
+        if self.router:
+            return ["--mode", "client", *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
+        return [*[f for e in self.world_listen for f in ("--listen", e)], *self.zenoh_flags]
+
+    def robot_flags(self) -> list[str]:
+        if self.router:
+            return ["--mode", "client", *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
+        return [*[f for e in self.connect for f in ("--connect", e)], "--listen", self.robot_listen, *self.zenoh_flags]
 
 
 @dataclass
@@ -110,16 +121,17 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         signal.signal(s, interrupted)
     world = None
     try:
+        if net.router:
+            sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
+                                            *net.zenoh_flags))
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               *[f for e in net.world_listen for f in ("--listen", e)], "--quiet",
-                               *net.zenoh_flags, *(world_flags or []))
+                               "--quiet", *net.world_flags(), *(world_flags or []))
             world = sup.spawn("world", argv, argv + ["--resume"])
         robots = []
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               *[f for e in net.connect for f in ("--connect", e)], "--listen", net.robot_listen,
-                               "--state-dir", str(out / "robots" / rid), *net.zenoh_flags)
+                               "--state-dir", str(out / "robots" / rid), *net.robot_flags())
             robots.append(sup.spawn(rid, argv, argv + ["--resume"]))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()

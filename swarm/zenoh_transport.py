@@ -76,7 +76,8 @@ def config_from_args(args: argparse.Namespace):
             conf.insert_json5("mode", json.dumps(args.mode or getattr(args, "mode_default", "peer")))
         if not args.config or args.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
-        listen = args.listen if args.listen is not None else (None if args.config else args._listen_default)
+        default_listen = None if args.config or args.mode == "client" else args._listen_default  # clients dial
+        listen = args.listen if args.listen is not None else default_listen
         if listen:
             conf.insert_json5("listen/endpoints", json.dumps(listen))
         if args.connect:

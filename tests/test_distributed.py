@@ -122,3 +122,18 @@ def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_pat
     assert s["steps_per_second"] <= 20 * 1.05  # real time never runs ahead of the clock
     assert 0 <= s["missing_fraction"] <= 1 and s["lateness_p99_ms"] >= s["lateness_p50_ms"] >= 0
     assert s["world_counters"]["acts"] + s["world_counters"]["acts_missing"] >= 5 * 100 * 0.9
+
+
+def test_run_through_a_local_router_equals_sim(tmp_path):
+    """--router: the world and every robot are clients of one Zenoh router (no peer mesh), same result."""
+    args = ["--robots", "6", "--steps", "400", "--seed", "2", "--quiet"]
+    sim = swarm_cmd("sim", *args, "--out", str(tmp_path / "sim"))
+    subprocess.run(sim, check=True, capture_output=True, timeout=300)
+    run = subprocess.run(swarm_cmd("run", "--router", *args, "--out", str(tmp_path / "run")), capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
+    s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
+    assert s_run["trace_sha256"] == s_sim["trace_sha256"]
+    assert s_run["processes"] == 8 and s_run["supervision"]["router"]["restarts"] == 0
+    assert s_run["genome_queries_failed"] == 0
