@@ -18,20 +18,21 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bare_harness import measure as measure_bare  # noqa: E402
 
-from swarm.launcher import run_swarm  # noqa: E402
+from swarm.launcher import Network, run_swarm  # noqa: E402
 from swarm.params import BrainParams  # noqa: E402
 from swarm.runconfig import RunSpec  # noqa: E402
 from worldsim.scenario import load_scenario  # noqa: E402
 
 
-def measure_full(robots: int, ticks: int, seed: int = 1) -> dict:
+def measure_full(robots: int, ticks: int, seed: int = 1, router: bool = False) -> dict:
     spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
     with tempfile.TemporaryDirectory() as tmp:
-        s = run_swarm(spec, Path(tmp) / "run")
+        s = run_swarm(spec, Path(tmp) / "run", net=Network(router=router))
     return {"steps_per_second": s["steps_per_second"], "robot_rss_mb_max": s["robot_rss_mb_max"],
             "robot_rss_mb_mean": s["robot_rss_mb_mean"], "world_rss_mb": s["world_rss_mb"],
             "tick_wait_p50_ms": s["tick_wait_p50_ms"], "tick_wait_p99_ms": s["tick_wait_p99_ms"],
-            "acts_missing": s["world_counters"]["acts_missing"]}
+            "acts_missing": s["world_counters"]["acts_missing"], "queries_failed": s["genome_queries_failed"],
+            "queries_made": sum(s["genome_queries_made"].values())}
 
 
 def main() -> int:
@@ -39,20 +40,24 @@ def main() -> int:
     p.add_argument("--robots", default="20,50,100")
     p.add_argument("--ticks", type=int, default=2000)
     p.add_argument("--json", type=Path, help="also write the rows to this file")
+    p.add_argument("--topologies", default="mesh", help="mesh (peer to peer), router (all clients of one "
+                   "router), or both: mesh,router")
     args = p.parse_args()
     rows = []
-    print(f"{'robots':>6} {'bare st/s':>10} {'full st/s':>10} {'ratio':>6} {'p50 ms':>7} {'p99 ms':>7} "
-          f"{'robot RSS MB (max/mean)':>24} {'world RSS':>9}")
+    print(f"{'robots':>6} {'topology':>8} {'bare st/s':>10} {'full st/s':>10} {'ratio':>6} {'p50 ms':>7} "
+          f"{'p99 ms':>7} {'robot RSS MB (max/mean)':>24} {'world RSS':>9} {'queries failed':>15}")
+    topologies = args.topologies.split(",")
     for n in [int(x) for x in args.robots.split(",")]:
         bare = measure_bare(n, args.ticks)
-        full = measure_full(n, args.ticks)
-        row = {"robots": n, "bare_steps_per_second": bare["steps_per_second"], **full,
-               "ratio": full["steps_per_second"] / bare["steps_per_second"]}
-        rows.append(row)
-        print(f"{n:>6} {row['bare_steps_per_second']:>10.0f} {row['steps_per_second']:>10.0f} {row['ratio']:>6.2f} "
-              f"{row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
-              f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f}",
-              flush=True)
+        for topology in topologies:
+            full = measure_full(n, args.ticks, router=topology == "router")
+            row = {"robots": n, "topology": topology, "bare_steps_per_second": bare["steps_per_second"], **full,
+                   "ratio": full["steps_per_second"] / bare["steps_per_second"]}
+            rows.append(row)
+            print(f"{n:>6} {topology:>8} {row['bare_steps_per_second']:>10.1f} {row['steps_per_second']:>10.1f} "
+                  f"{row['ratio']:>6.2f} {row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
+                  f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f} "
+                  f"{row['queries_failed']:>6} / {row['queries_made']:<6}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

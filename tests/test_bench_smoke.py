@@ -21,7 +21,9 @@ def test_embedded_bench_prints_steps_per_second():
 @pytest.mark.slow
 def test_distributed_bench_prints_both_harnesses(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",
-                        "--ticks", "200"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+                        "--ticks", "200", "--topologies", "mesh,router"], capture_output=True, text=True, timeout=600,
+                       cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    row = r.stdout.splitlines()[1].split()
-    assert row[0] == "5" and float(row[1]) > 0 and float(row[2]) > 0
+    rows = [line.split() for line in r.stdout.splitlines()[1:]]
+    assert [row[:2] for row in rows] == [["5", "mesh"], ["5", "router"]]
+    assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows)
