@@ -36,7 +36,7 @@ REALTIME = ["--scenario", "clean", "--robots", "20", "--steps", "1000", "--seed"
 PARTITION_SECONDS = 10.0  # 5 leases: every link to h3 has expired well before the heal; and under the robots'
 # 30 s --world-timeout, so h3's robots wait for the world to come back instead of exiting
 NOTICE_SLACK = 1.5  # seconds past the lease for the world to notice a lost robot (measured: 2.02-2.03 s in all)
-REJOIN_LIMIT = 15.0  # seconds after the heal for every robot to be back (measured 0.1 to 5.5 s; Zenoh retries
+REJOIN_LIMIT = 15.0  # seconds after the heal for every robot to be back (measured 3.7 to 5.7 s; Zenoh retries
 # its connect endpoint with a backoff of up to 4 s, and a blocked link close lasts until TCP's next retransmit)
 
 
