@@ -76,6 +76,11 @@ def config_from_args(args: argparse.Namespace):
             conf.insert_json5("mode", json.dumps(args.mode or getattr(args, "mode_default", "peer")))
         if not args.config or args.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
+        if not args.config:
+            # No shared memory: our payloads are under Zenoh's SHM size threshold anyway, and a process
+            # that receives over SHM keeps each local sender's segment (about 20 MB) mapped for the rest
+            # of its life (eclipse-zenoh 1.10, zenoh#2787): any local peer sending big payloads would cost that.
+            conf.insert_json5("transport/shared_memory/enabled", "false")
         default_listen = None if args.config or args.mode == "client" else args._listen_default  # clients dial
         listen = args.listen if args.listen is not None else default_listen
         if listen:
