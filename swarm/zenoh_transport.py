@@ -15,10 +15,16 @@ from typing import Any
 
 from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Reply, SampleCallback, Transport
 
-# One app worker thread and replies handled on the app thread: on 2 cores this halves the
-# per-message CPU cost and doubles lockstep throughput (measured by bench/bench_distributed.py).
-DEFAULT_RUNTIME = "(app: (worker_threads: 1), rx: (handover: app), tx: (handover: app), net: (handover: app), " \
-                  "acc: (handover: app))"
+# One app worker thread, with transmit, network and accept work handed over to it: on 2 cores this
+# halves the per-message CPU cost and doubles lockstep throughput (bench/bench_distributed.py).
+# Receive work keeps a pool of its own: Zenoh 1.10 closes a dead TCP link with SO_LINGER 10 s, and
+# the close blocks the receive worker that runs it until the peer acknowledges or 10 s pass. With
+# one worker, one silently lost host stalled the whole session; with a pool, each dying link holds
+# one worker and the others carry on. Size it at least to the number of peers one host can lose at
+# once (here: the robots of the largest host); tests/test_multihost.py partitions 10 at a time.
+RX_WORKERS = 16
+DEFAULT_RUNTIME = f"(app: (worker_threads: 1), rx: (worker_threads: {RX_WORKERS}), tx: (handover: app), " \
+                  "net: (handover: app), acc: (handover: app))"
 
 
 class ZenohConfigError(ValueError):

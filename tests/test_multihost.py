@@ -33,11 +33,11 @@ LEASE_MS = 2000  # the link lease for the host-loss test: a silent peer is dropp
 # the host-loss run: real time at 20 ticks/s for 1000 ticks (50 s), so the partition (from tick 100, 5 s in)
 # and the rejoin after the heal both happen well inside the run
 REALTIME = ["--scenario", "clean", "--robots", "20", "--steps", "1000", "--seed", "5", "--quiet", "--tick-hz", "20"]
-PARTITION_SECONDS = 10.0  # 5 leases: every link to h3 has expired well before the heal; and under the robots'
-# 30 s --world-timeout, so h3's robots wait for the world to come back instead of exiting
+PARTITION_SECONDS = 15.0  # the chaos issue's 15 s: 7 leases, so every link to h3 has expired well before the heal;
+# and under the robots' 30 s --world-timeout, so h3's robots wait for the world to come back instead of exiting
 NOTICE_SLACK = 1.5  # seconds past the lease for the world to notice a lost robot (measured: 2.02-2.03 s in all)
-REJOIN_LIMIT = 15.0  # seconds after the heal for every robot to be back (measured 3.7 to 5.7 s; Zenoh retries
-# its connect endpoint with a backoff of up to 4 s, and a blocked link close lasts until TCP's next retransmit)
+REJOIN_LIMIT = 5.0  # seconds after the heal for every robot to be back (the chaos issue's aim; measured 0.2 s
+# with a pool of receive workers; Zenoh retries its connect endpoint with a backoff of up to 4 s)
 
 
 def swarm(*args: str) -> list[str]:
@@ -237,8 +237,8 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
     assert back - healed <= REJOIN_LIMIT, figures
     assert s["ticks_run"] == 1000 and s["robots_reporting"] == 20, figures
     assert all(code == 0 for code in read_json(out / "robots-r10-r19.json")["robot_exit_codes"].values()), figures
-    if len(h3_left) < 10 or h3_left[-1] > LEASE_MS / 1000 + NOTICE_SLACK or collateral:  # seen in every run
-        # Zenoh 1.10 closes a dead TCP link with SO_LINGER 10 s: the close() blocks a runtime worker until the
-        # unsent bytes are acknowledged (here: until the heal) or 10 s pass, and with the project's one-worker
-        # runtime (swarm.zenoh_transport.DEFAULT_RUNTIME) the whole session stalls behind it; see docs/deploy.md
-        pytest.xfail(f"known runtime problem, the world's session stalls during a silent host loss: {figures}")
+    # every robot of h3 noticed at the lease, and the others kept working: no robot of h2 dropped. Before the
+    # receive pool (swarm.zenoh_transport.RX_WORKERS), Zenoh's 10 s SO_LINGER close of each dead link blocked
+    # the one runtime worker: the world noticed 1 or 2 of h3's robots and dropped h2's too (docs/deploy.md)
+    assert len(h3_left) == 10 and h3_left[-1] <= LEASE_MS / 1000 + NOTICE_SLACK, figures
+    assert not collateral, figures
