@@ -33,7 +33,12 @@ from typing import Any
 import numpy as np
 
 from swarm import malformed, wire
-from swarm.zenoh_transport import add_zenoh_arguments, config_from_args, tune_runtime
+from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
+
+tune_runtime()  # before zenoh is imported: the runtime reads its settings once
+import zenoh  # noqa: E402  (the injector talks Zenoh itself: blocking puts, raw queries)
+
+BLOCK = zenoh.CongestionControl.BLOCK  # wait for room in Zenoh's queues rather than drop a payload
 
 UNKNOWN_ROBOTS = ("u0", "r9999", "zz_top")  # act keys of robots no swarm of ours has
 LIVE_TOKENS = 4  # bad tokens alive at once: each lives ~LIVE_TOKENS / rate seconds, long enough to be seen
@@ -67,7 +72,7 @@ class Fake:
 
 
 class Injector:
-    def __init__(self, transport: Any, args: argparse.Namespace):
+    def __init__(self, transport: ZenohTransport, args: argparse.Namespace):
         self.t, self.args = transport, args
         self.keys = wire.Keys(args.swarm)
         self.rng = np.random.default_rng(args.seed)
@@ -83,6 +88,7 @@ class Injector:
         self._tokens: deque[Any] = deque()
         self._handles: list[Any] = []
         self._queryables: list[Any] = []  # left to the session's close: see close()
+        self._publishers: list[Any] = []
 
     # ----------------------------------------------------------------- discovery
     def discover(self) -> list[str]:
@@ -142,11 +148,14 @@ class Injector:
                     continue  # the target asks its peers, not itself
                 fake = Fake(k.genome(peer), malformed.public_maker(rng, peer, genes), n)
                 self.fakes[peer] = fake
-                self._queryables.append(self.t.queryable(fake.key, self._fake_queue(fake)))
+                handler = zenoh.handlers.Callback(self._fake_queue(fake), indirect=False)
+                self._queryables.append(self.t.session.declare_queryable(fake.key, handler))
             threading.Thread(target=self._answer_fakes, daemon=True).start()
 
     def _put_stream(self, key: str, maker: malformed.Maker) -> None:
-        put = self.t.publisher(key)
+        pub = self.t.session.declare_publisher(key, congestion_control=BLOCK)  # none dropped on our side
+        self._publishers.append(pub)
+        put = pub.put
 
         def send() -> str:
             kind, raw = maker.make()
@@ -196,7 +205,7 @@ class Injector:
             fake, q = self._fake_queries.get()
             try:
                 try:
-                    tick = wire.parse_query_tick(q.parameters)
+                    tick = wire.parse_query_tick(str(q.parameters))
                 except wire.WireError:
                     tick = None
                 budget = min(self.args.replies_per_query, fake.count - fake.sent) if tick is not None else 0
@@ -204,13 +213,13 @@ class Injector:
                     fake.queries += 1
                 for _ in range(budget):
                     kind, raw = fake.maker.make()
-                    q.reply(q.key, raw)
+                    q.reply(q.key_expr, raw, congestion_control=BLOCK)
                     fake.sent += 1
                     fake.kinds[kind] += 1
             except Exception as exc:  # a query that timed out meanwhile: the asker no longer wants replies
                 print(f"injector: reply on {fake.key} failed: {exc}", file=sys.stderr)
             finally:
-                q.finish()
+                q.drop()  # the last reply: the asker's get returns once every queryable is done
 
     # ----------------------------------------------------------------- run
     def run(self) -> dict[str, Any]:
@@ -273,6 +282,8 @@ class Injector:
         removes them cleanly."""
         for h in reversed(self._handles):
             h.close()
+        for pub in self._publishers:
+            pub.undeclare()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -298,9 +309,6 @@ def main(argv: list[str] | None = None) -> int:
     if bad or args.count < 0 or args.rate <= 0 or args.replies_per_query < 1:
         print(f"injector: bad arguments ({', '.join(bad) or 'count, rate or replies'})", file=sys.stderr)
         return 2
-    tune_runtime()
-    from swarm.zenoh_transport import ZenohTransport
-
     transport = ZenohTransport(config_from_args(args))
     injector = Injector(transport, args)
     for sig in (signal.SIGINT, signal.SIGTERM):
