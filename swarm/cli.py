@@ -191,6 +191,27 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     return 0 if report["passed"] else 1
 
 
+def cmd_merge(args: argparse.Namespace) -> int:
+    from swarm import wire
+    from swarm.merge import merge_run
+    from swarm.report import draw_report
+    from swarm.runconfig import load_run_config
+
+    out = args.folder
+    if not (out / "summary.json").exists():
+        raise UsageError(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
+    spec = load_run_config(out / "run_config.json")
+    ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
+    summary = merge_run(out, spec, ids)
+    draw_report(out)
+    print(summary_line(summary, out))
+    if missing:
+        print(f"note: no folder yet for {len(missing)} robots ({', '.join(missing[:5])}...): copy robots/<id>/ "
+              "from their hosts and merge again", file=sys.stderr)
+    return 0
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from swarm.processes import router_main
 
@@ -336,6 +357,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
     p.add_argument("--jobs", type=_positive, help="parallel runs (default: one per core)")
     p.set_defaults(func=cmd_sweep)
+    p = sub.add_parser("merge", help="merge robots' folders (robots/<id>/, copied from their hosts) into a run")
+    p.add_argument("folder", type=Path, help="the run folder of the world's part")
+    p.set_defaults(func=cmd_merge)
     p = sub.add_parser("report", help="redraw the plots of a run folder")
     p.add_argument("folder", type=Path)
     p.set_defaults(func=cmd_report)

@@ -50,14 +50,24 @@ class Network:
         connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
         return Network(listen, connect, self.robot_listen, self.zenoh_flags, self.router)
 
+    @property
+    def client(self) -> bool:
+        """The world and robots dial a router (theirs, or one per host) instead of meshing."""
+        flags = list(self.zenoh_flags)
+        return self.router or any(a == "--mode" and b == "client" for a, b in zip(flags, flags[1:], strict=False))
+
+    def _client_flags(self) -> list[str]:
+        mode = ["--mode", "client"] if self.router else []  # else --mode client is in zenoh_flags already
+        return [*mode, *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
+
     def world_flags(self) -> list[str]:
-        if self.router:
-            return ["--mode", "client", *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
+        if self.client:
+            return self._client_flags()
         return [*[f for e in self.world_listen for f in ("--listen", e)], *self.zenoh_flags]
 
     def robot_flags(self) -> list[str]:
-        if self.router:
-            return ["--mode", "client", *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
+        if self.client:
+            return self._client_flags()
         return [*[f for e in self.connect for f in ("--connect", e)], "--listen", self.robot_listen, *self.zenoh_flags]
 
 

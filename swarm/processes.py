@@ -89,7 +89,7 @@ def robot_main(args: argparse.Namespace) -> int:
     tune_runtime()
     from swarm import wire
     from swarm.brain import Body, Brains
-    from swarm.robot_service import RobotConfig, RobotNode
+    from swarm.robot_service import WORLD_LOST, RobotConfig, RobotNode
 
     spec = spec_from_args(args)
     try:
@@ -107,7 +107,16 @@ def robot_main(args: argparse.Namespace) -> int:
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
                       world_timeout=args.world_timeout, query_timeout=args.query_timeout,
                       persist_every=args.persist_every, resume=args.resume)
-    asyncio.run(_serve(lambda transport: RobotNode(transport, brains, cfg), args))
+    nodes: list[RobotNode] = []
+
+    def factory(transport):
+        nodes.append(RobotNode(transport, brains, cfg))
+        return nodes[-1]
+
+    asyncio.run(_serve(factory, args))
+    if nodes and nodes[0].gave_up:
+        print(f"{rid}: no world for {cfg.world_timeout:.0f} s; exiting with status {WORLD_LOST}", file=sys.stderr)
+        return WORLD_LOST
     return 0
 
 

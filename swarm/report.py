@@ -65,6 +65,8 @@ def plot_arena(folder: Path, which: str) -> Path:
     plt = _plt()
     snap = np.load(folder / f"arena_{which}.npz")
     dirt, pos, species = snap["dirt"], snap["pos"], snap["species"]
+    if species.size != len(pos):  # robots' folders not merged in (yet): species unknown, one colour
+        species = np.zeros(len(pos), dtype=np.int64)
     d_max = float(snap["d_max"])
     h, w = dirt.shape
     fig, ax = plt.subplots(figsize=(6.4, 6.4 * h / w + 0.6))
@@ -84,7 +86,7 @@ def plot_arena(folder: Path, which: str) -> Path:
                        linewidths=0.8, label=label if two_tools else None)
     if two_tools:
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
-    n_species = int(species.max() + 1) if species.size else 0
+    n_species = int(snap["species"].max() + 1) if snap["species"].size else 0
     ax.set_title(f"step {int(snap['tick'])}: {n_species} species, mean dirt {np.nanmean(dirt):.1f} a cell")
     ax.set_xlim(0, w)
     ax.set_ylim(0, h)

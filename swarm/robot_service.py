@@ -23,6 +23,7 @@ from swarm.transport import Inbox, Query, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 BRAIN_STATE = "brain.npz"
+WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
 
 
 @dataclass
@@ -58,6 +59,7 @@ class RobotNode:
         self.stopping = asyncio.Event()
         self.world_alive = False
         self._handles: list[Any] = []
+        self.gave_up = False  # no world and no frame for world_timeout seconds
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
         self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
@@ -167,6 +169,7 @@ class RobotNode:
             if self.counters["frames"] != last_frames or self.world_alive:
                 last_frames, quiet_since = self.counters["frames"], now
             elif now - quiet_since > self.cfg.world_timeout:
+                self.gave_up = True  # the process exits with WORLD_LOST: a supervisor restarts it
                 self.stop()
                 return
 

@@ -137,3 +137,12 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     assert s_run["trace_sha256"] == s_sim["trace_sha256"]
     assert s_run["processes"] == 8 and s_run["supervision"]["router"]["restarts"] == 0
     assert s_run["genome_queries_failed"] == 0
+    # swarm merge: the robots' folders gathered later (hosts without a shared file system) fill the run in
+    robots = tmp_path / "run" / "robots"
+    robots.rename(tmp_path / "elsewhere")
+    assert subprocess.run(swarm_cmd("merge", str(tmp_path / "run")), capture_output=True).returncode == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["robots_reporting"] == 0
+    (tmp_path / "elsewhere").rename(robots)
+    assert subprocess.run(swarm_cmd("merge", str(tmp_path / "run")), capture_output=True).returncode == 0
+    merged = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert merged["robots_reporting"] == 6 and merged["species_sizes"] == s_sim["species_sizes"]
