@@ -149,7 +149,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
-                  zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router)
+                  zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
                            window=args.restart_window)
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
@@ -310,6 +310,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where each robot listens for its peers; across hosts tcp/<this host's address>:0")
     p.add_argument("--router", action="store_true",
                    help="a Zenoh router on --listen, the world and robots its clients (for large swarms)")
+    p.add_argument("--tls-dir", type=Path, metavar="DIR",
+                   help="mutual TLS: each process presents DIR/<its name>/cert.pem, signed by DIR/ca.pem "
+                   "(deploy/make-test-ca.sh makes such a folder)")
     p.add_argument("--restart", choices=["on-failure", "never"], default="on-failure",
                    help="restart a process that fails (default: on-failure)")
     p.add_argument("--max-restarts", type=_positive, default=5, help="restarts per process within --restart-window")

@@ -44,11 +44,33 @@ class Network:
     robot_listen: str = "tcp/127.0.0.1:0"  # across hosts: tcp/<this host's address>:0
     zenoh_flags: tuple[str, ...] = ()  # -c FILE, --cfg KEY:VALUE, --lease-ms, --mode: for every child
     router: bool = False  # a Zenoh router on world_listen, the world and every robot its clients
+    tls_dir: Path | None = None  # mutual TLS: DIR/ca.pem and DIR/<process name>/{cert,key}.pem
 
     def resolved(self) -> Network:
-        listen = self.world_listen or (f"tcp/127.0.0.1:{free_port()}",)
+        scheme = "tls" if self.tls_dir else "tcp"
+        listen = self.world_listen or (f"{scheme}/127.0.0.1:{free_port()}",)
         connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
-        return Network(listen, connect, self.robot_listen, self.zenoh_flags, self.router)
+        robot_listen = self.robot_listen.replace("tcp/", "tls/", 1) if self.tls_dir else self.robot_listen
+        return Network(listen, connect, robot_listen, self.zenoh_flags, self.router, self.tls_dir)
+
+    def identity(self, name: str) -> list[str]:
+        """The flags that give one process its own certificate (none without --tls-dir)."""
+        if self.tls_dir is None:
+            return []
+        d = self.tls_dir.resolve()
+        files = {"root_ca_certificate": d / "ca.pem", "listen_certificate": d / name / "cert.pem",
+                 "listen_private_key": d / name / "key.pem", "connect_certificate": d / name / "cert.pem",
+                 "connect_private_key": d / name / "key.pem"}
+        flags = ["--cfg", 'transport/link/protocols:["tls"]', "--cfg", "transport/link/tls/enable_mtls:true"]
+        for key, path in files.items():
+            flags += ["--cfg", f'transport/link/tls/{key}:"{path}"']
+        return flags
+
+    def missing_identities(self, names: list[str]) -> list[str]:
+        if self.tls_dir is None:
+            return []
+        need = [self.tls_dir / "ca.pem"] + [self.tls_dir / n / f for n in names for f in ("cert.pem", "key.pem")]
+        return [str(p) for p in need if not p.is_file()]
 
     @property
     def client(self) -> bool:
@@ -106,6 +128,10 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     part = Part(only, (robot_ids or all_ids) if only != "world" else [])
     net = (net or Network()).resolved()
+    names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
+    if missing := net.missing_identities(names):
+        raise LaunchError(f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make them "
+                          "with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
     if part.runs_world:
@@ -133,15 +159,15 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     try:
         if net.router:
             sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
-                                            *net.zenoh_flags))
+                                            *net.zenoh_flags, *net.identity("router")))
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(), *(world_flags or []))
+                               "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
             world = sup.spawn("world", argv, argv + ["--resume"])
         robots = []
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               "--state-dir", str(out / "robots" / rid), *net.robot_flags())
+                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid))
             robots.append(sup.spawn(rid, argv, argv + ["--resume"]))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()

@@ -523,3 +523,22 @@ def test_a_real_swarm_runs_over_mtls_under_the_policy_bit_for_bit(ca: Path, tmp_
     assert distributed["ticks_run"] == steps and distributed["missing_ticks"] == []
     assert distributed["world_received"]["act"] == robots * steps and not distributed["world_rejected"]
     assert distributed["trace_sha256"] == embedded["trace_sha256"]
+
+
+@pytest.mark.slow
+def test_swarm_run_over_mutual_tls_equals_sim(ca: Path, tmp_path: Path) -> None:
+    """`swarm run --tls-dir`: every process presents its own certificate over TLS-only links, same result."""
+    args = ["--robots", str(ROBOTS), "--steps", "300", "--seed", "3", "--quiet"]
+    swarm = [sys.executable, "-m", "swarm.cli"]
+    subprocess.run([*swarm, "sim", *args, "--out", str(tmp_path / "sim")], check=True, capture_output=True,
+                   timeout=300)
+    run = subprocess.run([*swarm, "run", "--tls-dir", str(ca), *args, "--out", str(tmp_path / "run")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s_run["trace_sha256"] == json.loads((tmp_path / "sim" / "summary.json").read_text())["trace_sha256"]
+    assert json.loads((tmp_path / "run" / "processes.json").read_text())["endpoint"].startswith("tls/")
+    # a swarm bigger than the folder's identities is refused up front, in one line
+    bad = subprocess.run([*swarm, "run", "--tls-dir", str(ca), "--robots", str(ROBOTS + 1), "--steps", "10",
+                          "--out", str(tmp_path / "bad")], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--tls-dir" in bad.stderr and "Traceback" not in bad.stderr
