@@ -315,7 +315,8 @@ class RobotNode:
         self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
         out = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
                "peers_answered": self.peers_answered, "rejected": dict(self.rejects),
-               "inbox_dropped": {"frames": self.frames.dropped, "queries": self.queries.dropped},
+               "inbox_dropped": {"frames": self.frames.dropped, "queries": self.queries.dropped,
+                                 "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
                "resumes": self.resumes, "saves": self.saves}
         tmp = self.cfg.state_dir / "robot.json.tmp"
