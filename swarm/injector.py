@@ -293,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a process to feed bad input (repeatable)")
     p.add_argument("--count", type=int, default=10_000, help="bad payloads on each key (default 10000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the payload stream")
-    p.add_argument("--rate", type=float, default=100.0, help="payloads a second on each key (default 100)")
+    p.add_argument("--rate", type=float, default=50.0, help="payloads a second on each key (default 50)")
     p.add_argument("--replies-per-query", type=int, default=20,
                    help="bad replies a fake peer sends to each genome query a robot makes (default 20)")
     p.add_argument("--robots", type=int, default=0, help="wait until this many robots are alive")
