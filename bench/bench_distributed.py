@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -18,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from bare_harness import measure as measure_bare  # noqa: E402
 
-from swarm.launcher import Network, run_swarm  # noqa: E402
+from swarm.launcher import LaunchError, Network, run_swarm  # noqa: E402
 from swarm.params import BrainParams  # noqa: E402
 from swarm.runconfig import RunSpec  # noqa: E402
 from worldsim.scenario import load_scenario  # noqa: E402
@@ -27,7 +28,14 @@ from worldsim.scenario import load_scenario  # noqa: E402
 def measure_full(robots: int, ticks: int, seed: int = 1, router: bool = False) -> dict:
     spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
     with tempfile.TemporaryDirectory() as tmp:
-        s = run_swarm(spec, Path(tmp) / "run", net=Network(router=router))
+        try:
+            s = run_swarm(spec, Path(tmp) / "run", net=Network(router=router))
+        except LaunchError:  # keep the logs of a failed run: the folder is about to go
+            kept = Path(tempfile.gettempdir()) / f"bench-failed-{robots}-{'router' if router else 'mesh'}"
+            shutil.rmtree(kept, ignore_errors=True)
+            shutil.copytree(Path(tmp) / "run" / "logs", kept)
+            print(f"run failed; logs kept in {kept}", file=sys.stderr)
+            raise
     return {"steps_per_second": s["steps_per_second"], "robot_rss_mb_max": s["robot_rss_mb_max"],
             "robot_rss_mb_mean": s["robot_rss_mb_mean"], "world_rss_mb": s["world_rss_mb"],
             "tick_wait_p50_ms": s["tick_wait_p50_ms"], "tick_wait_p99_ms": s["tick_wait_p99_ms"],
