@@ -146,6 +146,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(f"--ids: {exc}") from None
     flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
+    if spec.robots >= 50 and not args.router and args.only == "all" and not args.connect:
+        print(f"note: {spec.robots} robot processes in a peer mesh need {spec.robots * (spec.robots + 1) // 2} links; "
+              "--router is much faster for large swarms", file=sys.stderr)
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,

@@ -8,6 +8,7 @@ robot to robot), judge them in the order given, step the brain, store the public
 from __future__ import annotations
 
 import asyncio
+import copy
 import json
 import os
 from dataclasses import dataclass
@@ -83,6 +84,7 @@ class RobotNode:
         if self.cfg.resume:
             self._resume()
         self._remember(self.last_tick)  # the state "at the end of tick -1" (or the resumed tick), for peers
+        self._warm_up()
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))
         tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control()),
@@ -99,6 +101,19 @@ class RobotNode:
             self.save_summary()
             for h in reversed(self._handles):
                 h.close()
+
+    def _warm_up(self) -> None:
+        """One tick on a throw-away copy of the brain, and the codecs once: the first real frame then
+        meets warm code paths (in real time, the first ticks' actions used to miss their tick)."""
+        scratch = copy.deepcopy(self.brains)
+        frame = wire.decode_sense(wire.encode_sense(wire.Sense(self.rid, 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
+                                                               False, 0, 0.0, [])))
+        genome, utility, name = scratch.public(0)
+        scratch.judge(0, genome, utility, name)
+        scratch.advance_one(frame.tick, frame.x, frame.y, frame.heading, frame.quadrants, frame.dirt_here,
+                            frame.collision, frame.zone, frame.reward)
+        wire.decode_act(wire.encode_act(wire.Act(self.rid, 0, 0.0, 1)))
+        wire.decode_public(wire.encode_public(wire.PublicState(self.rid, 0, genome, 0.5, name)), self.genes)
 
     def stop(self) -> None:
         self.stopping.set()
@@ -195,11 +210,13 @@ class RobotNode:
         generation = int(self.brains.generation[0])
         turn, tool = self.step(frame)
         self.last_tick = frame.tick
-        every = self.cfg.persist_every
-        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1) % every == 0):
-            self.persist()  # before the act goes out: a birth is on disk before anyone can see it
         self._remember(frame.tick)
         self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
+        every = self.cfg.persist_every
+        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1) % every == 0):
+            # after the act (the world need not wait for the disk) but before this coroutine yields: no
+            # peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
+            self.persist()
         if (frame.tick + 1) % self.cfg.log_every == 0:
             self.publish_status()
 
