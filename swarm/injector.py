@@ -165,10 +165,14 @@ class Injector:
         self.streams.append(Stream(key, "put", send, self.args.count))
 
     def _token_sender(self) -> Callable[[], str]:
-        serial = iter(range(10**9))
+        """Tokens on --token-keys bad keys in turn. Each process keeps about 1 KB for every distinct key
+        it has ever seen a token on (eclipse-zenoh 1.10), so unboundedly many keys would measure that, not
+        our handling of bad ones. No two live tokens share a key: Zenoh reports one appearance per key."""
+        pool = [self.keys.alive_robot(malformed.bad_robot_chunk(self.rng, i)) for i in range(self.args.token_keys)]
+        serial = iter(range(10**12))
 
         def send() -> str:
-            self._tokens.append(self.t.token(self.keys.alive_robot(malformed.bad_robot_chunk(self.rng, next(serial)))))
+            self._tokens.append(self.t.token(pool[next(serial) % len(pool)]))
             while len(self._tokens) > LIVE_TOKENS:
                 self._tokens.popleft().close()
             return "bad_robot_key"
@@ -296,6 +300,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=50.0, help="payloads a second on each key (default 50)")
     p.add_argument("--replies-per-query", type=int, default=20,
                    help="bad replies a fake peer sends to each genome query a robot makes (default 20)")
+    p.add_argument("--token-keys", type=int, default=100,
+                   help=f"distinct bad liveliness keys, used in turn (more than {LIVE_TOKENS}; default 100)")
     p.add_argument("--robots", type=int, default=0, help="wait until this many robots are alive")
     p.add_argument("--discover-timeout", type=float, default=60.0, help="seconds to wait for the targets")
     p.add_argument("--max-seconds", type=float, default=3600.0, help="stop after this long, sent or not")
@@ -306,8 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     bad = [t for t in args.target if t != "world" and not wire.ROBOT_ID.match(t)]
-    if bad or args.count < 0 or args.rate <= 0 or args.replies_per_query < 1:
-        print(f"injector: bad arguments ({', '.join(bad) or 'count, rate or replies'})", file=sys.stderr)
+    if bad or args.count < 0 or args.rate <= 0 or args.replies_per_query < 1 or args.token_keys <= LIVE_TOKENS:
+        print(f"injector: bad arguments ({', '.join(bad) or 'count, rate, replies or token keys'})", file=sys.stderr)
         return 2
     transport = ZenohTransport(config_from_args(args))
     injector = Injector(transport, args)

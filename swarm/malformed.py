@@ -235,8 +235,8 @@ def bad_parameters(rng: np.random.Generator) -> str:
 
 
 def bad_robot_chunk(rng: np.random.Generator, serial: int) -> str:
-    """A key chunk in place of a robot id: not an id at all, or an id no swarm of ours has. Unique per
-    serial, so every token is a key of its own (Zenoh reports one appearance per key)."""
+    """A key chunk in place of a robot id: not an id at all, or an id no swarm of ours has; a different
+    one for each serial."""
     if rng.random() < 0.3:
         return f"u{serial}" if rng.random() < 0.5 else f"r{10**7 + serial}"
     return BAD_CHUNKS[int(rng.integers(len(BAD_CHUNKS)))].format(n=serial)
