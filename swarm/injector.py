@@ -38,7 +38,7 @@ from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_fr
 tune_runtime()  # before zenoh is imported: the runtime reads its settings once
 import zenoh  # noqa: E402  (the injector talks Zenoh itself: blocking puts, raw queries)
 
-BLOCK = zenoh.CongestionControl.BLOCK  # wait for room in Zenoh's queues rather than drop a payload
+BLOCK = zenoh.CongestionControl.BLOCK  # puts wait for room in Zenoh's queues rather than drop a payload
 
 UNKNOWN_ROBOTS = ("u0", "r9999", "zz_top")  # act keys of robots no swarm of ours has
 LIVE_TOKENS = 4  # bad tokens alive at once: each lives ~LIVE_TOKENS / rate seconds, long enough to be seen
@@ -217,7 +217,7 @@ class Injector:
                     fake.queries += 1
                 for _ in range(budget):
                     kind, raw = fake.maker.make()
-                    q.reply(q.key_expr, raw, congestion_control=BLOCK)
+                    q.reply(q.key_expr, raw)
                     fake.sent += 1
                     fake.kinds[kind] += 1
             except Exception as exc:  # a query that timed out meanwhile: the asker no longer wants replies
