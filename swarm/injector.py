@@ -7,12 +7,13 @@ robots'), garbage of every kind (swarm.malformed), acts with another robot's id 
 world sent, good acts for unknown robots; and liveliness tokens on robot keys with a bad id.
 --target rNN: garbage on its sense key and on the control key (every robot reads it), genome
 queries to its queryable with bad selector parameters, and bad replies to its own genome queries:
-a queryable on every other robot's genome key answers each robot's query with malformed public
-states (so the robots asking those peers all get them, not only rNN).
+a queryable on every other robot's genome key (every robot's, with several robot targets) answers
+each robot's query with malformed public states (so every robot asking those peers gets them).
 
-Each key gets --count payloads at --rate a second, so Zenoh and the processes' bounded inboxes
-(a robot's frame inbox holds 16) drop nothing. At the end it prints, as JSON, what it sent on
-each key and by kind, and the rejections each process should have counted.
+Each key gets --count payloads at --rate a second, with blocking puts, so Zenoh drops nothing and
+the bounded inboxes (a robot's frame and control inboxes hold 16) only drop, and count, what
+arrives while a process is stalled for longer than 16 / rate seconds. At the end it prints, as
+JSON, what it sent on each key and by kind, and the rejections each process should have counted.
 """
 
 from __future__ import annotations
