@@ -125,6 +125,7 @@ class ChaosRun:
                     if end:
                         pending.append((at + fault.seconds, "end", fault))
                 time.sleep(0.02)
+            self._settle(proc)
             exits = self._stop_all(proc)
         finally:
             if proc.poll() is None:
@@ -133,6 +134,17 @@ class ChaosRun:
         report = self.check(exits, proc.returncode)
         (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report
+
+    def _settle(self, proc: subprocess.Popen) -> None:
+        """Give robots killed near the end their `back_within` to return before the harness stops them."""
+        end = time.monotonic() + self.back_within
+        while time.monotonic() < end and proc.poll() is None:
+            present: dict[str, bool] = {}
+            for m in _read_jsonl(self.out / "membership.jsonl"):
+                present[m["robot"]] = m["joined"]
+            if present and all(present.values()):
+                return
+            time.sleep(0.1)
 
     def _wait_started(self, proc: subprocess.Popen, timeout: float = 120.0) -> None:
         end = time.monotonic() + timeout
