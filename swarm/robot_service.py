@@ -63,6 +63,8 @@ class RobotNode:
         self.gave_up = False  # no world and no frame for world_timeout seconds
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
+        # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
+        self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
 
     # ----------------------------------------------------------------- lifecycle
@@ -213,7 +215,7 @@ class RobotNode:
         self._remember(frame.tick)
         self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
         every = self.cfg.persist_every
-        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1) % every == 0):
+        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1 + self._stagger) % every == 0):
             # after the act (the world need not wait for the disk) but before this coroutine yields: no
             # peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
             self.persist()
