@@ -18,7 +18,8 @@ import sys
 import time
 
 from swarm import wire
-from swarm.launcher import Supervisor, free_port
+from swarm.launcher import free_port
+from swarm.supervisor import Supervisor
 from swarm.transport import Inbox
 from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
 

@@ -139,9 +139,7 @@ class ChaosRun:
         """Give robots killed near the end their `back_within` to return before the harness stops them."""
         end = time.monotonic() + self.back_within
         while time.monotonic() < end and proc.poll() is None:
-            present: dict[str, bool] = {}
-            for m in _read_jsonl(self.out / "membership.jsonl"):
-                present[m["robot"]] = m["joined"]
+            present = _membership(_read_jsonl(self.out / "membership.jsonl"))
             if present and all(present.values()):
                 return
             time.sleep(0.1)
@@ -237,10 +235,7 @@ class ChaosRun:
                            "back_after_continue": rejoin and cont and round(rejoin - cont, 3)})
         genomes = self._genome_checks(kills)
         stopping = next((e["t"] for e in self.log if e["event"] == "stopping"), float("inf"))
-        last_seen: dict[str, bool] = {}
-        for m in members:
-            if m["t"] < stopping:  # before the harness itself stopped the robots
-                last_seen[m["robot"]] = m["joined"]
+        last_seen = _membership(members, before=stopping)  # before the harness itself stopped the robots
         missing_at_end = sorted(r for r, here in last_seen.items() if not here)
         lineage = {rid: problems for rid, problems in self._lineage_checks().items() if problems}
         # lockstep: the longest wait for one tick's actions; real time: the latest a tick ran
@@ -291,6 +286,11 @@ class ChaosRun:
                     issues.append(f"generation {generation} (tick {tick}) was carried by {mother}")
             problems[folder.name] = issues
         return problems
+
+
+def _membership(events: list[dict[str, Any]], before: float = float("inf")) -> dict[str, bool]:
+    """Whether each robot was a member after the last join or leave logged before `before`."""
+    return {m["robot"]: m["joined"] for m in events if m["t"] < before}
 
 
 def genome_sha(genome: np.ndarray) -> str:

@@ -19,7 +19,7 @@ from typing import Any
 from swarm import wire
 from swarm.recorder import write_json_atomic
 from swarm.runconfig import RunSpec
-from swarm.supervisor import GRACE_SECONDS, RestartPolicy, Supervisor, rss_mb  # noqa: F401  (re-exported)
+from swarm.supervisor import RestartPolicy, Supervisor
 
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
