@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import os
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -15,12 +17,14 @@ class StateError(ValueError):
     """A state file that cannot be read back (missing, torn or of another format)."""
 
 
-def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:
+    """`write` fills a temporary file (per process: parts of a run may share a folder), which then
+    replaces `path`; the file and its folder are fsynced."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        write(fh)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -29,6 +33,10 @@ def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    write_atomic(path, lambda fh: np.savez(fh, **arrays))
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from swarm.genome import Genomes
+from swarm.persist import write_atomic
 from swarm.species import species_labels, species_sizes
 from swarm.stats import (
     METRIC_COLUMNS,
@@ -31,13 +31,8 @@ from worldsim.world import World
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # per process: parts of a run may share a folder
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=2, sort_keys=True, default=_json_default)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
+    write_atomic(path, lambda fh: fh.write(text.encode()))
 
 
 def _json_default(value: Any) -> Any:
