@@ -23,6 +23,10 @@ from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Repl
 # one worker and the others carry on. Size it at least to the number of peers one host can lose at
 # once (here: the robots of the largest host); tests/test_multihost.py partitions 10 at a time.
 RX_WORKERS = 16
+# A robot paused past its lease (SIGSTOP, a frozen host) redials the world on SIGCONT; with Zenoh's
+# 1 s first retry it was back 1.0 s later in some runs and in 0.01 s in others. From 200 ms it was
+# back within 0.02 s in 4 of 4 runs of tests/test_chaos.py's schedule.
+CONNECT_RETRY = "{period_init_ms: 200, period_max_ms: 4000, period_increase_factor: 2}"
 DEFAULT_RUNTIME = f"(app: (worker_threads: 1), rx: (worker_threads: {RX_WORKERS}), tx: (handover: app), " \
                   "net: (handover: app), acc: (handover: app))"
 
@@ -82,6 +86,8 @@ def config_from_args(args: argparse.Namespace):
             conf.insert_json5("mode", json.dumps(args.mode or getattr(args, "mode_default", "peer")))
         if not args.config or args.multicast_scouting:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
+        if not args.config:  # first retry of a lost link after 200 ms, not Zenoh's 1 s (a config file decides its own)
+            conf.insert_json5("connect/retry", CONNECT_RETRY)
         if not args.config:
             # No shared memory: our payloads are under Zenoh's SHM size threshold anyway, and a process
             # that receives over SHM keeps each local sender's segment (about 20 MB) mapped for the rest
