@@ -1,8 +1,9 @@
 """A bare Zenoh lockstep harness with the runtime's message pattern and no algorithm.
 
 One world process and N robot processes, each its own Zenoh session through swarm's transport and
-the same asyncio bridge as the runtime. Per tick the world puts one sense-sized payload on each
-robot's sense key, each robot puts an act-sized payload back, and the world waits for all N.
+the same bridges as the runtime (a robot takes frames on a plain thread, the world runs an asyncio
+loop). Per tick the world puts one sense-sized payload on each robot's sense key, each robot puts
+an act-sized payload back, and the world waits for all N.
 `python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
 """
 
@@ -15,42 +16,44 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from swarm import wire
 from swarm.launcher import free_port
 from swarm.supervisor import Supervisor
-from swarm.transport import Inbox
+from swarm.transport import ThreadInbox
 from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
 
 SENSE = wire.encode_sense(wire.Sense("r00", 0, 10.0, 10.0, 0.5, (0, 1, 0, 2), 40.0, False, 0, 30.0, []))
 ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
 
 
-async def robot(args) -> None:
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
+def robot(args) -> None:
+    """Frames on a plain thread fed straight from Zenoh, as the runtime's robots take them."""
+    stop = threading.Event()
+    inbox = ThreadInbox(16)
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+        signal.signal(sig, lambda *_: (stop.set(), inbox.push_threadsafe(None)))
     t = ZenohTransport(config_from_args(args))
     keys = wire.Keys("bench")
-    inbox = Inbox(loop, 16)
     # keep every handle: Zenoh undeclares an entity whose Python object is collected
     handles = [t.subscribe(keys.sense(args.id), lambda key, payload: inbox.push_threadsafe(payload))]
     put = t.publisher(keys.act(args.id))
     handles.append(t.token(keys.alive_robot(args.id)))
+
+    def frames() -> None:
+        while inbox.get() is not None:
+            put(ACT)
+
+    thread = threading.Thread(target=frames, daemon=True)
+    thread.start()
     try:
-        while not stop.is_set():
-            get = asyncio.create_task(inbox.get())
-            waiter = asyncio.create_task(stop.wait())
-            done, _ = await asyncio.wait({get, waiter}, return_when=asyncio.FIRST_COMPLETED)
-            waiter.cancel()
-            if get in done:
-                get.result()
-                put(ACT)
-            else:
-                get.cancel()
+        while not stop.is_set():  # the main thread only waits for a signal, as a robot's loop mostly does
+            stop.wait(0.5)
     finally:
+        inbox.push_threadsafe(None)
+        thread.join()
         for h in handles:
             h.close()
         t.close()
@@ -129,7 +132,7 @@ def main() -> int:
     add_zenoh_arguments(p)
     args = p.parse_args()
     if args.role == "robot":
-        asyncio.run(robot(args))
+        robot(args)
     elif args.role == "world":
         print(json.dumps(asyncio.run(world(args))))
     else:

@@ -3,6 +3,11 @@
 Per `sense` frame of tick t: ask every peer met for its public state as of tick t-1 (directly,
 robot to robot), judge them in the order given, step the brain, store the public state of tick t
 (before answering the world, so a peer asking at t+1 finds it), then put the `act`.
+
+Frames are handled on a thread of their own, fed straight from the transport (a ThreadInbox): the
+one-frame-in, one-act-out path of every tick never goes through the event loop, which costs a
+wake-up and a task step per frame. The loop serves peers' queries, control and the world's
+liveliness; what both threads touch (the public history, the reject counts) is under one lock.
 """
 
 from __future__ import annotations
@@ -11,6 +16,8 @@ import asyncio
 import copy
 import json
 import os
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +27,7 @@ import numpy as np
 from swarm import wire
 from swarm.brain import Brains
 from swarm.persist import StateError, load_npz, save_npz_atomic
-from swarm.transport import Inbox, Query, Transport
+from swarm.transport import Inbox, Query, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 BRAIN_STATE = "brain.npz"
@@ -66,15 +73,17 @@ class RobotNode:
         # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
+        # the public history: written by the frame thread, read by the loop's query server, and held
+        # from storing a birth's state until that state is on disk (see on_frame)
+        self._public = threading.Lock()
+        self._counting = threading.Lock()  # counters both threads bump (rejects, failed queries)
+        self.frames = ThreadInbox(maxsize=16)
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self.frames = Inbox(loop, maxsize=16)
         self.queries = Inbox(loop, maxsize=256)
         self.controls = Inbox(loop, maxsize=16)
-        if self.stopping.is_set():
-            self.frames.put_many([None])
         k, t = self.keys, self.t
         self._put_act = t.publisher(k.act(self.rid))
         self._handles += [
@@ -92,9 +101,15 @@ class RobotNode:
         tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control()),
                  asyncio.create_task(self._watch_world())]
         self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
+        frames_done = loop.create_future()
+        thread = threading.Thread(target=self._frames_thread, args=(loop, frames_done), name=f"{self.rid}-frames",
+                                  daemon=True)
+        thread.start()
         try:
-            await self._frames_loop()
+            await frames_done
         finally:
+            self.stop()
+            await asyncio.get_running_loop().run_in_executor(None, thread.join)
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
@@ -118,10 +133,9 @@ class RobotNode:
         wire.decode_public(wire.encode_public(wire.PublicState(self.rid, 0, genome, 0.5, name)), self.genes)
 
     def stop(self) -> None:
+        """Stop after the frame in hand (from the loop, or a signal handler on it)."""
         self.stopping.set()
-        frames = getattr(self, "frames", None)
-        if frames is not None:
-            frames.put_many([None])
+        self.frames.push_threadsafe(None)
 
     def _world_seen(self, alive: bool) -> None:
         self.world_alive = alive
@@ -137,8 +151,10 @@ class RobotNode:
         """Save the whole brain state and this node's counters, atomically (see swarm.persist)."""
         if self.state_path is None:
             return
-        node = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
-                "peers_answered": self.peers_answered, "rejected": dict(self.rejects), "resumes": self.resumes}
+        with self._counting:
+            node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
+                    "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
+                    "resumes": self.resumes}
         save_npz_atomic(self.state_path, {**self.brains.state(), "node": np.array(json.dumps(node))})
         self.saves += 1
 
@@ -168,14 +184,30 @@ class RobotNode:
             if msg.cmd == "end":
                 self.stop()
 
-    # ----------------------------------------------------------------- frames
-    async def _frames_loop(self) -> None:
+    # ----------------------------------------------------------------- frames (their own thread)
+    def _frames_thread(self, loop: asyncio.AbstractEventLoop, done: asyncio.Future) -> None:
+        error: BaseException | None = None
+        try:
+            self._frames_loop()
+        except BaseException as exc:  # handed to run(): the process fails and its supervisor decides
+            error = exc
+
+        def finish() -> None:
+            if not done.done():
+                done.set_exception(error) if error is not None else done.set_result(None)
+
+        try:
+            loop.call_soon_threadsafe(finish)
+        except RuntimeError:  # the loop is gone already
+            pass
+
+    def _frames_loop(self) -> None:
         """Frames in order until stopped (a None in the inbox); nothing else on this hot path."""
         while True:
-            raw = await self.frames.get()
+            raw = self.frames.get()
             if raw is None:
                 return
-            await self.on_frame(raw)
+            self.on_frame(raw)
 
     async def _watch_world(self) -> None:
         """Stop when there has been no world and no frame for `world_timeout` seconds."""
@@ -190,7 +222,7 @@ class RobotNode:
                 self.stop()
                 return
 
-    async def on_frame(self, raw: bytes) -> None:
+    def on_frame(self, raw: bytes) -> None:
         try:
             frame = wire.decode_sense(raw)
         except wire.WireError:
@@ -205,20 +237,21 @@ class RobotNode:
         self._accept_any_tick = False
         self.counters["frames"] += 1
         if frame.met:
-            states = await asyncio.gather(*(self._ask(peer, frame.tick - 1) for peer in frame.met))
-            for state in states:
+            for state in self._ask_all(frame.met, frame.tick - 1):
                 if state is not None:
                     self.brains.judge(0, state.genome, state.utility, state.individual)
         generation = int(self.brains.generation[0])
         turn, tool = self.step(frame)
-        self.last_tick = frame.tick
-        self._remember(frame.tick)
-        self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
         every = self.cfg.persist_every
-        if every and (int(self.brains.generation[0]) != generation or (frame.tick + 1 + self._stagger) % every == 0):
-            # after the act (the world need not wait for the disk) but before this coroutine yields: no
-            # peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
-            self.persist()
+        born = int(self.brains.generation[0]) != generation
+        with self._public:
+            self.last_tick = frame.tick
+            self._remember(frame.tick)
+            self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
+            if every and (born or (frame.tick + 1 + self._stagger) % every == 0):
+                # after the act (the world need not wait for the disk) but before the lock is let go:
+                # no peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
+                self.persist()
         if (frame.tick + 1) % self.cfg.log_every == 0:
             self.publish_status()
 
@@ -235,24 +268,28 @@ class RobotNode:
         self.history.pop(tick - PUBLIC_HISTORY, None)
 
     # ----------------------------------------------------------------- peers
-    async def _ask(self, peer: str, tick: int) -> wire.PublicState | None:
-        self.counters["queries_made"] += 1
-        selector = f"{self.keys.genome(peer)}?tick={tick}"
-        loop = asyncio.get_running_loop()
-        done = loop.create_future()
-        replies: list = []  # filled on a transport thread, read only once `done` is set
-
-        def finished() -> None:
+    def _ask_all(self, peers: list[str], tick: int) -> list[wire.PublicState | None]:
+        """Ask every peer at once for its public state as of `tick`; the answers in the order asked.
+        On the frame thread: it waits for the replies (at most query_timeout and a second)."""
+        asked = []
+        for peer in peers:
+            replies: list = []  # filled on a transport thread, read once `done` is set (or given up on)
+            done = threading.Event()
+            self.counters["queries_made"] += 1
             try:
-                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
-            except RuntimeError:
-                pass
+                self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, replies.append,
+                             done.set)
+            except Exception:  # a transport error is a failed query, never a dead robot
+                done.set()
+            asked.append((peer, replies, done))
+        give_up = time.monotonic() + self.cfg.query_timeout + 1.0
+        answers = []
+        for peer, replies, done in asked:
+            done.wait(max(0.0, give_up - time.monotonic()))  # a lost query: what came so far counts
+            answers.append(self._answer(peer, tick, replies))
+        return answers
 
-        try:
-            self.t.query(selector, self.cfg.query_timeout, replies.append, finished)
-            await asyncio.wait_for(done, self.cfg.query_timeout + 1.0)
-        except Exception:  # a transport error or a lost query is a failed query, never a dead robot
-            pass
+    def _answer(self, peer: str, tick: int, replies: list) -> wire.PublicState | None:
         found = None
         for r in list(replies):  # every reply is checked, so each bad one is counted
             if r.ok is None:
@@ -267,7 +304,7 @@ class RobotNode:
             elif found is None:
                 found = state
         if found is None:
-            self.counters["queries_failed"] += 1
+            self._count("queries_failed")
         else:
             self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
         return found
@@ -277,16 +314,17 @@ class RobotNode:
             q: Query = await self.queries.get()
             try:
                 tick = wire.parse_query_tick(q.parameters)
-                if tick is None and self.history:
-                    tick = max(self.history)
-                state = self.history.get(tick) if tick is not None else None
+                with self._public:
+                    if tick is None and self.history:
+                        tick = max(self.history)
+                    state = self.history.get(tick) if tick is not None else None
                 if state is None:
-                    self.counters["queries_missing"] += 1
+                    self._count("queries_missing")
                     q.reply_err(f"no public state for tick {tick}".encode())
                 else:
                     genome, utility, name = state
                     q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
-                    self.counters["queries_served"] += 1
+                    self._count("queries_served")
             except wire.WireError:
                 self._reject("genome_query")
                 try:
@@ -294,14 +332,19 @@ class RobotNode:
                 except Exception:
                     pass
             except Exception:
-                self.counters["queries_failed"] += 1
+                self._count("queries_failed")
             finally:
                 q.finish()
 
     # ----------------------------------------------------------------- reports
     def _reject(self, kind: str) -> None:
-        self.rejects.reject(kind)
-        self.counters["rejected"] += 1
+        with self._counting:
+            self.rejects.reject(kind)
+            self.counters["rejected"] += 1
+
+    def _count(self, counter: str) -> None:
+        with self._counting:
+            self.counters[counter] += 1
 
     def status(self, final: bool = False) -> wire.Status:
         b = self.brains

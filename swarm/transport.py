@@ -3,6 +3,7 @@
 Callbacks run on the transport's own threads (Zenoh's); they must stay tiny and never call back
 into the transport. `Inbox` is the bridge into asyncio: its callback hands each item to the loop
 with `call_soon_threadsafe` into a bounded queue (dropping the oldest when full, and counting it).
+`ThreadInbox` is the same bounded queue for a plain thread (a robot's frames, its hot path).
 The Zenoh implementation is `swarm.zenoh_transport`.
 """
 
@@ -161,6 +162,38 @@ class Inbox:
             finally:
                 self._waiter = None
         return self.items.popleft()
+
+
+class ThreadInbox:
+    """A bounded queue for one plain consumer thread, fed straight from transport threads; when
+    full it drops the oldest item and counts it.
+
+    The hot path of a robot (one frame in, one act out, every tick) reads from this instead of an
+    `Inbox`: handing each frame to an event loop costs a self-pipe write, an epoll wake-up and a
+    task step, which on 2 cores with 21 processes doubled a bare robot's CPU per tick
+    (bench/bare_harness.py measures both bridges).
+    """
+
+    def __init__(self, maxsize: int = 1024):
+        self.maxsize = maxsize
+        self.items: deque[Any] = deque()
+        self.dropped = 0
+        self._ready = threading.Condition(threading.Lock())
+
+    def push_threadsafe(self, item: Any) -> None:
+        with self._ready:
+            if len(self.items) >= self.maxsize:
+                self.items.popleft()
+                self.dropped += 1
+            self.items.append(item)
+            self._ready.notify()
+
+    def get(self, timeout: float | None = None) -> Any:
+        """The oldest item; blocks until there is one. Raises TimeoutError after `timeout` seconds."""
+        with self._ready:
+            if not self._ready.wait_for(lambda: self.items, timeout):
+                raise TimeoutError
+            return self.items.popleft()
 
 
 # ----------------------------------------------------------------------------- key matching

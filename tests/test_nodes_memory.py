@@ -96,3 +96,25 @@ def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
     assert node.rejects["sense"] == 4 and node.rejects["control"] == 4
     assert node.rejects["genome_query"] == 1 and replies and replies[0].err is not None
     assert node.counters["frames"] == 0
+
+
+def test_thread_inbox_keeps_order_drops_the_oldest_and_times_out():
+    import threading
+
+    import pytest
+
+    from swarm.transport import ThreadInbox
+
+    inbox = ThreadInbox(maxsize=3)
+    for i in range(5):
+        inbox.push_threadsafe(i)
+    assert inbox.dropped == 2 and [inbox.get(0.1) for _ in range(3)] == [2, 3, 4]
+    with pytest.raises(TimeoutError):
+        inbox.get(0.05)  # empty: gives up after the timeout
+    got = []
+    reader = threading.Thread(target=lambda: got.extend(inbox.get(2.0) for _ in range(2)))
+    reader.start()
+    inbox.push_threadsafe("a")  # from another thread, as Zenoh's receive threads do
+    inbox.push_threadsafe("b")
+    reader.join(3.0)
+    assert got == ["a", "b"]
