@@ -4,6 +4,10 @@ memory of the robot processes.
 
     python bench/bench_distributed.py                  # 20,50,100 robots, 2000 ticks
     python bench/bench_distributed.py --robots 20 --ticks 300   # the CI smoke run
+    python bench/bench_distributed.py --robots 20 --ticks 1000 --repeat 5   # alternated pairs, medians
+
+On a loaded 2-core machine one run's steps/s can swing by half from the next's, so --repeat K
+alternates K bare and full runs and reports the median runs, with the range of the K pairs' ratios.
 """
 
 from __future__ import annotations
@@ -47,23 +51,34 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robots", default="20,50,100")
     p.add_argument("--ticks", type=int, default=2000)
+    p.add_argument("--repeat", type=int, default=1, help="alternated bare/full runs per row; medians are reported")
     p.add_argument("--json", type=Path, help="also write the rows to this file")
     p.add_argument("--topologies", default="mesh", help="mesh (peer to peer), router (all clients of one "
                    "router), or both: mesh,router")
     args = p.parse_args()
     rows = []
-    print(f"{'robots':>6} {'topology':>8} {'bare st/s':>10} {'full st/s':>10} {'ratio':>6} {'p50 ms':>7} "
-          f"{'p99 ms':>7} {'robot RSS MB (max/mean)':>24} {'world RSS':>9} {'queries failed':>15}")
+    print(f"{'robots':>6} {'topology':>8} {'bare st/s':>10} {'full st/s':>10} {'ratio':>6} {'pairs':>11} "
+          f"{'p50 ms':>7} {'p99 ms':>7} {'robot RSS MB (max/mean)':>24} {'world RSS':>9} {'queries failed':>15}")
     topologies = args.topologies.split(",")
     for n in [int(x) for x in args.robots.split(",")]:
-        bare = measure_bare(n, args.ticks)
+        bares: list[float] = []
+        fulls: dict[str, list[dict]] = {t: [] for t in topologies}
+        for _ in range(args.repeat):  # alternated, so a slow spell of the machine hits both sides
+            bares.append(measure_bare(n, args.ticks)["steps_per_second"])
+            for topology in topologies:
+                fulls[topology].append(measure_full(n, args.ticks, router=topology == "router"))
+        bare = sorted(bares)[len(bares) // 2]  # the median run (the upper one of an even count), as for full
         for topology in topologies:
-            full = measure_full(n, args.ticks, router=topology == "router")
-            row = {"robots": n, "topology": topology, "bare_steps_per_second": bare["steps_per_second"], **full,
-                   "ratio": full["steps_per_second"] / bare["steps_per_second"]}
+            runs = fulls[topology]
+            pairs = [f["steps_per_second"] / b for f, b in zip(runs, bares, strict=True)]
+            full = sorted(runs, key=lambda f: f["steps_per_second"])[len(runs) // 2]  # the median run
+            row = {"robots": n, "topology": topology, "bare_steps_per_second": bare, **full,
+                   "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bares,
+                   "full_runs": [f["steps_per_second"] for f in runs]}
             rows.append(row)
-            print(f"{n:>6} {topology:>8} {row['bare_steps_per_second']:>10.1f} {row['steps_per_second']:>10.1f} "
-                  f"{row['ratio']:>6.2f} {row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
+            spread = f"{min(pairs):.2f}-{max(pairs):.2f}"
+            print(f"{n:>6} {topology:>8} {bare:>10.1f} {row['steps_per_second']:>10.1f} "
+                  f"{row['ratio']:>6.2f} {spread:>11} {row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
                   f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f} "
                   f"{row['queries_failed']:>6} / {row['queries_made']:<6}", flush=True)
     if args.json:

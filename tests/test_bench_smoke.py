@@ -1,6 +1,7 @@
 """CI smoke runs of the benchmarks: they must run and print their tables; speed is not asserted here
 (a noisy 2-core machine would make that flaky). The figures come from the full runs in the README."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -21,9 +22,14 @@ def test_embedded_bench_prints_steps_per_second():
 @pytest.mark.slow
 def test_distributed_bench_prints_both_harnesses(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",
-                        "--ticks", "200", "--topologies", "mesh,router"], capture_output=True, text=True, timeout=600,
-                       cwd=tmp_path)
+                        "--ticks", "200", "--topologies", "mesh,router", "--repeat", "2", "--json", "rows.json"],
+                       capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     rows = [line.split() for line in r.stdout.splitlines()[1:]]
     assert [row[:2] for row in rows] == [["5", "mesh"], ["5", "router"]]
     assert all(float(row[2]) > 0 and float(row[3]) > 0 for row in rows)
+    saved = json.loads((tmp_path / "rows.json").read_text())
+    for row in saved:  # two alternated pairs each, and the reported figures are their median runs
+        assert len(row["bare_runs"]) == 2 and len(row["full_runs"]) == 2 and len(row["pair_ratios"]) == 2
+        assert row["bare_steps_per_second"] == max(row["bare_runs"])  # the upper median of two
+        assert row["steps_per_second"] in row["full_runs"]
