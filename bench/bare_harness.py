@@ -1,10 +1,10 @@
 """A bare Zenoh lockstep harness with the runtime's message pattern and no algorithm.
 
 One world process and N robot processes, each its own Zenoh session through swarm's transport and
-the same bridges as the runtime (a robot takes frames on a plain thread, the world runs an asyncio
-loop). Per tick the world puts one sense-sized payload on each robot's sense key, each robot puts
-an act-sized payload back, and the world waits for all N.
-`python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
+the same bridges as the runtime: a robot takes frames on a plain thread; the world takes acts on
+Zenoh's threads and its asyncio loop is woken once a tick. Per tick the world puts one sense-sized
+payload on each robot's sense key, each robot puts an act-sized payload back, and the world waits
+for all N. `python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
 """
 
 from __future__ import annotations
@@ -66,18 +66,20 @@ async def world(args) -> dict:
     ids = [wire.robot_id(i, args.robots) for i in range(args.robots)]
     present: set[str] = set()
     pending: set[str] = set()
+    lock = threading.Lock()
     all_in = asyncio.Event()
 
-    def on_act(key: str, payload: bytes) -> None:
+    def on_act(key: str, payload: bytes) -> None:  # on a receive thread, as the runtime's world takes acts
         rid = keys.robot_of(key)
-        if rid in pending:
-            pending.discard(rid)
-            if not pending:
-                all_in.set()
+        with lock:
+            if rid in pending:
+                pending.discard(rid)
+                if not pending:
+                    loop.call_soon_threadsafe(all_in.set)
 
     handles = [  # kept: Zenoh undeclares an entity whose Python object is collected
         t.liveliness(keys.alive_robots, lambda k, alive: loop.call_soon_threadsafe(present.add, keys.robot_of(k))),
-        t.subscribe(keys.all_acts, lambda key, payload: loop.call_soon_threadsafe(on_act, key, payload)),
+        t.subscribe(keys.all_acts, on_act),
     ]
     pubs = [t.publisher(keys.sense(r)) for r in ids]
     try:
@@ -85,8 +87,9 @@ async def world(args) -> dict:
             await asyncio.sleep(0.05)
 
         async def tick() -> None:
-            pending.update(ids)
-            all_in.clear()
+            with lock:
+                pending.update(ids)
+                all_in.clear()
             for p in pubs:
                 p(SENSE)
             await asyncio.wait_for(all_in.wait(), 10.0)

@@ -6,8 +6,9 @@ robot to robot), judge them in the order given, step the brain, store the public
 
 Frames are handled on a thread of their own, fed straight from the transport (a ThreadInbox): the
 one-frame-in, one-act-out path of every tick never goes through the event loop, which costs a
-wake-up and a task step per frame. The loop serves peers' queries, control and the world's
-liveliness; what both threads touch (the public history, the reject counts) is under one lock.
+wake-up and a task step per frame. Peers' genome queries are answered on the receive thread they
+come in on; the loop keeps control and the world's liveliness. What several threads touch (the
+public history, the shared counters) is under locks.
 """
 
 from __future__ import annotations
@@ -82,14 +83,13 @@ class RobotNode:
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
-        self.queries = Inbox(loop, maxsize=256)
         self.controls = Inbox(loop, maxsize=16)
         k, t = self.keys, self.t
         self._put_act = t.publisher(k.act(self.rid))
         self._handles += [
             t.subscribe(k.sense(self.rid), lambda key, payload: self.frames.push_threadsafe(payload)),
             t.subscribe(k.control, lambda key, payload: self.controls.push_threadsafe(payload)),
-            t.queryable(k.genome(self.rid), self.queries.push_threadsafe),
+            t.queryable(k.genome(self.rid), self._serve_query),
             t.liveliness(k.alive_world, lambda key, alive: loop.call_soon_threadsafe(self._world_seen, alive)),
         ]
         if self.cfg.resume:
@@ -98,7 +98,7 @@ class RobotNode:
         self._warm_up()
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))
-        tasks = [asyncio.create_task(self._serve_queries()), asyncio.create_task(self._watch_control()),
+        tasks = [asyncio.create_task(self._watch_control()),
                  asyncio.create_task(self._watch_world())]
         self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
         frames_done = loop.create_future()
@@ -309,32 +309,32 @@ class RobotNode:
             self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
         return found
 
-    async def _serve_queries(self) -> None:
-        while True:
-            q: Query = await self.queries.get()
+    def _serve_query(self, q: Query) -> None:
+        """A peer's genome query, answered on the receive thread it came in on: on the asker's
+        critical path, a hop through this robot's event loop cost a wake-up each way."""
+        try:
+            tick = wire.parse_query_tick(q.parameters)
+            with self._public:
+                if tick is None and self.history:
+                    tick = max(self.history)
+                state = self.history.get(tick) if tick is not None else None
+            if state is None:
+                self._count("queries_missing")
+                q.reply_err(f"no public state for tick {tick}".encode())
+            else:
+                genome, utility, name = state
+                q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
+                self._count("queries_served")
+        except wire.WireError:
+            self._reject("genome_query")
             try:
-                tick = wire.parse_query_tick(q.parameters)
-                with self._public:
-                    if tick is None and self.history:
-                        tick = max(self.history)
-                    state = self.history.get(tick) if tick is not None else None
-                if state is None:
-                    self._count("queries_missing")
-                    q.reply_err(f"no public state for tick {tick}".encode())
-                else:
-                    genome, utility, name = state
-                    q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
-                    self._count("queries_served")
-            except wire.WireError:
-                self._reject("genome_query")
-                try:
-                    q.reply_err(b"bad query")
-                except Exception:
-                    pass
+                q.reply_err(b"bad query")
             except Exception:
-                self._count("queries_failed")
-            finally:
-                q.finish()
+                pass
+        except Exception:
+            self._count("queries_failed")
+        finally:
+            q.finish()
 
     # ----------------------------------------------------------------- reports
     def _reject(self, kind: str) -> None:
@@ -377,7 +377,7 @@ class RobotNode:
         self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
         out = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
                "peers_answered": self.peers_answered, "rejected": dict(self.rejects),
-               "inbox_dropped": {"frames": self.frames.dropped, "queries": self.queries.dropped,
+               "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
                "resumes": self.resumes, "saves": self.saves}

@@ -5,6 +5,10 @@ parked and stops being waited for), sends every live robot its frame each tick, 
 actions it gets back: in lockstep it waits for every live robot up to a deadline; in real time it
 ticks at a fixed rate with each robot's latest action. It never reads a genome: it subscribes to
 acts and liveliness only.
+
+Acts are taken on the transport's receive threads, under a lock, and the loop is woken once a
+tick, when the last awaited act is in: handing each of N acts to the event loop cost a wake-up and
+a loop turn apiece. Liveliness goes through the loop, in order (a Feed).
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +66,10 @@ class WorldNode:
         self.tool = np.ones(self.n, dtype=np.int64)
         self.act_tick = np.full(self.n, -1, dtype=np.int64)
         self.pending: set[int] = set()
+        # what acts change (pending, turn, tool, act_tick, the act counters) and what reads it: acts
+        # come in on receive threads, the loop steps the world with them
+        self._acts = threading.Lock()
+        self._waiting_tick = -1  # the tick whose last act wakes the loop
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0, "ticks_held": 0}
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
@@ -82,11 +91,14 @@ class WorldNode:
 
     # ----------------------------------------------------------------- inbound (on the loop)
     def _on_items(self, items: list[tuple[str, Any]]) -> None:
-        for key, value in items:
-            if isinstance(value, bool):
-                self._on_alive(key, value)
-            else:
-                self._on_act(key, value)
+        for key, alive in items:
+            with self._acts:
+                self._on_alive(key, alive)
+
+    def _on_act_threadsafe(self, key: str, payload: bytes) -> None:
+        """On a receive thread."""
+        with self._acts:
+            self._on_act(key, payload)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         self.received_by_kind["alive"] += 1
@@ -146,20 +158,34 @@ class WorldNode:
             self.counters["acts_late"] += 1
 
     def _settle(self, i: int) -> None:
+        """Under the lock, on any thread."""
         if i in self.pending:
             self.pending.discard(i)
             if not self.pending:
-                self._all_in.set()
+                try:
+                    self._loop.call_soon_threadsafe(self._tick_complete, self._waiting_tick)
+                except RuntimeError:  # the loop is closed: the process is on its way out
+                    pass
+
+    def _tick_complete(self, tick: int) -> None:
+        if tick == self._waiting_tick:  # not a tick given up on at its deadline as its last act came in
+            self._all_in.set()
+
+    def _await_acts(self, tick: int, active: list[int]) -> None:
+        with self._acts:
+            self.pending = set(active)
+            self._waiting_tick = tick
+            self._all_in.clear()
 
     # ----------------------------------------------------------------- run
     async def run(self) -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
+        loop = self._loop = asyncio.get_running_loop()
         self._all_in = asyncio.Event()
         k, t = self.keys, self.t
-        feed = Feed(loop, self._on_items)  # acts and liveliness, in arrival order, one wake-up per burst
+        feed = Feed(loop, self._on_items)  # liveliness, in arrival order, one wake-up per burst
         handles = [
             t.liveliness(k.alive_robots, lambda key, alive: feed.push_threadsafe((key, alive))),
-            t.subscribe(k.all_acts, lambda key, payload: feed.push_threadsafe((key, payload))),
+            t.subscribe(k.all_acts, self._on_act_threadsafe),
             t.token(k.alive_world),
         ]
         self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
@@ -170,7 +196,8 @@ class WorldNode:
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
                                      self.genomes)
             self.recorder.begin(self.empty_robots)
-            first = self._resume() if self.cfg.resume else 0
+            with self._acts:
+                first = self._resume() if self.cfg.resume else 0
             t.put(k.control, wire.encode_control(wire.Control("start", self.world.tick)))
             started = time.perf_counter()
             if self.cfg.tick_hz:
@@ -279,8 +306,9 @@ class WorldNode:
             self.counters["frames_sent"] += 1
 
     def _advance(self, index: int) -> None:
-        self.world.step(self.turn, self.tool)
-        self.turn[:] = 0.0  # a robot that does not answer the next tick keeps its heading
+        with self._acts:
+            self.world.step(self.turn, self.tool)
+            self.turn[:] = 0.0  # a robot that does not answer the next tick keeps its heading
         rec = self.recorder
         rec.record_tick(index)
         if rec.wants_interval(index):
@@ -291,7 +319,8 @@ class WorldNode:
         if every and self.cfg.out is not None and (index + 1) % every == 0 and index + 1 < self.cfg.steps:
             now = time.monotonic()
             if now - self._last_checkpoint >= self.cfg.checkpoint_min_seconds:
-                self._checkpoint()
+                with self._acts:
+                    self._checkpoint()
                 self._last_checkpoint = now
 
     async def _lockstep(self, first: int = 0) -> None:
@@ -305,16 +334,18 @@ class WorldNode:
                 if self.stopping.is_set():
                     break
                 self._sync_active()
-            self.pending = set(np.flatnonzero(self.world.active).tolist())
-            self._all_in.clear()
+            active = np.flatnonzero(self.world.active).tolist()
+            self._await_acts(self.world.tick, active)
             began = time.perf_counter()
             self._send_frames()
-            if self.pending:
+            if active:
                 try:
                     await asyncio.wait_for(self._all_in.wait(), self.cfg.deadline)
                 except TimeoutError:
-                    self.counters["acts_missing"] += len(self.pending)
-                    self.missing_ticks.append((self.world.tick, len(self.pending)))
+                    with self._acts:
+                        self._waiting_tick = -1
+                        self.counters["acts_missing"] += len(self.pending)
+                        self.missing_ticks.append((self.world.tick, len(self.pending)))
             self.tick_wait.append(time.perf_counter() - began)
             self._advance(index)
 
@@ -332,12 +363,13 @@ class WorldNode:
                 break
             self._sync_active()
             tick = self.world.tick
-            self.pending = set(np.flatnonzero(self.world.active).tolist())
+            self._await_acts(tick, np.flatnonzero(self.world.active).tolist())
             self._send_frames()
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
             self.lateness.append(max(0.0, loop.time() - due))
-            missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
+            with self._acts:
+                missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
             if missed:
                 self.counters["acts_missing"] += missed
                 self.missing_ticks.append((tick, missed))

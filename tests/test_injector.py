@@ -83,7 +83,7 @@ def _inject_and_check(tmp_path, count: int, rate: float, replies_per_query: int,
         assert set(rejected) == set(expected[rid]), rid
         real_frames_lost = steps - counters["frames"] - counters["late_frames"]  # a frame a tick, every tick
         dropped = {"sense": inbox["frames"] - real_frames_lost, "control": inbox["controls"],
-                   "genome_query": inbox["queries"]}
+                   "genome_query": 0}  # queries are answered on the receive thread: never queued, never dropped
         for kind, sent in expected[rid].items():  # every bad payload: rejected, or dropped by a full inbox
             assert rejected[kind] + dropped[kind] == sent, (rid, kind, rejected[kind], dropped[kind])
             assert dropped[kind] <= MAX_DROPPED_FRACTION * sent, (rid, kind, dropped[kind])
