@@ -254,7 +254,37 @@ def encode_sense(m: Sense) -> bytes:
 
 
 def decode_sense(raw: bytes) -> Sense:
-    o, w = _unpack(raw, MAX_SMALL, "sense"), "sense"
+    o = _unpack(raw, MAX_SMALL, "sense")
+    fast = _sense_fast(o)  # a robot decodes one a tick: the common, well-formed frame in one pass
+    return fast if fast is not None else _sense_checked(o)
+
+
+def _sense_fast(o: dict[str, Any]) -> Sense | None:
+    """The frame if every field is of its usual exact type and in range, else None (then
+    `_sense_checked` finds and names what is wrong)."""
+    try:
+        robot, tick, x, y, heading = o["robot"], o["tick"], o["x"], o["y"], o["heading"]
+        quadrants, dirt, collision, zone, reward, met = (o["quadrants"], o["dirt"], o["collision"], o["zone"],
+                                                         o["reward"], o["met"])
+    except KeyError:
+        return None
+    if not (type(x) is float and type(y) is float and type(heading) is float and type(dirt) is float
+            and type(reward) is float and type(tick) is int and type(zone) is int and type(collision) is bool
+            and type(robot) is str and type(quadrants) is list and type(met) is list and len(quadrants) == 4):
+        return None
+    q0, q1, q2, q3 = quadrants
+    # v - v == 0.0 holds for every finite float, and is NaN for inf and NaN
+    if not (x - x == 0.0 and y - y == 0.0 and -4.0 <= heading <= 4.0 and 0.0 <= dirt and dirt - dirt == 0.0
+            and 0.0 <= reward and reward - reward == 0.0 and 0 <= tick <= 2**62 and 0 <= zone <= 2
+            and type(q0) is int and type(q1) is int and type(q2) is int and type(q3) is int
+            and 0 <= q0 < 2**31 and 0 <= q1 < 2**31 and 0 <= q2 < 2**31 and 0 <= q3 < 2**31
+            and ROBOT_ID.match(robot) is not None and (not met or (len(met) <= 10_000 and all(map(_is_rid, met))))):
+        return None
+    return Sense(robot, tick, x, y, heading, (q0, q1, q2, q3), dirt, collision, zone, reward, met)
+
+
+def _sense_checked(o: dict[str, Any]) -> Sense:
+    w = "sense"
     quadrants = _get(o, "quadrants", list, w)
     if len(quadrants) != 4 or not all(type(q) is int and 0 <= q < 2**31 for q in quadrants):
         raise WireError("sense: quadrants must be 4 non-negative integers")

@@ -362,3 +362,22 @@ def test_keys_live_under_the_swarm_prefix_and_name_their_robot():
     assert wire.parse_query_tick("") is None
     with pytest.raises(wire.WireError):
         wire.parse_query_tick("tick=abc")
+
+
+@FAST
+@given(data=st.data(), field=st.sampled_from(sorted(MESSAGES["sense"][3])), value=values)
+def test_the_fast_sense_decoder_never_accepts_what_the_checked_one_refuses(data, field, value):
+    """decode_sense takes a one-pass path for the usual frame; on any map it must give what the
+    field-by-field checks give, or step aside (None) for them."""
+    o = _map("sense", data.draw)
+    assert wire._sense_fast(o) is not None  # a well-formed frame takes the fast path
+    if data.draw(st.booleans()):
+        o[field] = value  # often of a wrong type or out of range
+    fast = wire._sense_fast(o)
+    if fast is not None:
+        assert _same(fast, wire._sense_checked(o))
+    else:  # the checked path decides: a frame the fast path declined is either refused or merely unusual
+        try:
+            wire._sense_checked(o)
+        except wire.WireError:
+            pass
