@@ -1,8 +1,9 @@
 """A bare Zenoh lockstep harness with the runtime's message pattern and no algorithm.
 
 One world process and N robot processes, each its own Zenoh session through swarm's transport and
-the same bridges as the runtime: a robot takes frames on a plain thread; the world takes acts on
-Zenoh's threads and its asyncio loop is woken once a tick. Per tick the world puts one sense-sized
+the same bridges as the runtime: a robot answers a frame on Zenoh's receive thread (or queues it
+for a frame thread when one is in hand); the world takes acts on Zenoh's threads and its asyncio
+loop is woken once a tick. Per tick the world puts one sense-sized
 payload on each robot's sense key, each robot puts an act-sized payload back, and the world waits
 for all N. `python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
 """
@@ -30,21 +31,37 @@ ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
 
 
 def robot(args) -> None:
-    """Frames on a plain thread fed straight from Zenoh, as the runtime's robots take them."""
+    """Takes frames as the runtime's robots do: on the receive thread when none is in hand, else
+    queued for a frame thread, in order."""
     stop = threading.Event()
     inbox = ThreadInbox(16)
+    turn = threading.Lock()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: (stop.set(), inbox.push_threadsafe(None)))
     t = ZenohTransport(config_from_args(args))
     keys = wire.Keys("bench")
-    # keep every handle: Zenoh undeclares an entity whose Python object is collected
-    handles = [t.subscribe(keys.sense(args.id), lambda key, payload: inbox.push_threadsafe(payload))]
     put = t.publisher(keys.act(args.id))
-    handles.append(t.token(keys.alive_robot(args.id)))
+
+    def on_sense(key: str, payload: bytes) -> None:
+        if turn.acquire(blocking=False):
+            try:
+                if not inbox.items:
+                    put(ACT)
+                    return
+            finally:
+                turn.release()
+        inbox.push_threadsafe(payload)
+
+    # keep every handle: Zenoh undeclares an entity whose Python object is collected
+    handles = [t.subscribe(keys.sense(args.id), on_sense), t.token(keys.alive_robot(args.id))]
 
     def frames() -> None:
-        while inbox.get() is not None:
-            put(ACT)
+        while True:
+            inbox.wait()
+            with turn:
+                if inbox.pop() is None:
+                    return
+                put(ACT)
 
     thread = threading.Thread(target=frames, daemon=True)
     thread.start()

@@ -4,9 +4,11 @@ Per `sense` frame of tick t: ask every peer met for its public state as of tick 
 robot to robot), judge them in the order given, step the brain, store the public state of tick t
 (before answering the world, so a peer asking at t+1 finds it), then put the `act`.
 
-Frames are handled on a thread of their own, fed straight from the transport (a ThreadInbox): the
-one-frame-in, one-act-out path of every tick never goes through the event loop, which costs a
-wake-up and a task step per frame. Peers' genome queries are answered on the receive thread they
+A frame that needs no peer is handled right on the receive thread it came in on, when no frame is
+in hand; a frame with meetings (whose replies may have to come in over that same link, through a
+router) and any frame that finds another in hand go to a frame thread of their own, in order (a
+ThreadInbox). No frame goes through the event loop: each hop there, or to another thread, is a
+wake-up on the tick's critical path. Peers' genome queries are answered on the receive thread they
 come in on; the loop keeps control and the world's liveliness. What several threads touch (the
 public history, the shared counters) is under locks.
 """
@@ -65,7 +67,8 @@ class RobotNode:
                          "queries_failed": 0, "queries_missing": 0, "rejected": 0}
         self.peers_answered: dict[str, int] = {}
         self.rejects = wire.Rejects()
-        self.stopping = asyncio.Event()
+        self.stopping = threading.Event()  # set by the loop, read by receive threads
+        self._failure: BaseException | None = None  # raised by run(): a frame handler failed on a receive thread
         self.world_alive = False
         self._handles: list[Any] = []
         self.gave_up = False  # no world and no frame for world_timeout seconds
@@ -74,11 +77,14 @@ class RobotNode:
         # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
-        # the public history: written by the frame thread, read by the loop's query server, and held
-        # from storing a birth's state until that state is on disk (see on_frame)
+        # the public history: written by whoever handles a frame, read by the query server (receive
+        # threads), and held from storing a birth's state until that state is on disk (see on_frame)
         self._public = threading.Lock()
-        self._counting = threading.Lock()  # counters both threads bump (rejects, failed queries)
+        self._counting = threading.Lock()  # counters that frame handling and query serving both bump
         self.frames = ThreadInbox(maxsize=16)
+        # held by whoever handles a frame (a receive thread or the frame thread): one frame at a
+        # time, in order, since the frame thread takes from the inbox only while holding it
+        self._turn = threading.Lock()
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -87,7 +93,7 @@ class RobotNode:
         k, t = self.keys, self.t
         self._put_act = t.publisher(k.act(self.rid))
         self._handles += [
-            t.subscribe(k.sense(self.rid), lambda key, payload: self.frames.push_threadsafe(payload)),
+            t.subscribe(k.sense(self.rid), self._on_sense),
             t.subscribe(k.control, lambda key, payload: self.controls.push_threadsafe(payload)),
             t.queryable(k.genome(self.rid), self._serve_query),
             t.liveliness(k.alive_world, lambda key, alive: loop.call_soon_threadsafe(self._world_seen, alive)),
@@ -107,6 +113,8 @@ class RobotNode:
         thread.start()
         try:
             await frames_done
+            if self._failure is not None:
+                raise self._failure
         finally:
             self.stop()
             await asyncio.get_running_loop().run_in_executor(None, thread.join)
@@ -184,7 +192,7 @@ class RobotNode:
             if msg.cmd == "end":
                 self.stop()
 
-    # ----------------------------------------------------------------- frames (their own thread)
+    # ----------------------------------------------------------------- frames
     def _frames_thread(self, loop: asyncio.AbstractEventLoop, done: asyncio.Future) -> None:
         error: BaseException | None = None
         try:
@@ -202,12 +210,37 @@ class RobotNode:
             pass
 
     def _frames_loop(self) -> None:
-        """Frames in order until stopped (a None in the inbox); nothing else on this hot path."""
+        """Queued frames in order until stopped (a None in the inbox)."""
         while True:
-            raw = self.frames.get()
-            if raw is None:
-                return
-            self.on_frame(raw)
+            self.frames.wait()
+            with self._turn:
+                item = self.frames.pop()
+                if item is None:
+                    self.frames.push_threadsafe(None)  # stays: no receive thread takes a frame from now on
+                    return
+                self.on_frame(item)
+
+    def _on_sense(self, key: str, raw: bytes) -> None:
+        """On a receive thread: handle the frame here if it is next and needs no peer, else queue it."""
+        if not self.stopping.is_set() and self._turn.acquire(blocking=False):
+            try:
+                if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
+                    try:
+                        frame = wire.decode_sense(raw)
+                    except wire.WireError:
+                        self._reject("sense")
+                        return
+                    if not frame.met:
+                        try:
+                            self.on_frame(frame)
+                        except BaseException as exc:  # never lost in Zenoh's callback: run() raises it
+                            self._failure = exc
+                            self.frames.push_threadsafe(None)
+                        return
+                    raw = frame  # queued decoded
+            finally:
+                self._turn.release()
+        self.frames.push_threadsafe(raw)
 
     async def _watch_world(self) -> None:
         """Stop when there has been no world and no frame for `world_timeout` seconds."""
@@ -222,12 +255,16 @@ class RobotNode:
                 self.stop()
                 return
 
-    def on_frame(self, raw: bytes) -> None:
-        try:
-            frame = wire.decode_sense(raw)
-        except wire.WireError:
-            self._reject("sense")
-            return
+    def on_frame(self, raw: bytes | wire.Sense) -> None:
+        """One frame (its payload, or already decoded), under `_turn`."""
+        if isinstance(raw, wire.Sense):
+            frame = raw
+        else:
+            try:
+                frame = wire.decode_sense(raw)
+            except wire.WireError:
+                self._reject("sense")
+                return
         if frame.robot != self.rid:
             self._reject("sense")
             return

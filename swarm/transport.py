@@ -195,6 +195,17 @@ class ThreadInbox:
                 raise TimeoutError
             return self.items.popleft()
 
+    def wait(self, timeout: float | None = None) -> bool:
+        """Block until there is an item (True) or `timeout` passed (False); takes nothing, so a
+        consumer can take it under a lock of its own with `pop`."""
+        with self._ready:
+            return self._ready.wait_for(lambda: self.items, timeout)
+
+    def pop(self) -> Any:
+        """The oldest item, without waiting (IndexError when empty)."""
+        with self._ready:
+            return self.items.popleft()
+
 
 # ----------------------------------------------------------------------------- key matching
 def key_matches(expr: str, key: str) -> bool:

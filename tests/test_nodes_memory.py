@@ -118,3 +118,31 @@ def test_thread_inbox_keeps_order_drops_the_oldest_and_times_out():
     inbox.push_threadsafe("b")
     reader.join(3.0)
     assert got == ["a", "b"]
+
+
+def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
+    """Frames without meetings are handled on the transport's thread; an error there must not vanish
+    into the transport's callback machinery: run() raises it, so the process fails and is restarted."""
+    import pytest
+
+    bus = MemoryBus()
+    scenario = clean.with_overrides(robots=1)
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 1),
+                     RobotConfig(rid="r00", world_timeout=5))
+    world = MemoryTransport(bus)
+    keys = wire.Keys("default")
+
+    def broken(frame):
+        raise RuntimeError("brain fault")
+
+    node.step = broken
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(0.05)
+        world.put(keys.sense("r00"), wire.encode_sense(wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
+                                                                  False, 0, 0.0, [])))
+        await asyncio.wait_for(task, 5)
+
+    with pytest.raises(RuntimeError, match="brain fault"):
+        asyncio.run(go())
