@@ -4,13 +4,13 @@ Per `sense` frame of tick t: ask every peer met for its public state as of tick 
 robot to robot), judge them in the order given, step the brain, store the public state of tick t
 (before answering the world, so a peer asking at t+1 finds it), then put the `act`.
 
-A frame that needs no peer is handled right on the receive thread it came in on, when no frame is
-in hand; a frame with meetings (whose replies may have to come in over that same link, through a
-router) and any frame that finds another in hand go to a frame thread of their own, in order (a
-ThreadInbox). No frame goes through the event loop: each hop there, or to another thread, is a
-wake-up on the tick's critical path. Peers' genome queries are answered on the receive thread they
-come in on; the loop keeps control and the world's liveliness. What several threads touch (the
-public history, the shared counters) is under locks.
+A frame is handled right on the receive thread it came in on when no frame is in hand; one that
+finds another in hand waits in a ThreadInbox for the frame thread, in order. A frame with meetings
+sends its queries and returns; the last query's end carries it on (swarm.meetings), on whichever
+thread delivers it. No frame goes through the event loop and no thread blocks on a peer: each hop
+to another thread is a wake-up on the tick's critical path. Peers' genome queries are answered on
+the receive thread they come in on; the loop keeps control and the world's liveliness. What
+several threads touch (the public history, the shared counters) is under locks.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import copy
 import json
 import os
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.brain import Brains
+from swarm.meetings import Meeting
 from swarm.persist import StateError, load_npz, save_npz_atomic
 from swarm.transport import Inbox, Query, ThreadInbox, Transport
 
@@ -78,13 +78,15 @@ class RobotNode:
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
         # the public history: written by whoever handles a frame, read by the query server (receive
-        # threads), and held from storing a birth's state until that state is on disk (see on_frame)
+        # threads), and held from storing a birth's state until that state is on disk (see _act)
         self._public = threading.Lock()
         self._counting = threading.Lock()  # counters that frame handling and query serving both bump
         self.frames = ThreadInbox(maxsize=16)
-        # held by whoever handles a frame (a receive thread or the frame thread): one frame at a
-        # time, in order, since the frame thread takes from the inbox only while holding it
+        # held from taking a frame until its act is out, by whoever handles it (taken on one thread,
+        # let go on another when the frame had meetings): one frame at a time, in order, since the
+        # frame thread takes from the inbox only while holding it
         self._turn = threading.Lock()
+        self._meeting: Meeting | None = None  # the frame in hand waiting for its peers, for the watchdog
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -213,40 +215,52 @@ class RobotNode:
         """Queued frames in order until stopped (a None in the inbox)."""
         while True:
             self.frames.wait()
-            with self._turn:
-                item = self.frames.pop()
-                if item is None:
-                    self.frames.push_threadsafe(None)  # stays: no receive thread takes a frame from now on
-                    return
-                self.on_frame(item)
+            self._turn.acquire()
+            item = self.frames.pop()
+            if item is None:
+                self.frames.push_threadsafe(None)  # stays: no receive thread takes a frame from now on
+                self._turn.release()
+                return
+            self._take(item)
 
     def _on_sense(self, key: str, raw: bytes) -> None:
-        """On a receive thread: handle the frame here if it is next and needs no peer, else queue it."""
+        """On a receive thread: handle the frame here if it is next, else queue it."""
         if not self.stopping.is_set() and self._turn.acquire(blocking=False):
-            try:
-                if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
-                    try:
-                        frame = wire.decode_sense(raw)
-                    except wire.WireError:
-                        self._reject("sense")
-                        return
-                    if not frame.met:
-                        try:
-                            self.on_frame(frame)
-                        except BaseException as exc:  # never lost in Zenoh's callback: run() raises it
-                            self._failure = exc
-                            self.frames.push_threadsafe(None)
-                        return
-                    raw = frame  # queued decoded
-            finally:
-                self._turn.release()
+            if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
+                self._take(raw)
+                return
+            self._turn.release()
         self.frames.push_threadsafe(raw)
+
+    def _take(self, raw: bytes) -> None:
+        """Begin a frame, holding `_turn`; `_turn` is let go when the frame is done, here or later."""
+        try:
+            frame = self._admit(raw)
+            if frame is None:
+                self._turn.release()
+            elif frame.met:
+                self._ask_all(frame)
+            else:
+                self._act(frame, [])
+        except BaseException as exc:
+            self._fail(exc)
+
+    def _fail(self, exc: BaseException) -> None:
+        """A frame failed on some transport thread: never lost there, run() raises it."""
+        if self._failure is None:
+            self._failure = exc
+        self.frames.push_threadsafe(None)
+        if self._turn.locked():
+            self._turn.release()
 
     async def _watch_world(self) -> None:
         """Stop when there has been no world and no frame for `world_timeout` seconds."""
         last_frames, quiet_since = -1, asyncio.get_running_loop().time()
         while True:
             await asyncio.sleep(min(1.0, self.cfg.world_timeout / 4))
+            meeting = self._meeting
+            if meeting is not None and meeting.overdue(self.cfg.query_timeout + 1.0):
+                meeting.force()  # a query whose end never came: carry on with what did (counted as failed)
             now = asyncio.get_running_loop().time()
             if self.counters["frames"] != last_frames or self.world_alive:
                 last_frames, quiet_since = self.counters["frames"], now
@@ -255,42 +269,47 @@ class RobotNode:
                 self.stop()
                 return
 
-    def on_frame(self, raw: bytes | wire.Sense) -> None:
-        """One frame (its payload, or already decoded), under `_turn`."""
-        if isinstance(raw, wire.Sense):
-            frame = raw
-        else:
-            try:
-                frame = wire.decode_sense(raw)
-            except wire.WireError:
-                self._reject("sense")
-                return
+    def _admit(self, raw: bytes) -> wire.Sense | None:
+        """The frame if it is this robot's and new, else None (counted)."""
+        try:
+            frame = wire.decode_sense(raw)
+        except wire.WireError:
+            self._reject("sense")
+            return None
         if frame.robot != self.rid:
             self._reject("sense")
-            return
+            return None
         if frame.tick <= self.last_tick and not self._accept_any_tick:
             self.counters["late_frames"] += 1
-            return
+            return None
         self._accept_any_tick = False
         self.counters["frames"] += 1
-        if frame.met:
-            for state in self._ask_all(frame.met, frame.tick - 1):
+        return frame
+
+    def _act(self, frame: wire.Sense, states: list[wire.PublicState | None]) -> None:
+        """Judge the peers met, step the brain, put the act; lets go of `_turn`."""
+        try:
+            for state in states:
                 if state is not None:
                     self.brains.judge(0, state.genome, state.utility, state.individual)
-        generation = int(self.brains.generation[0])
-        turn, tool = self.step(frame)
-        every = self.cfg.persist_every
-        born = int(self.brains.generation[0]) != generation
-        with self._public:
-            self.last_tick = frame.tick
-            self._remember(frame.tick)
-            self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
-            if every and (born or (frame.tick + 1 + self._stagger) % every == 0):
-                # after the act (the world need not wait for the disk) but before the lock is let go:
-                # no peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
-                self.persist()
-        if (frame.tick + 1) % self.cfg.log_every == 0:
-            self.publish_status()
+            generation = int(self.brains.generation[0])
+            turn, tool = self.step(frame)
+            every = self.cfg.persist_every
+            born = int(self.brains.generation[0]) != generation
+            with self._public:
+                self.last_tick = frame.tick
+                self._remember(frame.tick)
+                self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
+                if every and (born or (frame.tick + 1 + self._stagger) % every == 0):
+                    # after the act (the world need not wait for the disk) but before the lock is let go:
+                    # no peer's query is answered until a birth is on disk, so no peer learns of an unsaved genome
+                    self.persist()
+            if (frame.tick + 1) % self.cfg.log_every == 0:
+                self.publish_status()
+        except BaseException as exc:
+            self._fail(exc)
+            return
+        self._turn.release()
 
     def step(self, f: wire.Sense) -> tuple[float, int]:
         return self.brains.advance_one(f.tick, f.x, f.y, f.heading, f.quadrants, f.dirt_here, f.collision, f.zone,
@@ -305,26 +324,30 @@ class RobotNode:
         self.history.pop(tick - PUBLIC_HISTORY, None)
 
     # ----------------------------------------------------------------- peers
-    def _ask_all(self, peers: list[str], tick: int) -> list[wire.PublicState | None]:
-        """Ask every peer at once for its public state as of `tick`; the answers in the order asked.
-        On the frame thread: it waits for the replies (at most query_timeout and a second)."""
-        asked = []
-        for peer in peers:
-            replies: list = []  # filled on a transport thread, read once `done` is set (or given up on)
-            done = threading.Event()
+    def _ask_all(self, frame: wire.Sense) -> None:
+        """Ask every peer met for its public state as of the tick before, all at once; the last
+        query's end (or the watchdog) carries the frame on, in `_met_all`."""
+        meeting = Meeting(frame, frame.met, self._met_all)
+        self._meeting = meeting
+        tick = frame.tick - 1
+        for peer, replies in zip(meeting.peers, meeting.replies, strict=True):
             self.counters["queries_made"] += 1
             try:
                 self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, replies.append,
-                             done.set)
+                             meeting.one_done)
             except Exception:  # a transport error is a failed query, never a dead robot
-                done.set()
-            asked.append((peer, replies, done))
-        give_up = time.monotonic() + self.cfg.query_timeout + 1.0
-        answers = []
-        for peer, replies, done in asked:
-            done.wait(max(0.0, give_up - time.monotonic()))  # a lost query: what came so far counts
-            answers.append(self._answer(peer, tick, replies))
-        return answers
+                meeting.one_done()
+
+    def _met_all(self, meeting: Meeting) -> None:
+        self._meeting = None
+        tick = meeting.frame.tick - 1
+        try:
+            states = [self._answer(peer, tick, replies) for peer, replies in
+                      zip(meeting.peers, meeting.replies, strict=True)]
+        except BaseException as exc:
+            self._fail(exc)
+            return
+        self._act(meeting.frame, states)
 
     def _answer(self, peer: str, tick: int, replies: list) -> wire.PublicState | None:
         found = None
