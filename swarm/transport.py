@@ -1,9 +1,10 @@
 """The one interface the processes talk through, and an in-memory implementation for unit tests.
 
-Callbacks run on the transport's own threads (Zenoh's); they must stay tiny and never call back
-into the transport. `Inbox` is the bridge into asyncio: its callback hands each item to the loop
+Callbacks run on the transport's own threads (Zenoh's). They may put, reply and send queries with
+callbacks, but must never wait for anything that has to arrive through the transport, nor close
+anything. `Inbox` is the bridge into asyncio: its callback hands each item to the loop
 with `call_soon_threadsafe` into a bounded queue (dropping the oldest when full, and counting it).
-`ThreadInbox` is the same bounded queue for a plain thread (a robot's frames, its hot path).
+`ThreadInbox` is the same bounded queue for a plain thread (a robot's queued frames).
 The Zenoh implementation is `swarm.zenoh_transport`.
 """
 

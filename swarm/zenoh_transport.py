@@ -1,8 +1,10 @@
 """The Transport over Zenoh (eclipse-zenoh 1.10), and the one helper that turns the standard flags
 (--mode, -e/--connect, -l/--listen, -c/--config, --cfg KEY:VALUE) into a Zenoh config.
 
-Callbacks are `Callback(..., indirect=False)`: they run on Zenoh's receive thread, so they only
-copy bytes out and hand them on (see transport.Inbox); they never call back into Zenoh.
+Callbacks are `Callback(..., indirect=False)`: they run on Zenoh's receive threads. Most copy bytes
+out and hand them on (see transport.Inbox); a robot's frame and genome-query callbacks do the
+tick's work there, with puts, replies and callback-handler queries but never a wait for anything
+that must come over a link (README, "Where the tick's work runs").
 """
 
 from __future__ import annotations

@@ -146,3 +146,20 @@ def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
 
     with pytest.raises(RuntimeError, match="brain fault"):
         asyncio.run(go())
+
+
+def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced():
+    from swarm.meetings import Meeting
+
+    carried: list = []
+    m = Meeting("frame", ["r01", "r02"], carried.append)
+    m.one_done()
+    assert carried == [] and not m.overdue(10.0)  # one of two queries still out
+    m.one_done()
+    assert carried == [m] and m.finished
+    assert not m.force() and carried == [m]  # already carried on: the watchdog does nothing
+    stuck = Meeting("frame", ["r01"], carried.append)
+    assert stuck.overdue(-1.0)  # past any deadline, and not finished
+    assert stuck.force() and carried == [m, stuck]
+    stuck.one_done()  # the query's end, after all: not carried on twice
+    assert carried == [m, stuck]
