@@ -5,7 +5,7 @@ the same bridges as the runtime: a robot answers a frame on Zenoh's receive thre
 for a frame thread when one is in hand); the world takes acts on Zenoh's threads and its asyncio
 loop is woken once a tick. Per tick the world puts one sense-sized
 payload on each robot's sense key, each robot puts an act-sized payload back, and the world waits
-for all N. `python bench/bare_harness.py --robots 20 --ticks 2000` prints steps per second.
+for all N. `python bench/bare_harness.py --robots 20 --ticks 2000 [--router]` prints steps per second.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 from swarm import wire
 from swarm.launcher import free_port
@@ -124,17 +125,24 @@ async def world(args) -> dict:
         t.close()
 
 
-def measure(robots: int, ticks: int) -> dict:
-    """Spawn the bare world and robots, return the world's figures."""
+def measure(robots: int, ticks: int, router: bool = False) -> dict:
+    """Spawn the bare world and robots (a peer mesh, or all clients of one local router), return
+    the world's figures."""
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     here = os.path.abspath(__file__)
-    sup = Supervisor(logs=__import__("pathlib").Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}")
+    sup = Supervisor(logs=Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}")
     try:
+        if router:  # as `swarm run --router`: the router listens, everyone else dials it
+            sup.spawn("router", [sys.executable, "-m", "swarm.cli", "router", "--listen", endpoint])
+            world_net = ["--mode", "client", "-e", endpoint]
+        else:
+            world_net = ["-l", endpoint]
+        robot_net = ["--mode", "client", "-e", endpoint] if router else ["-e", endpoint]
         for i in range(robots):
-            sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), "-e", endpoint])
+            sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), *robot_net])
         out = subprocess.run([sys.executable, here, "world", "--robots", str(robots), "--ticks", str(ticks),
-                              "-l", endpoint], capture_output=True, text=True, timeout=120 + ticks)
+                              *world_net], capture_output=True, text=True, timeout=120 + ticks)
         if out.returncode != 0:
             raise RuntimeError(out.stderr[-2000:])
         return json.loads(out.stdout.strip().splitlines()[-1])
@@ -149,6 +157,7 @@ def main() -> int:
     p.add_argument("--robots", type=int, default=20)
     p.add_argument("--ticks", type=int, default=2000)
     p.add_argument("--id", default="r00")
+    p.add_argument("--router", action="store_true", help="bench: all processes clients of one local router")
     add_zenoh_arguments(p)
     args = p.parse_args()
     if args.role == "robot":
@@ -156,7 +165,7 @@ def main() -> int:
     elif args.role == "world":
         print(json.dumps(asyncio.run(world(args))))
     else:
-        print(json.dumps(measure(args.robots, args.ticks)))
+        print(json.dumps(measure(args.robots, args.ticks, args.router)))
     return 0
 
 

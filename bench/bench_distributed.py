@@ -1,6 +1,6 @@
 """Lockstep steps per second of the distributed runtime for 20, 50 and 100 robot processes, beside
-the bare harness (same message pattern, no algorithm) measured in the same run, and the resident
-memory of the robot processes.
+the bare harness (same message pattern and topology, no algorithm) measured in the same run, and
+the resident memory of the robot processes.
 
     python bench/bench_distributed.py                  # 20,50,100 robots, 2000 ticks
     python bench/bench_distributed.py --robots 20 --ticks 300   # the CI smoke run
@@ -61,19 +61,20 @@ def main() -> int:
           f"{'p50 ms':>7} {'p99 ms':>7} {'robot RSS MB (max/mean)':>24} {'world RSS':>9} {'queries failed':>15}")
     topologies = args.topologies.split(",")
     for n in [int(x) for x in args.robots.split(",")]:
-        bares: list[float] = []
+        bares: dict[str, list[float]] = {t: [] for t in topologies}
         fulls: dict[str, list[dict]] = {t: [] for t in topologies}
         for _ in range(args.repeat):  # alternated, so a slow spell of the machine hits both sides
-            bares.append(measure_bare(n, args.ticks)["steps_per_second"])
-            for topology in topologies:
-                fulls[topology].append(measure_full(n, args.ticks, router=topology == "router"))
-        bare = sorted(bares)[len(bares) // 2]  # the median run (the upper one of an even count), as for full
+            for topology in topologies:  # each topology beside a bare harness of the same topology
+                router = topology == "router"
+                bares[topology].append(measure_bare(n, args.ticks, router=router)["steps_per_second"])
+                fulls[topology].append(measure_full(n, args.ticks, router=router))
         for topology in topologies:
-            runs = fulls[topology]
-            pairs = [f["steps_per_second"] / b for f, b in zip(runs, bares, strict=True)]
+            runs, bare_runs = fulls[topology], bares[topology]
+            bare = sorted(bare_runs)[len(bare_runs) // 2]  # the median run (the upper one of an even count)
+            pairs = [f["steps_per_second"] / b for f, b in zip(runs, bare_runs, strict=True)]
             full = sorted(runs, key=lambda f: f["steps_per_second"])[len(runs) // 2]  # the median run
             row = {"robots": n, "topology": topology, "bare_steps_per_second": bare, **full,
-                   "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bares,
+                   "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bare_runs,
                    "full_runs": [f["steps_per_second"] for f in runs]}
             rows.append(row)
             spread = f"{min(pairs):.2f}-{max(pairs):.2f}"
