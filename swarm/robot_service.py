@@ -119,7 +119,12 @@ class RobotNode:
                 raise self._failure
         finally:
             self.stop()
-            await asyncio.get_running_loop().run_in_executor(None, thread.join)
+            # the frame in hand finishes first; a meeting whose query ends never came is forced
+            await loop.run_in_executor(None, thread.join, self.cfg.query_timeout + 1.5)
+            meeting = self._meeting
+            if thread.is_alive() and meeting is not None:
+                meeting.force()
+            await loop.run_in_executor(None, thread.join)
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
