@@ -201,18 +201,12 @@ class RobotNode:
 
     # ----------------------------------------------------------------- frames
     def _frames_thread(self, loop: asyncio.AbstractEventLoop, done: asyncio.Future) -> None:
-        error: BaseException | None = None
         try:
             self._frames_loop()
-        except BaseException as exc:  # handed to run(): the process fails and its supervisor decides
-            error = exc
-
-        def finish() -> None:
-            if not done.done():
-                done.set_exception(error) if error is not None else done.set_result(None)
-
+        except BaseException as exc:  # run() raises it: the process fails and its supervisor decides
+            self._failure = self._failure or exc
         try:
-            loop.call_soon_threadsafe(finish)
+            loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
         except RuntimeError:  # the loop is gone already
             pass
 
@@ -251,15 +245,15 @@ class RobotNode:
             self._fail(exc)
 
     def _fail(self, exc: BaseException) -> None:
-        """A frame failed on some transport thread: never lost there, run() raises it."""
-        if self._failure is None:
-            self._failure = exc
+        """The frame in hand failed (on whatever thread holds `_turn`): never lost there, run() raises
+        it; lets go of `_turn`."""
+        self._failure = self._failure or exc
         self.frames.push_threadsafe(None)
-        if self._turn.locked():
-            self._turn.release()
+        self._turn.release()
 
     async def _watch_world(self) -> None:
-        """Stop when there has been no world and no frame for `world_timeout` seconds."""
+        """Stop when there has been no world and no frame for `world_timeout` seconds; and the
+        meetings' watchdog."""
         last_frames, quiet_since = -1, asyncio.get_running_loop().time()
         while True:
             await asyncio.sleep(min(1.0, self.cfg.world_timeout / 4))

@@ -169,10 +169,9 @@ class ThreadInbox:
     """A bounded queue for one plain consumer thread, fed straight from transport threads; when
     full it drops the oldest item and counts it.
 
-    The hot path of a robot (one frame in, one act out, every tick) reads from this instead of an
-    `Inbox`: handing each frame to an event loop costs a self-pipe write, an epoll wake-up and a
-    task step, which on 2 cores with 21 processes doubled a bare robot's CPU per tick
-    (bench/bare_harness.py measures both bridges).
+    A robot's frames that find another in hand wait here rather than in an `Inbox`: handing a
+    frame to an event loop costs a self-pipe write, an epoll wake-up and a task step, which on 2
+    cores with 21 processes doubled a bare robot's CPU per tick.
     """
 
     def __init__(self, maxsize: int = 1024):
@@ -191,10 +190,9 @@ class ThreadInbox:
 
     def get(self, timeout: float | None = None) -> Any:
         """The oldest item; blocks until there is one. Raises TimeoutError after `timeout` seconds."""
-        with self._ready:
-            if not self._ready.wait_for(lambda: self.items, timeout):
-                raise TimeoutError
-            return self.items.popleft()
+        if not self.wait(timeout):
+            raise TimeoutError
+        return self.pop()
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until there is an item (True) or `timeout` passed (False); takes nothing, so a

@@ -71,12 +71,16 @@ def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path)
     assert max(world.tick_wait) < 0.5 + 0.2  # never stalls past one deadline
 
 
-def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
+def _lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport]:
+    """Robot r00 on a bus of its own, and another transport on that bus to feed it."""
     bus = MemoryBus()
-    scenario = clean.with_overrides(robots=1)
-    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 1),
-                     RobotConfig(rid="r00", world_timeout=0.5))
-    attacker = MemoryTransport(bus)
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", world_timeout=world_timeout))
+    return node, MemoryTransport(bus)
+
+
+def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
+    node, attacker = _lone_robot(clean, world_timeout=0.5)
     keys = wire.Keys("default")
 
     async def go():
@@ -125,11 +129,7 @@ def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
     into the transport's callback machinery: run() raises it, so the process fails and is restarted."""
     import pytest
 
-    bus = MemoryBus()
-    scenario = clean.with_overrides(robots=1)
-    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 1),
-                     RobotConfig(rid="r00", world_timeout=5))
-    world = MemoryTransport(bus)
+    node, world = _lone_robot(clean, world_timeout=5)
     keys = wire.Keys("default")
 
     def broken(frame):
