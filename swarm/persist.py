@@ -4,6 +4,7 @@ one. Used for robot brain states and world checkpoints."""
 
 from __future__ import annotations
 
+import io
 import os
 import zipfile
 from collections.abc import Callable
@@ -36,7 +37,12 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:
 
 
 def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    write_atomic(path, lambda fh: np.savez(fh, **arrays))
+    """The .npz is built in memory and written in one go: into a file, zipfile's seeks and small
+    writes cost a robot more CPU a save than the fsyncs do."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    data = buffer.getbuffer()
+    write_atomic(path, lambda fh: fh.write(data))
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:
