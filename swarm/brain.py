@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from swarm.controller import decode_centres, rbf_turn
+from swarm.controller import decode_centres, rbf_turn, rbf_turn_one
 from swarm.genome import GenomeLayout, Genomes
 from swarm.operators import affinity, bipolar_crossover, mutate
 from swarm.params import BrainParams
@@ -29,6 +29,7 @@ from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM
 # the zone input: sweep 0, vacuum 1, no zone (single task) 0.5
 ZONE_INPUT = np.array([0.5, 0.0, 1.0])
 ZONE_INPUT[ZONE_SWEEP], ZONE_INPUT[ZONE_VACUUM] = 0.0, 1.0
+ZONE_INPUT_LIST = ZONE_INPUT.tolist()
 RANDOM_BLOCK = 256  # random-policy turns drawn per refill of a robot's buffer
 
 
@@ -121,6 +122,7 @@ class Brains:
         self.memory = g.memory(genome)
         self.tool = g.tool(genome)
         self.affinity_k = g.affinity_exponent(genome).copy()
+        self._solo: tuple | None = None  # advance_one's copy of robot 0's controller, as Python floats
 
     def _decode_row(self, k: int) -> None:
         g, row = self.genomes, self.genome[k]
@@ -131,6 +133,7 @@ class Brains:
         self.memory[k] = g.memory(row)
         self.tool[k] = g.tool(row)
         self.affinity_k[k] = g.affinity_exponent(row)
+        self._solo = None
 
     # ----------------------------------------------------------------- public state
     @property
@@ -307,23 +310,18 @@ class Brains:
         self.hist_len[0] = hl
         lag = min(int(self.memory[0]), hl - 1)
         v = z - complex(hist[(tick - lag) % m])
-        rel = np.arctan2(v.imag, v.real) - heading
-        row = self._x[0]
-        row[0:4] = quadrants
-        row[4] = np.abs(v) / max(lag, 1)
-        row[5] = np.sin(rel)
-        row[6] = np.cos(rel)
-        row[7] = dirt_here
-        row[8] = x
-        row[9] = y
-        row[10] = collision
-        row[11] = ZONE_INPUT[zone]
         tool = int(self.tool[0])
         if p.policy == "random":
             return float(self._random_turns()[0]), tool
-        turn = rbf_turn(self._x, self.c_centres, self.scale_sq, self.c_neg_inv_width, self.c_weights, self.c_bias,
-                        self.body.omega_max)
-        return float(turn[0]), tool
+        rel = float(np.arctan2(v.imag, v.real)) - heading
+        q0, q1, q2, q3 = quadrants
+        inputs = (q0, q1, q2, q3, float(np.abs(v)) / max(lag, 1), float(np.sin(rel)), float(np.cos(rel)), dirt_here,
+                  x, y, float(collision), ZONE_INPUT_LIST[zone])
+        solo = self._solo
+        if solo is None:  # made again after each birth (and load): the controller as Python floats
+            solo = self._solo = (self.c_centres[0].tolist(), self.scale_sq.tolist(), self.c_neg_inv_width[0].tolist(),
+                                 self.c_weights[0].tolist(), float(self.c_bias[0]))
+        return rbf_turn_one(inputs, *solo, self.body.omega_max), tool
 
     def _random_turns(self) -> np.ndarray:
         if self._random_pos >= RANDOM_BLOCK:

@@ -1,4 +1,4 @@
-"""The RBF network controller, evaluated for a batch of robots at once.
+"""The RBF network controller, for a batch of robots at once or for one robot on Python floats.
 
 turn = omega_max * tanh(sum_k w_k * exp(-inv_width_k * |s * (x - c_k)|^2) + bias)
 
@@ -6,12 +6,19 @@ The inputs x arrive in their raw units; `s` (one scale per input) puts them on [
 genome holds centres on that normalised scale, and `decode_centres` moves them to raw units once
 per birth, so the hot path needs no per-input normalisation.
 
-Row i of the result depends only on row i of the inputs, computed by the same element-wise numpy
-kernels whatever the batch size, so one robot alone (the distributed runtime) and twenty in a
-batch (the embedded engine) give bit-identical turns; a test checks this.
+`rbf_turn` (a batch: the embedded engine) and `rbf_turn_one` (one robot on floats: a robot
+process) give bit-identical turns, which is what makes a distributed run's trace equal to the
+embedded engine's; a test checks it. The arithmetic is IEEE in both; both sums run strictly left to
+right (numpy's `cumsum` is a sequential scan, where its `sum` is pairwise); and every
+transcendental is the same numpy ufunc in both, whose result for an element does not depend on
+the array around it. The one-robot path does its arithmetic on Python floats because a robot
+process steps one robot a tick: there, a dozen numpy calls on one-row arrays cost more than the
+arithmetic (in place, 49-54 against 61-69 us of CPU a tick for the whole brain step).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -34,6 +41,33 @@ def rbf_turn(
     diff = x[:, None, :] - centres
     diff *= diff
     diff *= scale_sq
-    phi = np.exp(diff.sum(axis=2) * neg_inv_width)
+    phi = np.exp(np.cumsum(diff, axis=2)[:, :, -1] * neg_inv_width)
     phi *= weights
-    return omega_max * np.tanh(phi.sum(axis=1) + bias)
+    return omega_max * np.tanh(np.cumsum(phi, axis=1)[:, -1] + bias)
+
+
+def rbf_turn_one(
+    x: Sequence[float],
+    centres: Sequence[Sequence[float]],
+    scale_sq: Sequence[float],
+    neg_inv_width: Sequence[float],
+    weights: Sequence[float],
+    bias: float,
+    omega_max: float,
+) -> float:
+    """`rbf_turn` for one robot: the same operations in the same order, on Python floats."""
+    exponents = []
+    for c, niw in zip(centres, neg_inv_width, strict=True):
+        pairs = zip(x, c, scale_sq, strict=True)
+        xi, ci, si = next(pairs)
+        d = xi - ci
+        acc = d * d * si
+        for xi, ci, si in pairs:
+            d = xi - ci
+            acc += d * d * si
+        exponents.append(acc * niw)
+    phi = np.exp(exponents).tolist()
+    total = phi[0] * weights[0]
+    for k in range(1, len(phi)):
+        total += phi[k] * weights[k]
+    return omega_max * float(np.tanh(total + bias))

@@ -163,3 +163,24 @@ def test_loading_another_robots_state_is_refused():
     a = Brains([1], BrainParams(), Body.of(sc), seed=1)
     with pytest.raises(ValueError, match="robots"):
         Brains([2], BrainParams(), Body.of(sc), seed=1).load_state(a.state())
+
+
+@pytest.mark.parametrize("n", [1, 7, 20])
+def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n):
+    """rbf_turn_one (a robot process) and rbf_turn (the embedded engine's batch) over wide random
+    controllers and inputs, every row, for batches of several sizes: not one bit may differ."""
+    from swarm.controller import rbf_turn, rbf_turn_one
+
+    rng = np.random.default_rng(n)
+    for _ in range(50):
+        k, d = 6, 12
+        x = rng.normal(0, 20, (n, d))
+        centres = rng.normal(0, 20, (n, k, d))
+        scale_sq = rng.uniform(0, 2, d) ** 2
+        neg_inv_width = -np.exp(rng.normal(-3, 2, (n, k)))
+        weights, bias = rng.normal(0, 2, (n, k)), rng.normal(0, 1, n)
+        batch = rbf_turn(x, centres, scale_sq, neg_inv_width, weights, bias, 0.7)
+        for i in range(n):
+            one = rbf_turn_one(x[i].tolist(), centres[i].tolist(), scale_sq.tolist(), neg_inv_width[i].tolist(),
+                               weights[i].tolist(), float(bias[i]), 0.7)
+            assert one == batch[i], (i, one, batch[i])
