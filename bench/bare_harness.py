@@ -6,6 +6,11 @@ for a frame thread when one is in hand); the world takes acts on Zenoh's threads
 loop is woken once a tick. Per tick the world puts one sense-sized
 payload on each robot's sense key, each robot puts an act-sized payload back, and the world waits
 for all N. `python bench/bare_harness.py --robots 20 --ticks 2000 [--router]` prints steps per second.
+
+`--work` switches the runtime robot's own work on, rung by rung, to see what each part costs in
+place (bench/bench_ladder.py runs the whole ladder): `decode` its frame, step its `brain` (the
+runtime's Brains, fed the frame), encode its own `act`, `save` its brain state every 50 ticks as a
+robot does. With `--real-world` (needs `act`), the world is the runtime's `swarm world` process.
 """
 
 from __future__ import annotations
@@ -27,8 +32,37 @@ from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
 from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
 
+WORK = ("none", "decode", "brain", "act", "save")  # each rung does the work of the rungs before it too
+SWARM = "bench"
 SENSE = wire.encode_sense(wire.Sense("r00", 0, 10.0, 10.0, 0.5, (0, 1, 0, 2), 40.0, False, 0, 30.0, []))
 ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
+
+
+def robot_work(rid: str, level: int, put, state_dir: Path):
+    """What a robot does with one frame at `--work` rung `level` (0: answer with a fixed act)."""
+    if level == 0:
+        return lambda payload: put(ACT)
+    from swarm.brain import Body, Brains
+    from swarm.params import BrainParams
+    from swarm.persist import save_npz_atomic
+    from worldsim.scenario import load_scenario
+
+    index = wire.robot_index(rid)
+    brains = Brains([index], BrainParams(), Body.of(load_scenario("clean")), seed=1)
+    stagger = index * 7 % 50  # as the runtime's robots: not all on one tick
+    frames = [0]
+
+    def work(payload: bytes) -> None:
+        f = wire.decode_sense(payload)
+        frames[0] += 1
+        n = frames[0]  # the bare world's frame is always tick 0: the brain gets a ticking clock
+        turn, tool = brains.advance_one(n, f.x, f.y, f.heading, f.quadrants, f.dirt_here, f.collision, f.zone,
+                                        f.reward) if level >= 2 else (0.25, 1)
+        put(wire.encode_act(wire.Act(rid, f.tick, turn, tool)) if level >= 3 else ACT)
+        if level >= 4 and (n + stagger) % 50 == 0:
+            save_npz_atomic(state_dir / f"{rid}.npz", brains.state())
+
+    return work
 
 
 def robot(args) -> None:
@@ -40,14 +74,15 @@ def robot(args) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: (stop.set(), inbox.push_threadsafe(None)))
     t = ZenohTransport(config_from_args(args))
-    keys = wire.Keys("bench")
-    put = t.publisher(keys.act(args.id))
+    keys = wire.Keys(SWARM)
+    work = robot_work(args.id, WORK.index(args.work), t.publisher(keys.act(args.id)),
+                      Path(os.environ.get("TMPDIR", "/tmp")))
 
     def on_sense(key: str, payload: bytes) -> None:
         if turn.acquire(blocking=False):
             try:
                 if not inbox.items:
-                    put(ACT)
+                    work(payload)
                     return
             finally:
                 turn.release()
@@ -60,9 +95,10 @@ def robot(args) -> None:
         while True:
             inbox.wait()
             with turn:
-                if inbox.pop() is None:
+                payload = inbox.pop()
+                if payload is None:
                     return
-                put(ACT)
+                work(payload)
 
     thread = threading.Thread(target=frames, daemon=True)
     thread.start()
@@ -80,7 +116,7 @@ def robot(args) -> None:
 async def world(args) -> dict:
     loop = asyncio.get_running_loop()
     t = ZenohTransport(config_from_args(args))
-    keys = wire.Keys("bench")
+    keys = wire.Keys(SWARM)
     ids = [wire.robot_id(i, args.robots) for i in range(args.robots)]
     present: set[str] = set()
     pending: set[str] = set()
@@ -125,13 +161,16 @@ async def world(args) -> dict:
         t.close()
 
 
-def measure(robots: int, ticks: int, router: bool = False) -> dict:
-    """Spawn the bare world and robots (a peer mesh, or all clients of one local router), return
-    the world's figures."""
+def measure(robots: int, ticks: int, router: bool = False, work: str = "none", real_world: bool = False) -> dict:
+    """Spawn the bare world (or the runtime's, with `real_world`) and robots doing `work` (a peer
+    mesh, or all clients of one local router); return the world's figures."""
+    if real_world and WORK.index(work) < WORK.index("act"):
+        raise ValueError("the runtime's world takes only acts for its own ticks: use --work act or save")
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
     here = os.path.abspath(__file__)
-    sup = Supervisor(logs=Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}")
+    scratch = Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}"
+    sup = Supervisor(logs=scratch / "logs")
     try:
         if router:  # as `swarm run --router`: the router listens, everyone else dials it
             sup.spawn("router", [sys.executable, "-m", "swarm.cli", "router", "--listen", endpoint])
@@ -140,14 +179,32 @@ def measure(robots: int, ticks: int, router: bool = False) -> dict:
             world_net = ["-l", endpoint]
         robot_net = ["--mode", "client", "-e", endpoint] if router else ["-e", endpoint]
         for i in range(robots):
-            sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), *robot_net])
-        out = subprocess.run([sys.executable, here, "world", "--robots", str(robots), "--ticks", str(ticks),
-                              *world_net], capture_output=True, text=True, timeout=120 + ticks)
+            sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), "--work", work,
+                                *robot_net], env={**os.environ, "TMPDIR": str(scratch)})
+        if real_world:
+            config = _run_config(scratch, robots, ticks)
+            world = [sys.executable, "-m", "swarm.cli", "world", "--run-config", str(config),
+                     "--out", str(scratch / "world"), "--swarm", SWARM]
+        else:
+            world = [sys.executable, here, "world", "--robots", str(robots), "--ticks", str(ticks)]
+        out = subprocess.run([*world, *world_net], capture_output=True, text=True, timeout=120 + ticks)
         if out.returncode != 0:
             raise RuntimeError(out.stderr[-2000:])
         return json.loads(out.stdout.strip().splitlines()[-1])
     finally:
         sup.stop_all()
+
+
+def _run_config(folder: Path, robots: int, ticks: int) -> Path:
+    from swarm.params import BrainParams
+    from swarm.runconfig import RunSpec
+    from worldsim.scenario import load_scenario
+
+    spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), 1, ticks)
+    path = folder / "run_config.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(spec.to_config("distributed", swarm=SWARM)))
+    return path
 
 
 def main() -> int:
@@ -158,6 +215,8 @@ def main() -> int:
     p.add_argument("--ticks", type=int, default=2000)
     p.add_argument("--id", default="r00")
     p.add_argument("--router", action="store_true", help="bench: all processes clients of one local router")
+    p.add_argument("--work", choices=WORK, default="none", help="the robot's own work to do per frame (cumulative)")
+    p.add_argument("--real-world", action="store_true", help="bench: the runtime's world process (needs --work act)")
     add_zenoh_arguments(p)
     args = p.parse_args()
     if args.role == "robot":
@@ -165,7 +224,10 @@ def main() -> int:
     elif args.role == "world":
         print(json.dumps(asyncio.run(world(args))))
     else:
-        print(json.dumps(measure(args.robots, args.ticks, args.router)))
+        try:
+            print(json.dumps(measure(args.robots, args.ticks, args.router, args.work, args.real_world)))
+        except ValueError as exc:
+            p.error(str(exc))
     return 0
 
 
