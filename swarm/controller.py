@@ -8,12 +8,12 @@ per birth, so the hot path needs no per-input normalisation.
 
 `rbf_turn` (a batch: the embedded engine) and `rbf_turn_one` (one robot on floats: a robot
 process) give bit-identical turns, which is what makes a distributed run's trace equal to the
-embedded engine's; a test checks it. The arithmetic is IEEE in both; both sums run strictly left to
-right (numpy's `cumsum` is a sequential scan, where its `sum` is pairwise); and every
-transcendental is the same numpy ufunc in both, whose result for an element does not depend on
-the array around it. The one-robot path does its arithmetic on Python floats because a robot
-process steps one robot a tick: there, a dozen numpy calls on one-row arrays cost more than the
-arithmetic (in place, 49-54 against 61-69 us of CPU a tick for the whole brain step).
+embedded engine's; a test checks it. The arithmetic is IEEE in both. Both sums run strictly left
+to right: the batch sums along a slow axis, which numpy does row by row (along the fast axis it
+sums pairwise). Every transcendental is the same numpy ufunc in both, whose result for an element
+does not depend on the array around it. The one-robot path does its arithmetic on Python floats
+because a robot process steps one robot a tick: there, a dozen numpy calls on one-row arrays cost
+more than the arithmetic (in place, 49-54 against 61-69 us of CPU a tick for the whole brain step).
 """
 
 from __future__ import annotations
@@ -38,12 +38,16 @@ def rbf_turn(
     omega_max: float,
 ) -> np.ndarray:
     """x: (n, D) raw inputs; centres: (n, K, D) raw; scale_sq: (D,); neg_inv_width, weights: (n, K)."""
-    diff = x[:, None, :] - centres
+    n, k, d = centres.shape
+    # laid out (D, K, n), so both sums run over the first axis: numpy adds along a slow axis one row
+    # at a time, in order (pairwise summation is only for the fast axis)
+    diff = np.empty((d, k, n))
+    np.subtract(x.T[:, None, :], centres.transpose(2, 1, 0), out=diff)
     diff *= diff
-    diff *= scale_sq
-    phi = np.exp(np.cumsum(diff, axis=2)[:, :, -1] * neg_inv_width)
-    phi *= weights
-    return omega_max * np.tanh(np.cumsum(phi, axis=1)[:, -1] + bias)
+    diff *= scale_sq[:, None, None]
+    phi = np.exp(np.add.reduce(diff, axis=0) * neg_inv_width.T)
+    phi *= weights.T
+    return omega_max * np.tanh(np.add.reduce(phi, axis=0) + bias)
 
 
 def rbf_turn_one(

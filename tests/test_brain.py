@@ -172,8 +172,8 @@ def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n):
     from swarm.controller import rbf_turn, rbf_turn_one
 
     rng = np.random.default_rng(n)
-    for _ in range(50):
-        k, d = 6, 12
+    for trial in range(50):
+        k, d = (6, 13, 40)[trial % 3], 12  # 13 and 40: past the length where numpy starts summing pairwise
         x = rng.normal(0, 20, (n, d))
         centres = rng.normal(0, 20, (n, k, d))
         scale_sq = rng.uniform(0, 2, d) ** 2
