@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -189,10 +190,12 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
             world = [sys.executable, here, "world", "--robots", str(robots), "--ticks", str(ticks)]
         out = subprocess.run([*world, *world_net], capture_output=True, text=True, timeout=120 + ticks)
         if out.returncode != 0:
-            raise RuntimeError(out.stderr[-2000:])
-        return json.loads(out.stdout.strip().splitlines()[-1])
+            raise RuntimeError(f"{out.stderr[-2000:]}\n(the processes' logs are in {scratch / 'logs'})")
+        figures = json.loads(out.stdout.strip().splitlines()[-1])
     finally:
         sup.stop_all()
+    shutil.rmtree(scratch, ignore_errors=True)  # kept only when the run failed
+    return figures
 
 
 def _run_config(folder: Path, robots: int, ticks: int) -> Path:
