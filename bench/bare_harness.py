@@ -39,8 +39,23 @@ SENSE = wire.encode_sense(wire.Sense("r00", 0, 10.0, 10.0, 0.5, (0, 1, 0, 2), 40
 ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
 
 
-def robot_work(rid: str, level: int, put, state_dir: Path):
-    """What a robot does with one frame at `--work` rung `level` (0: answer with a fixed act)."""
+def clean_spec(robots: int, ticks: int, seed: int = 1):
+    """The benchmarks' run: the clean scenario with `robots` robots and the default brain."""
+    from swarm.params import BrainParams
+    from swarm.runconfig import RunSpec
+    from worldsim.scenario import load_scenario
+
+    return RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
+
+
+def median_run(runs: list, key=None):
+    """The median of a benchmark's runs (the upper one of an even count): a run that happened."""
+    return sorted(runs, key=key)[len(runs) // 2]
+
+
+def robot_work(rid: str, work: str, put, state_dir: Path):
+    """What a robot does with one frame at `--work` rung `work` and every rung before it."""
+    level = WORK.index(work)
     if level == 0:
         return lambda payload: put(ACT)
     from swarm.brain import Body, Brains
@@ -58,9 +73,9 @@ def robot_work(rid: str, level: int, put, state_dir: Path):
         frames[0] += 1
         n = frames[0]  # the bare world's frame is always tick 0: the brain gets a ticking clock
         turn, tool = brains.advance_one(n, f.x, f.y, f.heading, f.quadrants, f.dirt_here, f.collision, f.zone,
-                                        f.reward) if level >= 2 else (0.25, 1)
-        put(wire.encode_act(wire.Act(rid, f.tick, turn, tool)) if level >= 3 else ACT)
-        if level >= 4 and (n + stagger) % 50 == 0:
+                                        f.reward) if level >= WORK.index("brain") else (0.25, 1)
+        put(wire.encode_act(wire.Act(rid, f.tick, turn, tool)) if level >= WORK.index("act") else ACT)
+        if level >= WORK.index("save") and (n + stagger) % 50 == 0:
             save_npz_atomic(state_dir / f"{rid}.npz", brains.state())
 
     return work
@@ -76,7 +91,7 @@ def robot(args) -> None:
         signal.signal(sig, lambda *_: (stop.set(), inbox.push_threadsafe(None)))
     t = ZenohTransport(config_from_args(args))
     keys = wire.Keys(SWARM)
-    work = robot_work(args.id, WORK.index(args.work), t.publisher(keys.act(args.id)),
+    work = robot_work(args.id, args.work, t.publisher(keys.act(args.id)),
                       Path(os.environ.get("TMPDIR", "/tmp")))
 
     def on_sense(key: str, payload: bytes) -> None:
@@ -199,11 +214,7 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
 
 
 def _run_config(folder: Path, robots: int, ticks: int) -> Path:
-    from swarm.params import BrainParams
-    from swarm.runconfig import RunSpec
-    from worldsim.scenario import load_scenario
-
-    spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), 1, ticks)
+    spec = clean_spec(robots, ticks)
     path = folder / "run_config.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(spec.to_config("distributed", swarm=SWARM)))

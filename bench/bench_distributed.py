@@ -21,16 +21,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+from bare_harness import clean_spec, median_run  # noqa: E402
 from bare_harness import measure as measure_bare  # noqa: E402
 
 from swarm.launcher import LaunchError, Network, run_swarm  # noqa: E402
-from swarm.params import BrainParams  # noqa: E402
-from swarm.runconfig import RunSpec  # noqa: E402
-from worldsim.scenario import load_scenario  # noqa: E402
 
 
 def measure_full(robots: int, ticks: int, seed: int = 1, router: bool = False) -> dict:
-    spec = RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
+    spec = clean_spec(robots, ticks, seed)
     with tempfile.TemporaryDirectory() as tmp:
         try:
             s = run_swarm(spec, Path(tmp) / "run", net=Network(router=router))
@@ -70,9 +68,9 @@ def main() -> int:
                 fulls[topology].append(measure_full(n, args.ticks, router=router))
         for topology in topologies:
             runs, bare_runs = fulls[topology], bares[topology]
-            bare = sorted(bare_runs)[len(bare_runs) // 2]  # the median run (the upper one of an even count)
+            bare = median_run(bare_runs)
             pairs = [f["steps_per_second"] / b for f, b in zip(runs, bare_runs, strict=True)]
-            full = sorted(runs, key=lambda f: f["steps_per_second"])[len(runs) // 2]  # the median run
+            full = median_run(runs, key=lambda f: f["steps_per_second"])
             row = {"robots": n, "topology": topology, "bare_steps_per_second": bare, **full,
                    "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bare_runs,
                    "full_runs": [f["steps_per_second"] for f in runs]}

@@ -24,6 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 
 from bare_harness import measure as measure_bare  # noqa: E402
+from bare_harness import median_run  # noqa: E402
 from bench_distributed import measure_full  # noqa: E402
 
 RUNGS = [  # (name, the bare harness's --work, --real-world); None: the full runtime
@@ -59,9 +60,9 @@ def main() -> int:
             runs[i].append(measure_rung(rung, args.robots, args.ticks))
     print(f"{'rung':<24} {'steps/s':>8} {'runs':>17} {'ms/tick':>8} {'+ms/tick':>9} {'of bare':>8}")
     rows, below = [], None
-    bare = sorted(runs[0])[len(runs[0]) // 2]
+    bare = median_run(runs[0])
     for (name, work, real_world), steps in zip(RUNGS, runs, strict=True):
-        median = sorted(steps)[len(steps) // 2]  # the median run (the upper one of an even count)
+        median = median_run(steps)
         ms = 1000.0 / median
         added = ms - below if below is not None else None
         rows.append({"rung": name, "work": work, "real_world": real_world, "steps_per_second": median,
