@@ -52,3 +52,48 @@ def test_the_bare_harness_refuses_the_runtimes_world_without_real_acts():
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bare_harness.py"), "--work", "brain", "--real-world"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "use --work act or save" in r.stderr and "Traceback" not in r.stderr
+
+
+def _tick_budget():
+    sys.path.insert(0, str(ROOT / "bench"))
+    import tick_budget
+
+    return tick_budget
+
+
+def test_the_tick_budget_divides_each_threads_cpu_by_the_ticks_and_a_robots_by_the_robots():
+    tb = _tick_budget()
+    before = {(1, 1): ("world", "zenoh rx", 0, 0), (2, 2): ("robot", "zenoh rx", 0, 10),
+              (3, 3): ("robot", "zenoh rx", 1000, 0)}
+    after = {(1, 1): ("world", "zenoh rx", 4_000_000, 40), (2, 2): ("robot", "zenoh rx", 2_000_000, 30),
+             (3, 3): ("robot", "zenoh rx", 3_001_000, 20), (4, 4): ("robot", "python", 9_000_000, 9)}
+    out = tb.budget(before, after, ticks=10, robots=2)
+    assert out["rows"]["world: zenoh rx"] == {"cpu_us": 400.0, "switches": 4.0}
+    assert out["rows"]["robot: zenoh rx"] == {"cpu_us": 250.0, "switches": 2.0}  # (2 ms + 3 ms) / 10 ticks / 2
+    assert "robot: python" not in out["rows"]  # a thread born inside the window is left out
+    assert out["total_cpu_us"] == 900.0
+    assert [tb.thread_kind(n) for n in ("rx-3", "app-0", "python3", "r00-frames")] == \
+        ["zenoh rx", "zenoh app (tx)", "python", "python"]
+
+
+@pytest.mark.slow
+def test_the_tick_budget_reads_both_runs_threads(tmp_path):
+    # 5000 ticks: at 3 robots the bare harness here runs ~2000 ticks/s, so it outlasts the 0.5 s
+    # warm-up and the 1 s window with room to spare; a slower machine only makes the runs longer
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_budget.py"), "--robots", "3", "--ticks", "5000",
+                        "--warmup", "0.5", "--window", "1", "--json", "budget.json"], capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    bare, full = json.loads((tmp_path / "budget.json").read_text())["runs"]
+    assert (bare["kind"], full["kind"]) == ("bare", "full")
+    for run in (bare, full):
+        assert run["rows"]["robot: zenoh rx"]["cpu_us"] > 0 and run["rows"]["world: zenoh rx"]["switches"] > 0
+        assert 0 < run["busy_fraction"] <= 1.05
+    # the runtime's robot decodes, steps its brain and saves on the receive thread; the bare one only answers
+    assert full["rows"]["robot: zenoh rx"]["cpu_us"] > bare["rows"]["robot: zenoh rx"]["cpu_us"]
+
+
+def test_the_tick_budget_says_so_when_a_run_is_too_short_for_its_window(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_budget.py"), "--robots", "2", "--ticks", "20",
+                        "--warmup", "5"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode != 0 and "give it more --ticks" in r.stderr and "Traceback" not in r.stderr
