@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import __version__
+from swarm.argtypes import non_negative_float, positive_float, positive_int, seed
 from swarm.params import BrainParams, ParamsError
 from swarm.persist import StateError
 from swarm.zenoh_transport import ZenohConfigError
@@ -17,26 +18,6 @@ from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
 class UsageError(Exception):
     """A user mistake: printed as one line, exit status 2, no traceback."""
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"{value} must be at least 1")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError("the seed must be a non-negative integer")
-    return value
 
 
 def _param(text: str) -> tuple[str, Any]:
@@ -54,16 +35,16 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Flags shared by `swarm sim` and `swarm run`."""
     p.add_argument("--scenario", default="clean", help=f"a shipped scenario ({', '.join(list_scenarios())}) "
                    "or a .toml file (default: clean)")
-    p.add_argument("--robots", type=_positive, help="number of robots (default: the scenario's)")
-    p.add_argument("--steps", type=_positive, help="number of ticks (default: the scenario's)")
-    p.add_argument("--seed", type=_seed, default=1, help="master seed (default: 1)")
+    p.add_argument("--robots", type=positive_int, help="number of robots (default: the scenario's)")
+    p.add_argument("--steps", type=positive_int, help="number of ticks (default: the scenario's)")
+    p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     p.add_argument("--out", type=Path, help="output folder (default: runs/<scenario>-<policy>-s<seed>)")
     p.add_argument("--policy", choices=["evolve", "random"], default="evolve",
                    help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline)")
     p.add_argument("--affinity", choices=["on", "off"], default="on", help="use the evolved affinity exponent")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUE",
                    help="override a brain parameter (repeatable), e.g. --param max_age=800")
-    p.add_argument("--log-every", type=_positive, default=100, help="ticks per row of metrics.csv")
+    p.add_argument("--log-every", type=positive_int, default=100, help="ticks per row of metrics.csv")
     p.add_argument("--quiet", action="store_true", help="no progress bar, only the summary line")
 
 
@@ -298,14 +279,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run world and robots in one process (the embedded engine)")
     add_run_arguments(p)
     p.set_defaults(func=cmd_sim)
-    from swarm.processes import add_process_arguments, add_robot_arguments, add_world_arguments
+    from swarm.processes import add_pace_arguments, add_process_arguments, add_robot_arguments, add_world_arguments
     from swarm.zenoh_transport import add_zenoh_arguments
 
     p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
     add_run_arguments(p)
     p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/")
-    p.add_argument("--deadline", type=float, default=2.0, help="lockstep: seconds to wait for one tick's actions")
-    p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
+    add_pace_arguments(p)
     p.add_argument("--only", choices=["all", "world", "robots"], default="all",
                    help="run only this part here (the others run on other hosts; default: all)")
     p.add_argument("--ids", help="with --only robots: which robots, e.g. r00-r09 or r00,r03 (default: all)")
@@ -318,26 +298,29 @@ def build_parser() -> argparse.ArgumentParser:
                    "(deploy/make-test-ca.sh makes such a folder)")
     p.add_argument("--restart", choices=["on-failure", "never"], default="on-failure",
                    help="restart a process that fails (default: on-failure)")
-    p.add_argument("--max-restarts", type=_positive, default=5, help="restarts per process within --restart-window")
-    p.add_argument("--restart-window", type=float, default=60.0, help="seconds (default: 60)")
+    p.add_argument("--max-restarts", type=positive_int, default=5, help="restarts per process within --restart-window")
+    p.add_argument("--restart-window", type=positive_float, default=60.0, help="seconds (default: 60)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:<a free port>"])
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("chaos", help="run a swarm under a seeded fault schedule and check nothing is lost",
                        description="swarm chaos [flags] -- [swarm run flags]: kills, pauses and restarts processes "
                        "of a running swarm on a schedule drawn from --seed, then checks the run lost nothing.")
-    p.add_argument("--seed", type=_seed, default=1, help="seed of the fault schedule (default 1)")
-    p.add_argument("--duration", type=float, default=120.0, help="seconds of faults (default 120)")
-    p.add_argument("--kill-every", type=float, default=10.0, help="SIGKILL a random robot every N s (0: never)")
-    p.add_argument("--pause-every", type=float, default=0.0, help="SIGSTOP a random robot every N s (0: never)")
-    p.add_argument("--pause-seconds", type=float, default=15.0, help="how long a pause lasts")
+    p.add_argument("--seed", type=seed, default=1, help="seed of the fault schedule (default 1)")
+    p.add_argument("--duration", type=positive_float, default=120.0, help="seconds of faults (default 120)")
+    p.add_argument("--kill-every", type=non_negative_float, default=10.0,
+                   help="SIGKILL a random robot every N s (0: never)")
+    p.add_argument("--pause-every", type=non_negative_float, default=0.0,
+                   help="SIGSTOP a random robot every N s (0: never)")
+    p.add_argument("--pause-seconds", type=positive_float, default=15.0, help="how long a pause lasts")
     p.add_argument("--kill-world-at", default="", help="SIGKILL the world at these seconds, e.g. 30,90")
-    p.add_argument("--back-within", type=float, default=5.0, help="seconds a killed robot may take to be back")
+    p.add_argument("--back-within", type=positive_float, default=5.0, help="seconds a killed robot may take to be back")
     p.add_argument("--out", type=Path, help="output folder (default runs/chaos-s<seed>)")
     p.add_argument("run_args", nargs=argparse.REMAINDER, help="-- then the flags of swarm run")
     p.set_defaults(func=cmd_chaos)
     p = sub.add_parser("router", help="a Zenoh router (for sites where not every host reaches every other)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"])
-    p.add_argument("--status-every", type=float, default=0.0, help="print the connected peers every N seconds")
+    p.add_argument("--status-every", type=non_negative_float, default=0.0,
+                   help="print the connected peers every N seconds (0: never)")
     p.set_defaults(func=cmd_router, mode_default="router")
     p = sub.add_parser("world", help="the world simulator process")
     add_run_arguments(p)
@@ -353,15 +336,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_robot)
     p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)")
     p.add_argument("--swarm", default="default", help="swarm name (default: default)")
-    p.add_argument("--interval", type=float, default=0.5, help="seconds between refreshes")
-    p.add_argument("--seconds", type=float, help="stop after this long")
+    p.add_argument("--interval", type=positive_float, default=0.5, help="seconds between refreshes")
+    p.add_argument("--seconds", type=positive_float, help="stop after this long")
     p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_watch)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
     add_run_arguments(p)
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
-    p.add_argument("--jobs", type=_positive, help="parallel runs (default: one per core)")
+    p.add_argument("--jobs", type=positive_int, help="parallel runs (default: one per core)")
     p.set_defaults(func=cmd_sweep)
     p = sub.add_parser("merge", help="merge robots' folders (robots/<id>/, copied from their hosts) into a run")
     p.add_argument("folder", type=Path, help="the run folder of the world's part")
@@ -372,7 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="embedded steps per second for several swarm sizes")
     p.add_argument("--scenario", default="clean")
     p.add_argument("--robots", default="20,100,1000", help="comma-separated sizes (default 20,100,1000)")
-    p.add_argument("--steps", type=_positive, default=3000, help="timed ticks per size (1000+ robots: /20)")
+    p.add_argument("--steps", type=positive_int, default=3000, help="timed ticks per size (1000+ robots: /20)")
     p.add_argument("--policy", choices=["evolve", "random"], default="evolve")
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("scenarios", help="list the shipped scenarios")

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from swarm import malformed, wire
+from swarm.argtypes import non_negative_int, positive_float, positive_int, seed
 from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
 
 tune_runtime()  # before zenoh is imported: the runtime reads its settings once
@@ -296,16 +297,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", default="default", help="swarm name (the key prefix asico/<swarm>/)")
     p.add_argument("--target", action="append", required=True, metavar="world|rNN",
                    help="a process to feed bad input (repeatable)")
-    p.add_argument("--count", type=int, default=10_000, help="bad payloads on each key (default 10000)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the payload stream")
-    p.add_argument("--rate", type=float, default=50.0, help="payloads a second on each key (default 50)")
-    p.add_argument("--replies-per-query", type=int, default=20,
+    p.add_argument("--count", type=positive_int, default=10_000, help="bad payloads on each key (default 10000)")
+    p.add_argument("--seed", type=seed, default=0, help="seed of the payload stream")
+    p.add_argument("--rate", type=positive_float, default=50.0, help="payloads a second on each key (default 50)")
+    p.add_argument("--replies-per-query", type=non_negative_int, default=20,
                    help="bad replies a fake peer sends to each genome query a robot makes (default 20)")
-    p.add_argument("--token-keys", type=int, default=100,
+    p.add_argument("--token-keys", type=positive_int, default=100,
                    help=f"distinct bad liveliness keys, used in turn (more than {LIVE_TOKENS}; default 100)")
-    p.add_argument("--robots", type=int, default=0, help="wait until this many robots are alive")
-    p.add_argument("--discover-timeout", type=float, default=60.0, help="seconds to wait for the targets")
-    p.add_argument("--max-seconds", type=float, default=3600.0, help="stop after this long, sent or not")
+    p.add_argument("--robots", type=non_negative_int, default=0, help="wait until this many robots are alive")
+    p.add_argument("--discover-timeout", type=positive_float, default=60.0, help="seconds to wait for the targets")
+    p.add_argument("--max-seconds", type=positive_float, default=3600.0, help="stop after this long, sent or not")
     add_zenoh_arguments(p)
     return p
 

@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from swarm.argtypes import non_negative_int, positive_float, positive_int
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.zenoh_transport import tune_runtime
 
@@ -154,12 +155,18 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-config", type=Path, help="take scenario, parameters, seed and steps from a config.json")
 
 
+def add_pace_arguments(p: argparse.ArgumentParser) -> None:
+    """How the world paces its ticks (`swarm world`, and `swarm run` passes them on)."""
+    p.add_argument("--deadline", type=positive_float, default=2.0,
+                   help="lockstep: seconds to wait for one tick's actions")
+    p.add_argument("--tick-hz", type=positive_float, help="real time at this rate instead of lockstep")
+
+
 def add_world_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--deadline", type=float, default=2.0, help="lockstep: seconds to wait for one tick's actions")
-    p.add_argument("--tick-hz", type=float, help="real time at this rate instead of lockstep")
-    p.add_argument("--start-timeout", type=float, default=120.0, help="seconds to wait for every robot")
-    p.add_argument("--observe-every", type=int, default=10, help="ticks between observer frames")
-    p.add_argument("--checkpoint-every", type=int, default=100,
+    add_pace_arguments(p)
+    p.add_argument("--start-timeout", type=positive_float, default=120.0, help="seconds to wait for every robot")
+    p.add_argument("--observe-every", type=positive_int, default=10, help="ticks between observer frames")
+    p.add_argument("--checkpoint-every", type=non_negative_int, default=100,
                    help="ticks between world checkpoints in --out (0: none; default 100)")
     p.add_argument("--resume", action="store_true", help="carry on from the checkpoint in --out, if there is one")
 
@@ -167,11 +174,11 @@ def add_world_arguments(p: argparse.ArgumentParser) -> None:
 def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--id", required=True, help="robot id, r<index> (e.g. r07)")
     p.add_argument("--state-dir", type=Path, help="folder for this robot's status and counters")
-    p.add_argument("--query-timeout", type=float, default=0.5,
+    p.add_argument("--query-timeout", type=positive_float, default=0.5,
                    help="seconds to wait for a peer's genome before skipping that meeting")
-    p.add_argument("--world-timeout", type=float, default=30.0,
+    p.add_argument("--world-timeout", type=positive_float, default=30.0,
                    help="exit after this many seconds with no frame and no world")
-    p.add_argument("--persist-every", type=int, default=50,
+    p.add_argument("--persist-every", type=non_negative_int, default=50,
                    help="ticks between saves of the whole brain state in --state-dir (and at every birth; 0: none)")
     p.add_argument("--resume", action="store_true",
                    help="carry on from the brain state saved in --state-dir, if there is one")

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from swarm.argtypes import positive_int
 from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Reply, SampleCallback, Transport
 
 # One app worker thread, with transmit, network and accept work handed over to it: on 2 cores this
@@ -53,7 +54,8 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | 
     g.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE",
                    help="set one config key to a JSON5 value, e.g. --cfg 'transport/link/tx/lease:2000'")
     g.add_argument("--multicast-scouting", action="store_true", help="turn multicast scouting on (off by default)")
-    g.add_argument("--lease-ms", type=int, default=None, help="link lease in ms (how fast a silent peer is dropped)")
+    g.add_argument("--lease-ms", type=positive_int, default=None,
+                   help="link lease in ms (how fast a silent peer is dropped)")
     p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"])
 
 

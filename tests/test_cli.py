@@ -59,6 +59,19 @@ def test_report_redraws_the_plots(tmp_path):
     (["report", "/nonexistent/folder"], "is not a folder"),
     (["sim", "--scenario", "BAD_TYPE_TOML"], "must be an integer"),
     (["sim", "--scenario", "BAD_KEY_TOML"], "unknown scenario keys"),
+    (["run", "--deadline", "-1"], "--deadline: -1 must be above 0"),
+    (["run", "--deadline", "inf"], "not a finite number"),
+    (["run", "--tick-hz", "0"], "--tick-hz: 0 must be above 0"),
+    (["run", "--tick-hz", "nan"], "not a finite number"),
+    (["run", "--lease-ms", "-3"], "--lease-ms: -3 must be at least 1"),
+    (["run", "--restart-window", "x"], "'x' is not a number"),
+    (["world", "--observe-every", "0"], "--observe-every: 0 must be at least 1"),
+    (["world", "--checkpoint-every", "-1"], "must be 0 or more"),
+    (["robot", "--id", "r00", "--persist-every", "-1"], "--persist-every: -1 must be 0 or more"),
+    (["robot", "--id", "r00", "--query-timeout", "0"], "must be above 0"),
+    (["chaos", "--kill-every", "-2"], "--kill-every: -2 must be 0 or more"),
+    (["watch", "--interval", "0"], "--interval: 0 must be above 0"),
+    (["router", "--status-every", "-1"], "must be 0 or more"),
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
@@ -68,3 +81,9 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_pa
     assert r.returncode == 2
     assert message in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_the_injector_refuses_a_rate_of_zero_with_one_line():
+    r = subprocess.run([sys.executable, "-m", "swarm.injector", "--target", "world", "--rate", "0"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--rate: 0 must be above 0" in r.stderr and "Traceback" not in r.stderr
