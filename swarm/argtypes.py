@@ -53,3 +53,14 @@ def non_negative_float(text: str) -> float:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text} must be 0 or more")
     return value
+
+
+def swarm_name(text: str) -> str:
+    """The swarm's key chunk, asico/<swarm>/: refused here rather than in every process it would reach."""
+    from swarm.wire import Keys
+
+    try:
+        Keys(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text

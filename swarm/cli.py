@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import __version__
-from swarm.argtypes import non_negative_float, positive_float, positive_int, seed
+from swarm.argtypes import non_negative_float, positive_float, positive_int, seed, swarm_name
 from swarm.params import BrainParams, ParamsError
 from swarm.persist import StateError
 from swarm.zenoh_transport import ZenohConfigError
@@ -112,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.report import draw_report
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
-    from swarm.zenoh_transport import child_zenoh_flags
+    from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags, tune_runtime
 
     scenario, params, steps, out = resolve_run(args)
     if args.out is None:
@@ -132,6 +132,8 @@ def cmd_run(args: argparse.Namespace) -> int:
               "--router is much faster for large swarms", file=sys.stderr)
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
+    tune_runtime()
+    check_zenoh_flags(args, args.robot_listen)  # not a child restarting five times on a bad flag
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
@@ -160,8 +162,8 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     scenario = load_scenario(probe.scenario).with_overrides(robots=probe.robots)
     ids = [wire.robot_id(i, scenario.robots) for i in range(scenario.robots)]
     try:
-        kill_world_at = tuple(float(x) for x in args.kill_world_at.split(",") if x) if args.kill_world_at else ()
-    except ValueError:
+        kill_world_at = tuple(non_negative_float(x) for x in args.kill_world_at.split(",") if x)
+    except argparse.ArgumentTypeError:
         raise UsageError(f"--kill-world-at {args.kill_world_at!r} is not a list of seconds") from None
     schedule = make_schedule(args.seed, args.duration, ids, kill_every=args.kill_every, pause_every=args.pause_every,
                              pause_seconds=args.pause_seconds, kill_world_at=kill_world_at)
@@ -284,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
     add_run_arguments(p)
-    p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/")
+    p.add_argument("--swarm", type=swarm_name, default="default", help="swarm name: the key prefix asico/<swarm>/")
     add_pace_arguments(p)
     p.add_argument("--only", choices=["all", "world", "robots"], default="all",
                    help="run only this part here (the others run on other hosts; default: all)")
@@ -335,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_robot)
     p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)")
-    p.add_argument("--swarm", default="default", help="swarm name (default: default)")
+    p.add_argument("--swarm", type=swarm_name, default="default", help="swarm name (default: default)")
     p.add_argument("--interval", type=positive_float, default=0.5, help="seconds between refreshes")
     p.add_argument("--seconds", type=positive_float, help="stop after this long")
     p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit")

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from swarm import malformed, wire
-from swarm.argtypes import non_negative_int, positive_float, positive_int, seed
+from swarm.argtypes import non_negative_int, positive_float, positive_int, seed, swarm_name
 from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
 
 tune_runtime()  # before zenoh is imported: the runtime reads its settings once
@@ -294,7 +294,7 @@ class Injector:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m swarm.injector", description=__doc__.split("\n\n")[0])
-    p.add_argument("--swarm", default="default", help="swarm name (the key prefix asico/<swarm>/)")
+    p.add_argument("--swarm", type=swarm_name, default="default", help="swarm name (the key prefix asico/<swarm>/)")
     p.add_argument("--target", action="append", required=True, metavar="world|rNN",
                    help="a process to feed bad input (repeatable)")
     p.add_argument("--count", type=positive_int, default=10_000, help="bad payloads on each key (default 10000)")

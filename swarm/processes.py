@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from swarm.argtypes import non_negative_int, positive_float, positive_int
+from swarm.argtypes import non_negative_int, positive_float, positive_int, swarm_name
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.zenoh_transport import tune_runtime
 
@@ -151,7 +151,8 @@ def router_main(args: argparse.Namespace) -> int:
 
 
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--swarm", default="default", help="swarm name: the key prefix asico/<swarm>/ (default: default)")
+    p.add_argument("--swarm", type=swarm_name, default="default",
+                   help="swarm name: the key prefix asico/<swarm>/ (default: default)")
     p.add_argument("--run-config", type=Path, help="take scenario, parameters, seed and steps from a config.json")
 
 

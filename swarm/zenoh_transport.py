@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -109,12 +110,41 @@ def config_from_args(args: argparse.Namespace):
             key, sep, value = item.partition(":")
             if not sep or not key:
                 raise ZenohConfigError(f"--cfg {item!r} is not KEY:VALUE")
-            conf.insert_json5(key, value)
+            try:
+                conf.insert_json5(key, value)
+            except Exception as exc:
+                raise ZenohConfigError(f"--cfg {item!r}: {zenoh_message(exc)}") from None
     except ZenohConfigError:
         raise
     except Exception as exc:  # zenoh reports bad keys and values as generic errors
-        raise ZenohConfigError(f"bad zenoh configuration: {exc}") from None
+        raise ZenohConfigError(f"bad zenoh configuration: {zenoh_message(exc)}") from None
     return conf
+
+
+def check_zenoh_flags(args: argparse.Namespace, *endpoints: str) -> None:
+    """Build the config these flags make, and check `endpoints` (the children's own listen
+    endpoints): a launcher refuses a bad flag with one line before it starts any process."""
+    import zenoh
+
+    probe = argparse.Namespace(**vars(args))
+    probe._listen_default = []  # a launcher's default is a placeholder that it fills in per process
+    config_from_args(probe)
+    for endpoint in endpoints:
+        try:
+            zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
+        except Exception as exc:
+            raise ZenohConfigError(f"bad endpoint {endpoint!r}: {zenoh_message(exc)}") from None
+
+
+def zenoh_message(exc: BaseException) -> str:
+    """Zenoh's own words from one of its errors, without the Rust wrapping and source locations."""
+    text = str(exc)
+    inner = re.search(r'msg: "(.*?)"', text)
+    if inner:
+        text = inner.group(1)
+    if "\\n" in text:  # a JSON5 parse error draws the value over escaped lines; the last says what is wrong
+        text = text.split("\\n")[-1].strip().lstrip("= ")
+    return re.sub(r" at /\S+:\d+\.?", "", text).strip()
 
 
 class _Handle(Closeable):
@@ -151,7 +181,11 @@ class ZenohTransport(Transport):
         import zenoh
 
         self.zenoh = zenoh
-        self.session = zenoh.open(config)
+        try:
+            self.session = zenoh.open(config)
+        except zenoh.ZError as exc:  # e.g. an endpoint that cannot be listened on: one line, not a traceback
+            raise ZenohConfigError(f"cannot open a Zenoh session: {zenoh_message(exc)} "
+                                   "(check the -l/--listen and -e/--connect endpoints and the config)") from None
         # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
         # queryable on a robot's genome key could silently replace the real reply with its own.
         self._every_reply = zenoh.ConsolidationMode.NONE

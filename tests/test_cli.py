@@ -72,6 +72,11 @@ def test_report_redraws_the_plots(tmp_path):
     (["chaos", "--kill-every", "-2"], "--kill-every: -2 must be 0 or more"),
     (["watch", "--interval", "0"], "--interval: 0 must be above 0"),
     (["router", "--status-every", "-1"], "must be 0 or more"),
+    (["run", "--swarm", "a/b"], "swarm name 'a/b' must be"),
+    (["run", "-e", "garbage"], "Endpoints must be of the form"),  # refused before any process starts
+    (["run", "--robot-listen", "tcp/"], "bad endpoint 'tcp/'"),
+    (["run", "--cfg", "transport/link/tx/lease:abc"], "--cfg 'transport/link/tx/lease:abc': expected"),
+    (["chaos", "--kill-world-at", "5,nan"], "is not a list of seconds"),
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')

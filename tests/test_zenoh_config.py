@@ -56,11 +56,21 @@ def test_every_shipped_config_loads(path):
 @pytest.mark.parametrize("argv,message", [
     (["-c", "/nonexistent.json5"], "does not exist"),
     (["--cfg", "no-colon-here"], "KEY:VALUE"),
-    (["--cfg", "mode:not json"], "bad zenoh configuration"),
+    (["--cfg", "mode:not json"], "--cfg 'mode:not json': expected array"),
+    (["--cfg", 'mode:"martian"'], "unknown variant `martian`"),
+    (["-e", "garbage"], "bad zenoh configuration: Endpoints must be of the form"),
 ])
 def test_bad_zenoh_flags_are_user_errors(argv, message):
-    with pytest.raises(ZenohConfigError, match=message):
+    with pytest.raises(ZenohConfigError, match=message) as caught:
         parse(*argv)
+    assert ".cargo" not in str(caught.value) and "\\n" not in str(caught.value)  # Zenoh's words, not its wrapping
+
+
+def test_a_session_that_cannot_open_is_a_user_error_naming_the_endpoints():
+    from swarm.zenoh_transport import ZenohTransport
+
+    with pytest.raises(ZenohConfigError, match="cannot open a Zenoh session: invalid port value.*-l/--listen"):
+        ZenohTransport(parse("-l", "tcp/127.0.0.1:99999"))
 
 
 def exec_start(unit: Path, instance: str) -> list[str]:
