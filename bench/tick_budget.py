@@ -28,23 +28,22 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bare_harness import measure as measure_bare  # noqa: E402
 from bench_distributed import measure_full  # noqa: E402
 
-ROLES = ("world", "robot", "router")
+ROLES = ("world", "robot")
 
 
 def _children_of(root: int) -> list[int]:
     """Every live descendant of process `root`."""
-    parent: dict[int, int] = {}
+    children: dict[int, list[int]] = {}
     for name in os.listdir("/proc"):
         if name.isdigit():
             try:
                 stat = Path(f"/proc/{name}/stat").read_text()
             except OSError:
                 continue
-            parent[int(name)] = int(stat.rsplit(")", 1)[1].split()[1])
+            children.setdefault(int(stat.rsplit(")", 1)[1].split()[1]), []).append(int(name))
     found, frontier = [], [root]
     while frontier:
-        p = frontier.pop()
-        kids = [c for c, pp in parent.items() if pp == p]
+        kids = children.get(frontier.pop(), [])
         found += kids
         frontier += kids
     return found
@@ -121,7 +120,7 @@ def measure(kind: str, robots: int, ticks: int, warmup: float, window: float) ->
     def sample() -> None:
         pids: dict[int, str] = {}
         while not done.is_set():  # until the world and every robot are up
-            pids = {p: r for p in _children_of(os.getpid()) if (r := _role(p)) in ("world", "robot")}
+            pids = {p: r for p in _children_of(os.getpid()) if (r := _role(p))}
             if ("world" in pids.values() and sum(r == "robot" for r in pids.values()) >= robots
                     and all(_has_session(p) for p in pids)):
                 break

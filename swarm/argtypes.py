@@ -7,18 +7,25 @@ import argparse
 import math
 
 
-def _number(text: str, kind: type, what: str) -> float:
+def _int(text: str, what: str = "an integer") -> int:
     try:
-        value = kind(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
     return value
 
 
 def positive_int(text: str) -> int:
-    value = int(_number(text, int, "an integer"))
+    value = _int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"{value} must be at least 1")
     return value
@@ -26,14 +33,14 @@ def positive_int(text: str) -> int:
 
 def non_negative_int(text: str) -> int:
     """For counts where 0 means never (checkpoints, saves)."""
-    value = int(_number(text, int, "an integer"))
+    value = _int(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} must be 0 or more")
     return value
 
 
 def seed(text: str) -> int:
-    value = int(_number(text, int, "an integer seed"))
+    value = _int(text, "an integer seed")
     if value < 0:
         raise argparse.ArgumentTypeError("the seed must be a non-negative integer")
     return value
@@ -41,7 +48,7 @@ def seed(text: str) -> int:
 
 def positive_float(text: str) -> float:
     """Seconds, rates: finite and above 0."""
-    value = _number(text, float, "a number")
+    value = _float(text)
     if value <= 0:
         raise argparse.ArgumentTypeError(f"{text} must be above 0")
     return value
@@ -49,7 +56,7 @@ def positive_float(text: str) -> float:
 
 def non_negative_float(text: str) -> float:
     """Intervals where 0 means never."""
-    value = _number(text, float, "a number")
+    value = _float(text)
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text} must be 0 or more")
     return value

@@ -112,7 +112,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.report import draw_report
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
-    from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags, tune_runtime
+    from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags
 
     scenario, params, steps, out = resolve_run(args)
     if args.out is None:
@@ -132,7 +132,6 @@ def cmd_run(args: argparse.Namespace) -> int:
               "--router is much faster for large swarms", file=sys.stderr)
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
-    tune_runtime()
     check_zenoh_flags(args, args.robot_listen)  # not a child restarting five times on a bad flag
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)

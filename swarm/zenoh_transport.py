@@ -124,6 +124,7 @@ def config_from_args(args: argparse.Namespace):
 def check_zenoh_flags(args: argparse.Namespace, *endpoints: str) -> None:
     """Build the config these flags make, and check `endpoints` (the children's own listen
     endpoints): a launcher refuses a bad flag with one line before it starts any process."""
+    tune_runtime()  # before zenoh is imported here: it reads its runtime settings once, on import
     import zenoh
 
     probe = argparse.Namespace(**vars(args))
