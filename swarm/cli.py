@@ -255,7 +255,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_scenarios(args: argparse.Namespace) -> int:
     for name in list_scenarios():
         s = load_scenario(name)
-        print(f"{name:<22} {s.width}x{s.height}, {s.robots} robots, {s.steps} steps: {s.description}")
+        brain = "".join(f", {key}={str(value).lower()}" for key, value in sorted(s.brain.items()))
+        print(f"{name:<22} {s.width}x{s.height}, {s.robots} robots, {s.steps} steps{brain}: {s.description}")
     return 0
 
 

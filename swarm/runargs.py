@@ -43,7 +43,9 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "run
         p.add_argument("--out", type=Path, help=f"output folder (default: {out_default})")
     p.add_argument("--policy", choices=["evolve", "random"],
                    help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline); default: evolve")
-    p.add_argument("--affinity", choices=["on", "off"], help="use the evolved affinity exponent (default: on)")
+    p.add_argument("--affinity", choices=["on", "off"],
+                   help="use the evolved affinity exponent (default: the scenario's: off for clean and "
+                   "two-zones-separate, as in the paper, else on)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUE",
                    help="override a brain parameter (repeatable), e.g. --param max_age=800")
     p.add_argument("--log-every", type=positive_int, default=100, help="ticks per row of metrics.csv")

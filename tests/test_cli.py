@@ -120,11 +120,29 @@ def test_a_router_on_a_port_in_use_says_so_in_one_line():
 
 
 def test_param_sets_policy_and_affinity_when_their_flags_are_not_given(tmp_path):
-    r = swarm("sim", "--steps", "50", "--robots", "3", "--param", "policy=random", "--param", "affinity=false",
-              "--out", str(tmp_path / "run"), "--quiet")
+    # two-zones-adjacent runs with affinity by default, so affinity=false must be what turns it off
+    r = swarm("sim", "--scenario", "two-zones-adjacent", "--steps", "50", "--robots", "3", "--param", "policy=random",
+              "--param", "affinity=false", "--out", str(tmp_path / "run"), "--quiet")
     assert r.returncode == 0, r.stderr
     brain = json.loads((tmp_path / "run" / "config.json").read_text())["brain"]
     assert brain["policy"] == "random" and brain["affinity"] is False
+
+
+def test_each_scenario_has_the_papers_affinity_by_default_and_the_flag_overrides_it(tmp_path):
+    """clean and two-zones-separate ran without affinity in the paper; the adjacent zones with it."""
+    def affinity(*args):
+        out = tmp_path / str(len(list(tmp_path.iterdir())))
+        r = swarm("sim", *args, "--steps", "20", "--robots", "3", "--out", str(out), "--quiet")
+        assert r.returncode == 0, r.stderr
+        return json.loads((out / "config.json").read_text())["brain"]["affinity"]
+
+    assert affinity("--scenario", "clean") is False
+    assert affinity("--scenario", "two-zones-separate") is False
+    assert affinity("--scenario", "two-zones-adjacent") is True
+    assert affinity("--scenario", "clean", "--affinity", "on") is True
+    assert affinity("--scenario", "two-zones-adjacent", "--affinity", "off") is False
+    listing = swarm("scenarios").stdout
+    assert "clean " in listing and "affinity=false" in listing.split("clean ", 1)[1].splitlines()[0]
 
 
 def test_the_injector_refuses_a_rate_of_zero_with_one_line():

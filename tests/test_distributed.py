@@ -133,8 +133,11 @@ def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_pat
 
 
 def test_run_through_a_local_router_equals_sim(tmp_path):
-    """--router: the world and every robot are clients of one Zenoh router (no peer mesh), same result."""
-    args = ["--robots", "6", "--steps", "400", "--seed", "2", "--quiet"]
+    """--router: the world and every robot are clients of one Zenoh router (no peer mesh), same result.
+
+    Two zones with affinity on (the scenario's default): the zone input and the affinity factor go
+    over the wire too, where the 21-process test's single task runs without affinity."""
+    args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "2", "--quiet"]
     sim = swarm_cmd("sim", *args, "--out", str(tmp_path / "sim"))
     subprocess.run(sim, check=True, capture_output=True, timeout=300)
     run = subprocess.run(swarm_cmd("run", "--router", *args, "--out", str(tmp_path / "run")), capture_output=True,
