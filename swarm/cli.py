@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from pathlib import Path
@@ -150,14 +151,25 @@ def cmd_merge(args: argparse.Namespace) -> int:
     out = args.folder
     if not (out / "summary.json").exists():
         raise UsageError(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
-    # swarm run's world part writes run_config.json; a `swarm world` of its own (the systemd unit) config.json
-    spec = load_run_config(next((f for f in (out / "run_config.json", out / "config.json") if f.exists()),
-                                out / "run_config.json"))
+    # the world writes config.json when it starts: the run its summary.json is of (a run_config.json may be
+    # left from an earlier run in this folder)
+    config = out / "config.json"
+    try:
+        engine = json.loads(config.read_text()).get("engine")
+    except (OSError, ValueError, AttributeError):
+        engine = None
+    if engine == "embedded":
+        raise UsageError(f"{out} holds a swarm sim run: it has no robot folders to merge")
+    spec = load_run_config(config if config.exists() else out / "run_config.json")
     ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
     summary = merge_run(out, spec, ids)
     draw_report(out)
     print(summary_line(summary, out))
+    if summary["robots_of_another_run"]:
+        other = summary["robots_of_another_run"]
+        print(f"note: left out {len(other)} robot folders of another run ({', '.join(other[:5])}): their robot.json "
+              "names another run id (seed, steps, scenario or brain)", file=sys.stderr)
     if missing:
         print(f"note: no folder yet for {len(missing)} robots ({', '.join(missing[:5])}...): copy robots/<id>/ "
               "from their hosts and merge again", file=sys.stderr)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.recorder import write_json_atomic
+from swarm.recorder import clear_results, write_json_atomic
 from swarm.runconfig import RunSpec
 from swarm.supervisor import RestartPolicy, Supervisor
 
@@ -138,8 +138,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
     if part.runs_world:
-        for stale in ("summary.json", "metrics.csv", "trace.npy", "world_checkpoint.npz", "membership.jsonl",
-                      "world_done.json"):
+        clear_results(out)
+        for stale in ("world_checkpoint.npz", "membership.jsonl", "world_done.json"):
             (out / stale).unlink(missing_ok=True)
     if part.runs_world:
         _drop_other_runs_robots(out, all_ids)

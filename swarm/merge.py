@@ -50,10 +50,15 @@ def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
 
 
 def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
+    """The robots' folders of this run (a folder whose robot.json names another run id is left out, and
+    listed in the summary's `robots_of_another_run`) merged into the world's summary and metrics."""
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
     genes = genomes.layout.size
     two_task = spec.scenario.two_task
     robots = {rid: read_robot(out / "robots" / rid) for rid in ids}
+    other_run = sorted(rid for rid, (_, info) in robots.items() if info.get("run", spec.run_id) != spec.run_id)
+    for rid in other_run:
+        robots[rid] = ({}, {})
     summary = json.loads((out / "summary.json").read_text())
 
     def at(tick: int) -> list[dict[str, Any]]:
@@ -94,6 +99,9 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
     if spec.scenario.two_task and end is not None:
         summary["tool_counts"] = tool_counts(end.tool)
+    if end is not None and len(last) == len(ids):  # as swarm sim's, once every robot has reported
+        np.savez_compressed(out / "genomes_end.npz", genome=end.genome, utility=end.utility, tool=end.tool,
+                            species=labels)
     summary.update(
         species=int(labels.max() + 1) if labels.size else 0, species_sizes=species_sizes(labels),
         deaths=end.deaths if end is not None else 0, embryo_updates=end.embryo_updates if end is not None else 0,
@@ -103,6 +111,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         genome_queries_failed=sum(c.get("queries_failed", 0) for c in counters.values()),
         genome_peers_answered={rid: info.get("peers_answered", {}) for rid, (_, info) in robots.items()},
         robot_rejected=sum(c.get("rejected", 0) for c in counters.values()),
+        robots_of_another_run=other_run,
     )
     write_json_atomic(out / "summary.json", summary)
     return summary

@@ -110,6 +110,17 @@ def recovery_steps(trace: np.ndarray, switch: int, window: int = 500, tolerance:
     return int(out[0] + back[0]) if back.size else None
 
 
+# what a run leaves in its folder: a run that starts there first removes an earlier run's, so a
+# run stopped early never leaves its config and metrics beside another run's summary and trace
+RESULT_FILES = ("summary.json", "metrics.csv", "trace.npy", "lineage.csv", "genomes_end.npz", "arena_start.npz",
+                "arena_end.npz", "arena_start.png", "arena_end.png", "dirt.png")
+
+
+def clear_results(folder: Path) -> None:
+    for name in RESULT_FILES:
+        (folder / name).unlink(missing_ok=True)
+
+
 class Recorder:
     def __init__(self, out: Path | None, world: World, steps: int, log_every: int, config: dict[str, Any],
                  genomes: Genomes):
@@ -126,6 +137,7 @@ class Recorder:
         self._csv = None
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
+            clear_results(out)  # a resumed world writes them all again from its checkpoint
             write_json_atomic(out / "config.json", config)
             self._csv_file = open(out / "metrics.csv", "w", newline="")
             self._csv = csv.DictWriter(self._csv_file, fieldnames=METRIC_COLUMNS)
@@ -191,26 +203,29 @@ class Recorder:
             self._csv_file.flush()
         return row
 
-    def _two_task_figures(self, robots: RobotsView) -> dict[str, Any]:
+    def _two_task_figures(self, robots: RobotsView, trace: np.ndarray, window_start: int) -> dict[str, Any]:
         """Tool counts, per-zone steady dirt and, after a zone switch, the steps to recover."""
         w, s = self.world, self.world.scenario
         out: dict[str, Any] = {}
         if s.two_task:
             out["tool_counts"] = tool_counts(robots.tool)
-            rows = [r for r in self.rows if r["tick"] > self.window_start]
+            rows = [r for r in self.rows if r["tick"] > window_start]
             for zone, code in (("sweep", ZONE_SWEEP), ("vacuum", ZONE_VACUUM)):
                 cells = int((w.zone_of_free == code).sum())
                 values = [r[f"dirt_{zone}"] for r in rows]
                 out[f"steady_dirt_{zone}_per_cell"] = float(np.mean(values)) / cells if values and cells else None
         if 0 < s.zone_switch_at < self.steps:
-            out["recovery_steps"] = recovery_steps(self.trace, s.zone_switch_at)
+            out["recovery_steps"] = recovery_steps(trace, s.zone_switch_at)
         return out
 
     def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         elapsed = time.perf_counter() - self._started
         w, s = self.world, self.world.scenario
-        trace = self.trace
-        steady = float(trace[self.window_start :].mean())
+        # a run stopped early (Ctrl-C, SIGTERM) is summed up over the ticks it ran, not padded with zeros
+        ran = min(int(w.tick), self.steps)
+        trace = self.trace[:ran]
+        window_start = self.window_start if ran == self.steps else steady_window_start(ran)
+        steady = float(trace[window_start:].mean()) if ran else float("nan")
         labels = labels_of(robots, self.genomes, s.two_task)
         revisit = w.revisit_stats()
         cells = w.cells
@@ -220,23 +235,24 @@ class Recorder:
             "policy": self.config.get("policy"),
             "robots": w.n,
             "steps": self.steps,
+            "steps_run": ran,
             "cells": cells,
-            "initial_dirt_per_cell": float(trace[0]) / cells,
-            "steady_dirt_per_cell": steady / cells,
+            "initial_dirt_per_cell": float(trace[0]) / cells if ran else None,
+            "steady_dirt_per_cell": _finite(steady / cells),
             "revisit_interval": _finite(revisit["revisit_interval"]),
             "dirt_equivalent_interval": _finite(interval_for_dirt(steady / cells, s.d_max, s.tau_c)),
             "never_cleaned_fraction": revisit["never_cleaned_fraction"],
             "revisit_limit": cells / (w.n * s.speed),
-            "steps_to_stable": steps_to_stable(trace, steady),
+            "steps_to_stable": steps_to_stable(trace, steady) if ran else None,
             "species": int(labels.max() + 1) if labels.size else 0,
             "species_sizes": species_sizes(labels),
-            "steps_per_second": self.steps / elapsed if elapsed > 0 else None,
+            "steps_per_second": ran / elapsed if elapsed > 0 else None,
             "wall_seconds": elapsed,
             "trace_sha256": trace_sha256(trace),
             "deaths": robots.deaths,
             "embryo_updates": robots.embryo_updates,
         }
-        summary.update(self._two_task_figures(robots))
+        summary.update(self._two_task_figures(robots, trace, window_start))
         summary.update(extra or {})
         if self.out is not None:
             self._csv_file.close()

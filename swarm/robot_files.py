@@ -72,7 +72,7 @@ class RobotFiles:
                "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
-               "resumes": self.resumes, "saves": self.saves}
+               "resumes": self.resumes, "saves": self.saves, "run": self.cfg.run_id}
         tmp = self.cfg.state_dir / "robot.json.tmp"
         tmp.write_text(json.dumps(out, indent=1))
         os.replace(tmp, self.cfg.state_dir / "robot.json")

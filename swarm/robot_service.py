@@ -78,7 +78,9 @@ class RobotNode(RobotFiles):
         self.saves = 0
         # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
-        self._accept_any_tick = False  # set when the world vanished: a restarted world may replay older ticks
+        # the first frame, and the first after the world vanished, is taken whatever its tick: a world
+        # restarted from its checkpoint replays ticks this robot (itself maybe restarted from a later save) ran
+        self._accept_any_tick = True
         # the public history: written by whoever handles a frame, read by the query server (receive
         # threads), and held from storing a birth's state until that state is on disk (see _act)
         self._public = threading.Lock()

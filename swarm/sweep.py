@@ -4,9 +4,12 @@ the mean and spread of every number (sweep.json)."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 import multiprocessing
+import shutil
 import signal
+import sys
 import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
@@ -16,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from swarm.params import BrainParams
-from swarm.recorder import write_json_atomic
+from swarm.recorder import clear_results, write_json_atomic
 from worldsim.scenario import Scenario
 
 TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
@@ -36,6 +39,8 @@ def parse_seeds(text: str) -> list[int]:
         seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     if not seeds:
         raise ValueError("no seeds given")
+    if twice := sorted({s for s in seeds if seeds.count(s) > 1}):
+        raise ValueError(f"seed {twice[0]} is given twice in {text!r}: two runs of it would share one folder")
     return seeds
 
 
@@ -127,9 +132,39 @@ def _collect(results: Iterable[dict[str, Any]], rows: list[dict[str, Any]], on_d
             on_done(r)
 
 
+def _clear_earlier_sweep(out: Path, scenario: Scenario, params: BrainParams, seeds: list[int], steps: int) -> None:
+    """Nothing of an earlier sweep in this folder may be drawn or averaged as this one's: its aggregate
+    goes, this sweep's seeds lose their old results now (not only when each starts, which a stopped
+    sweep never reaches), and seed folders of another configuration go. Other seeds of this very
+    configuration stay: a sweep of seeds 11-20 adds to one of 1-10."""
+    for name in ("sweep.csv", "sweep.json", "sweep_dirt.png"):
+        (out / name).unlink(missing_ok=True)
+    ours = {f"seed-{s}" for s in seeds}
+    for name in ours:
+        if (out / name).is_dir():
+            clear_results(out / name)
+    this = json.loads(json.dumps({"scenario": scenario.to_dict(), "steps": steps, "brain": params.to_dict()}))
+    stale = []
+    for d in sorted(out.glob("seed-*")):
+        if not d.is_dir() or d.name in ours:
+            continue
+        try:
+            config = json.loads((d / "config.json").read_text())
+            same = all(config.get(key) == value for key, value in this.items())
+        except (OSError, ValueError, AttributeError):
+            same = False
+        if not same:
+            stale.append(d)
+            shutil.rmtree(d, ignore_errors=True)
+    if stale:
+        print(f"note: removed {len(stale)} seed folders of an earlier sweep of another configuration in {out}",
+              file=sys.stderr)
+
+
 def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int, out: Path, jobs: int,
           on_done=None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
+    _clear_earlier_sweep(out, scenario, params, seeds, steps)
     work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
     rows: list[dict[str, Any]] = []
     with _stop_signals_interrupt():

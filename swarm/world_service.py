@@ -210,6 +210,9 @@ class WorldNode(WorldFiles):
             else:
                 await self._lockstep(first)
             elapsed = time.perf_counter() - started
+            if self.cfg.checkpoint_every and self.cfg.out is not None and self.world.tick < self.cfg.steps:
+                with self._acts:  # stopped early (SIGTERM, a reboot): a --resume carries on from this very tick
+                    self._checkpoint()
             t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
             return self._finish(elapsed)
         finally:

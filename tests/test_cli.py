@@ -178,3 +178,9 @@ def test_a_run_into_a_used_folder_drops_robots_an_earlier_larger_run_left(tmp_pa
     _drop_other_runs_robots(tmp_path, ["r00", "r01"])
     assert sorted(p.name for p in (tmp_path / "robots").iterdir()) == ["r00", "r01", "readme"]
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["r00.log", "r01.log", "world.log"]
+
+
+def test_merge_refuses_a_swarm_sim_folder_with_one_line(tmp_path):
+    assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
+    r = swarm("merge", str(tmp_path))
+    assert r.returncode == 2 and "holds a swarm sim run" in r.stderr and "Traceback" not in r.stderr

@@ -9,6 +9,7 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from procs import pid_alive, read_json, running, swarm_cmd, ticks_done, wait_for
 
@@ -70,6 +71,9 @@ def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["interrupted"] is True and s["ticks_run"] >= 100 and set(s["supervision"]) == set(procs["pids"])
     assert s["robots_reporting"] == 6 and len(s["genome_queries_made"]) == 6
+    # summed up over the ticks that ran: no zeros padded to --steps in the trace, its mean or its hash
+    assert s["steps_run"] == s["final_tick"] >= 100 and s["steady_dirt_per_cell"] > 1
+    assert np.load(out / "trace.npy").size == s["final_tick"]
 
 
 CLIENT = textwrap.dedent('''
@@ -157,6 +161,17 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     assert subprocess.run(swarm_cmd("merge", str(tmp_path / "run")), capture_output=True).returncode == 0
     merged = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert merged["robots_reporting"] == 6 and merged["species_sizes"] == s_sim["species_sizes"]
+    ends = [np.load(tmp_path / part / "genomes_end.npz") for part in ("run", "sim")]
+    for name in ("genome", "utility", "tool", "species"):
+        np.testing.assert_array_equal(ends[0][name], ends[1][name])
+    # a robot folder of another run (another seed, say) copied in by mistake is left out, and named
+    info_path = robots / "r03" / "robot.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "run": "0123456789abcdef"}))
+    m = subprocess.run(swarm_cmd("merge", str(tmp_path / "run")), capture_output=True, text=True)
+    assert m.returncode == 0 and "left out 1 robot folders of another run (r03)" in m.stderr
+    merged = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert merged["robots_reporting"] == 5 and merged["robots_of_another_run"] == ["r03"]
 
 
 def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):

@@ -236,3 +236,66 @@ def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tm
     asyncio.run(both())
     assert robot.other_run == "run-a"
     assert robot.counters["frames"] <= 2  # it stopped at once: at most the frames already on their way
+
+
+def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(clean, tmp_path):
+    """The world checkpoints less often than robots save: after both restart (a reboot), the world replays
+    ticks the robot already ran. The robot must act on them, not drop each one and cost it a deadline."""
+    scenario = clean.with_overrides(robots=1)
+    body = Body.of(scenario)
+    saved = RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), body, 1),
+                      RobotConfig(rid="r00", state_dir=tmp_path / "r00", run_id="run-a"))
+    saved.last_tick = 299
+    saved.persist()
+    bus = MemoryBus()
+    # a deadline of 0.3 s: 30 dropped frames would cost 9 s and 30 missing acts
+    world = WorldNode(MemoryTransport(bus), World(scenario, 1),
+                      WorldConfig(steps=30, deadline=0.3, start_timeout=5, run_id="run-a"), Genomes(GenomeLayout()))
+    robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), body, 1),
+                      RobotConfig(rid="r00", state_dir=tmp_path / "r00", resume=True, run_id="run-a",
+                                  world_timeout=2))
+
+    async def both():
+        robot_task = asyncio.create_task(robot.run())
+        summary = await asyncio.wait_for(world.run(), 30)
+        await asyncio.gather(robot_task, return_exceptions=True)
+        return summary
+
+    summary = asyncio.run(both())
+    assert robot.resumes == 1 and summary["ticks_run"] == 30
+    assert world.counters["acts_missing"] == 0 and robot.counters["late_frames"] == 0
+
+
+def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(clean, tmp_path):
+    """SIGTERM (a reboot, systemctl stop) before the last tick: --resume carries on from the tick it stopped
+    at, and summary.json and trace.npy cover the ticks that ran, with no zeros after them."""
+    from swarm.persist import load_npz
+    from swarm.world_files import CHECKPOINT
+
+    scenario = clean.with_overrides(robots=2)
+    bus = MemoryBus()
+    out = tmp_path / "world"
+    world = WorldNode(MemoryTransport(bus), World(scenario, 5),
+                      WorldConfig(steps=100_000, deadline=0.5, start_timeout=5, out=out,
+                                  config=RunSpec(scenario, BrainParams(), 5, 100_000).to_config("memory")),
+                      Genomes(GenomeLayout()))
+    robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 5),
+                        RobotConfig(rid=wire.robot_id(i, 2), world_timeout=2)) for i in range(2)]
+
+    async def go():
+        tasks = [asyncio.create_task(r.run()) for r in robots]
+        world_task = asyncio.create_task(world.run())
+        while world.world.tick < 150:
+            await asyncio.sleep(0.005)
+        world.stop()
+        summary = await asyncio.wait_for(world_task, 10)
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return summary
+
+    summary = asyncio.run(go())
+    ran = summary["final_tick"]
+    assert 150 <= ran < 100_000 and summary["steps_run"] == ran
+    trace = np.load(out / "trace.npy")
+    assert trace.size == ran and trace.min() > 0
+    assert summary["steady_dirt_per_cell"] * scenario.width * scenario.height > 0
+    assert int(load_npz(out / CHECKPOINT)["world.scalars"][0]) == ran

@@ -9,6 +9,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from procs import swarm_cmd, wait_for
 
@@ -96,3 +97,41 @@ def test_seed_lists():
     assert parse_seeds("1-3,9") == [1, 2, 3, 9]
     with pytest.raises(ValueError):
         parse_seeds("3-")
+    with pytest.raises(ValueError, match="seed 2 is given twice"):
+        parse_seeds("1-3,2")
+
+
+def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path, capsys):
+    """A sweep into a used folder: its own seeds lose their old results before any runs, seed folders
+    of another configuration go, and seeds of this configuration stay (a sweep of 11-20 adds to 1-10)."""
+    from swarm.params import BrainParams
+    from swarm.sweep import sweep
+    from worldsim.scenario import load_scenario
+
+    scenario = load_scenario("clean").with_overrides(robots=3)
+    out = tmp_path / "sweep"
+    sweep(scenario, BrainParams(), [1, 2], 30, out, jobs=1)
+    (out / "seed-2" / "marker").write_text("")  # not a result file: only results are cleared
+    sweep(scenario, BrainParams(), [3], 30, out, jobs=1)  # the same configuration: seeds 1 and 2 stay
+    assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3"}
+    assert (out / "seed-1" / "trace.npy").exists()
+    capsys.readouterr()
+    sweep(scenario, BrainParams(), [2], 40, out, jobs=1)  # another configuration (steps): 1 and 3 go
+    assert {d.name for d in out.glob("seed-*")} == {"seed-2"}
+    assert "removed 2 seed folders" in capsys.readouterr().err
+    assert np.load(out / "seed-2" / "trace.npy").size == 40 and (out / "seed-2" / "marker").exists()
+
+
+def test_a_run_started_in_a_used_folder_first_removes_the_earlier_runs_results(tmp_path):
+    from swarm.genome import GenomeLayout, Genomes
+    from swarm.recorder import RESULT_FILES, Recorder
+    from worldsim.scenario import load_scenario
+    from worldsim.world import World
+
+    for name in RESULT_FILES:
+        (tmp_path / name).write_text("an earlier run's")
+    world = World(load_scenario("clean").with_overrides(robots=2), 1)
+    rec = Recorder(tmp_path, world, 10, 5, {"seed": 1}, Genomes(GenomeLayout()))
+    rec._csv_file.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json", "metrics.csv"]
+    assert (tmp_path / "metrics.csv").read_text() != "an earlier run's"
