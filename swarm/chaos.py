@@ -108,6 +108,7 @@ class ChaosRun:
     paused: dict[Fault, int] = field(default_factory=dict)  # the pid each pause stopped, to continue that process
     applied: int = 0  # faults carried out: fewer than scheduled when the swarm run ended first
     duration: float = 0.0  # seconds of faults asked for (set by run)
+    settings: dict[str, Any] = field(default_factory=dict)  # the chaos seed and flags, kept in the report
 
     def _event(self, **event: Any) -> dict[str, Any]:
         event.setdefault("t", time.time())
@@ -124,7 +125,9 @@ class ChaosRun:
         self.out.mkdir(parents=True, exist_ok=True)
         self.duration, self.applied = duration, 0
         (self.out / "chaos_log.jsonl").unlink(missing_ok=True)
-        (self.out / "chaos_schedule.json").write_text(json.dumps([asdict(f) for f in self.schedule], indent=1))
+        (self.out / "chaos_schedule.json").write_text(json.dumps({"settings": self.settings,
+                                                                  "faults": [asdict(f) for f in self.schedule]},
+                                                                 indent=1))
         argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
                                 "--quiet"]
         with open(self.out / "chaos_swarm.log", "wb") as fh:
@@ -152,7 +155,7 @@ class ChaosRun:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
-        report = self.check(exits, proc.returncode)
+        report = {"settings": self.settings, **self.check(exits, proc.returncode)}
         (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report
 

@@ -134,7 +134,11 @@ def cmd_chaos(args: argparse.Namespace) -> int:
                              pause_seconds=args.pause_seconds, kill_world_at=kill_world_at)
     out = prepare_out(args.out or Path("runs") / f"chaos-s{args.seed}")
     print(f"chaos: {len(schedule)} faults over {args.duration:.0f} s (schedule in {out}/chaos_schedule.json)")
-    report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline).run(args.duration)
+    settings = {"seed": args.seed, "duration": args.duration, "kill_every": args.kill_every,
+                "pause_every": args.pause_every, "pause_seconds": args.pause_seconds,
+                "kill_world_at": list(kill_world_at), "back_within": args.back_within, "run_args": run_args}
+    report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline,
+                      settings=settings).run(args.duration)
     for line in verdict_lines(report):
         print(line)
     print(f"kills {report['kills']}, back within {max((b for b in report['back_seconds'] if b), default=0):.2f} s, "

@@ -5,6 +5,10 @@ the distributed runtime runs)."""
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 
 from swarm.brain import Body, Brains
@@ -23,12 +27,36 @@ def dirt_trace(scenario: Scenario, params: BrainParams, seed: int, steps: int) -
     return trace
 
 
+def _trace_hash(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
+    return trace_sha256(dirt_trace(scenario, params, seed, steps))
+
+
+def _trace_hash_in_child(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
+    return _trace_hash(scenario, params, seed, steps)  # what a spawned interpreter computes
+
+
 def check_seed_determinism(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
-    """Two runs from one seed give the same trace; returns its hash."""
-    a = trace_sha256(dirt_trace(scenario, params, seed, steps))
-    b = trace_sha256(dirt_trace(scenario, params, seed, steps))
+    """Two runs from one seed give the same trace; returns its hash.
+
+    The second run is in a fresh interpreter with another PYTHONHASHSEED (a spawned process), since
+    what users compare are runs of separate processes: one in the same process would not see a
+    result that hangs on string hashing, set order or anything else a process picks at start."""
+    a = _trace_hash(scenario, params, seed, steps)
+    b = _trace_hash(scenario, params, seed, steps)
     if a != b:
-        raise AssertionError(f"seed {seed}: two runs differ ({a[:12]} vs {b[:12]})")
+        raise AssertionError(f"seed {seed}: two runs in one process differ ({a[:12]} vs {b[:12]})")
+    before = os.environ.get("PYTHONHASHSEED")
+    os.environ["PYTHONHASHSEED"] = str(int(before or 0) + 12345)  # the child reads it when it starts
+    try:
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            c = pool.submit(_trace_hash_in_child, scenario, params, seed, steps).result()
+    finally:
+        if before is None:
+            del os.environ["PYTHONHASHSEED"]
+        else:
+            os.environ["PYTHONHASHSEED"] = before
+    if a != c:
+        raise AssertionError(f"seed {seed}: a run in another process differs ({a[:12]} vs {c[:12]})")
     return a
 
 

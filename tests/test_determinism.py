@@ -10,3 +10,14 @@ def test_same_seed_same_trace_another_seed_another(clean):
 
 def test_random_policy_is_deterministic_too(clean):
     check_seed_determinism(clean, BrainParams(policy="random"), seed=3, steps=400)
+
+
+def test_the_check_compares_with_a_run_in_another_process(clean, monkeypatch):
+    """The second run is a fresh interpreter's: a parent whose runs agree only with each other fails."""
+    import pytest
+
+    from swarm import conformance
+
+    monkeypatch.setattr(conformance, "_trace_hash", lambda *args: "0" * 64)  # the parent's two runs only
+    with pytest.raises(AssertionError, match="another process differs"):
+        check_seed_determinism(clean, BrainParams(), seed=1, steps=50)
