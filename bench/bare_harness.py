@@ -40,12 +40,13 @@ ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
 
 
 def clean_spec(robots: int, ticks: int, seed: int = 1):
-    """The benchmarks' run: the clean scenario with `robots` robots and the default brain."""
+    """The benchmarks' run: the clean scenario with `robots` robots and its default brain (as `swarm run`)."""
     from swarm.params import BrainParams
     from swarm.runconfig import RunSpec
     from worldsim.scenario import load_scenario
 
-    return RunSpec(load_scenario("clean").with_overrides(robots=robots), BrainParams(), seed, ticks)
+    scenario = load_scenario("clean").with_overrides(robots=robots)
+    return RunSpec(scenario, BrainParams.from_dict(scenario.brain), seed, ticks)
 
 
 def median_run(runs: list, key=None):

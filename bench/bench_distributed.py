@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bare_harness import clean_spec, median_run  # noqa: E402
 from bare_harness import measure as measure_bare  # noqa: E402
 
+from swarm import __version__  # noqa: E402
 from swarm.launcher import LaunchError, Network, run_swarm  # noqa: E402
 
 
@@ -50,7 +51,8 @@ def main() -> int:
     p.add_argument("--robots", default="20,50,100")
     p.add_argument("--ticks", type=int, default=2000)
     p.add_argument("--repeat", type=int, default=1, help="alternated bare/full runs per row; medians are reported")
-    p.add_argument("--json", type=Path, help="also write the rows to this file")
+    p.add_argument("--seed", type=int, default=1, help="the full runtime's seed (default: 1)")
+    p.add_argument("--json", type=Path, help="also write the rows (with ticks, repeat, seed, version) to this file")
     p.add_argument("--topologies", default="mesh", help="mesh (peer to peer), router (all clients of one "
                    "router), or both: mesh,router")
     args = p.parse_args()
@@ -65,13 +67,14 @@ def main() -> int:
             for topology in topologies:  # each topology beside a bare harness of the same topology
                 router = topology == "router"
                 bares[topology].append(measure_bare(n, args.ticks, router=router)["steps_per_second"])
-                fulls[topology].append(measure_full(n, args.ticks, router=router))
+                fulls[topology].append(measure_full(n, args.ticks, seed=args.seed, router=router))
         for topology in topologies:
             runs, bare_runs = fulls[topology], bares[topology]
             bare = median_run(bare_runs)
             pairs = [f["steps_per_second"] / b for f, b in zip(runs, bare_runs, strict=True)]
             full = median_run(runs, key=lambda f: f["steps_per_second"])
-            row = {"robots": n, "topology": topology, "bare_steps_per_second": bare, **full,
+            row = {"robots": n, "topology": topology, "ticks": args.ticks, "repeat": args.repeat, "seed": args.seed,
+                   "version": __version__, "bare_steps_per_second": bare, **full,
                    "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bare_runs,
                    "full_runs": [f["steps_per_second"] for f in runs]}
             rows.append(row)

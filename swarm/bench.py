@@ -20,8 +20,9 @@ def scaled(scenario: Scenario, robots: int) -> Scenario:
 
 
 def measure(scenario: Scenario, robots: int, steps: int, seed: int = 1, policy: str = "evolve") -> dict:
+    """The scenario's own brain defaults (as `swarm sim`), with `policy`."""
     s = scaled(scenario, robots)
-    sim = Embedded(s, BrainParams(policy=policy), seed)
+    sim = Embedded(s, BrainParams.from_dict(scenario.brain).with_overrides(policy=policy), seed)
     for _ in range(min(50, steps)):  # warm up: compile the world's kernels, fill caches
         sim.step()
     start = time.perf_counter()

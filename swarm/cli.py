@@ -263,7 +263,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise UsageError(f"--robots wants a comma-separated list of integers, got {args.robots!r}") from None
     print(f"{'robots':>7} {'arena':>9} {'steps':>6} {'steps/s':>9}")
     for n in sizes:
-        r = measure(scenario, n, args.steps if n <= 100 else max(50, args.steps // 20), policy=args.policy)
+        r = measure(scenario, n, args.steps if n <= 100 else max(50, args.steps // 20), seed=args.seed,
+                    policy=args.policy)
         print(f"{r['robots']:>7} {r['arena']:>9} {r['steps']:>6} {r['steps_per_second']:>9.0f}", flush=True)
     return 0
 
@@ -366,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, default=3000,
                    help="timed ticks per size (above 100 robots: a 20th, at least 50)")
     p.add_argument("--policy", choices=["evolve", "random"], default="evolve")
+    p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
     p.set_defaults(func=cmd_scenarios)
