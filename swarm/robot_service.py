@@ -209,15 +209,18 @@ class RobotNode(RobotFiles):
             self.frames.wait()
             self._turn.acquire()
             item = self.frames.pop()
-            if item is None:
+            if item is None or self.stopping.is_set():  # stopping: frames queued before it are dropped
                 self.frames.push_threadsafe(None)  # stays: no receive thread takes a frame from now on
                 self._turn.release()
                 return
             self._take(item)
 
     def _on_sense(self, key: str, raw: bytes) -> None:
-        """On a receive thread: handle the frame here if it is next, else queue it."""
-        if not self.stopping.is_set() and self._turn.acquire(blocking=False):
+        """On a receive thread: handle the frame here if it is next, else queue it (none once stopping:
+        frames queued then could push the stop marker out of the bounded inbox)."""
+        if self.stopping.is_set():
+            return
+        if self._turn.acquire(blocking=False):
             if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
                 self._take(raw)
                 return

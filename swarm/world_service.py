@@ -80,6 +80,7 @@ class WorldNode(WorldFiles):
         self.stopping = asyncio.Event()
         self._run_reply = wire.encode_run(wire.RunInfo(cfg.run_id, json.dumps(cfg.config)))  # the same every time
         self.resumes = 0  # how many times this run's world was restarted from a checkpoint
+        self._leaves: dict[int, int] = {}  # leave events per robot, which the membership check must not undo
         self.checkpoints = 0
         self._last_checkpoint = -float("inf")
         self.genomes = genomes  # for the recorder's shape only: the world never sees a genome
@@ -116,12 +117,14 @@ class WorldNode(WorldFiles):
             self.present.add(i)
             self.counters["robots_joined"] += 1
             self._log_membership(i, True)
-        elif not alive and i in self.present:
-            self.present.discard(i)
-            self.counters["robots_left"] += 1
-            self.world.set_active(i, False)
-            self._settle(i)
-            self._log_membership(i, False)
+        elif not alive:
+            self._leaves[i] = self._leaves.get(i, 0) + 1
+            if i in self.present:
+                self.present.discard(i)
+                self.counters["robots_left"] += 1
+                self.world.set_active(i, False)
+                self._settle(i)
+                self._log_membership(i, False)
 
     def _log_membership(self, i: int, joined: bool) -> None:
         """One line per join or leave in out/membership.jsonl (appended, so it outlives a world restart)."""
@@ -222,7 +225,7 @@ class WorldNode(WorldFiles):
 
     async def _reconcile_membership(self, feed: Feed) -> None:
         """Ask which robot tokens are alive, now and then, and take back any robot the liveliness
-        stream lost. A safety net: with our one-worker runtime, Zenoh 1.10 was seen to report a burst
+        stream lost. A safety net: with a one-worker runtime, Zenoh 1.10 was seen to report a burst
         of token deletions and puts for live peers when a peer paused past its lease came back; if a
         put of such a burst were ever missed, a live robot would otherwise stay parked for good."""
         k, loop = self.keys, asyncio.get_running_loop()
@@ -230,6 +233,7 @@ class WorldNode(WorldFiles):
             await asyncio.sleep(RECONCILE_SECONDS)
             seen: list[str] = []
             done = asyncio.Event()
+            leaves = dict(self._leaves)  # a robot that leaves while the answer is on its way stays out
             try:
                 self.t.alive_now(k.alive_robots, RECONCILE_SECONDS, seen.append,
                                  lambda done=done: loop.call_soon_threadsafe(done.set))
@@ -241,7 +245,7 @@ class WorldNode(WorldFiles):
                     i = self.index.get(k.robot_of(key))
                 except wire.WireError:
                     continue
-                if i is not None and i not in self.present:
+                if i is not None and i not in self.present and self._leaves.get(i, 0) == leaves.get(i, 0):
                     self.counters["robots_reconciled"] += 1
                     feed.push_threadsafe((key, True))
 

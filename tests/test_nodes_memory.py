@@ -299,3 +299,76 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
     assert trace.size == ran and trace.min() > 0
     assert summary["steady_dirt_per_cell"] * scenario.width * scenario.height > 0
     assert int(load_npz(out / CHECKPOINT)["world.scalars"][0]) == ran
+
+
+def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(clean):
+    """A stop (SIGTERM, the world's end) while a frame is in hand and the world keeps sending (real time,
+    a SIGCONT backlog): the frames that come after it must not push the stop out of the bounded inbox."""
+    import threading
+    import time
+
+    node, world = _lone_robot(clean, world_timeout=60)
+    keys = wire.Keys("default")
+    real_step = node.step
+
+    def slow_step(f):
+        time.sleep(0.2)  # 0.2 s in hand: long enough for all 20 frames below to arrive meanwhile
+        return real_step(f)
+
+    node.step = slow_step
+
+    def frame(t):
+        return wire.encode_sense(wire.Sense("r00", t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(0.1)
+        threading.Thread(target=world.put, args=(keys.sense("r00"), frame(0))).start()
+        await asyncio.sleep(0.05)
+        node.stop()
+        for t in range(1, 21):
+            world.put(keys.sense("r00"), frame(t))
+        await asyncio.wait_for(task, 5)  # before the fix it never returned
+
+    asyncio.run(go())
+    assert node.counters["frames"] == 1  # the frame in hand, and none of those that came after the stop
+
+
+def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(clean):
+    """The world's membership check (a liveliness query every 0.5 s) may answer with a token that vanished
+    meanwhile; the robot must not be taken back, or the world waits a deadline for it every tick."""
+    scenario = clean.with_overrides(robots=2)
+    bus = MemoryBus()
+    world = WorldNode(MemoryTransport(bus), World(scenario, 1),
+                      WorldConfig(steps=100_000, deadline=0.3, start_timeout=5), Genomes(GenomeLayout()))
+    robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 1),
+                        RobotConfig(rid=wire.robot_id(i, 2), world_timeout=30)) for i in range(2)]
+    real_alive_now, armed = world.t.alive_now, []
+
+    def alive_now(expr, timeout, on_key, on_done):
+        def done():
+            if armed:  # r01 dies after its token went into the answer, before the answer is read
+                armed.clear()
+                robots[1].t.close()
+            on_done()
+        real_alive_now(expr, timeout, on_key, done)
+
+    world.t.alive_now = alive_now
+
+    async def go():
+        tasks = [asyncio.create_task(r.run()) for r in robots]
+        world_task = asyncio.create_task(world.run())
+        while world.world.tick < 20:
+            await asyncio.sleep(0.01)
+        armed.append(True)
+        while armed:
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(1.5)  # three more membership checks (every 0.5 s): none may take r01 back
+        world.stop()
+        robots[0].stop()
+        tasks[1].cancel()  # its transport is closed, as a dead process's: it hears no end
+        await asyncio.gather(world_task, *tasks, return_exceptions=True)
+
+    asyncio.run(go())
+    assert world.present == {0} and world.counters["robots_left"] == 1
+    assert world.counters["robots_reconciled"] == 0
