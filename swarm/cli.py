@@ -67,7 +67,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags
 
     scenario, params, steps, out = resolve_run(args, suffix="-distributed")
-    prepare_out(out)
     spec = RunSpec(scenario, params, args.seed, steps, args.log_every)
     ids = None
     if args.ids:
@@ -94,6 +93,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
                            window=args.restart_window)
+    prepare_out(out)  # after every flag is checked: a rejected command leaves no folder behind
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
         summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
@@ -167,7 +167,12 @@ def cmd_merge(args: argparse.Namespace) -> int:
     spec = load_run_config(config if config.exists() else out / "run_config.json")
     ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
-    summary = merge_run(out, spec, ids)
+    try:
+        summary = merge_run(out, spec, ids)
+    except FileNotFoundError as exc:
+        raise UsageError(f"{out}: cannot merge, {exc.filename} is missing") from None
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise UsageError(f"{out}: cannot merge: {exc}") from None
     draw_report(out)
     print(summary_line(summary, out))
     if summary["robots_of_another_run"]:

@@ -163,7 +163,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
 
     for s in previous:
         signal.signal(s, interrupted)
-    world = None
+    world, robots = None, []
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
     try:
         if net.router:
@@ -173,7 +173,6 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
                                "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
             world = sup.spawn("world", argv, argv + ["--resume"])
-        robots = []
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid))

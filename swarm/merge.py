@@ -37,7 +37,14 @@ def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]
             except json.JSONDecodeError:
                 continue  # a line cut short by a crash
             rows[int(row["tick"])] = row
-    info = json.loads((folder / "robot.json").read_text()) if (folder / "robot.json").exists() else {}
+    info: dict[str, Any] = {}
+    if (folder / "robot.json").exists():
+        try:
+            info = json.loads((folder / "robot.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"{folder / 'robot.json'} is damaged ({exc})") from None
+        if not isinstance(info, dict):
+            raise ValueError(f"{folder / 'robot.json'} is damaged (not a JSON object)")
     return rows, info
 
 

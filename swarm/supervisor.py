@@ -75,8 +75,9 @@ class Child:
 
     @property
     def done(self) -> bool:
-        """Exited for good: status 0, or dead, or failed with no restart pending."""
-        return self.proc.poll() is not None and self.due is None
+        """Exited for good: status 0, or dead, or failed with no restart pending. Only once `supervise`
+        has seen this exit: a child that failed a moment ago is not done, its restart is yet to be decided."""
+        return self.proc.poll() is not None and len(self.exits) > len(self.restarts) and self.due is None
 
 
 @dataclass

@@ -20,6 +20,7 @@ from swarm.genome import GenomeLayout, Genomes
 from swarm.species import species_labels
 
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+MAX_ROWS = 40  # arena rows drawn at most: a frame claiming a huge arena still fits the terminal
 HINT_AFTER = 3.0  # seconds with no world frame before saying where else to look (frames come every ~0.1 s)
 WORLD_DEFAULT = "tcp/127.0.0.1:7447"  # where `swarm world` listens by default
 
@@ -105,16 +106,17 @@ class Watcher:
             if len({x.size for x in genomes}) == 1 and genomes[0].size == g.layout.size:
                 labels = dict(zip(ids, species_labels(np.stack(genomes), g).tolist(), strict=True))
         lines = [f"swarm {self.keys.swarm}  {world.mode}  tick {world.tick}/{world.steps}  "
-                 f"total dirt {world.total_dirt:,.0f} ({world.total_dirt / world.cells:.1f} a cell)  "
+                 f"total dirt {world.total_dirt:,.0f} ({world.total_dirt / max(world.cells, 1):.1f} a cell)  "
                  f"robots {int(world.active.sum())}/{len(world.robots)} live  "
                  f"species {len(set(labels.values())) if labels else '?'}"]
         if len(history) > 1:
             lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
-        scale = max(1, int(np.ceil(world.width / width)))
-        w, h = world.width // scale + 1, world.height // scale + 1
+        # any arena a frame may claim (its sizes are only bounded by the wire) fits the terminal
+        scale = max(1, int(np.ceil(world.width / width)), int(np.ceil(world.height / MAX_ROWS)))
+        w, h = max(0, world.width) // scale + 1, max(0, world.height) // scale + 1
         grid = [[" "] * w for _ in range(h)]
         for rid, (x, y), live in zip(world.robots, world.pos.tolist(), world.active.tolist(), strict=True):
-            cx, cy = min(int(x // scale), w - 1), min(int(y // scale), h - 1)
+            cx, cy = min(max(int(x // scale), 0), w - 1), min(max(int(y // scale), 0), h - 1)
             grid[cy][cx] = GLYPHS[labels.get(rid, 0) % len(GLYPHS)] if live else "."
         lines.append("+" + "-" * w + "+")
         lines += ["|" + "".join(row) + "|" for row in reversed(grid)]

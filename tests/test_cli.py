@@ -184,3 +184,17 @@ def test_merge_refuses_a_swarm_sim_folder_with_one_line(tmp_path):
     assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 2 and "holds a swarm sim run" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_path):
+    assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
+    config = json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**config, "engine": "distributed"}))  # as a world's
+    (tmp_path / "robots" / "r01").mkdir(parents=True)
+    (tmp_path / "robots" / "r01" / "robot.json").write_text("{cut short")
+    r = swarm("merge", str(tmp_path))
+    assert r.returncode == 2 and "r01/robot.json is damaged" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "robots" / "r01" / "robot.json").unlink()
+    (tmp_path / "metrics.csv").unlink()
+    r = swarm("merge", str(tmp_path))
+    assert r.returncode == 2 and "metrics.csv is missing" in r.stderr and "Traceback" not in r.stderr

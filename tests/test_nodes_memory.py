@@ -372,3 +372,18 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
     asyncio.run(go())
     assert world.present == {0} and world.counters["robots_left"] == 1
     assert world.counters["robots_reconciled"] == 0
+
+
+def test_watch_draws_any_world_frame_the_wire_admits(clean):
+    """`swarm watch` on a well-formed frame with no cells and an arena 2**40 rows high (the wire bounds
+    sizes only loosely): one screenful, no ZeroDivisionError, no terabyte of rows."""
+    from swarm.watch import MAX_ROWS, Watcher
+
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    frame = wire.WorldFrame(tick=3, steps=10, total_dirt=5.0, cells=0, width=10, height=2**40, robots=["r00", "r01"],
+                            pos=np.array([[5.0, 1e12], [-3.0, -7.0]]), active=np.array([True, False]))
+    world.put(wire.Keys("default").observe_world, wire.encode_world(frame))
+    view = watcher.render()
+    assert "tick 3/10" in view and len(view.splitlines()) <= MAX_ROWS + 10
+    watcher.close()

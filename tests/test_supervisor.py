@@ -27,3 +27,21 @@ def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path):
     assert len(failing.restarts) == 2 and failing.dead  # its budget of restarts, then dead
     assert other_run.restarts == [] and other_run.dead  # status 4: another run's robot, dead at once
     assert other_run.exits == [4]
+
+
+def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_path):
+    """The launcher polls `done` between supervise() calls: a world that died in between was taken for
+    one that had finished, and the run stopped instead of restarting it."""
+    sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
+    child = sup.spawn("world", [sys.executable, "-c", "raise SystemExit(1)"])
+    try:
+        child.proc.wait(30)
+        assert not child.done  # exited, but no supervise() has seen it yet
+        sup.supervise()
+        assert not child.done and child.due is not None  # a restart is due
+        finished = sup.spawn("finished", [sys.executable, "-c", "pass"])
+        finished.proc.wait(30)
+        sup.supervise()
+        assert finished.done
+    finally:
+        sup.stop_all()
