@@ -38,6 +38,7 @@ import numpy as np
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
 from swarm.persist import StateError, load_npz
+from swarm.supervisor import kill_run_leftovers
 
 
 class ScheduleError(ParamsError):
@@ -155,6 +156,7 @@ class ChaosRun:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait(5)
+            kill_run_leftovers(self.out)  # the swarm's children, each in a session of its own
         report = {"settings": self.settings, **self.check(exits, proc.returncode)}
         (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report

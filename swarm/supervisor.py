@@ -13,6 +13,7 @@ that exits with a status no restart can help (`final_statuses`) is marked dead a
 from __future__ import annotations
 
 import ctypes
+import json
 import os
 import signal
 import subprocess
@@ -164,6 +165,23 @@ class Supervisor:
     def report(self) -> dict[str, dict]:
         return {c.name: {"restarts": len(c.restarts), "dead": c.dead, "exit": c.proc.returncode,
                          "exits": c.exits} for c in self.children}
+
+
+def kill_run_leftovers(folder: Path) -> None:
+    """SIGKILL what a `swarm run` in `folder` may have left when it was itself killed: each child is in a
+    session of its own, and gets only a SIGTERM when its parent dies (which a paused one never acts on).
+    Only processes that still run swarm.cli are touched, so a reused pid is left alone."""
+    for pids_file in folder.glob("processes*.json"):
+        try:
+            pids = json.loads(pids_file.read_text())["pids"].values()
+        except (OSError, ValueError, KeyError, AttributeError):
+            continue
+        for pid in pids:
+            try:
+                if b"swarm.cli" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    os.killpg(pid, signal.SIGKILL)
+            except (OSError, ValueError):
+                pass
 
 
 def signal_group(proc: subprocess.Popen, sig: int) -> None:

@@ -23,8 +23,8 @@ PREFIX = "asico"
 MAX_SMALL = 64 * 1024  # sense, act, public state, status, control
 MAX_LARGE = 4 * 1024 * 1024  # world observation frames (every body's pose)
 MAX_ARRAY_ITEMS = 1_000_000
-ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-QUERY_TICK = re.compile(r"^-?[0-9]{1,18}$")  # ASCII digits only: str.isdigit() also takes '²' and '١'
+ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}\Z")  # \Z: "$" would also take a trailing newline
+QUERY_TICK = re.compile(r"^-?[0-9]{1,18}\Z")  # ASCII digits only: str.isdigit() also takes '²' and '١'
 SWARM_NAME = ROBOT_ID
 ALLOWED_DTYPES = {"<f8", "<i8", "|b1", "<f4", "<i4"}
 
@@ -114,6 +114,8 @@ def parse_robot_ids(text: str, robots: int) -> list[str]:
     for item in filter(None, (part.strip() for part in text.split(","))):
         lo, sep, hi = item.partition("-")
         try:
+            if not all(x.removeprefix("r").isascii() for x in (lo, hi)):
+                raise ValueError  # int() would read '١' as 1
             a = int(lo.removeprefix("r"))
             b = int(hi.removeprefix("r")) if sep else a
         except ValueError:
@@ -128,7 +130,7 @@ def parse_robot_ids(text: str, robots: int) -> list[str]:
 
 
 def robot_index(rid: str) -> int:
-    if not (rid.startswith("r") and rid[1:].isdigit()):
+    if not (rid.startswith("r") and rid[1:].isascii() and rid[1:].isdigit()):
         raise ValueError(f"robot id {rid!r} is not r<number>")
     return int(rid[1:])
 

@@ -131,6 +131,7 @@ class WorldNode(WorldFiles):
         if self.cfg.out is None:
             return
         line = json.dumps({"t": time.time(), "tick": self.world.tick, "robot": self.ids[i], "joined": joined})
+        self.cfg.out.mkdir(parents=True, exist_ok=True)  # robots may join before the recorder makes it
         with open(self.cfg.out / MEMBERSHIP, "a") as fh:
             fh.write(line + "\n")
 

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from swarm.launcher import ticks_done  # noqa: F401  (re-exported for the tests)
+from swarm.supervisor import kill_run_leftovers
 
 
 def swarm_cmd(*args: str) -> list[str]:
@@ -29,6 +30,8 @@ def running(*args: str, log: Path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(5)
+        if "--out" in args:  # its children, each in a session of its own (a paused one ignores the SIGTERM)
+            kill_run_leftovers(Path(args[args.index("--out") + 1]))
 
 
 def wait_for(predicate, timeout: float, what: str, step: float = 0.05):

@@ -184,3 +184,42 @@ def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n):
             one = rbf_turn_one(x[i].tolist(), centres[i].tolist(), scale_sq.tolist(), neg_inv_width[i].tolist(),
                                weights[i].tolist(), float(bias[i]), 0.7)
             assert one == batch[i], (i, one, batch[i])
+
+
+def test_a_candidate_that_only_ties_the_pre_utility_does_not_replace_the_embryo():
+    """The paper: the embryo is replaced when the parents' mean is higher than its pre-utility, not equal."""
+    b = mature_bank(BrainParams(affinity=False))
+    own = b.public_utility(0)
+    b.pre_utility[0] = 0.5 * (own + 30.0)
+    embryo = b.embryo[0].copy()
+    assert not b.judge(0, b.genome[1], 30.0, "r1.0")
+    assert np.array_equal(b.embryo[0], embryo)
+
+
+def test_the_crossover_favours_the_better_parent():
+    """Bipolar crossover takes each gene near the better parent with probability crossover_bias."""
+    p = BrainParams(affinity=False, crossover_bias=1.0, crossover_spread=0.0)  # always the better pole, exactly
+    b = mature_bank(p)
+    own = b.public_utility(0)
+    peer = b.genomes.random(np.random.default_rng(5))
+    assert b.judge(0, peer, own + 100.0, "better")  # the peer is the better parent
+    np.testing.assert_array_equal(b.embryo[0], peer)
+    b.pre_utility[0] = 0.0
+    worse = b.genomes.random(np.random.default_rng(6))
+    assert b.judge(0, worse, own * 0.5, "worse")  # now robot 0 itself is the better parent
+    np.testing.assert_array_equal(b.embryo[0], b.genome[0])
+
+
+def test_a_birth_resets_the_embryos_pre_utility_and_parents():
+    """After a death the new embryo is the new body's own mutation: pre-utility 0 (the first good mating
+    of the new life replaces it) and both parents the new individual."""
+    p = BrainParams(affinity=False)
+    b = mature_bank(p, reward=3.0)
+    b.judge(0, b.genome[1], 1000.0, "r1.0")
+    assert b.pre_utility[0] > 0
+    b.energy[0] = 1.0
+    r = frame(2, 3.0, 201)
+    r["reward"] = np.array([0.0, 3.0])
+    b.advance(**r)
+    assert b.generation[0] == 1 and b.pre_utility[0] == 0.0
+    assert b.embryo_parents[0] == ("r0.1", "r0.1")

@@ -21,3 +21,15 @@ def test_the_check_compares_with_a_run_in_another_process(clean, monkeypatch):
     monkeypatch.setattr(conformance, "_trace_hash", lambda *args: "0" * 64)  # the parent's two runs only
     with pytest.raises(AssertionError, match="another process differs"):
         check_seed_determinism(clean, BrainParams(), seed=1, steps=50)
+
+
+def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean, tmp_path):
+    """Every equivalence test compares two recorder outputs; this one ties the recorder to the world."""
+    import numpy as np
+
+    from swarm.conformance import dirt_trace
+    from swarm.engine import simulate
+
+    scenario = clean.with_overrides(robots=5)
+    simulate(scenario, BrainParams(), 4, 300, out=tmp_path)
+    np.testing.assert_array_equal(np.load(tmp_path / "trace.npy"), dirt_trace(scenario, BrainParams(), 4, 300))

@@ -387,3 +387,38 @@ def test_watch_draws_any_world_frame_the_wire_admits(clean):
     view = watcher.render()
     assert "tick 3/10" in view and len(view.splitlines()) <= MAX_ROWS + 10
     watcher.close()
+
+
+def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, tmp_path):
+    """SIGTERM to every part (a reboot), then all of them with --resume: the world checkpoints at its stop
+    and the robots save on exit, so the run carries on bit for bit, recorded trace included."""
+    scenario, params, steps = clean.with_overrides(robots=4), BrainParams(), 400
+    spec = RunSpec(scenario, params, 3, steps)
+
+    async def part(stop_at: int | None, resume: bool):
+        bus = MemoryBus()
+        world = WorldNode(MemoryTransport(bus), World(scenario, 3),
+                          WorldConfig(steps=steps, deadline=1.0, start_timeout=5, out=tmp_path / "world",
+                                      config=spec.to_config("memory"), resume=resume, run_id=spec.run_id),
+                          Genomes(GenomeLayout()))
+        robots = [RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), 3),
+                            RobotConfig(rid=wire.robot_id(i, 4), state_dir=tmp_path / wire.robot_id(i, 4),
+                                        resume=resume, run_id=spec.run_id, world_timeout=5, steps=steps))
+                  for i in range(4)]
+        tasks = [asyncio.create_task(r.run()) for r in robots]
+        world_task = asyncio.create_task(world.run())
+        if stop_at is not None:
+            while world.world.tick < stop_at:
+                await asyncio.sleep(0.001)
+            world.stop()
+            for r in robots:
+                r.stop()
+        summary = await world_task
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return summary, world
+
+    first, _ = asyncio.run(part(150, resume=False))
+    assert 150 <= first["final_tick"] < steps
+    second, world = asyncio.run(part(None, resume=True))
+    assert world.resumes == 1 and second["final_tick"] == steps
+    assert second["trace_sha256"] == simulate(scenario, params, 3, steps)["trace_sha256"]

@@ -45,3 +45,29 @@ def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_
         assert finished.done
     finally:
         sup.stop_all()
+
+
+def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path):
+    """A `swarm run` killed by a failing test or harness leaves children in sessions of their own; a paused
+    one ignores the SIGTERM its parent's death sends. kill_run_leftovers finds them in processes.json."""
+    import json
+    import os
+    import signal
+    import subprocess
+
+    from swarm.supervisor import kill_run_leftovers
+
+    # a stand-in child whose command line names swarm.cli, as the runtime's do
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "swarm.cli"],
+                             start_new_session=True)
+    bystander = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], start_new_session=True)
+    try:
+        os.kill(child.pid, signal.SIGSTOP)
+        (tmp_path / "processes.json").write_text(json.dumps({"pids": {"r00": child.pid, "r01": bystander.pid}}))
+        kill_run_leftovers(tmp_path)
+        assert child.wait(10) == -signal.SIGKILL
+        assert bystander.poll() is None  # not one of ours (a reused pid): left alone
+    finally:
+        for p in (child, bystander):
+            p.kill()
+            p.wait(10)

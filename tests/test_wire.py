@@ -381,3 +381,14 @@ def test_the_fast_sense_decoder_never_accepts_what_the_checked_one_refuses(data,
             wire._sense_checked(o)
         except wire.WireError:
             pass
+
+
+def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end():
+    """A trailing newline passed `$`; int() reads Arabic-Indic digits: neither may name a robot."""
+    assert wire.ROBOT_ID.match("r00\n") is None and wire.QUERY_TICK.match("12\n") is None
+    for bad in ("r\u0661", "r\u00b2"):
+        with pytest.raises(ValueError):
+            wire.robot_index(bad)
+        with pytest.raises(ValueError):
+            wire.parse_robot_ids(bad, 20)
+    assert wire.robot_index("r07") == 7 and wire.parse_robot_ids("r01-r02", 20) == ["r01", "r02"]
