@@ -12,7 +12,8 @@ how long each process takes to exit) and checks, from the run's own files:
 - each killed robot was back (its liveliness token seen by the world) within `back_within` seconds;
 - 0 genomes lost: a restarted robot resumed with exactly the genome it had last saved;
 - every robot's lineage is unbroken (generations 1, 2, 3... each born of the one before);
-- a paused robot was marked absent, and back soon after SIGCONT; the run completed.
+- a paused robot that was marked absent (its lease ran out) was back within `back_within` seconds
+  of SIGCONT; the run completed.
 
 A check with nothing to look at (no robot killed, no births yet...) is skipped, with why, rather than
 passed; a swarm run that ends by itself before the schedule is carried out says so, and fails

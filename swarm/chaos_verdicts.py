@@ -23,6 +23,10 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
          lambda: stall <= deadline * 1000 + SLACK_MS),
         ("killed_robots_back", None if r["kills"] else "no robot was killed",
          lambda: all(b is not None and b <= back_within for b in r["back_seconds"])),
+        ("paused_robots_back", None if r.get("pauses") else "no robot was paused",
+         lambda: all(p["absent_after"] is None or (p["back_after_continue"] is not None
+                                                   and p["back_after_continue"] <= back_within)
+                     for p in r["pauses"])),
         ("no_genome_lost", None if r["kills_with_saved_state"] else
          ("no killed robot had saved its brain yet" if r["kills"] else "no robot was killed"),
          lambda: not r["genomes_lost"] and r["genomes_checked"] == r["kills_with_saved_state"]),

@@ -23,20 +23,22 @@ def _facts(**changes: Any) -> dict[str, Any]:
              "faults_scheduled": 2, "faults_applied": 2, "ended_early": None, "kills": 2, "kills_with_saved_state": 2,
              "back_seconds": [1.1, 0.9], "genomes_checked": 2, "genomes_lost": [], "births_checked": 7,
              "lineage_problems": {}, "exit_seconds": {"r00": 0.3, "world": 0.5}, "members_seen": 3,
-             "missing_at_end": []}
+             "missing_at_end": [], "pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 0.02}]}
     facts.update(changes)
     return facts
 
 
 def test_a_run_that_did_everything_passes_every_check():
     ok, skipped = verdicts(_facts(), DEADLINE, BACK_WITHIN)
-    assert not skipped and all(ok.values()) and len(ok) == 8
+    assert not skipped and all(ok.values()) and len(ok) == 9
 
 
 def test_checks_with_nothing_to_check_are_skipped_not_passed():
     ok, skipped = verdicts(_facts(kills=0, kills_with_saved_state=0, back_seconds=[], genomes_checked=0,
-                                  births_checked=0, faults_scheduled=0, faults_applied=0), DEADLINE, BACK_WITHIN)
+                                  births_checked=0, faults_scheduled=0, faults_applied=0, pauses=[]),
+                           DEADLINE, BACK_WITHIN)
     assert skipped == {"schedule_carried_out": "no faults were scheduled", "killed_robots_back": "no robot was killed",
+                       "paused_robots_back": "no robot was paused",
                        "no_genome_lost": "no robot was killed", "lineage_unbroken": "no robot was born yet"}
     assert not set(skipped) & set(ok)
 
@@ -52,6 +54,30 @@ def test_failures_still_fail():
                             genomes_lost=[{"robot": "r01"}]), DEADLINE, BACK_WITHIN)
     assert [name for name, passed in ok.items() if not passed] == [
         "never_stalled", "killed_robots_back", "no_genome_lost", "every_robot_there_at_the_end"]
+
+
+@pytest.mark.parametrize("check, bad", [
+    ("completed", {"swarm_status": 1}),
+    ("completed", {"summary_written": False}),
+    ("schedule_carried_out", {"faults_applied": 1}),
+    ("killed_robots_back", {"back_seconds": [1.1, BACK_WITHIN + 0.5]}),
+    ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": None}]}),
+    ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 9.0}]}),
+    ("no_genome_lost", {"genomes_checked": 1}),
+    ("lineage_unbroken", {"lineage_problems": {"r01": "generation 3 born of generation 1"}}),
+    ("every_robot_there_at_the_end", {"members_seen": 0}),
+    ("exits_within_2s", {"exit_seconds": {"r00": 0.3, "world": 2.5}}),
+    ("exits_within_2s", {"exit_seconds": {"r00": None}}),
+])
+def test_each_check_fails_on_its_own_bad_fact(check, bad):
+    ok, skipped = verdicts(_facts(**bad), DEADLINE, BACK_WITHIN)
+    assert check not in skipped and [name for name, passed in ok.items() if not passed] == [check]
+
+
+def test_a_pause_shorter_than_the_lease_is_no_failure():
+    ok, _ = verdicts(_facts(pauses=[{"robot": "r02", "absent_after": None, "back_after_continue": None}]),
+                     DEADLINE, BACK_WITHIN)
+    assert ok["paused_robots_back"]
 
 
 def test_a_run_that_ended_before_the_schedule_says_so():
@@ -102,7 +128,8 @@ def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path):
     assert report["ended_early"] == {"after_seconds": 1.07, "status": 0, "duration": 6.0}
     assert (report["faults_applied"], report["faults_scheduled"]) == (0, 2)
     assert report["ok"]["every_robot_there_at_the_end"] and report["missing_at_end"] == []
-    assert set(report["skipped"]) == {"killed_robots_back", "no_genome_lost", "lineage_unbroken", "exits_within_2s"}
+    assert set(report["skipped"]) == {"killed_robots_back", "paused_robots_back", "no_genome_lost", "lineage_unbroken",
+                                      "exits_within_2s"}
     assert not report["passed"]
 
 
