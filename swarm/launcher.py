@@ -108,10 +108,6 @@ class Part:
         return self.only in ("all", "world")
 
     @property
-    def runs_robots(self) -> bool:
-        return self.only in ("all", "robots")
-
-    @property
     def name(self) -> str:
         if self.only == "robots":
             return f"robots-{self.ids[0]}-{self.ids[-1]}" if self.ids else "robots"

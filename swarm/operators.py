@@ -12,12 +12,6 @@ def affinity(a: np.ndarray, b: np.ndarray, genomes: Genomes) -> float:
     return float(1.0 - np.mean(np.abs(a - b) / genomes.span))
 
 
-def genotype_distance(pop: np.ndarray, genomes: Genomes) -> np.ndarray:
-    """Pairwise normalised distance (1 - affinity) of the rows of `pop`."""
-    scaled = pop / genomes.span
-    return np.abs(scaled[:, None, :] - scaled[None, :, :]).mean(axis=2)
-
-
 def bipolar_crossover(
     better: np.ndarray,
     worse: np.ndarray,

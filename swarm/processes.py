@@ -188,6 +188,3 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="carry on from the brain state saved in --state-dir, if there is one")
 
-
-if __name__ == "__main__":
-    sys.exit(0)

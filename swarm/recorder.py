@@ -128,7 +128,6 @@ class Recorder:
         self.log_every = max(1, log_every)
         self.config, self.genomes = config, genomes
         self.trace = np.zeros(steps)
-        self.zone_trace: list[tuple[int, float, float]] = []
         self.window_start = steady_window_start(steps)
         self._last_deaths = self._last_updates = 0
         self._started = time.perf_counter()

@@ -202,13 +202,6 @@ class Network:
         self.faults.clear()
         _unregister(self)
 
-    def reset(self) -> None:
-        """Between tests on the same hosts: no process left, no fault set."""
-        self.kill_all()
-        for host in self.hosts:
-            _kill_netns_processes(host.netns)
-            self.heal(host)
-
     # ------------------------------------------------------------------ processes
     def argv(self, host: Host | str, argv: Sequence[str]) -> list[str]:
         host = self._host(host)

@@ -422,3 +422,28 @@ def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, 
     second, world = asyncio.run(part(None, resume=True))
     assert world.resumes == 1 and second["final_tick"] == steps
     assert second["trace_sha256"] == simulate(scenario, params, 3, steps)["trace_sha256"]
+
+
+def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
+    """The node's own checks, without the injector: a sense for another robot (a bad route, a foreign
+    robot) is a rejected payload; a tick already answered is a late frame. Neither moves the brain."""
+    node, world = _lone_robot(clean, world_timeout=60)
+    keys = wire.Keys("default")
+
+    def frame(rid: str, t: int) -> bytes:
+        return wire.encode_sense(wire.Sense(rid, t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(0.05)
+        world.put(keys.sense("r00"), frame("r01", 0))  # on r00's key, but for r01
+        world.put(keys.sense("r00"), frame("r00", 5))
+        world.put(keys.sense("r00"), frame("r00", 5))  # again
+        world.put(keys.sense("r00"), frame("r00", 3))  # older
+        await asyncio.sleep(0.1)
+        node.stop()
+        await asyncio.wait_for(task, 5)
+
+    asyncio.run(go())
+    assert node.rejects["sense"] == 1 and node.counters["frames"] == 1 and node.counters["late_frames"] == 2
+    assert node.last_tick == 5 and int(node.brains.age[0]) == 1

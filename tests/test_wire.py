@@ -16,7 +16,7 @@ from hypothesis.extra.numpy import arrays
 from swarm import wire
 
 DECODERS = [wire.decode_sense, wire.decode_act, wire.decode_public, wire.decode_status, wire.decode_world,
-            wire.decode_control]
+            wire.decode_control, wire.decode_run]
 FAST = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
