@@ -8,6 +8,13 @@ from typing import Any
 SLACK_MS = 250.0  # scheduling slack on a loaded 2-core machine, on top of the world's deadline
 
 
+def progress_window(deadline: float) -> float:
+    """The longest the recorded tick may stand still during the faults: a killed world's restart (its
+    processes, numba's cache, its robots' return: a few seconds on a loaded 2-core machine, 15 s with
+    room) plus five deadlines, for kills that each stall a tick by one."""
+    return 15.0 + 5 * deadline
+
+
 def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[dict[str, bool], dict[str, str]]:
     """Each check's verdict from a report's facts: (checks run -> passed, checks skipped -> why). A check
     with nothing to look at is skipped, so `ok` never stands for "nothing happened"."""
@@ -21,6 +28,8 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
         ("never_stalled", None if stall is not None else ("no tick ran" if r["summary_written"] else
                                                           "no summary.json to read the tick waits from"),
          lambda: stall <= deadline * 1000 + SLACK_MS),
+        ("kept_ticking", None if r.get("longest_without_progress_s") is not None else "no fault period was watched",
+         lambda: r["longest_without_progress_s"] <= r["progress_window_s"]),
         ("killed_robots_back", None if r["kills"] else "no robot was killed",
          lambda: all(b is not None and b <= back_within for b in r["back_seconds"])),
         ("paused_robots_back", None if r.get("pauses") else "no robot was paused",
