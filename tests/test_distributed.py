@@ -15,12 +15,20 @@ from procs import pid_alive, read_json, running, swarm_cmd, ticks_done, wait_for
 
 pytestmark = pytest.mark.slow
 
+# Timeouts are ceilings for a loaded 2-core CI machine, not expectations; each is far above what it
+# takes here idle, so a slow spell makes a test slower, never red.
+STARTED = 60  # s until processes.json is written: 7-21 interpreters importing numpy and zenoh (~5 s idle)
+TICKING = 120  # s until the first 100-300 ticks are in metrics.csv (~10 s idle, 21 processes on 2 cores)
+RUN = 600  # s for a whole 21-process, 2000-tick run (~60 s idle)
+SIM = 300  # s for an embedded run or a small distributed one (~5-20 s idle)
+SHORT = 60  # s for a short client process: `swarm watch --once`, the independent client, swarm merge
+
 
 def test_run_equals_sim_over_21_processes(tmp_path):
     args = ["--scenario", "clean", "--robots", "20", "--steps", "2000", "--seed", "7", "--quiet"]
-    sim = subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), capture_output=True, timeout=300)
+    sim = subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), capture_output=True, timeout=SIM)
     assert sim.returncode == 0, sim.stderr
-    run = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "run")), capture_output=True, timeout=600)
+    run = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "run")), capture_output=True, timeout=RUN)
     assert run.returncode == 0, run.stderr
     s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
     s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
@@ -45,8 +53,8 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path):
     deadline = 1.0  # seconds; the world waits this long at most for a missing action
     with running("run", "--robots", "8", "--steps", "1500", "--seed", "3", "--deadline", str(deadline),
                  "--restart", "never", "--out", str(out), "--quiet", log=tmp_path / "run.log") as proc:
-        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
-        wait_for(lambda: ticks_done(out) >= 300, 120, "300 ticks")
+        procs = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 300, TICKING, "300 ticks")
         os.kill(procs["pids"]["r05"], signal.SIGKILL)
         assert proc.wait(300) == 0, (tmp_path / "run.log").read_text()
     s = json.loads((out / "summary.json").read_text())
@@ -60,11 +68,12 @@ def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
     out = tmp_path / "run"
     with running("run", "--robots", "6", "--steps", "100000", "--out", str(out), "--quiet",
                  log=tmp_path / "run.log") as proc:
-        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
-        wait_for(lambda: ticks_done(out) >= 100, 120, "100 ticks")
+        procs = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(10) == 130
+        # 5 s: the promise itself
         assert wait_for(lambda: not any(pid_alive(p) for p in procs["pids"].values()), 5, "children to exit")
         assert time.monotonic() - t0 < 5
     # what ran is still merged: the robots' columns, genome counters and the supervision record
@@ -110,13 +119,13 @@ def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
     (tmp_path / "client.py").write_text(CLIENT)
     with running("run", "--robots", "5", "--steps", "100000", "--out", str(out), "--quiet",
                  log=tmp_path / "run.log"):
-        procs = wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
-        wait_for(lambda: ticks_done(out) >= 100, 120, "100 ticks")
+        procs = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
         r = subprocess.run([sys.executable, str(tmp_path / "client.py"), procs["endpoint"], procs["swarm"]],
-                           capture_output=True, text=True, timeout=60, cwd=tmp_path)
+                           capture_output=True, text=True, timeout=SHORT, cwd=tmp_path)
         # --run: the endpoint and swarm from the run's processes.json, as a user would point at a run
         view = subprocess.run(swarm_cmd("watch", "--run", str(out), "--once", "--interval", "1"),
-                              capture_output=True, text=True, timeout=60)
+                              capture_output=True, text=True, timeout=SHORT)
     assert r.returncode == 0, r.stderr
     assert view.returncode == 0 and "robots 5/5 live" in view.stdout and "r04" in view.stdout
     got = json.loads(r.stdout)
@@ -127,7 +136,7 @@ def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
 def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_path):
     out = tmp_path / "rt"
     r = subprocess.run(swarm_cmd("run", "--robots", "5", "--steps", "100", "--tick-hz", "20", "--out", str(out),
-                                 "--quiet"), capture_output=True, text=True, timeout=300)
+                                 "--quiet"), capture_output=True, text=True, timeout=SIM)
     assert r.returncode == 0, r.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "realtime" and s["ticks_run"] == 100
@@ -143,9 +152,9 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     over the wire too, where the 21-process test's single task runs without affinity."""
     args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "2", "--quiet"]
     sim = swarm_cmd("sim", *args, "--out", str(tmp_path / "sim"))
-    subprocess.run(sim, check=True, capture_output=True, timeout=300)
+    subprocess.run(sim, check=True, capture_output=True, timeout=SIM)
     run = subprocess.run(swarm_cmd("run", "--router", *args, "--out", str(tmp_path / "run")), capture_output=True,
-                         text=True, timeout=300)
+                         text=True, timeout=SIM)
     assert run.returncode == 0, run.stderr
     s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
     s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
@@ -179,12 +188,12 @@ def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):
     ca, out = tmp_path / "tls", tmp_path / "run"
     deploy = Path(__file__).resolve().parent.parent / "deploy"
     subprocess.run(["bash", str(deploy / "make-test-ca.sh"), str(ca), "3"], check=True, capture_output=True,
-                   timeout=60)
+                   timeout=SHORT)
     with running("run", "--tls-dir", str(ca), "--robots", "3", "--steps", "100000", "--out", str(out), "--quiet",
                  log=tmp_path / "run.log"):
-        wait_for(lambda: read_json(out / "processes.json"), 60, "processes.json")
-        wait_for(lambda: ticks_done(out) >= 100, 120, "100 ticks")
+        wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
         view = subprocess.run(swarm_cmd("watch", "--run", str(out), "--once", "--interval", "1"),
-                              capture_output=True, text=True, timeout=60)
+                              capture_output=True, text=True, timeout=SHORT)
     assert view.returncode == 0, view.stderr
     assert "robots 3/3 live" in view.stdout

@@ -15,6 +15,13 @@ from swarm.transport import MemoryBus, MemoryTransport, key_matches
 from swarm.world_service import WorldConfig, WorldNode
 from worldsim.world import World
 
+# The in-memory bus delivers synchronously, so these only have to outlast the scheduling of a loaded
+# 2-core machine; none of them is a speed expectation.
+SETTLE = 0.05  # s for a node's subscriptions and tokens to be in place before a test feeds it
+POLL = 0.005  # s between looks at the world's tick while a test waits for its moment
+DEADLINE = 0.5  # s a lockstep tick waits for its acts: in-memory robots answer in well under 1 ms
+START = 5  # s the world waits for its robots at start: they are there at once
+
 
 def test_key_matching_follows_zenoh_wildcards():
     assert key_matches("asico/s/robot/*/act", "asico/s/robot/r01/act")
@@ -27,12 +34,13 @@ async def _run(scenario, params, seed, steps, tmp_path, kill=None):
     bus = MemoryBus()
     spec = RunSpec(scenario, params, seed, steps)
     genomes = Genomes(GenomeLayout())
-    world_cfg = WorldConfig(steps=steps, deadline=0.5, start_timeout=5, out=tmp_path / "world",
+    world_cfg = WorldConfig(steps=steps, deadline=DEADLINE, start_timeout=START, out=tmp_path / "world",
                             config=spec.to_config("memory"))
     world = WorldNode(MemoryTransport(bus), World(scenario, seed), world_cfg, genomes)
     robots = []
     for i in range(scenario.robots):
         rid = wire.robot_id(i, scenario.robots)
+        # world_timeout 2 s: a robot whose world is gone gives up soon after the run's end
         robots.append(RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), seed),
                                 RobotConfig(rid=rid, state_dir=tmp_path / rid, world_timeout=2)))
     robot_tasks = [asyncio.create_task(r.run()) for r in robots]
@@ -40,7 +48,7 @@ async def _run(scenario, params, seed, steps, tmp_path, kill=None):
     if kill is not None:
         tick, index = kill
         while world.world.tick < tick:
-            await asyncio.sleep(0.001)
+            await asyncio.sleep(POLL)
         robot_tasks[index].cancel()
         robots[index].t.close()  # its token vanishes, as when a process dies
     summary = await world_task
@@ -68,7 +76,7 @@ def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path)
     assert summary["ticks_run"] == 200
     assert not world.world.active[1] and world.counters["robots_left"] == 1
     assert world.counters["acts_missing"] <= 1  # at most the tick it vanished in
-    assert max(world.tick_wait) < 0.5 + 0.2  # never stalls past one deadline
+    assert max(world.tick_wait) < DEADLINE + 0.2  # never past one deadline (+0.2 s of scheduling)
 
 
 def _lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport]:
@@ -80,18 +88,18 @@ def _lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport
 
 
 def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
-    node, attacker = _lone_robot(clean, world_timeout=0.5)
+    node, attacker = _lone_robot(clean, world_timeout=0.5)  # no world here: it may give up soon
     keys = wire.Keys("default")
 
     async def go():
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         for junk in [b"", b"\x00garbage", np.arange(5).tobytes(), wire.encode_act(wire.Act("r00", 0, 0.0, 1))]:
             attacker.put(keys.sense("r00"), junk)
             attacker.put(keys.control, junk)
         replies = await asyncio.get_running_loop().run_in_executor(
             None, attacker.get, keys.genome("r00") + "?tick=nonsense", 1.0)
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         node.stop()
         await task
         return replies
@@ -139,7 +147,7 @@ def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
 
     async def go():
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         world.put(keys.sense("r00"), wire.encode_sense(wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
                                                                   False, 0, 0.0, [])))
         await asyncio.wait_for(task, 5)
@@ -206,7 +214,7 @@ def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean, tmp_pa
     summary, world, _ = asyncio.run(_run(scenario, BrainParams(), 3, 60, tmp_path))
     assert summary["final_tick"] == 60
     before = (tmp_path / "world" / "summary.json").read_text()
-    cfg = WorldConfig(steps=60, deadline=0.5, start_timeout=5, out=tmp_path / "world", resume=True)
+    cfg = WorldConfig(steps=60, deadline=DEADLINE, start_timeout=START, out=tmp_path / "world", resume=True)
     again = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 3), cfg, Genomes(GenomeLayout()))
     assert asyncio.run(again.run()) is None
     assert (tmp_path / "world" / "summary.json").read_text() == before
@@ -221,14 +229,14 @@ def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tm
     `run` and stops instead of acting in a world it was not made for."""
     scenario = clean.with_overrides(robots=1)
     bus = MemoryBus()
-    cfg = WorldConfig(steps=50, deadline=0.5, start_timeout=1, run_id="run-a", config={"seed": 1})
+    cfg = WorldConfig(steps=50, deadline=DEADLINE, start_timeout=1, run_id="run-a", config={"seed": 1})
     world = WorldNode(MemoryTransport(bus), World(scenario, 1), cfg, Genomes(GenomeLayout()))
     robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 2),
                       RobotConfig(rid="r00", world_timeout=5, run_id="run-b"))
 
     async def both() -> None:
         world_task = asyncio.create_task(world.run())
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         await asyncio.wait_for(robot.run(), 10)
         world_task.cancel()
         await asyncio.gather(world_task, return_exceptions=True)
@@ -250,7 +258,7 @@ def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(c
     bus = MemoryBus()
     # a deadline of 0.3 s: 30 dropped frames would cost 9 s and 30 missing acts
     world = WorldNode(MemoryTransport(bus), World(scenario, 1),
-                      WorldConfig(steps=30, deadline=0.3, start_timeout=5, run_id="run-a"), Genomes(GenomeLayout()))
+                      WorldConfig(steps=30, deadline=0.3, start_timeout=START, run_id="run-a"), Genomes(GenomeLayout()))
     robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), body, 1),
                       RobotConfig(rid="r00", state_dir=tmp_path / "r00", resume=True, run_id="run-a",
                                   world_timeout=2))
@@ -276,7 +284,7 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
     bus = MemoryBus()
     out = tmp_path / "world"
     world = WorldNode(MemoryTransport(bus), World(scenario, 5),
-                      WorldConfig(steps=100_000, deadline=0.5, start_timeout=5, out=out,
+                      WorldConfig(steps=100_000, deadline=DEADLINE, start_timeout=START, out=out,
                                   config=RunSpec(scenario, BrainParams(), 5, 100_000).to_config("memory")),
                       Genomes(GenomeLayout()))
     robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 5),
@@ -286,7 +294,7 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
         tasks = [asyncio.create_task(r.run()) for r in robots]
         world_task = asyncio.create_task(world.run())
         while world.world.tick < 150:
-            await asyncio.sleep(0.005)
+            await asyncio.sleep(POLL)
         world.stop()
         summary = await asyncio.wait_for(world_task, 10)
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -322,9 +330,9 @@ def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(cle
 
     async def go():
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(2 * SETTLE)
         threading.Thread(target=world.put, args=(keys.sense("r00"), frame(0))).start()
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         node.stop()
         for t in range(1, 21):
             world.put(keys.sense("r00"), frame(t))
@@ -340,7 +348,7 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
     scenario = clean.with_overrides(robots=2)
     bus = MemoryBus()
     world = WorldNode(MemoryTransport(bus), World(scenario, 1),
-                      WorldConfig(steps=100_000, deadline=0.3, start_timeout=5), Genomes(GenomeLayout()))
+                      WorldConfig(steps=100_000, deadline=0.3, start_timeout=START), Genomes(GenomeLayout()))
     robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 1),
                         RobotConfig(rid=wire.robot_id(i, 2), world_timeout=30)) for i in range(2)]
     real_alive_now, armed = world.t.alive_now, []
@@ -359,10 +367,10 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
         tasks = [asyncio.create_task(r.run()) for r in robots]
         world_task = asyncio.create_task(world.run())
         while world.world.tick < 20:
-            await asyncio.sleep(0.01)
+            await asyncio.sleep(POLL)
         armed.append(True)
         while armed:
-            await asyncio.sleep(0.01)
+            await asyncio.sleep(POLL)
         await asyncio.sleep(1.5)  # three more membership checks (every 0.5 s): none may take r01 back
         world.stop()
         robots[0].stop()
@@ -398,7 +406,7 @@ def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, 
     async def part(stop_at: int | None, resume: bool):
         bus = MemoryBus()
         world = WorldNode(MemoryTransport(bus), World(scenario, 3),
-                          WorldConfig(steps=steps, deadline=1.0, start_timeout=5, out=tmp_path / "world",
+                          WorldConfig(steps=steps, deadline=1.0, start_timeout=START, out=tmp_path / "world",
                                       config=spec.to_config("memory"), resume=resume, run_id=spec.run_id),
                           Genomes(GenomeLayout()))
         robots = [RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), 3),
@@ -409,7 +417,7 @@ def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, 
         world_task = asyncio.create_task(world.run())
         if stop_at is not None:
             while world.world.tick < stop_at:
-                await asyncio.sleep(0.001)
+                await asyncio.sleep(POLL)
             world.stop()
             for r in robots:
                 r.stop()
@@ -435,12 +443,12 @@ def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
 
     async def go():
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.05)
+        await asyncio.sleep(SETTLE)
         world.put(keys.sense("r00"), frame("r01", 0))  # on r00's key, but for r01
         world.put(keys.sense("r00"), frame("r00", 5))
         world.put(keys.sense("r00"), frame("r00", 5))  # again
         world.put(keys.sense("r00"), frame("r00", 3))  # older
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(2 * SETTLE)  # every frame handled
         node.stop()
         await asyncio.wait_for(task, 5)
 
