@@ -71,3 +71,47 @@ def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path):
         for p in (child, bystander):
             p.kill()
             p.wait(10)
+
+
+def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_path):
+    """Each restart of a child failing at once waits twice the last (0.2, 0.4, 0.8 s...); restarts older
+    than the window no longer count, so a child that fails now and then is never given up."""
+    # a 0.3 s window: by the time a restarted child fails again (0.4 s of backoff), its older restarts
+    # have left the window, so the budget of 2 is never used up
+    sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=0.3, backoff=0.2, backoff_max=0.4))
+    child = sup.spawn("flaky", [sys.executable, "-c", "raise SystemExit(1)"])
+    try:
+        _supervise(sup, 3.0)  # 3 s: room for two restarts even if a loaded machine takes 1 s to start each
+        gaps = [b - a for a, b in zip(child.restarts, child.restarts[1:], strict=False)]
+        assert len(child.restarts) >= 2 and all(g >= 0.4 for g in gaps)  # never sooner than the backoff
+        assert not child.dead
+    finally:
+        sup.stop_all()
+    strict = Supervisor(tmp_path / "logs2", RestartPolicy(max_restarts=2, window=60.0, backoff=0.2, backoff_max=0.4))
+    child = strict.spawn("flaky", [sys.executable, "-c", "raise SystemExit(1)"])
+    try:
+        _supervise(strict, 2.5)
+        assert len(child.restarts) == 2 and child.dead  # within a 60 s window the budget runs out
+    finally:
+        sup.stop_all()
+
+
+def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigterm(tmp_path):
+    import time
+
+    sup = Supervisor(tmp_path / "logs", RestartPolicy(backoff=30.0))  # a restart due in 30 s, never reached
+    failing = sup.spawn("failing", [sys.executable, "-c", "raise SystemExit(1)"])
+    stubborn = sup.spawn("stubborn", [sys.executable, "-c",
+                                      "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                                      "print('ready', flush=True); time.sleep(60)"])
+    failing.proc.wait(30)
+    sup.supervise()
+    assert failing.due is not None
+    deadline = time.monotonic() + 30  # the child's interpreter starting on a loaded machine
+    while "ready" not in stubborn.log.read_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    t0 = time.monotonic()
+    sup.stop_all(grace=0.5)
+    assert stubborn.proc.poll() is not None and time.monotonic() - t0 < 5  # SIGKILL after the grace
+    sup.supervise()
+    assert failing.restarts == [] and failing.due is None  # the pending restart was dropped
