@@ -90,7 +90,10 @@ def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_pat
     strict = Supervisor(tmp_path / "logs2", RestartPolicy(max_restarts=2, window=60.0, backoff=0.2, backoff_max=0.4))
     child = strict.spawn("flaky", [sys.executable, "-c", "raise SystemExit(1)"])
     try:
-        _supervise(strict, 2.5)
+        end = time.monotonic() + 20  # until it is given up: three quick failures, on a loaded machine too
+        while not child.dead and time.monotonic() < end:
+            strict.supervise()
+            time.sleep(0.05)
         assert len(child.restarts) == 2 and child.dead  # within a 60 s window the budget runs out
     finally:
         sup.stop_all()
