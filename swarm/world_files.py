@@ -43,8 +43,13 @@ class WorldFiles:
                 log.warning("%s is the checkpoint of another run (run id %s, this one %s: another seed, steps, "
                             "scenario or brain): starting over", path, node["run"], self.cfg.run_id)
                 return 0
-            self.world.load_state(state)
-            self.recorder.restore(state)
+            fresh = self.world.state()
+            try:
+                self.world.load_state(state)
+                self.recorder.restore(state)
+            except (KeyError, ValueError):
+                self.world.load_state(fresh)  # all or nothing: no world at the checkpoint's tick on a fresh run
+                raise
         except (StateError, KeyError, ValueError) as exc:
             log.error("cannot resume from %s (%s): starting over", path, exc)
             return 0

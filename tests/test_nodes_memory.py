@@ -455,3 +455,22 @@ def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
     asyncio.run(go())
     assert node.rejects["sense"] == 1 and node.counters["frames"] == 1 and node.counters["late_frames"] == 2
     assert node.last_tick == 5 and int(node.brains.age[0]) == 1
+
+
+def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_path):
+    """A checkpoint whose world part loads but whose recorder part is missing: the world starts over at
+    tick 0, not at the checkpoint's tick with an empty trace (the recorder and the world out of step)."""
+    from swarm.persist import save_npz_atomic
+    from swarm.recorder import Recorder
+    from swarm.world_files import CHECKPOINT
+
+    scenario = clean.with_overrides(robots=2)
+    ahead = World(scenario, 1)
+    for _ in range(50):
+        ahead.step(np.zeros(2), np.ones(2, dtype=np.int64))
+    save_npz_atomic(tmp_path / CHECKPOINT, {**ahead.state(), "node.meta": np.array('{"run": "run-a"}')})
+    cfg = WorldConfig(steps=100, out=tmp_path, resume=True, run_id="run-a")
+    node = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
+    node.recorder = Recorder(None, node.world, 100, 10, {}, Genomes(GenomeLayout()))
+    assert node._resume() == 0
+    assert node.world.tick == 0 and node.resumes == 0
