@@ -389,7 +389,8 @@ class WorldNode(WorldFiles):
             late = np.array(self.lateness)
             extra.update(tick_hz=self.cfg.tick_hz, lateness_p50_ms=float(np.percentile(late, 50) * 1e3),
                          lateness_p99_ms=float(np.percentile(late, 99) * 1e3), lateness_max_ms=float(late.max() * 1e3),
-                         missing_fraction=self.counters["acts_missing"] / max(1, ticks * self.n))
+                         # acts_missing counts from the run's start (a resumed world carries it on): so does the tick
+                         missing_fraction=self.counters["acts_missing"] / max(1, self.world.tick * self.n))
         summary = self.recorder.finish(self.empty_robots, extra)
         if self.cfg.out is not None and self.world.tick >= self.cfg.steps:
             write_json_atomic(self.cfg.out / DONE, {"run": self.cfg.run_id, "final_tick": self.world.tick})
