@@ -16,6 +16,7 @@ Per tick, in this order (the lockstep tick of DESIGN.md section 4):
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +25,7 @@ from swarm.controller import decode_centres, rbf_turn, rbf_turn_one
 from swarm.genome import GenomeLayout, Genomes
 from swarm.operators import affinity, bipolar_crossover, mutate
 from swarm.params import BrainParams
-from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM
+from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, Scenario
 
 # the zone input: sweep 0, vacuum 1, no zone (single task) 0.5
 ZONE_INPUT = np.array([0.5, 0.0, 1.0])
@@ -48,7 +49,7 @@ class Body:
     d_max: float
 
     @classmethod
-    def of(cls, scenario) -> Body:
+    def of(cls, scenario: Scenario) -> Body:
         return cls(width=float(scenario.width), height=float(scenario.height), omega_max=scenario.omega_max,
                    d_max=scenario.d_max)
 
@@ -281,7 +282,7 @@ class Brains:
                         self.body.omega_max)
         return turn, self.tool
 
-    def advance_one(self, tick: int, x: float, y: float, heading: float, quadrants, dirt_here: float,
+    def advance_one(self, tick: int, x: float, y: float, heading: float, quadrants: Sequence[float], dirt_here: float,
                     collision: bool, zone: int, reward: float) -> tuple[float, int]:
         """`advance` for a bank of one robot (a robot process), with Python scalars.
 

@@ -31,6 +31,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -90,7 +91,7 @@ def make_schedule(seed: int, duration: float, robots: list[str], kill_every: flo
     rng = random.Random(seed)
     faults: list[Fault] = []
 
-    def every(period: float, make) -> None:
+    def every(period: float, make: Callable[[float], Fault]) -> None:
         if period > 0:
             t = period
             while t < duration:

@@ -13,6 +13,7 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,7 @@ from typing import Any
 from swarm import wire
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.runconfig import RunSpec
-from swarm.supervisor import RestartPolicy, Supervisor
+from swarm.supervisor import Child, RestartPolicy, Supervisor
 
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
@@ -119,8 +120,8 @@ def _python_cli(*args: str) -> list[str]:
 
 
 def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: list[str] | None = None,
-              progress=None, robot_ids: list[str] | None = None, only: str = "all", net: Network | None = None,
-              policy: RestartPolicy | None = None) -> dict[str, Any]:
+              progress: Callable[[int, int], None] | None = None, robot_ids: list[str] | None = None,
+              only: str = "all", net: Network | None = None, policy: RestartPolicy | None = None) -> dict[str, Any]:
     """Run a swarm, or one part of it; returns the merged summary (the robots' part: its own report)."""
     if only not in PARTS:
         raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
@@ -154,7 +155,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         "pids": {c.name: c.proc.pid for c in sup.children}, "supervision": sup.report()})
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def interrupted(signum, frame):
+    def interrupted(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     for s in previous:
@@ -220,7 +221,8 @@ def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:
             log.unlink(missing_ok=True)
 
 
-def _supervise_until_done(sup: Supervisor, world, robots, out: Path, spec: RunSpec, progress) -> None:
+def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
+                          progress: Callable[[int, int], None] | None) -> None:
     """Poll until the world is done (or, for a robots-only part, every robot is)."""
     last_sample = 0.0
     while not (world.done if world is not None else all(c.done for c in robots)):

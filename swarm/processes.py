@@ -15,13 +15,19 @@ import logging
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from swarm.argtypes import non_negative_int, positive_float, positive_int, swarm_name
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.zenoh_transport import tune_runtime
+
+if TYPE_CHECKING:
+    from swarm.robot_service import RobotNode
+    from swarm.transport import Transport
+    from swarm.world_service import WorldNode
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
@@ -33,7 +39,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     return RunSpec(scenario, params, args.seed, steps, args.log_every)
 
 
-async def _serve(node_factory, args: argparse.Namespace) -> Any:
+async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namespace) -> Any:
     from swarm.zenoh_transport import ZenohTransport, config_from_args
 
     loop = asyncio.get_running_loop()
@@ -75,7 +81,7 @@ def world_main(args: argparse.Namespace) -> int:
                       log_every=spec.log_every, out=out, config=config, checkpoint_every=args.checkpoint_every,
                       resume=args.resume, run_id=spec.run_id)
 
-    def factory(transport):
+    def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
     summary = asyncio.run(_serve(factory, args))
@@ -108,7 +114,7 @@ def robot_main(args: argparse.Namespace) -> int:
                       steps=spec.steps)
     nodes: list[RobotNode] = []
 
-    def factory(transport):
+    def factory(transport: Transport) -> RobotNode:
         nodes.append(RobotNode(transport, brains, cfg))
         return nodes[-1]
 
@@ -131,7 +137,7 @@ def router_main(args: argparse.Namespace) -> int:
         check_listen(endpoint)  # a port in use or out of range: one line before Zenoh says it its way
     stop = {"now": False}
 
-    def on_signal(signum, frame) -> None:
+    def on_signal(signum: int, frame: object) -> None:
         stop["now"] = True
 
     for sig in STOP_SIGNALS:  # before the session opens: Zenoh's threads inherit the handlers

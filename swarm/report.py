@@ -80,7 +80,7 @@ def _matplotlib_config() -> None:
             os.environ["MPLCONFIGDIR"] = str(folder)
 
 
-def _plt():
+def _plt() -> Any:
     _matplotlib_config()
     import matplotlib
 
@@ -126,7 +126,7 @@ def plot_dirt(folder: Path) -> Path:
     return _save_dirt_plot(plt, fig, ax, title, folder / "dirt.png")
 
 
-def _save_dirt_plot(plt, fig, ax, title: str, path: Path) -> Path:
+def _save_dirt_plot(plt: Any, fig: Any, ax: Any, title: str, path: Path) -> Path:
     ax.set_xlabel("step")
     ax.set_ylabel("total dirt")
     ax.set_title(title)

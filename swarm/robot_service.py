@@ -29,7 +29,7 @@ from swarm import wire
 from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.robot_files import RobotFiles
-from swarm.transport import Inbox, Query, ThreadInbox, Transport
+from swarm.transport import Inbox, Query, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
@@ -167,7 +167,7 @@ class RobotNode(RobotFiles):
         elif self.cfg.run_id:
             self.t.query(self.keys.run, self.cfg.query_timeout * 4, self._check_run, lambda: None)
 
-    def _check_run(self, reply) -> None:
+    def _check_run(self, reply: Reply) -> None:
         """The world's run against ours: with another seed, steps, scenario or brain this robot's acts
         would be nonsense in that world, so it stops (a world that does not answer is taken on trust)."""
         try:

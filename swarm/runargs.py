@@ -12,7 +12,7 @@ from typing import Any
 
 from swarm.argtypes import positive_int, seed
 from swarm.params import BrainParams, ParamsError
-from worldsim.scenario import list_scenarios, load_scenario
+from worldsim.scenario import Scenario, list_scenarios, load_scenario
 
 
 class UsageError(Exception):
@@ -56,7 +56,7 @@ def default_out(scenario: str, params: BrainParams, seed_value: int, suffix: str
     return Path("runs") / f"{scenario}-{params.policy}-s{seed_value}{suffix}"
 
 
-def resolve_run(args: argparse.Namespace, suffix: str = ""):
+def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, BrainParams, int, Path]:
     """Scenario, brain parameters, steps and output folder from the flags, with clear errors."""
     scenario = load_scenario(args.scenario)
     scenario = scenario.with_overrides(robots=args.robots)

@@ -11,7 +11,7 @@ import shutil
 import signal
 import sys
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -124,7 +124,8 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def _collect(results: Iterable[dict[str, Any]], rows: list[dict[str, Any]], on_done) -> None:
+def _collect(results: Iterable[dict[str, Any]], rows: list[dict[str, Any]],
+             on_done: Callable[[dict[str, Any]], None] | None) -> None:
     """Rows in seed order as they finish; on_done prints each at once (a long sweep shows progress)."""
     for r in results:
         rows.append(r)
@@ -162,7 +163,7 @@ def _clear_earlier_sweep(out: Path, scenario: Scenario, params: BrainParams, see
 
 
 def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int, out: Path, jobs: int,
-          on_done=None) -> dict[str, Any]:
+          on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     _clear_earlier_sweep(out, scenario, params, seeds, steps)
     work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]

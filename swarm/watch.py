@@ -18,6 +18,7 @@ import numpy as np
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
 from swarm.species import species_labels
+from swarm.transport import Transport
 
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
 MAX_ROWS = 40  # arena rows drawn at most: a frame claiming a huge arena still fits the terminal
@@ -58,7 +59,7 @@ def latest_run(root: Path = Path("runs")) -> Path | None:
 
 
 class Watcher:
-    def __init__(self, transport, swarm: str, layout: GenomeLayout | None = None):
+    def __init__(self, transport: Transport, swarm: str, layout: GenomeLayout | None = None) -> None:
         self.keys = wire.Keys(swarm)
         self.genomes = Genomes(layout or GenomeLayout())  # the run's, for its species (default: the default run's)
         self.lock = threading.Lock()

@@ -27,7 +27,7 @@ import numpy as np
 from swarm import wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
-from swarm.transport import Feed, Transport
+from swarm.transport import Feed, Query, Transport
 from swarm.world_files import DONE, WorldFiles
 from worldsim.world import World
 
@@ -362,7 +362,7 @@ class WorldNode(WorldFiles):
                                 mode="realtime" if self.cfg.tick_hz else "lockstep")
         self._observe(wire.encode_world(frame))
 
-    def _serve_run(self, q) -> None:
+    def _serve_run(self, q: Query) -> None:
         """Which run this world is running (on a receive thread): robots check it against their own."""
         try:
             q.reply(q.key, self._run_reply)

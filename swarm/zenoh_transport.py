@@ -14,11 +14,15 @@ import json
 import os
 import re
 import socket
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from swarm.argtypes import positive_int
 from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Reply, SampleCallback, Transport
+
+if TYPE_CHECKING:
+    import zenoh  # imported where a session is made: `swarm sim` and the pure layers never load it
 
 # One app worker thread, with transmit, network and accept work handed over to it: on 2 cores this
 # halves the per-message CPU cost and doubles lockstep throughput (bench/bench_distributed.py).
@@ -79,7 +83,7 @@ def child_zenoh_flags(args: argparse.Namespace) -> list[str]:
     return flags
 
 
-def config_from_args(args: argparse.Namespace):
+def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """A zenoh.Config from the flags: file first, then flags, then --cfg (last word wins)."""
     import zenoh
 
@@ -236,7 +240,7 @@ class ZenohTransport(Transport):
     def put(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload)
 
-    def publisher(self, key: str):
+    def publisher(self, key: str) -> Callable[[bytes], None]:
         pub = self.session.declare_publisher(key)
         self._publishers.append(pub)
         return pub.put
@@ -264,7 +268,8 @@ class ZenohTransport(Transport):
                 out.append(Reply(selector, err=r.err.payload.to_bytes()))
         return out
 
-    def query(self, selector: str, timeout: float, on_reply, on_done) -> None:
+    def query(self, selector: str, timeout: float, on_reply: Callable[[Reply], None],
+              on_done: Callable[[], None]) -> None:
         def on_zenoh_reply(r: Any) -> None:
             if r.ok is not None:
                 on_reply(Reply(str(r.ok.key_expr), ok=r.ok.payload.to_bytes()))
@@ -286,7 +291,8 @@ class ZenohTransport(Transport):
         handler = self.zenoh.handlers.Callback(on_sample, indirect=False)
         return _Handle(self.session.liveliness().declare_subscriber(key_expr, handler, history=True))
 
-    def alive_now(self, key_expr: str, timeout: float, on_key, on_done) -> None:
+    def alive_now(self, key_expr: str, timeout: float, on_key: Callable[[str], None],
+                  on_done: Callable[[], None]) -> None:
         def on_zenoh_reply(r: Any) -> None:
             if r.ok is not None:
                 on_key(str(r.ok.key_expr))

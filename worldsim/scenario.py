@@ -5,6 +5,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
+from importlib.abc import Traversable
 from pathlib import Path
 from typing import Any
 
@@ -135,7 +136,7 @@ class Scenario:
             raise ScenarioError(f"scenario {self.name!r}: " + "; ".join(problems))
 
 
-def _scenario_dir():
+def _scenario_dir() -> Traversable:
     return resources.files("worldsim") / "scenarios"
 
 
