@@ -4,8 +4,10 @@ run sees exactly the same scenario, parameters and seed."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
+import subprocess
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,6 +15,23 @@ from typing import Any
 from swarm import __version__
 from swarm.params import BrainParams, ParamsError
 from worldsim.scenario import Scenario, ScenarioError
+
+
+@functools.cache
+def code_commit() -> str | None:
+    """The git commit of the code that runs (with "+dirty" for uncommitted changes), when it runs from
+    a checkout: `version` alone cannot say which code made a result. None for an installed package."""
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "") if head else None
 
 
 @dataclass(frozen=True)
@@ -37,7 +56,7 @@ class RunSpec:
 
     def to_config(self, engine: str, **extra: Any) -> dict[str, Any]:
         return {
-            "package": "asico-swarm", "version": __version__, "engine": engine,
+            "package": "asico-swarm", "version": __version__, "commit": code_commit(), "engine": engine,
             "run_id": self.run_id, "seed": self.seed, "steps": self.steps, "robots": self.robots,
             "log_every": self.log_every,
             "policy": self.params.policy, "scenario": self.scenario.to_dict(), "brain": self.params.to_dict(),

@@ -3,6 +3,7 @@ import os
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -198,3 +199,17 @@ def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_pa
     (tmp_path / "metrics.csv").unlink()
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 2 and "metrics.csv is missing" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path):
+    """`version` stays 0.1.0 across commits: from a checkout, config.json also says which commit ran."""
+    import shutil
+
+    assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
+    commit = json.loads((tmp_path / "config.json").read_text())["commit"]
+    root = Path(__file__).resolve().parent.parent
+    if shutil.which("git") is None or not (root / ".git").exists():
+        assert commit is None  # an installed package: nothing to name
+        return
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    assert commit in (head, head + "+dirty")
