@@ -71,7 +71,8 @@ class WorldNode(WorldFiles):
         self._acts = threading.Lock()
         self._waiting_tick = -1  # the tick whose last act wakes the loop
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
-                         "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0, "ticks_held": 0}
+                         "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
+                         "ticks_held": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         self.tick_wait: list[float] = []
@@ -109,7 +110,7 @@ class WorldNode(WorldFiles):
         except wire.WireError:
             i = None
         if i is None:
-            self.counters["acts_unknown_robot"] += 1
+            self.counters["tokens_unknown_robot"] += 1
             if alive:  # a token with a bad or unknown robot key: counted once, when it appears
                 self.rejects.reject("alive")
             return

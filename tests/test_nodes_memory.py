@@ -474,3 +474,29 @@ def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_
     node.recorder = Recorder(None, node.world, 100, 10, {}, Genomes(GenomeLayout()))
     assert node._resume() == 0
     assert node.world.tick == 0 and node.resumes == 0
+
+
+def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean, tmp_path):
+    scenario = clean.with_overrides(robots=2)
+    bus = MemoryBus()
+    world = WorldNode(MemoryTransport(bus), World(scenario, 1),
+                      WorldConfig(steps=200, deadline=DEADLINE, start_timeout=START), Genomes(GenomeLayout()))
+    robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 1),
+                        RobotConfig(rid=wire.robot_id(i, 2), world_timeout=2)) for i in range(2)]
+    stranger, keys = MemoryTransport(bus), wire.Keys("default")
+
+    async def go():
+        tasks = [asyncio.create_task(r.run()) for r in robots]
+        world_task = asyncio.create_task(world.run())
+        while world.world.tick < 20:
+            await asyncio.sleep(POLL)
+        token = stranger.token(keys.alive_robot("r99"))  # r99: not one of r00, r01
+        stranger.put(keys.act("r99"), wire.encode_act(wire.Act("r99", 20, 0.0, 1)))
+        summary = await world_task
+        token.close()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        return summary
+
+    summary = asyncio.run(go())
+    assert summary["world_counters"]["tokens_unknown_robot"] == 1
+    assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
