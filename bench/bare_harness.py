@@ -65,7 +65,8 @@ def robot_work(rid: str, work: str, put, state_dir: Path):
     from worldsim.scenario import load_scenario
 
     index = wire.robot_index(rid)
-    brains = Brains([index], BrainParams(), Body.of(load_scenario("clean")), seed=1)
+    clean = load_scenario("clean")
+    brains = Brains([index], BrainParams.from_dict(clean.brain), Body.of(clean), seed=1)  # as clean_spec
     stagger = index * 7 % 50  # as the runtime's robots: not all on one tick
     frames = [0]
 

@@ -8,8 +8,8 @@ restarted and resume from their saved state), carries the schedule out against t
 processes.json, logs every fault to `chaos_log.jsonl`, then stops the swarm with SIGTERM (timing
 how long each process takes to exit) and checks, from the run's own files:
 
-- the world never waited longer than its action deadline for one tick (lockstep), and its recorded
-  tick never stood still for longer than a world restart and a few deadlines;
+- the world never waited longer than its action deadline for one tick (lockstep), and most ticks
+  did not wait it out (a world that waits a deadline every tick never stalls past one);
 - each killed robot was back (its liveliness token seen by the world) within `back_within` seconds;
 - 0 genomes lost: a restarted robot resumed with exactly the genome it had last saved;
 - every robot's lineage is unbroken (generations 1, 2, 3... each born of the one before);
@@ -38,8 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from swarm.chaos_verdicts import end_membership, membership, progress_window, verdicts
-from swarm.launcher import ticks_done
+from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
 from swarm.persist import StateError, load_npz
 from swarm.supervisor import kill_run_leftovers
@@ -56,30 +55,6 @@ class Fault:
     target: str  # a robot id, "world" or a host name
     seconds: float = 0.0  # how long a pause, partition or loss lasts
     amount: float = 0.0  # the fraction of packets lost
-
-
-class _Progress:
-    """How long the recorded tick (metrics.csv's last row, every `--log-every` ticks) went without
-    advancing while the faults ran: a world that moves one tick a deadline waits no longer than its
-    deadline for any tick, so only this shows it."""
-
-    def __init__(self, out: Path, t0: float, every: float = 0.5):
-        self.out, self.every = out, every
-        self.best, self.last_advance, self.last_sample = -1, t0, -float("inf")
-        self._gaps: list[float] = []
-
-    def sample(self) -> None:
-        now = time.monotonic()
-        if now - self.last_sample < self.every:
-            return
-        self.last_sample = now
-        tick = ticks_done(self.out)  # a world resumed from its checkpoint rewrites older rows: only new ones count
-        if tick > self.best:
-            self._gaps.append(now - self.last_advance)
-            self.best, self.last_advance = tick, now
-
-    def gaps(self) -> list[float]:
-        return [*self._gaps, time.monotonic() - self.last_advance]
 
 
 def make_schedule(seed: int, duration: float, robots: list[str], kill_every: float = 0.0, pause_every: float = 0.0,
@@ -138,7 +113,6 @@ class ChaosRun:
     applied: int = 0  # faults carried out: fewer than scheduled when the swarm run ended first
     duration: float = 0.0  # seconds of faults asked for (set by run)
     settings: dict[str, Any] = field(default_factory=dict)  # the chaos seed and flags, kept in the report
-    progress_gaps: list[float] = field(default_factory=list)  # seconds between advances of the recorded tick
 
     def _event(self, **event: Any) -> dict[str, Any]:
         event.setdefault("t", time.time())
@@ -167,9 +141,7 @@ class ChaosRun:
             t0 = time.monotonic()
             self._event(event="started", pids=self.pids())
             pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
-            progress = _Progress(self.out, t0)
             while pending or time.monotonic() - t0 < duration:
-                progress.sample()
                 if proc.poll() is not None:
                     self._event(event="swarm exited early", status=proc.returncode,
                                 after_seconds=round(time.monotonic() - t0, 3))
@@ -181,7 +153,6 @@ class ChaosRun:
                     if end:
                         pending.append((at + fault.seconds, "end", fault))
                 time.sleep(0.02)
-            self.progress_gaps = progress.gaps()
             self._settle(proc)
             exits = self._stop_all(proc)
         finally:
@@ -303,8 +274,7 @@ class ChaosRun:
             "births_checked": sum(n for n, _ in lineage.values()),
             "lineage_problems": {rid: problems for rid, (_, problems) in lineage.items() if problems},
             "exit_seconds": exits, "members_seen": len(last_seen),
-            "longest_without_progress_s": max(self.progress_gaps, default=None),
-            "progress_window_s": progress_window(self.deadline),
+            "mode": summary.get("mode"), "tick_wait_p50_ms": summary.get("tick_wait_p50_ms"),
             "missing_at_end": sorted(r for r, here in last_seen.items() if not here),
         }
         report["ok"], report["skipped"] = verdicts(report, self.deadline, self.back_within)
@@ -322,8 +292,22 @@ class ChaosRun:
             rejoin = next((m["t"] for m in members if m["robot"] == p["target"] and m["joined"] and cont
                            and m["t"] > cont), None)
             pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
-                           "back_after_continue": rejoin and cont and round(rejoin - cont, 3)})
+                           "back_after_continue": rejoin and cont and round(rejoin - cont, 3),
+                           "paused_seconds": cont and round(cont - p["t"], 3), "lease_seconds": self.lease_seconds()})
         return pauses
+
+    def lease_seconds(self) -> float:
+        """The swarm's Zenoh lease (`--lease-ms`, else Zenoh's 10 s): a longer pause must be noticed."""
+        args = self.run_args
+        for i, a in enumerate(args):
+            value = a.split("=", 1)[1] if a.startswith("--lease-ms=") else (args[i + 1] if a == "--lease-ms" and
+                                                                             i + 1 < len(args) else None)
+            if value is not None:
+                try:
+                    return float(value) / 1000
+                except ValueError:
+                    break
+        return 10.0
 
     def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""

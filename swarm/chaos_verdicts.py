@@ -8,11 +8,19 @@ from typing import Any
 SLACK_MS = 250.0  # scheduling slack on a loaded 2-core machine, on top of the world's deadline
 
 
-def progress_window(deadline: float) -> float:
-    """The longest the recorded tick may stand still during the faults: a killed world's restart (its
-    processes, numba's cache, its robots' return: a few seconds on a loaded 2-core machine, 15 s with
-    room) plus five deadlines, for kills that each stall a tick by one."""
-    return 15.0 + 5 * deadline
+def _pause_ok(p: dict[str, Any], back_within: float) -> bool:
+    """Marked absent and back within `back_within` of SIGCONT; or never absent, which only a pause
+    shorter than the lease (plus 2 s for the lease's own checks) may be."""
+    if p["absent_after"] is None:
+        return p.get("paused_seconds") is not None and p["paused_seconds"] <= p.get("lease_seconds", 10.0) + 2.0
+    return p["back_after_continue"] is not None and p["back_after_continue"] <= back_within
+
+
+def on_time_skip(r: dict[str, Any]) -> str | None:
+    """Why `mostly_on_time` has nothing to judge: it reads the lockstep world's median tick wait."""
+    if r.get("mode") == "realtime":
+        return "real time: ticks run on the clock, not on the robots' acts"
+    return None if r.get("tick_wait_p50_ms") is not None else "no lockstep tick ran"
 
 
 def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[dict[str, bool], dict[str, str]]:
@@ -28,14 +36,11 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
         ("never_stalled", None if stall is not None else ("no tick ran" if r["summary_written"] else
                                                           "no summary.json to read the tick waits from"),
          lambda: stall <= deadline * 1000 + SLACK_MS),
-        ("kept_ticking", None if r.get("longest_without_progress_s") is not None else "no fault period was watched",
-         lambda: r["longest_without_progress_s"] <= r["progress_window_s"]),
+        ("mostly_on_time", on_time_skip(r), lambda: r["tick_wait_p50_ms"] <= deadline * 1000 / 2),
         ("killed_robots_back", None if r["kills"] else "no robot was killed",
          lambda: all(b is not None and b <= back_within for b in r["back_seconds"])),
         ("paused_robots_back", None if r.get("pauses") else "no robot was paused",
-         lambda: all(p["absent_after"] is None or (p["back_after_continue"] is not None
-                                                   and p["back_after_continue"] <= back_within)
-                     for p in r["pauses"])),
+         lambda: all(_pause_ok(p, back_within) for p in r["pauses"])),
         ("no_genome_lost", None if r["kills_with_saved_state"] else
          ("no killed robot had saved its brain yet" if r["kills"] else "no robot was killed"),
          lambda: not r["genomes_lost"] and r["genomes_checked"] == r["kills_with_saved_state"]),

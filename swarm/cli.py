@@ -220,7 +220,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
 
-    from swarm.sweep import parse_seeds, sweep
+    from swarm.sweep import SweepError, parse_seeds, sweep
 
     try:
         seeds = parse_seeds(args.seeds)
@@ -235,7 +235,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         if not args.quiet:
             print(summary_line(summary, out / f"seed-{summary['seed']}"), flush=True)
 
-    agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
+    try:
+        agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
+    except SweepError as exc:
+        raise UsageError(str(exc)) from None
     for key in ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species"]:
         if key in agg:
             a = agg[key]

@@ -46,7 +46,8 @@ def check_seed_determinism(scenario: Scenario, params: BrainParams, seed: int, s
     if a != b:
         raise AssertionError(f"seed {seed}: two runs in one process differ ({a[:12]} vs {b[:12]})")
     before = os.environ.get("PYTHONHASHSEED")
-    os.environ["PYTHONHASHSEED"] = str(int(before or 0) + 12345)  # the child reads it when it starts
+    ours = int(before) if before and before.isascii() and before.isdigit() else 0  # "random" or unset: 0
+    os.environ["PYTHONHASHSEED"] = str((ours + 12345) % 2**32)  # another valid seed, read when the child starts
     try:
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
             c = pool.submit(_trace_hash_in_child, scenario, params, seed, steps).result()

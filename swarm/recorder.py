@@ -163,11 +163,13 @@ class Recorder:
 
     def restore(self, state: dict[str, np.ndarray]) -> None:
         """Carry on from a checkpoint: the trace and rows so far, metrics.csv rewritten up to there."""
-        done = state["rec.trace"]
-        self.trace[: done.size] = done
+        done = np.asarray(state["rec.trace"])
         meta = json.loads(str(state["rec.meta"]))
-        self.rows = meta["rows"]
-        self._last_deaths, self._last_updates = meta["last"]
+        rows, (last_deaths, last_updates) = list(meta["rows"]), meta["last"]  # all read before any is kept
+        if done.size > self.trace.size:
+            raise ValueError(f"a checkpoint of {done.size} ticks for a run of {self.trace.size}")
+        self.trace[: done.size] = done
+        self.rows, self._last_deaths, self._last_updates = rows, last_deaths, last_updates
         self.start_snapshot = {k.removeprefix("rec.start."): v for k, v in state.items() if k.startswith("rec.start.")}
         if self._csv is not None:
             for row in self.rows:
@@ -226,7 +228,9 @@ class Recorder:
         window_start = self.window_start if ran == self.steps else steady_window_start(ran)
         steady = float(trace[window_start:].mean()) if ran else float("nan")
         labels = labels_of(robots, self.genomes, s.two_task)
-        revisit = w.revisit_stats()
+        # the revisit window opens at the last 20% of --steps: a run stopped before it has no such figures
+        revisit = w.revisit_stats() if ran > self.window_start else {"revisit_interval": None,
+                                                                     "never_cleaned_fraction": None}
         cells = w.cells
         summary: dict[str, Any] = {
             "scenario": s.name,

@@ -170,18 +170,20 @@ class Supervisor:
 def kill_run_leftovers(folder: Path) -> None:
     """SIGKILL what a `swarm run` in `folder` may have left when it was itself killed: each child is in a
     session of its own, and gets only a SIGTERM when its parent dies (which a paused one never acts on).
-    Only processes that still run swarm.cli are touched, so a reused pid is left alone."""
-    for pids_file in folder.glob("processes*.json"):
+    Only the pids in this folder's processes.json whose command line names this folder (the world's
+    --out, a robot's --state-dir) are touched, so a reused pid or another run's process is left alone."""
+    try:
+        pids = json.loads((folder / "processes.json").read_text())["pids"].values()
+    except (OSError, ValueError, KeyError, AttributeError):
+        return
+    names = {str(folder).encode(), str(folder.resolve()).encode()}
+    for pid in pids:
         try:
-            pids = json.loads(pids_file.read_text())["pids"].values()
-        except (OSError, ValueError, KeyError, AttributeError):
-            continue
-        for pid in pids:
-            try:
-                if b"swarm.cli" in Path(f"/proc/{pid}/cmdline").read_bytes():
-                    os.killpg(pid, signal.SIGKILL)
-            except (OSError, ValueError):
-                pass
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            if b"swarm.cli" in argv and any(name in arg for arg in argv for name in names):
+                os.killpg(pid, signal.SIGKILL)
+        except (OSError, ValueError, TypeError):
+            pass
 
 
 def signal_group(proc: subprocess.Popen, sig: int) -> None:

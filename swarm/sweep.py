@@ -7,10 +7,9 @@ import csv
 import json
 import math
 import multiprocessing
-import shutil
 import signal
-import sys
 import threading
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -39,7 +38,7 @@ def parse_seeds(text: str) -> list[int]:
         seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     if not seeds:
         raise ValueError("no seeds given")
-    if twice := sorted({s for s in seeds if seeds.count(s) > 1}):
+    if twice := sorted(s for s, n in Counter(seeds).items() if n > 1):
         raise ValueError(f"seed {twice[0]} is given twice in {text!r}: two runs of it would share one folder")
     return seeds
 
@@ -133,39 +132,50 @@ def _collect(results: Iterable[dict[str, Any]], rows: list[dict[str, Any]],
             on_done(r)
 
 
-def _clear_earlier_sweep(out: Path, scenario: Scenario, params: BrainParams, seeds: list[int], steps: int) -> None:
-    """Nothing of an earlier sweep in this folder may be drawn or averaged as this one's: its aggregate
-    goes, this sweep's seeds lose their old results now (not only when each starts, which a stopped
-    sweep never reaches), and seed folders of another configuration go. Other seeds of this very
-    configuration stay: a sweep of seeds 11-20 adds to one of 1-10."""
-    for name in ("sweep.csv", "sweep.json", "sweep_dirt.png"):
-        (out / name).unlink(missing_ok=True)
-    ours = {f"seed-{s}" for s in seeds}
-    for name in ours:
-        if (out / name).is_dir():
-            clear_results(out / name)
-    this = json.loads(json.dumps({"scenario": scenario.to_dict(), "steps": steps, "brain": params.to_dict()}))
-    stale = []
+class SweepError(ValueError):
+    """A sweep that cannot start as asked (its folder holds seeds of another configuration)."""
+
+
+def _result_key(scenario: dict[str, Any], steps: Any, brain: Any) -> dict[str, Any]:
+    """What a seed's result depends on besides its seed: not the scenario's description, nor its brain
+    defaults (the brain parameters they gave are in `brain`)."""
+    world = {k: v for k, v in scenario.items() if k not in ("description", "brain")}
+    return json.loads(json.dumps({"scenario": world, "steps": steps, "brain": brain}))
+
+
+def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: list[int], steps: int) -> None:
+    """Nothing of an earlier sweep in this folder may be drawn or averaged as this one's. A folder that
+    holds seeds of another configuration is refused (nothing is deleted: give another --out). Seeds
+    of this configuration stay, and `swarm report` draws them with this sweep's; this sweep's own
+    seeds lose their old results now, not only when each starts (a stopped sweep never reaches some)."""
+    this = _result_key(scenario.to_dict(), steps, params.to_dict())
+    other = []
     for d in sorted(out.glob("seed-*")):
-        if not d.is_dir() or d.name in ours:
+        number = d.name.removeprefix("seed-")
+        if not (d.is_dir() and number.isascii() and number.isdigit()) or int(number) in seeds:
             continue
         try:
             config = json.loads((d / "config.json").read_text())
-            same = all(config.get(key) == value for key, value in this.items())
-        except (OSError, ValueError, AttributeError):
-            same = False
-        if not same:
-            stale.append(d)
-            shutil.rmtree(d, ignore_errors=True)
-    if stale:
-        print(f"note: removed {len(stale)} seed folders of an earlier sweep of another configuration in {out}",
-              file=sys.stderr)
+        except (OSError, ValueError):
+            continue  # not a finished run's folder of ours: not ours to judge
+        if isinstance(config, dict) and config.get("engine") == "embedded" and \
+                _result_key(config.get("scenario") or {}, config.get("steps"), config.get("brain")) != this:
+            other.append(d.name)
+    if other:
+        raise SweepError(f"{out} holds {len(other)} seed folders of another configuration ({', '.join(other[:3])}"
+                         f"{'...' if len(other) > 3 else ''}: other steps, robots, scenario or brain parameters); "
+                         "give another --out, or remove them")
+    for name in ("sweep.csv", "sweep.json", "sweep_dirt.png"):
+        (out / name).unlink(missing_ok=True)
+    for s in seeds:
+        if (out / f"seed-{s}").is_dir():
+            clear_results(out / f"seed-{s}")
 
 
 def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int, out: Path, jobs: int,
           on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
-    _clear_earlier_sweep(out, scenario, params, seeds, steps)
+    _prepare_folder(out, scenario, params, seeds, steps)
     work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
     rows: list[dict[str, Any]] = []
     with _stop_signals_interrupt():

@@ -47,10 +47,10 @@ class WorldFiles:
             try:
                 self.world.load_state(state)
                 self.recorder.restore(state)
-            except (KeyError, ValueError):
+            except (KeyError, ValueError, TypeError):
                 self.world.load_state(fresh)  # all or nothing: no world at the checkpoint's tick on a fresh run
                 raise
-        except (StateError, KeyError, ValueError) as exc:
+        except (StateError, KeyError, ValueError, TypeError) as exc:
             log.error("cannot resume from %s (%s): starting over", path, exc)
             return 0
         self.counters.update(node["counters"])

@@ -35,9 +35,9 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
     report = run.run(50)
     detail = json.dumps({k: report[k] for k in ("back_seconds", "pauses", "exit_seconds", "tick_wait_max_ms",
                                                 "genomes_lost", "lineage_problems", "missing_at_end",
-                                                "longest_without_progress_s")})
+                                                "tick_wait_p50_ms")})
     assert report["passed"], f"{report['ok']} {detail}"
-    assert not report["skipped"], report["skipped"]  # every check looked at something, kept_ticking too
+    assert not report["skipped"], report["skipped"]  # every check looked at something
     assert report["kills"] == 6 and report["genomes_checked"] == 6, detail
     assert report["world_resumes"] == 1 and report["restarts"] == 7
     (pause,) = report["pauses"]

@@ -23,8 +23,10 @@ def _facts(**changes: Any) -> dict[str, Any]:
              "faults_scheduled": 2, "faults_applied": 2, "ended_early": None, "kills": 2, "kills_with_saved_state": 2,
              "back_seconds": [1.1, 0.9], "genomes_checked": 2, "genomes_lost": [], "births_checked": 7,
              "lineage_problems": {}, "exit_seconds": {"r00": 0.3, "world": 0.5}, "members_seen": 3,
-             "missing_at_end": [], "pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 0.02}],
-             "longest_without_progress_s": 3.0, "progress_window_s": 25.0}
+             "missing_at_end": [],
+             "pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 0.02, "paused_seconds": 15.0,
+                         "lease_seconds": 2.0}],
+             "mode": "lockstep", "tick_wait_p50_ms": 4.0}
     facts.update(changes)
     return facts
 
@@ -61,7 +63,9 @@ def test_failures_still_fail():
     ("completed", {"swarm_status": 1}),
     ("completed", {"summary_written": False}),
     ("schedule_carried_out", {"faults_applied": 1}),
-    ("kept_ticking", {"longest_without_progress_s": 30.0}),  # a world moving one tick a deadline
+    ("mostly_on_time", {"tick_wait_p50_ms": DEADLINE * 1000 - 10}),  # waits out the deadline every tick
+    ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": None, "back_after_continue": None,
+                                        "paused_seconds": 15.0, "lease_seconds": 2.0}]}),  # never noticed
     ("killed_robots_back", {"back_seconds": [1.1, BACK_WITHIN + 0.5]}),
     ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": None}]}),
     ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 9.0}]}),
@@ -77,8 +81,8 @@ def test_each_check_fails_on_its_own_bad_fact(check, bad):
 
 
 def test_a_pause_shorter_than_the_lease_is_no_failure():
-    ok, _ = verdicts(_facts(pauses=[{"robot": "r02", "absent_after": None, "back_after_continue": None}]),
-                     DEADLINE, BACK_WITHIN)
+    ok, _ = verdicts(_facts(pauses=[{"robot": "r02", "absent_after": None, "back_after_continue": None,
+                                     "paused_seconds": 1.5, "lease_seconds": 2.0}]), DEADLINE, BACK_WITHIN)
     assert ok["paused_robots_back"]
 
 
@@ -130,7 +134,7 @@ def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path):
     assert report["ended_early"] == {"after_seconds": 1.07, "status": 0, "duration": 6.0}
     assert (report["faults_applied"], report["faults_scheduled"]) == (0, 2)
     assert report["ok"]["every_robot_there_at_the_end"] and report["missing_at_end"] == []
-    assert set(report["skipped"]) == {"kept_ticking", "killed_robots_back", "paused_robots_back", "no_genome_lost",
+    assert set(report["skipped"]) == {"mostly_on_time", "killed_robots_back", "paused_robots_back", "no_genome_lost",
                                       "lineage_unbroken", "exits_within_2s"}
     assert not report["passed"]
 
@@ -154,18 +158,6 @@ def test_the_cli_refuses_a_late_world_kill_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "c").exists()  # refused before anything started
 
 
-def test_progress_counts_only_ticks_beyond_the_best_seen(tmp_path):
-    """A world resumed from its checkpoint rewrites metrics.csv from an older tick: that is no progress."""
-    from swarm.chaos import _Progress
-
-    def rows(*ticks: int) -> None:
-        (tmp_path / "metrics.csv").write_text("tick,total_dirt\n" + "".join(f"{t},1.0\n" for t in ticks))
-
-    progress = _Progress(tmp_path, t0=0.0, every=0.0)
-    rows(100, 200)
-    progress.sample()
-    rows(100)  # the world restarted from its checkpoint at tick 100
-    progress.sample()
-    rows(100, 200, 300)
-    progress.sample()
-    assert progress.best == 300 and len(progress.gaps()) == 3  # two advances and the time since the last
+def test_mostly_on_time_is_skipped_in_real_time_where_ticks_run_on_the_clock():
+    ok, skipped = verdicts(_facts(mode="realtime", tick_wait_p50_ms=None), DEADLINE, BACK_WITHIN)
+    assert "mostly_on_time" in skipped and "mostly_on_time" not in ok

@@ -306,6 +306,8 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
     trace = np.load(out / "trace.npy")
     assert trace.size == ran and trace.min() > 0
     assert summary["steady_dirt_per_cell"] * scenario.width * scenario.height > 0
+    # its revisit window (the last 20% of --steps) never opened: no figures, rather than "never cleaned"
+    assert summary["revisit_interval"] is None and summary["never_cleaned_fraction"] is None
     assert int(load_npz(out / CHECKPOINT)["world.scalars"][0]) == ran
 
 
@@ -500,3 +502,51 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
     summary = asyncio.run(go())
     assert summary["world_counters"]["tokens_unknown_robot"] == 1
     assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
+
+
+def test_a_recorder_restore_that_fails_keeps_nothing_of_the_checkpoint(clean):
+    """A checkpoint whose recorder metadata is cut short: the fresh run must not carry its rows."""
+    from swarm.recorder import Recorder
+
+    world = World(clean.with_overrides(robots=2), 1)
+    rec = Recorder(None, world, 100, 10, {}, Genomes(GenomeLayout()))
+    bad = {"rec.trace": np.ones(30), "rec.meta": np.array('{"rows": [{"tick": 10}]}')}  # no "last"
+    try:
+        rec.restore(bad)
+    except KeyError:
+        pass
+    assert rec.rows == [] and not rec.trace.any()
+
+
+def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
+    """Stop after the frame in hand: the frames that queued behind it (a backlog after SIGCONT) are not
+    stepped first, which would delay the stop by a tick each and act for ticks nobody will read."""
+    import threading
+    import time
+
+    node, world = _lone_robot(clean, world_timeout=60)
+    keys = wire.Keys("default")
+    real_step, in_hand = node.step, threading.Event()
+
+    def slow_step(f):
+        in_hand.set()
+        time.sleep(0.3)  # 0.3 s in hand: the five frames below queue behind it, then the stop comes
+        return real_step(f)
+
+    node.step = slow_step
+
+    def frame(t):
+        return wire.encode_sense(wire.Sense("r00", t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(SETTLE)
+        threading.Thread(target=world.put, args=(keys.sense("r00"), frame(0))).start()
+        await asyncio.get_running_loop().run_in_executor(None, in_hand.wait, 5)
+        for t in range(1, 6):
+            world.put(keys.sense("r00"), frame(t))
+        node.stop()
+        await asyncio.wait_for(task, 5)
+
+    asyncio.run(go())
+    assert node.counters["frames"] == 1 and node.last_tick == 0

@@ -57,16 +57,18 @@ def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path):
 
     from swarm.supervisor import kill_run_leftovers
 
-    # a stand-in child whose command line names swarm.cli, as the runtime's do
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)", "swarm.cli"],
-                             start_new_session=True)
-    bystander = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"], start_new_session=True)
+    # stand-ins for the runtime's children: `-m swarm.cli ... --state-dir <folder>/robots/r00`
+    sleep = "import time; time.sleep(60)"
+    ours = str(tmp_path / "robots" / "r00")
+    child = subprocess.Popen([sys.executable, "-c", sleep, "swarm.cli", "--state-dir", ours], start_new_session=True)
+    bystander = subprocess.Popen([sys.executable, "-c", sleep, "swarm.cli", "--state-dir", "/elsewhere/robots/r01"],
+                                 start_new_session=True)  # another run's process, under a reused pid
     try:
         os.kill(child.pid, signal.SIGSTOP)
         (tmp_path / "processes.json").write_text(json.dumps({"pids": {"r00": child.pid, "r01": bystander.pid}}))
         kill_run_leftovers(tmp_path)
         assert child.wait(10) == -signal.SIGKILL
-        assert bystander.poll() is None  # not one of ours (a reused pid): left alone
+        assert bystander.poll() is None  # not this folder's: left alone
     finally:
         for p in (child, bystander):
             p.kill()
@@ -96,7 +98,7 @@ def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_pat
             time.sleep(0.05)
         assert len(child.restarts) == 2 and child.dead  # within a 60 s window the budget runs out
     finally:
-        sup.stop_all()
+        strict.stop_all()
 
 
 def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigterm(tmp_path):

@@ -101,25 +101,39 @@ def test_seed_lists():
         parse_seeds("1-3,2")
 
 
-def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path, capsys):
-    """A sweep into a used folder: its own seeds lose their old results before any runs, seed folders
-    of another configuration go, and seeds of this configuration stay (a sweep of 11-20 adds to 1-10)."""
+def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
+    """A sweep into a used folder: seeds of this configuration stay (a sweep of 11-20 joins 1-10 in the
+    folder), its own seeds lose their old results before any runs, and a folder holding seeds of
+    another configuration is refused, with nothing deleted. Folders not named seed-<n> are not touched."""
     from swarm.params import BrainParams
-    from swarm.sweep import sweep
+    from swarm.sweep import SweepError, sweep
     from worldsim.scenario import load_scenario
 
     scenario = load_scenario("clean").with_overrides(robots=3)
     out = tmp_path / "sweep"
     sweep(scenario, BrainParams(), [1, 2], 30, out, jobs=1)
     (out / "seed-2" / "marker").write_text("")  # not a result file: only results are cleared
-    sweep(scenario, BrainParams(), [3], 30, out, jobs=1)  # the same configuration: seeds 1 and 2 stay
-    assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3"}
+    (out / "seed-notes").mkdir()  # the user's own folder
+    described = scenario.with_overrides(description="the same world, described anew")
+    sweep(described, BrainParams(), [3], 30, out, jobs=1)  # the same result-wise: seeds 1 and 2 stay
+    assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3", "seed-notes"}
     assert (out / "seed-1" / "trace.npy").exists()
-    capsys.readouterr()
-    sweep(scenario, BrainParams(), [2], 40, out, jobs=1)  # another configuration (steps): 1 and 3 go
-    assert {d.name for d in out.glob("seed-*")} == {"seed-2"}
-    assert "removed 2 seed folders" in capsys.readouterr().err
-    assert np.load(out / "seed-2" / "trace.npy").size == 40 and (out / "seed-2" / "marker").exists()
+    with pytest.raises(SweepError, match="3 seed folders of another configuration"):
+        sweep(scenario, BrainParams(), [4], 40, out, jobs=1)  # other steps
+    assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3", "seed-notes"}  # all kept
+    assert (out / "seed-1" / "trace.npy").exists() and not (out / "seed-4").exists()
+    sweep(scenario, BrainParams(), [2], 30, out, jobs=1)  # seed 2 again: its old results go first
+    assert (out / "seed-2" / "marker").exists() and np.load(out / "seed-2" / "trace.npy").size == 30
+
+
+def test_the_cli_refuses_a_sweep_into_a_folder_of_another_configuration_in_one_line(tmp_path):
+    out = str(tmp_path / "sweep")
+    first = subprocess.run(swarm_cmd("sweep", "--seeds", "1", "--robots", "3", "--steps", "30", "--out", out,
+                                     "--quiet"), capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0, first.stderr
+    r = subprocess.run(swarm_cmd("sweep", "--seeds", "2", "--robots", "3", "--steps", "40", "--out", out, "--quiet"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "of another configuration" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_a_run_started_in_a_used_folder_first_removes_the_earlier_runs_results(tmp_path):
