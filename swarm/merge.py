@@ -13,6 +13,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
+from swarm.persist import StateError, load_npz
 from swarm.recorder import (
     RobotsView,
     format_row,
@@ -22,6 +23,7 @@ from swarm.recorder import (
     write_json_atomic,
     write_lineage,
 )
+from swarm.robot_files import BRAIN_STATE
 from swarm.runconfig import RunSpec
 from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
@@ -48,6 +50,17 @@ def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]
     return rows, info
 
 
+def _run_of(folder: Path, info: dict[str, Any]) -> str | None:
+    """The run id a robot folder belongs to: its robot.json's, or (a robot killed before it wrote one)
+    its saved brain's; None when neither says."""
+    if "run" in info:
+        return info["run"]
+    try:
+        return json.loads(str(load_npz(folder / BRAIN_STATE)["node"])).get("run")
+    except (StateError, KeyError, ValueError, AttributeError):
+        return None
+
+
 def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
     return RobotsView(
         genome=np.array([r["genome"] for r in rows]).reshape(len(rows), genes),
@@ -63,7 +76,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     genes = genomes.layout.size
     two_task = spec.scenario.two_task
     robots = {rid: read_robot(out / "robots" / rid) for rid in ids}
-    other_run = sorted(rid for rid, (_, info) in robots.items() if info.get("run", spec.run_id) != spec.run_id)
+    other_run = sorted(rid for rid, (_, info) in robots.items()
+                       if _run_of(out / "robots" / rid, info) not in (None, spec.run_id))
     for rid in other_run:
         robots[rid] = ({}, {})
     summary = json.loads((out / "summary.json").read_text())
