@@ -87,6 +87,27 @@ def _lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport
     return node, MemoryTransport(bus)
 
 
+def _sense(t: int, rid: str = "r00") -> bytes:
+    return wire.encode_sense(wire.Sense(rid, t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
+
+
+def _slow_lone_robot(clean, seconds: float):
+    """A lone robot whose every frame stays in hand for `seconds`, and an event set when one is."""
+    import threading
+    import time
+
+    node, world = _lone_robot(clean, world_timeout=60)
+    real_step, in_hand = node.step, threading.Event()
+
+    def slow_step(f):
+        in_hand.set()
+        time.sleep(seconds)
+        return real_step(f)
+
+    node.step = slow_step
+    return node, world, in_hand
+
+
 def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
     node, attacker = _lone_robot(clean, world_timeout=0.5)  # no world here: it may give up soon
     keys = wire.Keys("default")
@@ -315,29 +336,18 @@ def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(cle
     """A stop (SIGTERM, the world's end) while a frame is in hand and the world keeps sending (real time,
     a SIGCONT backlog): the frames that come after it must not push the stop out of the bounded inbox."""
     import threading
-    import time
 
-    node, world = _lone_robot(clean, world_timeout=60)
+    node, world, _ = _slow_lone_robot(clean, 0.2)  # 0.2 s in hand: all 20 frames below arrive meanwhile
     keys = wire.Keys("default")
-    real_step = node.step
-
-    def slow_step(f):
-        time.sleep(0.2)  # 0.2 s in hand: long enough for all 20 frames below to arrive meanwhile
-        return real_step(f)
-
-    node.step = slow_step
-
-    def frame(t):
-        return wire.encode_sense(wire.Sense("r00", t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
 
     async def go():
         task = asyncio.create_task(node.run())
         await asyncio.sleep(2 * SETTLE)
-        threading.Thread(target=world.put, args=(keys.sense("r00"), frame(0))).start()
+        threading.Thread(target=world.put, args=(keys.sense("r00"), _sense(0))).start()
         await asyncio.sleep(SETTLE)
         node.stop()
         for t in range(1, 21):
-            world.put(keys.sense("r00"), frame(t))
+            world.put(keys.sense("r00"), _sense(t))
         await asyncio.wait_for(task, 5)  # before the fix it never returned
 
     asyncio.run(go())
@@ -522,29 +532,18 @@ def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
     """Stop after the frame in hand: the frames that queued behind it (a backlog after SIGCONT) are not
     stepped first, which would delay the stop by a tick each and act for ticks nobody will read."""
     import threading
-    import time
 
-    node, world = _lone_robot(clean, world_timeout=60)
+    # 0.3 s in hand: the five frames below queue behind it, then the stop comes
+    node, world, in_hand = _slow_lone_robot(clean, 0.3)
     keys = wire.Keys("default")
-    real_step, in_hand = node.step, threading.Event()
-
-    def slow_step(f):
-        in_hand.set()
-        time.sleep(0.3)  # 0.3 s in hand: the five frames below queue behind it, then the stop comes
-        return real_step(f)
-
-    node.step = slow_step
-
-    def frame(t):
-        return wire.encode_sense(wire.Sense("r00", t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
 
     async def go():
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
-        threading.Thread(target=world.put, args=(keys.sense("r00"), frame(0))).start()
+        threading.Thread(target=world.put, args=(keys.sense("r00"), _sense(0))).start()
         await asyncio.get_running_loop().run_in_executor(None, in_hand.wait, 5)
         for t in range(1, 6):
-            world.put(keys.sense("r00"), frame(t))
+            world.put(keys.sense("r00"), _sense(t))
         node.stop()
         await asyncio.wait_for(task, 5)
 
