@@ -38,9 +38,20 @@ class RobotFiles:
         path = self.state_path
         if path is None or not path.exists():
             return
-        state = load_npz(path)  # a StateError here stops the robot: its supervisor decides what next
-        node = json.loads(str(state["node"]))
-        if node["robot"] != self.rid:
+        try:
+            state = load_npz(path)
+            node = json.loads(str(state["node"]))
+            if not isinstance(node, dict) or not {"robot", "last_tick"} <= node.keys():
+                raise ValueError("its node record lacks robot or last_tick")
+        except (StateError, KeyError, ValueError, TypeError) as exc:
+            # saves are atomic, so only the disk or a hand can damage one; a restart would fail the same way
+            # five times, so the robot keeps working afresh and the file is kept for a look
+            aside = path.with_name(path.name + ".damaged")
+            os.replace(path, aside)
+            print(f"{self.rid}: {path} cannot be read ({exc}); moved to {aside.name}, starting afresh",
+                  file=sys.stderr, flush=True)
+            return
+        if node["robot"] != self.rid:  # another robot's folder: not ours to overwrite, so stop
             raise StateError(f"{path} holds the state of {node['robot']}, not {self.rid}")
         if node.get("run", self.cfg.run_id) != self.cfg.run_id:
             print(f"{self.rid}: {path} is the state of another run (run id {node['run']}, this one {self.cfg.run_id}: "

@@ -549,3 +549,27 @@ def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
 
     asyncio.run(go())
     assert node.counters["frames"] == 1 and node.last_tick == 0
+
+
+def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean, tmp_path):
+    """Saves are atomic, so a damaged brain.npz is the disk's doing or a hand's: five identical restarts
+    would not help, so the robot keeps working afresh and keeps the file; another robot's stays an error."""
+    import pytest
+
+    from swarm.persist import StateError
+
+    body = Body.of(clean.with_overrides(robots=2))
+
+    def node(rid: str, index: int) -> RobotNode:
+        return RobotNode(MemoryTransport(MemoryBus()), Brains([index], BrainParams(), body, 1),
+                         RobotConfig(rid=rid, state_dir=tmp_path, resume=True))
+
+    (tmp_path / "brain.npz").write_bytes(b"PK\x03\x04 cut short")
+    damaged = node("r00", 0)
+    damaged._resume()
+    assert damaged.last_tick == -1 and damaged.resumes == 0
+    assert not (tmp_path / "brain.npz").exists() and (tmp_path / "brain.npz.damaged").exists()
+    saved = node("r01", 1)
+    saved.persist()
+    with pytest.raises(StateError, match="holds the state of r01"):
+        node("r00", 0)._resume()
