@@ -3,6 +3,7 @@
 import asyncio
 
 import numpy as np
+from memnodes import DEADLINE, POLL, SETTLE, START, lone_robot, run_on_bus
 
 from swarm import wire
 from swarm.brain import Body, Brains
@@ -10,17 +11,9 @@ from swarm.engine import simulate
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport, key_matches
 from swarm.world_service import WorldConfig, WorldNode
 from worldsim.world import World
-
-# The in-memory bus delivers synchronously, so these only have to outlast the scheduling of a loaded
-# 2-core machine; none of them is a speed expectation.
-SETTLE = 0.05  # s for a node's subscriptions and tokens to be in place before a test feeds it
-POLL = 0.005  # s between looks at the world's tick while a test waits for its moment
-DEADLINE = 0.5  # s a lockstep tick waits for its acts: in-memory robots answer in well under 1 ms
-START = 5  # s the world waits for its robots at start: they are there at once
 
 
 def test_key_matching_follows_zenoh_wildcards():
@@ -30,37 +23,11 @@ def test_key_matching_follows_zenoh_wildcards():
     assert not key_matches("asico/s/*", "asico/s/robot/r01")
 
 
-async def _run(scenario, params, seed, steps, tmp_path, kill=None):
-    bus = MemoryBus()
-    spec = RunSpec(scenario, params, seed, steps)
-    genomes = Genomes(GenomeLayout())
-    world_cfg = WorldConfig(steps=steps, deadline=DEADLINE, start_timeout=START, out=tmp_path / "world",
-                            config=spec.to_config("memory"))
-    world = WorldNode(MemoryTransport(bus), World(scenario, seed), world_cfg, genomes)
-    robots = []
-    for i in range(scenario.robots):
-        rid = wire.robot_id(i, scenario.robots)
-        # world_timeout 2 s: a robot whose world is gone gives up soon after the run's end
-        robots.append(RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), seed),
-                                RobotConfig(rid=rid, state_dir=tmp_path / rid, world_timeout=2)))
-    robot_tasks = [asyncio.create_task(r.run()) for r in robots]
-    world_task = asyncio.create_task(world.run())
-    if kill is not None:
-        tick, index = kill
-        while world.world.tick < tick:
-            await asyncio.sleep(POLL)
-        robot_tasks[index].cancel()
-        robots[index].t.close()  # its token vanishes, as when a process dies
-    summary = await world_task
-    await asyncio.gather(*robot_tasks, return_exceptions=True)
-    return summary, world, robots
-
-
 def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean, tmp_path):
     scenario = clean.with_overrides(robots=6)
     params = BrainParams()
     embedded = simulate(scenario, params, seed=4, steps=400)
-    summary, world, robots = asyncio.run(_run(scenario, params, 4, 400, tmp_path))
+    summary, world, robots = asyncio.run(run_on_bus(scenario, params, 4, 400, tmp_path))
     assert summary["trace_sha256"] == embedded["trace_sha256"]
     assert world.counters["acts_missing"] == 0 and world.counters["acts"] == 6 * 400
     assert sum(r.counters["queries_made"] for r in robots) > 0
@@ -72,44 +39,15 @@ def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean, tmp_path):
 
 def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path):
     scenario = clean.with_overrides(robots=4)
-    summary, world, robots = asyncio.run(_run(scenario, BrainParams(), 2, 200, tmp_path, kill=(50, 1)))
+    summary, world, robots = asyncio.run(run_on_bus(scenario, BrainParams(), 2, 200, tmp_path, kill=(50, 1)))
     assert summary["ticks_run"] == 200
     assert not world.world.active[1] and world.counters["robots_left"] == 1
     assert world.counters["acts_missing"] <= 1  # at most the tick it vanished in
     assert max(world.tick_wait) < DEADLINE + 0.2  # never past one deadline (+0.2 s of scheduling)
 
 
-def _lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport]:
-    """Robot r00 on a bus of its own, and another transport on that bus to feed it."""
-    bus = MemoryBus()
-    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
-                     RobotConfig(rid="r00", world_timeout=world_timeout))
-    return node, MemoryTransport(bus)
-
-
-def _sense(t: int, rid: str = "r00") -> bytes:
-    return wire.encode_sense(wire.Sense(rid, t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
-
-
-def _slow_lone_robot(clean, seconds: float):
-    """A lone robot whose every frame stays in hand for `seconds`, and an event set when one is."""
-    import threading
-    import time
-
-    node, world = _lone_robot(clean, world_timeout=60)
-    real_step, in_hand = node.step, threading.Event()
-
-    def slow_step(f):
-        in_hand.set()
-        time.sleep(seconds)
-        return real_step(f)
-
-    node.step = slow_step
-    return node, world, in_hand
-
-
 def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
-    node, attacker = _lone_robot(clean, world_timeout=0.5)  # no world here: it may give up soon
+    node, attacker = lone_robot(clean, world_timeout=0.5)  # no world here: it may give up soon
     keys = wire.Keys("default")
 
     async def go():
@@ -158,7 +96,7 @@ def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
     into the transport's callback machinery: run() raises it, so the process fails and is restarted."""
     import pytest
 
-    node, world = _lone_robot(clean, world_timeout=5)
+    node, world = lone_robot(clean, world_timeout=5)
     keys = wire.Keys("default")
 
     def broken(frame):
@@ -192,166 +130,6 @@ def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced():
     assert stuck.force() and carried == [m, stuck]
     stuck.one_done()  # the query's end, after all: not carried on twice
     assert carried == [m, stuck]
-
-
-def test_a_saved_brain_of_another_run_is_not_resumed(clean, tmp_path):
-    """The systemd units always pass --resume: after run.json changes (another seed), the old state must not be
-    picked up as if it were this run's."""
-    body = Body.of(clean.with_overrides(robots=1))
-
-    def node(run_id: str) -> RobotNode:
-        return RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), body, 1),
-                         RobotConfig(rid="r00", state_dir=tmp_path, resume=True, run_id=run_id))
-
-    saved = node("run-a")
-    saved.last_tick = 299
-    saved.persist()
-    other = node("run-b")
-    other._resume()
-    assert other.last_tick == -1 and other.resumes == 0  # started afresh
-    same = node("run-a")
-    same._resume()
-    assert same.last_tick == 299 and same.resumes == 1
-
-
-def test_a_world_checkpoint_of_another_run_is_not_resumed(clean, tmp_path):
-    from swarm.persist import save_npz_atomic
-    from swarm.world_files import CHECKPOINT
-
-    scenario = clean.with_overrides(robots=2)
-    save_npz_atomic(tmp_path / CHECKPOINT, {"node.meta": np.array('{"run": "run-a"}')})
-    cfg = WorldConfig(steps=10, out=tmp_path, resume=True, run_id="run-b")
-    world = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
-    assert world._resume() == 0  # starts over: nothing of the other run's checkpoint is loaded
-    spec = RunSpec(scenario, BrainParams(), 1, 100)
-    assert spec.run_id != RunSpec(scenario, BrainParams(), 2, 100).run_id
-    assert spec.run_id != RunSpec(scenario, BrainParams().with_overrides(max_age=300), 1, 100).run_id
-    assert spec.run_id == RunSpec(scenario, BrainParams(), 1, 100).run_id
-
-
-def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean, tmp_path):
-    """A unit restarted after the end (a reboot, --resume): the results stay as they were."""
-    scenario = clean.with_overrides(robots=2)
-    summary, world, _ = asyncio.run(_run(scenario, BrainParams(), 3, 60, tmp_path))
-    assert summary["final_tick"] == 60
-    before = (tmp_path / "world" / "summary.json").read_text()
-    cfg = WorldConfig(steps=60, deadline=DEADLINE, start_timeout=START, out=tmp_path / "world", resume=True)
-    again = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 3), cfg, Genomes(GenomeLayout()))
-    assert asyncio.run(again.run()) is None
-    assert (tmp_path / "world" / "summary.json").read_text() == before
-    robot = RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), Body.of(scenario), 3),
-                      RobotConfig(rid="r00", state_dir=tmp_path / "r00", resume=True, steps=60))
-    asyncio.run(asyncio.wait_for(robot.run(), 5))  # returns at once: its saved state is at the last tick
-    assert robot.last_tick == 59
-
-
-def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tmp_path):
-    """Parts of one swarm started with different seeds (or steps, scenario, brain): the robot asks the world's
-    `run` and stops instead of acting in a world it was not made for."""
-    scenario = clean.with_overrides(robots=1)
-    bus = MemoryBus()
-    cfg = WorldConfig(steps=50, deadline=DEADLINE, start_timeout=1, run_id="run-a", config={"seed": 1})
-    world = WorldNode(MemoryTransport(bus), World(scenario, 1), cfg, Genomes(GenomeLayout()))
-    robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 2),
-                      RobotConfig(rid="r00", world_timeout=5, run_id="run-b"))
-
-    async def both() -> None:
-        world_task = asyncio.create_task(world.run())
-        await asyncio.sleep(SETTLE)
-        await asyncio.wait_for(robot.run(), 10)
-        world_task.cancel()
-        await asyncio.gather(world_task, return_exceptions=True)
-
-    asyncio.run(both())
-    assert robot.other_run == "run-a"
-    assert robot.counters["frames"] <= 2  # it stopped at once: at most the frames already on their way
-
-
-def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(clean, tmp_path):
-    """The world checkpoints less often than robots save: after both restart (a reboot), the world replays
-    ticks the robot already ran. The robot must act on them, not drop each one and cost it a deadline."""
-    scenario = clean.with_overrides(robots=1)
-    body = Body.of(scenario)
-    saved = RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), body, 1),
-                      RobotConfig(rid="r00", state_dir=tmp_path / "r00", run_id="run-a"))
-    saved.last_tick = 299
-    saved.persist()
-    bus = MemoryBus()
-    # a deadline of 0.3 s: 30 dropped frames would cost 9 s and 30 missing acts
-    world = WorldNode(MemoryTransport(bus), World(scenario, 1),
-                      WorldConfig(steps=30, deadline=0.3, start_timeout=START, run_id="run-a"), Genomes(GenomeLayout()))
-    robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), body, 1),
-                      RobotConfig(rid="r00", state_dir=tmp_path / "r00", resume=True, run_id="run-a",
-                                  world_timeout=2))
-
-    async def both():
-        robot_task = asyncio.create_task(robot.run())
-        summary = await asyncio.wait_for(world.run(), 30)
-        await asyncio.gather(robot_task, return_exceptions=True)
-        return summary
-
-    summary = asyncio.run(both())
-    assert robot.resumes == 1 and summary["ticks_run"] == 30
-    assert world.counters["acts_missing"] == 0 and robot.counters["late_frames"] == 0
-
-
-def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(clean, tmp_path):
-    """SIGTERM (a reboot, systemctl stop) before the last tick: --resume carries on from the tick it stopped
-    at, and summary.json and trace.npy cover the ticks that ran, with no zeros after them."""
-    from swarm.persist import load_npz
-    from swarm.world_files import CHECKPOINT
-
-    scenario = clean.with_overrides(robots=2)
-    bus = MemoryBus()
-    out = tmp_path / "world"
-    world = WorldNode(MemoryTransport(bus), World(scenario, 5),
-                      WorldConfig(steps=100_000, deadline=DEADLINE, start_timeout=START, out=out,
-                                  config=RunSpec(scenario, BrainParams(), 5, 100_000).to_config("memory")),
-                      Genomes(GenomeLayout()))
-    robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 5),
-                        RobotConfig(rid=wire.robot_id(i, 2), world_timeout=2)) for i in range(2)]
-
-    async def go():
-        tasks = [asyncio.create_task(r.run()) for r in robots]
-        world_task = asyncio.create_task(world.run())
-        while world.world.tick < 150:
-            await asyncio.sleep(POLL)
-        world.stop()
-        summary = await asyncio.wait_for(world_task, 10)
-        await asyncio.gather(*tasks, return_exceptions=True)
-        return summary
-
-    summary = asyncio.run(go())
-    ran = summary["final_tick"]
-    assert 150 <= ran < 100_000 and summary["steps_run"] == ran
-    trace = np.load(out / "trace.npy")
-    assert trace.size == ran and trace.min() > 0
-    assert summary["steady_dirt_per_cell"] * scenario.width * scenario.height > 0
-    # its revisit window (the last 20% of --steps) never opened: no figures, rather than "never cleaned"
-    assert summary["revisit_interval"] is None and summary["never_cleaned_fraction"] is None
-    assert int(load_npz(out / CHECKPOINT)["world.scalars"][0]) == ran
-
-
-def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(clean):
-    """A stop (SIGTERM, the world's end) while a frame is in hand and the world keeps sending (real time,
-    a SIGCONT backlog): the frames that come after it must not push the stop out of the bounded inbox."""
-    import threading
-
-    node, world, _ = _slow_lone_robot(clean, 0.2)  # 0.2 s in hand: all 20 frames below arrive meanwhile
-    keys = wire.Keys("default")
-
-    async def go():
-        task = asyncio.create_task(node.run())
-        await asyncio.sleep(2 * SETTLE)
-        threading.Thread(target=world.put, args=(keys.sense("r00"), _sense(0))).start()
-        await asyncio.sleep(SETTLE)
-        node.stop()
-        for t in range(1, 21):
-            world.put(keys.sense("r00"), _sense(t))
-        await asyncio.wait_for(task, 5)  # before the fix it never returned
-
-    asyncio.run(go())
-    assert node.counters["frames"] == 1  # the frame in hand, and none of those that came after the stop
 
 
 def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(clean):
@@ -409,45 +187,10 @@ def test_watch_draws_any_world_frame_the_wire_admits(clean):
     watcher.close()
 
 
-def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, tmp_path):
-    """SIGTERM to every part (a reboot), then all of them with --resume: the world checkpoints at its stop
-    and the robots save on exit, so the run carries on bit for bit, recorded trace included."""
-    scenario, params, steps = clean.with_overrides(robots=4), BrainParams(), 400
-    spec = RunSpec(scenario, params, 3, steps)
-
-    async def part(stop_at: int | None, resume: bool):
-        bus = MemoryBus()
-        world = WorldNode(MemoryTransport(bus), World(scenario, 3),
-                          WorldConfig(steps=steps, deadline=1.0, start_timeout=START, out=tmp_path / "world",
-                                      config=spec.to_config("memory"), resume=resume, run_id=spec.run_id),
-                          Genomes(GenomeLayout()))
-        robots = [RobotNode(MemoryTransport(bus), Brains([i], params, Body.of(scenario), 3),
-                            RobotConfig(rid=wire.robot_id(i, 4), state_dir=tmp_path / wire.robot_id(i, 4),
-                                        resume=resume, run_id=spec.run_id, world_timeout=5, steps=steps))
-                  for i in range(4)]
-        tasks = [asyncio.create_task(r.run()) for r in robots]
-        world_task = asyncio.create_task(world.run())
-        if stop_at is not None:
-            while world.world.tick < stop_at:
-                await asyncio.sleep(POLL)
-            world.stop()
-            for r in robots:
-                r.stop()
-        summary = await world_task
-        await asyncio.gather(*tasks, return_exceptions=True)
-        return summary, world
-
-    first, _ = asyncio.run(part(150, resume=False))
-    assert 150 <= first["final_tick"] < steps
-    second, world = asyncio.run(part(None, resume=True))
-    assert world.resumes == 1 and second["final_tick"] == steps
-    assert second["trace_sha256"] == simulate(scenario, params, 3, steps)["trace_sha256"]
-
-
 def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
     """The node's own checks, without the injector: a sense for another robot (a bad route, a foreign
     robot) is a rejected payload; a tick already answered is a late frame. Neither moves the brain."""
-    node, world = _lone_robot(clean, world_timeout=60)
+    node, world = lone_robot(clean, world_timeout=60)
     keys = wire.Keys("default")
 
     def frame(rid: str, t: int) -> bytes:
@@ -467,25 +210,6 @@ def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
     asyncio.run(go())
     assert node.rejects["sense"] == 1 and node.counters["frames"] == 1 and node.counters["late_frames"] == 2
     assert node.last_tick == 5 and int(node.brains.age[0]) == 1
-
-
-def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_path):
-    """A checkpoint whose world part loads but whose recorder part is missing: the world starts over at
-    tick 0, not at the checkpoint's tick with an empty trace (the recorder and the world out of step)."""
-    from swarm.persist import save_npz_atomic
-    from swarm.recorder import Recorder
-    from swarm.world_files import CHECKPOINT
-
-    scenario = clean.with_overrides(robots=2)
-    ahead = World(scenario, 1)
-    for _ in range(50):
-        ahead.step(np.zeros(2), np.ones(2, dtype=np.int64))
-    save_npz_atomic(tmp_path / CHECKPOINT, {**ahead.state(), "node.meta": np.array('{"run": "run-a"}')})
-    cfg = WorldConfig(steps=100, out=tmp_path, resume=True, run_id="run-a")
-    node = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
-    node.recorder = Recorder(None, node.world, 100, 10, {}, Genomes(GenomeLayout()))
-    assert node._resume() == 0
-    assert node.world.tick == 0 and node.resumes == 0
 
 
 def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean, tmp_path):
@@ -512,64 +236,3 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
     summary = asyncio.run(go())
     assert summary["world_counters"]["tokens_unknown_robot"] == 1
     assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
-
-
-def test_a_recorder_restore_that_fails_keeps_nothing_of_the_checkpoint(clean):
-    """A checkpoint whose recorder metadata is cut short: the fresh run must not carry its rows."""
-    from swarm.recorder import Recorder
-
-    world = World(clean.with_overrides(robots=2), 1)
-    rec = Recorder(None, world, 100, 10, {}, Genomes(GenomeLayout()))
-    bad = {"rec.trace": np.ones(30), "rec.meta": np.array('{"rows": [{"tick": 10}]}')}  # no "last"
-    try:
-        rec.restore(bad)
-    except KeyError:
-        pass
-    assert rec.rows == [] and not rec.trace.any()
-
-
-def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
-    """Stop after the frame in hand: the frames that queued behind it (a backlog after SIGCONT) are not
-    stepped first, which would delay the stop by a tick each and act for ticks nobody will read."""
-    import threading
-
-    # 0.3 s in hand: the five frames below queue behind it, then the stop comes
-    node, world, in_hand = _slow_lone_robot(clean, 0.3)
-    keys = wire.Keys("default")
-
-    async def go():
-        task = asyncio.create_task(node.run())
-        await asyncio.sleep(SETTLE)
-        threading.Thread(target=world.put, args=(keys.sense("r00"), _sense(0))).start()
-        await asyncio.get_running_loop().run_in_executor(None, in_hand.wait, 5)
-        for t in range(1, 6):
-            world.put(keys.sense("r00"), _sense(t))
-        node.stop()
-        await asyncio.wait_for(task, 5)
-
-    asyncio.run(go())
-    assert node.counters["frames"] == 1 and node.last_tick == 0
-
-
-def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean, tmp_path):
-    """Saves are atomic, so a damaged brain.npz is the disk's doing or a hand's: five identical restarts
-    would not help, so the robot keeps working afresh and keeps the file; another robot's stays an error."""
-    import pytest
-
-    from swarm.persist import StateError
-
-    body = Body.of(clean.with_overrides(robots=2))
-
-    def node(rid: str, index: int) -> RobotNode:
-        return RobotNode(MemoryTransport(MemoryBus()), Brains([index], BrainParams(), body, 1),
-                         RobotConfig(rid=rid, state_dir=tmp_path, resume=True))
-
-    (tmp_path / "brain.npz").write_bytes(b"PK\x03\x04 cut short")
-    damaged = node("r00", 0)
-    damaged._resume()
-    assert damaged.last_tick == -1 and damaged.resumes == 0
-    assert not (tmp_path / "brain.npz").exists() and (tmp_path / "brain.npz.damaged").exists()
-    saved = node("r01", 1)
-    saved.persist()
-    with pytest.raises(StateError, match="holds the state of r01"):
-        node("r00", 0)._resume()
