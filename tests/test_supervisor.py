@@ -120,3 +120,40 @@ def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigte
     assert stubborn.proc.poll() is not None and time.monotonic() - t0 < 5  # SIGKILL after the grace
     sup.supervise()
     assert failing.restarts == [] and failing.due is None  # the pending restart was dropped
+
+
+def test_a_child_ends_when_its_supervisor_is_killed(tmp_path):
+    """Children live in sessions of their own (a Ctrl-C to the terminal is the supervisor's alone), so
+    a SIGKILLed supervisor's group kill cannot reach them: the parent-death signal must."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    parent = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from swarm.supervisor import Supervisor\n"
+        f"sup = Supervisor(Path({str(tmp_path)!r}) / 'logs')\n"
+        "child = sup.spawn('sleeper', [sys.executable, '-c', 'import time; time.sleep(60)'])\n"
+        "print(child.proc.pid, flush=True)\n"
+        "time.sleep(60)\n")], stdout=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        child = int(parent.stdout.readline())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        end = time.monotonic() + 10  # the child's SIGTERM comes at once; 10 s for a loaded machine
+        while time.monotonic() < end:
+            try:
+                with open(f"/proc/{child}/stat") as fh:
+                    if fh.read().rsplit(")", 1)[1].split()[0] == "Z":
+                        break
+            except OSError:
+                break
+            time.sleep(0.05)
+        else:
+            os.killpg(child, signal.SIGKILL)
+            raise AssertionError("the child outlived its killed supervisor by 10 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()
