@@ -60,13 +60,11 @@ def robot_work(rid: str, work: str, put, state_dir: Path):
     if level == 0:
         return lambda payload: put(ACT)
     from swarm.brain import Body, Brains
-    from swarm.params import BrainParams
     from swarm.persist import save_npz_atomic
-    from worldsim.scenario import load_scenario
 
     index = wire.robot_index(rid)
-    clean = load_scenario("clean")
-    brains = Brains([index], BrainParams.from_dict(clean.brain), Body.of(clean), seed=1)  # as clean_spec
+    spec = clean_spec(1, 1)  # the benchmarks' brain and body
+    brains = Brains([index], spec.params, Body.of(spec.scenario), seed=1)
     stagger = index * 7 % 50  # as the runtime's robots: not all on one tick
     frames = [0]
 

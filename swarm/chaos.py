@@ -107,6 +107,7 @@ class ChaosRun:
     network: Network | None = None
     back_within: float = 5.0  # seconds a killed robot may take to be back
     deadline: float = 2.0  # the world's lockstep deadline, for the stall check
+    lease: float = 10.0  # seconds: the swarm's Zenoh lease (`--lease-ms`; Zenoh's own default is 10 s)
     log: list[dict[str, Any]] = field(default_factory=list)
     command: list[str] | None = None  # how to start the swarm (default: `swarm run`), e.g. inside a namespace
     paused: dict[Fault, int] = field(default_factory=dict)  # the pid each pause stopped, to continue that process
@@ -293,21 +294,8 @@ class ChaosRun:
                            and m["t"] > cont), None)
             pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
                            "back_after_continue": rejoin and cont and round(rejoin - cont, 3),
-                           "paused_seconds": cont and round(cont - p["t"], 3), "lease_seconds": self.lease_seconds()})
+                           "paused_seconds": cont and round(cont - p["t"], 3), "lease_seconds": self.lease})
         return pauses
-
-    def lease_seconds(self) -> float:
-        """The swarm's Zenoh lease (`--lease-ms`, else Zenoh's 10 s): a longer pause must be noticed."""
-        args = self.run_args
-        for i, a in enumerate(args):
-            value = a.split("=", 1)[1] if a.startswith("--lease-ms=") else (args[i + 1] if a == "--lease-ms" and
-                                                                             i + 1 < len(args) else None)
-            if value is not None:
-                try:
-                    return float(value) / 1000
-                except ValueError:
-                    break
-        return 10.0
 
     def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""

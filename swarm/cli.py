@@ -138,7 +138,7 @@ def cmd_chaos(args: argparse.Namespace) -> int:
                 "pause_every": args.pause_every, "pause_seconds": args.pause_seconds,
                 "kill_world_at": list(kill_world_at), "back_within": args.back_within, "run_args": run_args}
     report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline,
-                      settings=settings).run(args.duration)
+                      lease=probe.lease_ms / 1000 if probe.lease_ms else 10.0, settings=settings).run(args.duration)
     for line in verdict_lines(report):
         print(line)
     print(f"kills {report['kills']}, back within {max((b for b in report['back_seconds'] if b), default=0):.2f} s, "

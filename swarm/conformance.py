@@ -31,10 +31,6 @@ def _trace_hash(scenario: Scenario, params: BrainParams, seed: int, steps: int) 
     return trace_sha256(dirt_trace(scenario, params, seed, steps))
 
 
-def _trace_hash_in_child(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
-    return _trace_hash(scenario, params, seed, steps)  # what a spawned interpreter computes
-
-
 def check_seed_determinism(scenario: Scenario, params: BrainParams, seed: int, steps: int) -> str:
     """Two runs from one seed give the same trace; returns its hash.
 
@@ -50,7 +46,7 @@ def check_seed_determinism(scenario: Scenario, params: BrainParams, seed: int, s
     os.environ["PYTHONHASHSEED"] = str((ours + 12345) % 2**32)  # another valid seed, read when the child starts
     try:
         with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-            c = pool.submit(_trace_hash_in_child, scenario, params, seed, steps).result()
+            c = pool.submit(_trace_hash, scenario, params, seed, steps).result()
     finally:
         if before is None:
             del os.environ["PYTHONHASHSEED"]

@@ -138,7 +138,6 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         clear_results(out)
         for stale in ("world_checkpoint.npz", "membership.jsonl", "world_done.json"):
             (out / stale).unlink(missing_ok=True)
-    if part.runs_world:
         _drop_other_runs_robots(out, all_ids)
     for rid in part.ids:  # a fresh run: robots must not resume an older run's state
         for stale in ("brain.npz", "status.jsonl", "robot.json"):

@@ -36,6 +36,7 @@ class WorldFiles:
         path = self.checkpoint_path
         if path is None or not path.exists():
             return 0
+        fresh = self.world.state()  # all or nothing: a resume that fails leaves the world at tick 0
         try:
             state = load_npz(path)
             node = json.loads(str(state["node.meta"]))
@@ -43,14 +44,10 @@ class WorldFiles:
                 log.warning("%s is the checkpoint of another run (run id %s, this one %s: another seed, steps, "
                             "scenario or brain): starting over", path, node["run"], self.cfg.run_id)
                 return 0
-            fresh = self.world.state()
-            try:
-                self.world.load_state(state)
-                self.recorder.restore(state)
-            except (KeyError, ValueError, TypeError):
-                self.world.load_state(fresh)  # all or nothing: no world at the checkpoint's tick on a fresh run
-                raise
+            self.world.load_state(state)
+            self.recorder.restore(state)
         except (StateError, KeyError, ValueError, TypeError) as exc:
+            self.world.load_state(fresh)
             log.error("cannot resume from %s (%s): starting over", path, exc)
             return 0
         self.counters.update(node["counters"])

@@ -1,3 +1,5 @@
+import numpy as np
+
 from swarm.conformance import check_seed_determinism
 from swarm.params import BrainParams
 
@@ -18,7 +20,7 @@ def test_the_check_compares_with_a_run_in_another_process(clean, monkeypatch):
 
     from swarm import conformance
 
-    monkeypatch.setattr(conformance, "_trace_hash", lambda *args: "0" * 64)  # the parent's two runs only
+    monkeypatch.setattr(conformance, "dirt_trace", lambda *args: np.zeros(50))  # the parent's two runs only
     with pytest.raises(AssertionError, match="another process differs"):
         check_seed_determinism(clean, BrainParams(), seed=1, steps=50)
 
