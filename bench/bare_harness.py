@@ -60,13 +60,14 @@ def robot_work(rid: str, work: str, put, state_dir: Path):
     if level == 0:
         return lambda payload: put(ACT)
     from swarm.brain import Body, Brains
-    from swarm.persist import save_npz_atomic
+    from swarm.persist import StateSlots
 
     index = wire.robot_index(rid)
     spec = clean_spec(1, 1)  # the benchmarks' brain and body
     brains = Brains([index], spec.params, Body.of(spec.scenario), seed=1)
     stagger = index * 7 % 50  # as the runtime's robots: not all on one tick
     frames = [0]
+    slots = StateSlots(state_dir, rid)  # as the runtime's robots save
 
     def work(payload: bytes) -> None:
         f = wire.decode_sense(payload)
@@ -76,7 +77,7 @@ def robot_work(rid: str, work: str, put, state_dir: Path):
                                         f.reward) if level >= WORK.index("brain") else (0.25, 1)
         put(wire.encode_act(wire.Act(rid, f.tick, turn, tool)) if level >= WORK.index("act") else ACT)
         if level >= WORK.index("save") and (n + stagger) % 50 == 0:
-            save_npz_atomic(state_dir / f"{rid}.npz", brains.state())
+            slots.save(brains.state())
 
     return work
 

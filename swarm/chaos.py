@@ -40,7 +40,8 @@ import numpy as np
 
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
-from swarm.persist import StateError, load_npz
+from swarm.persist import StateError
+from swarm.robot_files import brain_slots
 from swarm.supervisor import kill_run_leftovers
 
 
@@ -221,7 +222,7 @@ class ChaosRun:
         if target == "world":
             return None
         try:
-            state = load_npz(self.out / "robots" / target / "brain.npz")
+            state = brain_slots(self.out / "robots" / target).load()
         except StateError:
             return None
         meta = json.loads(str(state["meta"]))

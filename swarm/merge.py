@@ -13,7 +13,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
-from swarm.persist import StateError, load_npz
+from swarm.persist import StateError
 from swarm.recorder import (
     RobotsView,
     format_row,
@@ -23,7 +23,7 @@ from swarm.recorder import (
     write_json_atomic,
     write_lineage,
 )
-from swarm.robot_files import BRAIN_STATE
+from swarm.robot_files import brain_slots
 from swarm.runconfig import RunSpec
 from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
@@ -56,7 +56,7 @@ def _run_of(folder: Path, info: dict[str, Any]) -> str | None:
     if "run" in info:
         return info["run"]
     try:
-        return json.loads(str(load_npz(folder / BRAIN_STATE)["node"])).get("run")
+        return json.loads(str(brain_slots(folder).load()["node"])).get("run")
     except (StateError, KeyError, ValueError, AttributeError):
         return None
 

@@ -1,16 +1,24 @@
-"""Crash-safe files: written to a temporary file, fsynced, renamed over the old one, and the folder
-fsynced, so a reader (or a restarted process) finds either the old version or the new, never a torn
-one. Used for robot brain states and world checkpoints."""
+"""Crash-safe files, so a reader (or a restarted process) finds a whole save, never a torn one.
+
+- `write_atomic` / `save_npz_atomic`: a temporary file, fsynced, renamed over the old one, and the
+  folder fsynced (world checkpoints, summaries);
+- `StateSlots`: a state saved often (a robot's brain), in place into two files in turn, each record
+  with its sequence number and checksum: a torn or lost save leaves the other file, one save older.
+"""
 
 from __future__ import annotations
 
 import io
 import os
+import struct
+import threading
 import zipfile
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+import msgpack
 import numpy as np
 
 
@@ -53,3 +61,142 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
         raise StateError(f"{path} does not exist") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise StateError(f"{path} is not a readable state file: {exc}") from None
+
+
+class StateSlots:
+    """A state of named arrays saved into `<stem>-a.state` and `<stem>-b.state` in turn.
+
+    A save overwrites the file that does not hold the newest record, in place, with one `pwrite` of
+    a header (magic, sequence number, length, CRC-32) and a msgpack body, then `fdatasync`s it. A
+    robot saves every few dozen ticks: a new `.npz`, a rename and two fsyncs cost it about 0.6 ms
+    of CPU a save, this about 0.07 (`bench/save_cost.py`). Loading takes the valid record with the
+    highest sequence number, so a save cut short (power lost mid-write) costs one save, no more.
+    """
+
+    MAGIC = b"ASICOST1"
+    HEADER = struct.Struct("<8sQII")  # magic, sequence number, body length, CRC-32 of the body
+
+    def __init__(self, folder: Path, stem: str):
+        self.folder = Path(folder)
+        self.paths = (self.folder / f"{stem}-a.state", self.folder / f"{stem}-b.state")
+        self._fds: list[int | None] = [None, None]
+        self._newest: tuple[int, int] | None = None  # (sequence, slot) of the newest valid record on disk
+        self._lock = threading.Lock()
+
+    def exists(self) -> bool:
+        return any(p.exists() for p in self.paths)
+
+    def load(self) -> dict[str, np.ndarray]:
+        """The newest valid record; StateError when there is none (no file, or every file damaged)."""
+        records, problems = self._scan()
+        if not records:
+            if not problems:
+                raise StateError(f"{self.paths[0]} and {self.paths[1].name} do not exist")
+            raise StateError("; ".join(problems))
+        seq, slot, arrays = max(records, key=lambda r: r[0])
+        self._newest = (seq, slot)
+        return arrays
+
+    def damaged(self) -> list[str]:
+        """What is wrong with each present file that holds no valid record."""
+        return self._scan()[1]
+
+    def save(self, arrays: dict[str, np.ndarray]) -> None:
+        body = _pack_arrays(arrays)
+        with self._lock:
+            if self._newest is None:
+                records, _ = self._scan()
+                self._newest = max(((r[0], r[1]) for r in records), default=(0, 1))
+            seq, newest = self._newest
+            slot = 1 - newest
+            record = self.HEADER.pack(self.MAGIC, seq + 1, len(body), zlib.crc32(body)) + body
+            fd = self._fd(slot)
+            os.pwrite(fd, record, 0)
+            os.fdatasync(fd)
+            self._newest = (seq + 1, slot)
+
+    def close(self) -> None:
+        with self._lock:
+            for i, fd in enumerate(self._fds):
+                if fd is not None:
+                    os.close(fd)
+                    self._fds[i] = None
+
+    def remove(self, suffix: str | None = None) -> None:
+        """Delete both files, or with `suffix` move them aside (`brain-a.state.damaged`)."""
+        self.close()
+        self._newest = None
+        for path in self.paths:
+            if suffix is None:
+                path.unlink(missing_ok=True)
+            elif path.exists():
+                os.replace(path, path.with_name(path.name + suffix))
+
+    def _fd(self, slot: int) -> int:
+        fd = self._fds[slot]
+        if fd is None:
+            path = self.paths[slot]
+            created = not path.exists()
+            self.folder.mkdir(parents=True, exist_ok=True)
+            fd = self._fds[slot] = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            if created:  # a new name in the folder survives a crash only once the folder is synced
+                dir_fd = os.open(self.folder, os.O_RDONLY)
+                try:
+                    os.fsync(dir_fd)
+                finally:
+                    os.close(dir_fd)
+        return fd
+
+    def _scan(self) -> tuple[list[tuple[int, int, dict[str, np.ndarray]]], list[str]]:
+        records, problems = [], []
+        for slot, path in enumerate(self.paths):
+            try:
+                raw = path.read_bytes()
+            except FileNotFoundError:
+                continue
+            except OSError as exc:
+                problems.append(f"{path} cannot be read: {exc}")
+                continue
+            try:
+                seq, arrays = self._parse(raw)
+            except StateError as exc:
+                problems.append(f"{path} is not a readable state file: {exc}")
+                continue
+            records.append((seq, slot, arrays))
+        return records, problems
+
+    @classmethod
+    def _parse(cls, raw: bytes) -> tuple[int, dict[str, np.ndarray]]:
+        if not raw.startswith(cls.MAGIC):
+            raise StateError("not a state file of this format")
+        if len(raw) < cls.HEADER.size:
+            raise StateError("shorter than its header")
+        _, seq, length, crc = cls.HEADER.unpack_from(raw)
+        body = raw[cls.HEADER.size:cls.HEADER.size + length]
+        if len(body) != length or zlib.crc32(body) != crc:
+            raise StateError("cut short or damaged (its checksum does not match)")
+        return seq, _unpack_arrays(body)
+
+
+def _pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
+    out = {}
+    for name, value in arrays.items():
+        value = np.asarray(value)  # tobytes() is in C order whatever the layout
+        if value.dtype.hasobject:
+            raise TypeError(f"state field {name} holds Python objects; only plain arrays are saved")
+        out[name] = [value.dtype.str, list(value.shape), value.tobytes()]
+    return msgpack.packb(out, use_bin_type=True)
+
+
+def _unpack_arrays(body: bytes) -> dict[str, np.ndarray]:
+    try:
+        raw = msgpack.unpackb(body, raw=False)
+        out = {}
+        for name, (dtype, shape, data) in raw.items():
+            dt = np.dtype(dtype)
+            if dt.hasobject:
+                raise ValueError(f"field {name} is of an object type")
+            out[name] = np.frombuffer(data, dtype=dt).reshape(tuple(shape)).copy()
+        return out
+    except (ValueError, TypeError, AttributeError, msgpack.UnpackException) as exc:
+        raise StateError(f"its body does not decode: {exc}") from None

@@ -1,5 +1,6 @@
-"""What a robot keeps on disk (its state folder): the whole brain state, saved atomically and resumed
-only when it is this robot's and this run's; its status rows; and its summary (`robot.json`)."""
+"""What a robot keeps on disk (its state folder): the whole brain state, saved into two files in turn
+(swarm.persist.StateSlots) and resumed only when it is this robot's and this run's; its status rows;
+and its summary (`robot.json`)."""
 
 from __future__ import annotations
 
@@ -11,51 +12,58 @@ from pathlib import Path
 import numpy as np
 
 from swarm import wire
-from swarm.persist import StateError, load_npz, save_npz_atomic
+from swarm.persist import StateError, StateSlots
 
-BRAIN_STATE = "brain.npz"
+BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
+BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
+
+
+def brain_slots(folder: Path) -> StateSlots:
+    """A robot state folder's saved brain (what `persist` writes)."""
+    return StateSlots(folder, BRAIN_STEM)
 
 
 class RobotFiles:
     """The RobotNode's files (a mixin: it reads the node's config, brain and counters)."""
 
-    @property
-    def state_path(self) -> Path | None:
-        return self.cfg.state_dir / BRAIN_STATE if self.cfg.state_dir is not None else None
+    slots: StateSlots | None  # the saved brain (None: no state folder), set by the node
 
     def persist(self) -> None:
-        """Save the whole brain state and this node's counters, atomically (see swarm.persist)."""
-        if self.state_path is None:
+        """Save the whole brain state and this node's counters (see swarm.persist.StateSlots)."""
+        if self.slots is None:
             return
         with self._counting:
             node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
                     "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
                     "resumes": self.resumes, "run": self.cfg.run_id}
-        save_npz_atomic(self.state_path, {**self.brains.state(), "node": np.array(json.dumps(node))})
+        self.slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
         self.saves += 1
 
     def _resume(self) -> None:
-        path = self.state_path
-        if path is None or not path.exists():
+        slots = self.slots
+        if slots is None or not slots.exists():
             return
         try:
-            state = load_npz(path)
+            state = slots.load()
             node = json.loads(str(state["node"]))
             if not isinstance(node, dict) or not {"robot", "last_tick"} <= node.keys():
                 raise ValueError("its node record lacks robot or last_tick")
         except (StateError, KeyError, ValueError, TypeError) as exc:
-            # saves are atomic, so only the disk or a hand can damage one; a restart would fail the same way
-            # five times, so the robot keeps working afresh and the file is kept for a look
-            aside = path.with_name(path.name + ".damaged")
-            os.replace(path, aside)
-            print(f"{self.rid}: {path} cannot be read ({exc}); moved to {aside.name}, starting afresh",
+            # only the disk or a hand can damage both files; a restart would fail the same way five
+            # times, so the robot keeps working afresh and the files are kept for a look
+            slots.remove(suffix=".damaged")
+            print(f"{self.rid}: its saved brain in {slots.folder} cannot be read ({exc}); moved to "
+                  f"{BRAIN_FILES[0]}.damaged and {BRAIN_FILES[1]}.damaged, starting afresh",
                   file=sys.stderr, flush=True)
             return
+        for problem in slots.damaged():  # the other file: a save cut short, one save newer at most
+            print(f"{self.rid}: {problem}; resuming from the other save", file=sys.stderr, flush=True)
         if node["robot"] != self.rid:  # another robot's folder: not ours to overwrite, so stop
-            raise StateError(f"{path} holds the state of {node['robot']}, not {self.rid}")
+            raise StateError(f"{slots.folder} holds the state of {node['robot']}, not {self.rid}")
         if node.get("run", self.cfg.run_id) != self.cfg.run_id:
-            print(f"{self.rid}: {path} is the state of another run (run id {node['run']}, this one {self.cfg.run_id}: "
-                  "another seed, steps, scenario or brain); starting afresh", file=sys.stderr, flush=True)
+            print(f"{self.rid}: {slots.folder} holds the state of another run (run id {node['run']}, this one "
+                  f"{self.cfg.run_id}: another seed, steps, scenario or brain); starting afresh",
+                  file=sys.stderr, flush=True)
             return
         self.brains.load_state(state)
         self.last_tick = node["last_tick"]

@@ -28,7 +28,7 @@ import numpy as np
 from swarm import wire
 from swarm.brain import Brains
 from swarm.meetings import Meeting
-from swarm.robot_files import RobotFiles
+from swarm.robot_files import RobotFiles, brain_slots
 from swarm.transport import Inbox, Query, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -47,7 +47,7 @@ class RobotConfig:
     # failed): well under the world's deadline, so one unreachable peer never stalls the tick
     query_timeout: float = 0.5
     persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
-    resume: bool = False  # carry on from state_dir/brain.npz when there is one
+    resume: bool = False  # carry on from the brain saved in state_dir when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a saved brain of another run is not resumed
     steps: int | None = None  # the run's length: a robot resumed past its last tick has nothing to do
 
@@ -76,6 +76,7 @@ class RobotNode(RobotFiles):
         self.other_run: str | None = None  # the run id of a world that runs another run than ours
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
+        self.slots = brain_slots(config.state_dir) if config.state_dir is not None else None
         # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         # the first frame, and the first after the world vanished, is taken whatever its tick: a world
@@ -137,6 +138,8 @@ class RobotNode(RobotFiles):
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
             self.persist()
+            if self.slots is not None:
+                self.slots.close()
             self.publish_status(final=True)
             self.save_summary()
             for h in reversed(self._handles):

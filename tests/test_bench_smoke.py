@@ -97,3 +97,13 @@ def test_the_tick_budget_says_so_when_a_run_is_too_short_for_its_window(tmp_path
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_budget.py"), "--robots", "2", "--ticks", "20",
                         "--warmup", "5"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode != 0 and "give it more --ticks" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_save_cost_bench_prints_both_ways(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "save_cost.py"), "--saves", "5", "--dir", str(tmp_path),
+                        "--json", str(tmp_path / "save.json")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((tmp_path / "save.json").read_text())
+    assert [row["way"] for row in rows] == ["StateSlots (the robot's)", "npz, rename, fsyncs"]
+    assert all(row["cpu_us"] > 0 and row["wall_us"] > 0 for row in rows) and len(r.stdout.splitlines()) == 3
+    assert list(tmp_path.iterdir()) == [tmp_path / "save.json"]  # its files went with their temporary folder

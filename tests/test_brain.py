@@ -121,7 +121,7 @@ def test_a_bank_of_robots_equals_each_robot_alone(scenario, policy):
 def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, policy):
     """Persistence (a restarted robot resumes): save mid-run through a real file, load into a fresh bank
     built with another seed, and both banks give identical turns, genomes and lineage from then on."""
-    from swarm.persist import load_npz, save_npz_atomic
+    from swarm.persist import StateSlots
 
     sc = load_scenario("clean")
     params = BrainParams(policy=policy)
@@ -138,9 +138,9 @@ def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, pol
         if t % 7 == 0:
             a.judge(0, *peer.public(0))
         a.advance(**frames(t))
-    save_npz_atomic(tmp_path / "brain.npz", a.state())
+    StateSlots(tmp_path, "brain").save(a.state())
     b = Brains([4], params, Body.of(sc), seed=99)
-    b.load_state(load_npz(tmp_path / "brain.npz"))
+    b.load_state(StateSlots(tmp_path, "brain").load())
     assert a.generation[0] == b.generation[0] and (policy == "random" or a.generation[0] > 0)
     for t in range(900, 1800):
         f = frames(t)

@@ -216,7 +216,7 @@ def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path):
 
 
 def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_brain(tmp_path):
-    """A robot killed before it wrote robot.json has only its brain.npz: that carries the run id too."""
+    """A robot killed before it wrote robot.json has only its saved brain: that carries the run id too."""
     from swarm.brain import Body, Brains
     from swarm.params import BrainParams
     from swarm.robot_service import RobotConfig, RobotNode
@@ -229,6 +229,6 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     body = Body.of(load_scenario("clean").with_overrides(robots=3))
     node = RobotNode(MemoryTransport(MemoryBus()), Brains([1], BrainParams(), body, 9),
                      RobotConfig(rid="r01", state_dir=tmp_path / "robots" / "r01", run_id="0123456789abcdef"))
-    node.persist()  # a brain.npz of another run, and no robot.json
+    node.persist()  # a saved brain of another run, and no robot.json
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 0 and "left out 1 robot folders of another run (r01)" in r.stderr

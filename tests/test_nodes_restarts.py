@@ -11,6 +11,7 @@ from swarm.brain import Body, Brains
 from swarm.engine import simulate
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
+from swarm.robot_files import BRAIN_FILES
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
@@ -270,8 +271,8 @@ def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
 
 
 def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean, tmp_path):
-    """Saves are atomic, so a damaged brain.npz is the disk's doing or a hand's: five identical restarts
-    would not help, so the robot keeps working afresh and keeps the file; another robot's stays an error."""
+    """Both saved files damaged is the disk's doing or a hand's: five identical restarts would not help,
+    so the robot keeps working afresh and keeps the files; another robot's brain stays an error."""
     import pytest
 
     from swarm.persist import StateError
@@ -282,12 +283,35 @@ def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean,
         return RobotNode(MemoryTransport(MemoryBus()), Brains([index], BrainParams(), body, 1),
                          RobotConfig(rid=rid, state_dir=tmp_path, resume=True))
 
-    (tmp_path / "brain.npz").write_bytes(b"PK\x03\x04 cut short")
+    for name in BRAIN_FILES:
+        (tmp_path / name).write_bytes(b"ASICOST1 cut short")
     damaged = node("r00", 0)
     damaged._resume()
     assert damaged.last_tick == -1 and damaged.resumes == 0
-    assert not (tmp_path / "brain.npz").exists() and (tmp_path / "brain.npz.damaged").exists()
+    for name in BRAIN_FILES:
+        assert not (tmp_path / name).exists() and (tmp_path / f"{name}.damaged").exists()
     saved = node("r01", 1)
     saved.persist()
     with pytest.raises(StateError, match="holds the state of r01"):
         node("r00", 0)._resume()
+
+
+def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clean, tmp_path, capsys):
+    """Power lost mid-save tears one of the two files: the robot carries on from the other, one save older."""
+    body = Body.of(clean.with_overrides(robots=1))
+
+    def node() -> RobotNode:
+        return RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), body, 1),
+                         RobotConfig(rid="r0", state_dir=tmp_path, resume=True))
+
+    saver = node()
+    for tick in (49, 99):
+        saver.last_tick = tick
+        saver.persist()
+    saver.slots.close()
+    torn = tmp_path / BRAIN_FILES[1]  # the second save's file
+    torn.write_bytes(torn.read_bytes()[:100])
+    resumed = node()
+    resumed._resume()
+    assert resumed.last_tick == 49 and resumed.resumes == 1
+    assert "resuming from the other save" in capsys.readouterr().err

@@ -1,0 +1,86 @@
+"""swarm.persist: the two-file state a robot saves often, and what a cut-short save leaves."""
+
+import numpy as np
+import pytest
+
+from swarm.persist import StateError, StateSlots
+
+
+def state(k: int) -> dict[str, np.ndarray]:
+    return {"genome": np.full((1, 88), k / 10), "age": np.array([k], dtype=np.int64),
+            "hist": np.arange(4, dtype=np.complex128) * k, "meta": np.array(f'{{"k": {k}}}')}
+
+
+def same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    return a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_saves_alternate_between_the_two_files_and_load_takes_the_newest(tmp_path):
+    slots = StateSlots(tmp_path, "brain")
+    with pytest.raises(StateError, match="do not exist"):
+        slots.load()
+    slots.save(state(1))
+    a, b = slots.paths
+    assert a.exists() and not b.exists()
+    slots.save(state(2))
+    slots.save(state(3))  # overwrites the first file, the older one
+    assert same(StateSlots(tmp_path, "brain").load(), state(3))
+    slots.close()
+
+
+def test_a_save_cut_short_leaves_the_save_before(tmp_path):
+    """Power lost mid-write: the newest file is torn, its checksum fails, the other file is one save older."""
+    slots = StateSlots(tmp_path, "brain")
+    for k in (1, 2, 3):
+        slots.save(state(k))
+    slots.close()
+    newest = slots.paths[0]  # saves 1 and 3 went to the first file
+    raw = newest.read_bytes()
+    newest.write_bytes(raw[: len(raw) // 2])
+    again = StateSlots(tmp_path, "brain")
+    assert same(again.load(), state(2))
+    assert len(again.damaged()) == 1 and "cut short or damaged" in again.damaged()[0]
+    again.save(state(4))  # goes over the torn file, not over the good one
+    assert same(StateSlots(tmp_path, "brain").load(), state(4))
+    newest.write_bytes(b"junk")
+    assert same(StateSlots(tmp_path, "brain").load(), state(2))
+
+
+def test_a_reopened_store_carries_on_its_sequence(tmp_path):
+    """A restarted robot's first save must not overwrite the newest record (its sequence goes on)."""
+    first = StateSlots(tmp_path, "brain")
+    first.save(state(1))
+    first.save(state(2))
+    first.close()
+    second = StateSlots(tmp_path, "brain")
+    second.save(state(3))
+    second.close()
+    assert same(StateSlots(tmp_path, "brain").load(), state(3))
+    third = StateSlots(tmp_path, "brain")
+    third.paths[0].write_bytes(b"")  # the file the next save goes to is empty
+    assert same(third.load(), state(2))
+
+
+def test_damaged_files_are_named_and_objects_refused(tmp_path):
+    slots = StateSlots(tmp_path, "brain")
+    for path in slots.paths:
+        path.write_bytes(b"PK\x03\x04 an old npz")
+    with pytest.raises(StateError, match="not a state file of this format"):
+        slots.load()
+    slots.remove(suffix=".damaged")
+    assert not slots.exists() and (tmp_path / "brain-a.state.damaged").exists()
+    with pytest.raises(TypeError, match="Python objects"):
+        slots.save({"bad": np.array([object()])})
+
+
+@pytest.mark.parametrize("body", [b"\xc1", b"\x93\x01\x02\x03", b"\x81\xa1a\x93\xa2|O\x90\xc4\x00",
+                                  b"\x81\xa1a\x93\xa3<f8\x91\x02\xc4\x03abc"])
+def test_a_valid_checksum_over_a_bad_body_is_a_state_error(tmp_path, body):
+    """Not msgpack, not a map, an object dtype, a shape its bytes do not fill: one StateError each."""
+    import zlib
+
+    header = StateSlots.HEADER.pack(StateSlots.MAGIC, 1, len(body), zlib.crc32(body))
+    slots = StateSlots(tmp_path, "brain")
+    slots.paths[0].write_bytes(header + body)
+    with pytest.raises(StateError, match="does not decode"):
+        slots.load()
