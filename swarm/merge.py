@@ -19,6 +19,7 @@ from swarm.recorder import (
     format_row,
     labels_of,
     robot_columns,
+    split_of,
     tool_counts,
     write_json_atomic,
     write_lineage,
@@ -120,6 +121,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
     if spec.scenario.two_task and end is not None:
         summary["tool_counts"] = tool_counts(end.tool)
+        summary["split_tick"] = split_of(metrics)
     if end is not None and len(last) == len(ids):  # as swarm sim's, once every robot has reported
         np.savez_compressed(out / "genomes_end.npz", genome=end.genome, utility=end.utility, tool=end.tool,
                             species=labels)

@@ -20,6 +20,7 @@ from swarm.species import species_labels, species_sizes
 from swarm.stats import (
     METRIC_COLUMNS,
     nan_stats,
+    split_tick,
     steady_window_start,
     steps_to_stable,
     trace_sha256,
@@ -79,9 +80,18 @@ def robot_columns(robots: RobotsView, genomes: Genomes, two_task: bool = False) 
     """The robots' part of a metrics row (deaths and embryo updates are differenced by the caller)."""
     labels = labels_of(robots, genomes, two_task)
     umin, umean, umax = nan_stats(robots.utility)
+    tools = tool_counts(robots.tool) if two_task and robots.tool.size else {"sweep": None, "vacuum": None}
     return {"utility_min": umin, "utility_mean": umean, "utility_max": umax,
             "energy_mean": float(np.mean(robots.energy)) if robots.energy.size else math.nan,
-            "species": int(labels.max() + 1) if labels.size else 0}
+            "species": int(labels.max() + 1) if labels.size else 0,
+            "robots_sweep": tools["sweep"], "robots_vacuum": tools["vacuum"]}
+
+
+def split_of(rows: list[dict[str, Any]]) -> int | None:
+    """`split_tick` of metrics rows (as recorded, or read back from metrics.csv); an interval with no
+    robot reporting (a distributed run's robots all down) says nothing of the tools and is skipped."""
+    return split_tick([(int(r["tick"]), int(r["robots_sweep"]), int(r["robots_vacuum"])) for r in rows
+                       if r.get("robots_sweep") not in (None, "")])
 
 
 def format_row(row: dict[str, Any]) -> dict[str, Any]:
@@ -210,6 +220,7 @@ class Recorder:
         out: dict[str, Any] = {}
         if s.two_task:
             out["tool_counts"] = tool_counts(robots.tool)
+            out["split_tick"] = split_of(self.rows)
             rows = [r for r in self.rows if r["tick"] > window_start]
             for zone, code in (("sweep", ZONE_SWEEP), ("vacuum", ZONE_VACUUM)):
                 cells = int((w.zone_of_free == code).sum())

@@ -10,7 +10,9 @@ import numpy as np
 METRIC_COLUMNS = [
     "tick", "total_dirt", "dirt_per_cell", "utility_min", "utility_mean", "utility_max",
     "energy_mean", "deaths", "embryo_updates", "species", "dirt_sweep", "dirt_vacuum",
+    "robots_sweep", "robots_vacuum",  # robots carrying each tool (two-task worlds; empty in one-task ones)
 ]
+MIN_TOOL_GROUP = 3  # "two species" in a two-task world: each tool carried by at least this many robots
 
 
 def trace_sha256(trace: np.ndarray) -> str:
@@ -42,6 +44,20 @@ def steps_to_stable(trace: np.ndarray, steady: float, window: int = 500, toleran
     if last == ma.size - 1:
         return None
     return last + 1 + w
+
+
+def split_tick(intervals: list[tuple[int, int, int]], least: int = MIN_TOOL_GROUP) -> int | None:
+    """The tick of the first interval from which every interval, to the last, has each tool on at least
+    `least` robots: when the population divided into two tool groups for good (the paper's separate
+    world does "around simulation step 6000"). `intervals` holds (tick, sweep robots, vacuum robots)
+    in tick order; None when the last interval is not divided."""
+    split = None
+    for tick, sweep, vacuum in intervals:
+        if min(sweep, vacuum) >= least:
+            split = tick if split is None else split
+        else:
+            split = None
+    return split
 
 
 def nan_stats(values: np.ndarray) -> tuple[float, float, float]:

@@ -19,13 +19,13 @@ import numpy as np
 
 from swarm.params import BrainParams
 from swarm.recorder import clear_results, write_json_atomic
+from swarm.stats import MIN_TOOL_GROUP
 from worldsim.scenario import Scenario
 
 TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
               "never_cleaned_fraction", "steps_to_stable", "species", "species_sizes", "tool_sweep", "tool_vacuum",
-              "two_tools", "steady_dirt_sweep_per_cell", "steady_dirt_vacuum_per_cell", "recovery_steps",
+              "two_tools", "split_tick", "steady_dirt_sweep_per_cell", "steady_dirt_vacuum_per_cell", "recovery_steps",
               "steps_per_second", "trace_sha256"]
-MIN_TOOL_GROUP = 3  # "two species" in a two-task world: each tool carried by at least this many robots
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -1,5 +1,6 @@
 """The distributed runtime as users run it: real processes, each with its own Zenoh session, on loopback."""
 
+import csv
 import json
 import os
 import signal
@@ -159,6 +160,11 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
     s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert s_run["trace_sha256"] == s_sim["trace_sha256"]
+    assert s_run["split_tick"] == s_sim["split_tick"] and s_run["tool_counts"] == s_sim["tool_counts"]
+    tools = [[(r["robots_sweep"], r["robots_vacuum"])
+              for r in csv.DictReader((tmp_path / part / "metrics.csv").read_text().splitlines())]
+             for part in ("run", "sim")]
+    assert tools[0] == tools[1] and all(int(a) + int(b) == 6 for a, b in tools[0])
     assert s_run["processes"] == 8 and s_run["supervision"]["router"]["restarts"] == 0
     assert s_run["genome_queries_failed"] == 0
     # swarm merge: the robots' folders gathered later (hosts without a shared file system) fill the run in

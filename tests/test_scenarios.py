@@ -42,6 +42,23 @@ def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
     assert "recovery_steps" in summary
 
 
+def test_metrics_count_each_tools_robots_and_the_summary_says_when_they_split(tmp_path):
+    import csv
+
+    from swarm.stats import split_tick
+
+    summary = simulate(load_scenario("two-zones-separate"), BrainParams(affinity=False), seed=3, steps=1500,
+                       out=tmp_path / "two")
+    rows = list(csv.DictReader((tmp_path / "two" / "metrics.csv").read_text().splitlines()))
+    tools = [(int(r["tick"]), int(r["robots_sweep"]), int(r["robots_vacuum"])) for r in rows]
+    assert len(tools) == 15 and all(a + b == 20 for _, a, b in tools)
+    assert tools[-1][1:] == (summary["tool_counts"]["sweep"], summary["tool_counts"]["vacuum"])
+    assert summary["split_tick"] == split_tick(tools)
+    one = simulate(load_scenario("clean"), BrainParams(), seed=3, steps=200, out=tmp_path / "one")
+    rows = list(csv.DictReader((tmp_path / "one" / "metrics.csv").read_text().splitlines()))
+    assert {r["robots_sweep"] for r in rows} == {""} and "split_tick" not in one
+
+
 def test_recovery_is_the_time_back_to_the_level_before_the_switch():
     trace = np.concatenate([np.full(1000, 100.0), np.linspace(100, 300, 200), np.linspace(300, 100, 800),
                             np.full(2000, 100.0)])

@@ -2,7 +2,7 @@ import hashlib
 
 import numpy as np
 
-from swarm.stats import steady_window_start, steps_to_stable, trace_sha256
+from swarm.stats import split_tick, steady_window_start, steps_to_stable, trace_sha256
 
 
 def test_trace_hash_is_sha256_of_little_endian_float64():
@@ -25,3 +25,11 @@ def test_steps_to_stable_is_none_when_the_trace_never_settles():
 
 def test_the_steady_window_is_the_last_fifth():
     assert steady_window_start(8000) == 6400
+
+
+def test_split_tick_is_where_both_tools_hold_three_robots_for_good():
+    rows = [(100, 10, 10), (200, 19, 1), (300, 2, 18), (400, 4, 16), (500, 3, 17), (600, 9, 11)]
+    assert split_tick(rows) == 400  # divided at 100, lost at 200 and 300, divided from 400 on
+    assert split_tick(rows, least=4) == 600
+    assert split_tick(rows + [(700, 20, 0)]) is None  # not divided at the end
+    assert split_tick([]) is None and split_tick([(100, 3, 3)]) == 100
