@@ -19,6 +19,7 @@ from swarm.persist import write_atomic
 from swarm.species import species_labels, species_sizes
 from swarm.stats import (
     METRIC_COLUMNS,
+    halved_tick,
     nan_stats,
     split_tick,
     steady_window_start,
@@ -221,6 +222,7 @@ class Recorder:
         if s.two_task:
             out["tool_counts"] = tool_counts(robots.tool)
             out["split_tick"] = split_of(self.rows)
+            out["zones_halved_tick"] = halved_tick([(r["tick"], r["dirt_sweep"], r["dirt_vacuum"]) for r in self.rows])
             rows = [r for r in self.rows if r["tick"] > window_start]
             for zone, code in (("sweep", ZONE_SWEEP), ("vacuum", ZONE_VACUUM)):
                 cells = int((w.zone_of_free == code).sum())

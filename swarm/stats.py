@@ -60,6 +60,16 @@ def split_tick(intervals: list[tuple[int, int, int]], least: int = MIN_TOOL_GROU
     return split
 
 
+def halved_tick(intervals: list[tuple[int, float, float]]) -> int | None:
+    """The tick of the first interval at which both zones hold less than half the dirt they held at
+    the first interval: when both tasks are being done (the paper's two dirt levels "decrease" once
+    the population divides). `intervals` holds (tick, sweep-zone dirt, vacuum-zone dirt) in tick order."""
+    if not intervals:
+        return None
+    _, sweep0, vacuum0 = intervals[0]
+    return next((t for t, sweep, vacuum in intervals if sweep < sweep0 / 2 and vacuum < vacuum0 / 2), None)
+
+
 def nan_stats(values: np.ndarray) -> tuple[float, float, float]:
     v = values[~np.isnan(values)]
     if v.size == 0:

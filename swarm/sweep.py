@@ -24,8 +24,8 @@ from worldsim.scenario import Scenario
 
 TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
               "never_cleaned_fraction", "steps_to_stable", "species", "species_sizes", "tool_sweep", "tool_vacuum",
-              "two_tools", "split_tick", "steady_dirt_sweep_per_cell", "steady_dirt_vacuum_per_cell", "recovery_steps",
-              "steps_per_second", "trace_sha256"]
+              "two_tools", "split_tick", "zones_halved_tick", "steady_dirt_sweep_per_cell",
+              "steady_dirt_vacuum_per_cell", "recovery_steps", "steps_per_second", "trace_sha256"]
 
 
 def parse_seeds(text: str) -> list[int]:

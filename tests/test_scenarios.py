@@ -45,15 +45,17 @@ def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
 def test_metrics_count_each_tools_robots_and_the_summary_says_when_they_split(tmp_path):
     import csv
 
-    from swarm.stats import split_tick
+    from swarm.stats import halved_tick, split_tick
 
-    summary = simulate(load_scenario("two-zones-separate"), BrainParams(affinity=False), seed=3, steps=1500,
+    summary = simulate(load_scenario("two-zones-separate"), BrainParams(affinity=False), seed=3, steps=3000,
                        out=tmp_path / "two")
     rows = list(csv.DictReader((tmp_path / "two" / "metrics.csv").read_text().splitlines()))
     tools = [(int(r["tick"]), int(r["robots_sweep"]), int(r["robots_vacuum"])) for r in rows]
-    assert len(tools) == 15 and all(a + b == 20 for _, a, b in tools)
+    assert len(tools) == 30 and all(a + b == 20 for _, a, b in tools)
     assert tools[-1][1:] == (summary["tool_counts"]["sweep"], summary["tool_counts"]["vacuum"])
     assert summary["split_tick"] == split_tick(tools)
+    zones = [(int(r["tick"]), float(r["dirt_sweep"]), float(r["dirt_vacuum"])) for r in rows]
+    assert summary["zones_halved_tick"] == halved_tick(zones) and summary["zones_halved_tick"] is not None
     one = simulate(load_scenario("clean"), BrainParams(), seed=3, steps=200, out=tmp_path / "one")
     rows = list(csv.DictReader((tmp_path / "one" / "metrics.csv").read_text().splitlines()))
     assert {r["robots_sweep"] for r in rows} == {""} and "split_tick" not in one

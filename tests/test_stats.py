@@ -2,7 +2,7 @@ import hashlib
 
 import numpy as np
 
-from swarm.stats import split_tick, steady_window_start, steps_to_stable, trace_sha256
+from swarm.stats import halved_tick, split_tick, steady_window_start, steps_to_stable, trace_sha256
 
 
 def test_trace_hash_is_sha256_of_little_endian_float64():
@@ -33,3 +33,9 @@ def test_split_tick_is_where_both_tools_hold_three_robots_for_good():
     assert split_tick(rows, least=4) == 600
     assert split_tick(rows + [(700, 20, 0)]) is None  # not divided at the end
     assert split_tick([]) is None and split_tick([(100, 3, 3)]) == 100
+
+
+def test_halved_tick_is_the_first_interval_with_both_zones_under_half_their_first_dirt():
+    rows = [(100, 80.0, 60.0), (200, 30.0, 50.0), (300, 45.0, 29.0), (400, 39.9, 29.9), (500, 10.0, 10.0)]
+    assert halved_tick(rows) == 400  # at 300 the sweep zone is back above 40
+    assert halved_tick(rows[:4]) == 400 and halved_tick(rows[:3]) is None and halved_tick([]) is None
