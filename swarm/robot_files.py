@@ -1,6 +1,6 @@
-"""What a robot keeps on disk (its state folder): the whole brain state, saved into two files in turn
-(swarm.persist.StateSlots) and resumed only when it is this robot's and this run's; its status rows;
-and its summary (`robot.json`)."""
+"""What a robot keeps and reports: the whole brain state, saved into two files in turn
+(swarm.persist.StateSlots) and resumed only when it is this robot's and this run's; its status
+reports, published and kept as rows in its state folder; and its summary (`robot.json`)."""
 
 from __future__ import annotations
 
@@ -24,7 +24,8 @@ def brain_slots(folder: Path) -> StateSlots:
 
 
 class RobotFiles:
-    """The RobotNode's files (a mixin: it reads the node's config, brain and counters)."""
+    """The RobotNode's files and status reports (a mixin: it reads the node's config, brain, counters
+    and transport)."""
 
     slots: StateSlots | None  # the saved brain (None: no state folder), set by the node
 
@@ -71,6 +72,21 @@ class RobotFiles:
         self.peers_answered.update(node["peers_answered"])
         self.rejects.update(node["rejected"])
         self.resumes = node["resumes"] + 1
+
+    def status(self, final: bool = False) -> wire.Status:
+        b = self.brains
+        return wire.Status(robot=self.rid, tick=self.last_tick + 1, utility=b.public_utility(0),
+                           energy=float(b.energy[0]), generation=int(b.generation[0]), tool=int(b.tool[0]),
+                           deaths=b.deaths, embryo_updates=b.embryo_updates, genome=b.genome[0].copy(),
+                           counters=dict(self.counters), final=final)
+
+    def publish_status(self, final: bool = False) -> None:
+        status = self.status(final)
+        try:
+            self.t.put(self.keys.observe_robot(self.rid), wire.encode_status(status))
+        except Exception:  # a status is a best-effort report: the row below is what is kept
+            pass
+        self._append_status(status)
 
     def _append_status(self, s: wire.Status, resumed: bool = False) -> None:
         if self.cfg.state_dir is None:

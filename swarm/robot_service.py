@@ -403,18 +403,3 @@ class RobotNode(RobotFiles):
     def _count(self, counter: str) -> None:
         with self._counting:
             self.counters[counter] += 1
-
-    def status(self, final: bool = False) -> wire.Status:
-        b = self.brains
-        return wire.Status(robot=self.rid, tick=self.last_tick + 1, utility=b.public_utility(0),
-                           energy=float(b.energy[0]), generation=int(b.generation[0]), tool=int(b.tool[0]),
-                           deaths=b.deaths, embryo_updates=b.embryo_updates, genome=b.genome[0].copy(),
-                           counters=dict(self.counters), final=final)
-
-    def publish_status(self, final: bool = False) -> None:
-        status = self.status(final)
-        try:
-            self.t.put(self.keys.observe_robot(self.rid), wire.encode_status(status))
-        except Exception:
-            pass
-        self._append_status(status)
