@@ -74,7 +74,7 @@ class StateSlots:
     """
 
     MAGIC = b"ASICOST1"
-    HEADER = struct.Struct("<8sQII")  # magic, sequence number, body length, CRC-32 of the body
+    HEADER = struct.Struct("<8sQII")  # magic, sequence number, body length, CRC-32 (see `checksum`)
 
     def __init__(self, folder: Path, stem: str):
         self.folder = Path(folder)
@@ -109,7 +109,7 @@ class StateSlots:
                 self._newest = max(((r[0], r[1]) for r in records), default=(0, 1))
             seq, newest = self._newest
             slot = 1 - newest
-            record = self.HEADER.pack(self.MAGIC, seq + 1, len(body), zlib.crc32(body)) + body
+            record = self.HEADER.pack(self.MAGIC, seq + 1, len(body), self.checksum(seq + 1, body)) + body
             fd = self._fd(slot)
             os.pwrite(fd, record, 0)
             os.fdatasync(fd)
@@ -165,6 +165,11 @@ class StateSlots:
             records.append((seq, slot, arrays))
         return records, problems
 
+    @staticmethod
+    def checksum(seq: int, body: bytes) -> int:
+        """CRC-32 of the sequence number, the length and the body: a damaged header cannot pass for a newer save."""
+        return zlib.crc32(body, zlib.crc32(struct.pack("<QI", seq, len(body))))
+
     @classmethod
     def _parse(cls, raw: bytes) -> tuple[int, dict[str, np.ndarray]]:
         if not raw.startswith(cls.MAGIC):
@@ -173,7 +178,7 @@ class StateSlots:
             raise StateError("shorter than its header")
         _, seq, length, crc = cls.HEADER.unpack_from(raw)
         body = raw[cls.HEADER.size:cls.HEADER.size + length]
-        if len(body) != length or zlib.crc32(body) != crc:
+        if len(body) != length or cls.checksum(seq, body) != crc:
             raise StateError("cut short or damaged (its checksum does not match)")
         return seq, _unpack_arrays(body)
 

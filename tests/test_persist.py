@@ -77,10 +77,19 @@ def test_damaged_files_are_named_and_objects_refused(tmp_path):
                                   b"\x81\xa1a\x93\xa3<f8\x91\x02\xc4\x03abc"])
 def test_a_valid_checksum_over_a_bad_body_is_a_state_error(tmp_path, body):
     """Not msgpack, not a map, an object dtype, a shape its bytes do not fill: one StateError each."""
-    import zlib
-
-    header = StateSlots.HEADER.pack(StateSlots.MAGIC, 1, len(body), zlib.crc32(body))
+    header = StateSlots.HEADER.pack(StateSlots.MAGIC, 1, len(body), StateSlots.checksum(1, body))
     slots = StateSlots(tmp_path, "brain")
     slots.paths[0].write_bytes(header + body)
     with pytest.raises(StateError, match="does not decode"):
         slots.load()
+
+
+def test_a_damaged_sequence_number_does_not_pass_for_a_newer_save(tmp_path):
+    slots = StateSlots(tmp_path, "brain")
+    slots.save(state(1))
+    slots.save(state(2))
+    slots.close()
+    older = bytearray(slots.paths[0].read_bytes())
+    older[8] = 99  # the first file's sequence number, 1, becomes 99
+    slots.paths[0].write_bytes(bytes(older))
+    assert same(StateSlots(tmp_path, "brain").load(), state(2))
