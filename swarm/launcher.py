@@ -141,7 +141,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
             (out / stale).unlink(missing_ok=True)
         _drop_other_runs_robots(out, all_ids)
     for rid in part.ids:  # a fresh run: robots must not resume an older run's state
-        for stale in (*BRAIN_FILES, "status.jsonl", "robot.json"):
+        for stale in (*BRAIN_FILES, "brain.npz", "status.jsonl", "robot.json"):  # brain.npz: older versions
             (out / "robots" / rid / stale).unlink(missing_ok=True)
     # each part its own: in a folder shared by hosts, a robots part of another seed must not change the world's
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")

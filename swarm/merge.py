@@ -90,10 +90,13 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     with open(out / "metrics.csv", newline="") as fh:
         metrics = list(csv.DictReader(fh))
     last_deaths = last_updates = 0
+    complete = []  # the intervals every robot reported: a robot down then hides its tool, not the split
     for row in metrics:
         present = at(int(row["tick"]))
         if not present:
             continue
+        if len(present) == len(ids) - len(other_run):
+            complete.append(row)
         view = _view(present, genes)
         row.update(format_row(robot_columns(view, genomes, two_task)))
         row["deaths"], row["embryo_updates"] = view.deaths - last_deaths, view.embryo_updates - last_updates
@@ -121,7 +124,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     counters = {rid: info.get("counters", {}) for rid, (_, info) in robots.items()}
     if spec.scenario.two_task and end is not None:
         summary["tool_counts"] = tool_counts(end.tool)
-        summary["split_tick"] = split_of(metrics)
+        summary["split_tick"] = split_of(complete)
     if end is not None and len(last) == len(ids):  # as swarm sim's, once every robot has reported
         np.savez_compressed(out / "genomes_end.npz", genome=end.genome, utility=end.utility, tool=end.tool,
                             species=labels)

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import struct
@@ -111,16 +112,21 @@ class StateSlots:
             slot = 1 - newest
             record = self.HEADER.pack(self.MAGIC, seq + 1, len(body), self.checksum(seq + 1, body)) + body
             fd = self._fd(slot)
-            os.pwrite(fd, record, 0)
+            written = 0
+            while written < len(record):  # a full disk writes part of a record and says how much
+                n = os.pwrite(fd, memoryview(record)[written:], written)
+                if n <= 0:
+                    raise OSError(errno.ENOSPC, f"{self.paths[slot]}: no room for a {len(record)}-byte save")
+                written += n
             os.fdatasync(fd)
-            self._newest = (seq + 1, slot)
+            self._newest = (seq + 1, slot)  # only now: a save cut short never counts as the newest
 
     def close(self) -> None:
         with self._lock:
             for i, fd in enumerate(self._fds):
                 if fd is not None:
+                    self._fds[i] = None  # first: a close that fails must not leave a number the OS may reuse
                     os.close(fd)
-                    self._fds[i] = None
 
     def remove(self, suffix: str | None = None) -> None:
         """Delete both files, or with `suffix` move them aside (`brain-a.state.damaged`)."""
@@ -138,7 +144,10 @@ class StateSlots:
             path = self.paths[slot]
             created = not path.exists()
             self.folder.mkdir(parents=True, exist_ok=True)
-            fd = self._fds[slot] = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fd = self._fds[slot] = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            except PermissionError as exc:
+                raise StateError(f"{path} cannot be written ({exc.strerror}): its state could not be saved") from None
             if created:  # a new name in the folder survives a crash only once the folder is synced
                 dir_fd = os.open(self.folder, os.O_RDONLY)
                 try:
@@ -187,8 +196,8 @@ def _pack_arrays(arrays: dict[str, np.ndarray]) -> bytes:
     out = {}
     for name, value in arrays.items():
         value = np.asarray(value)  # tobytes() is in C order whatever the layout
-        if value.dtype.hasobject:
-            raise TypeError(f"state field {name} holds Python objects; only plain arrays are saved")
+        if value.dtype.hasobject or value.dtype.names is not None or value.dtype.subdtype is not None:
+            raise TypeError(f"state field {name} is of type {value.dtype}; only plain arrays are saved")
         out[name] = [value.dtype.str, list(value.shape), value.tobytes()]
     return msgpack.packb(out, use_bin_type=True)
 

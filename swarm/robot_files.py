@@ -42,7 +42,12 @@ class RobotFiles:
 
     def _resume(self) -> None:
         slots = self.slots
-        if slots is None or not slots.exists():
+        if slots is None:
+            return
+        if (slots.folder / "brain.npz").exists():  # saved by a version before the two-file state
+            print(f"{self.rid}: {slots.folder / 'brain.npz'} is of an older version of this program and is not "
+                  "resumed", file=sys.stderr, flush=True)
+        if not slots.exists():
             return
         try:
             state = slots.load()
@@ -50,11 +55,12 @@ class RobotFiles:
             if not isinstance(node, dict) or not {"robot", "last_tick"} <= node.keys():
                 raise ValueError("its node record lacks robot or last_tick")
         except (StateError, KeyError, ValueError, TypeError) as exc:
-            # only the disk or a hand can damage both files; a restart would fail the same way five
-            # times, so the robot keeps working afresh and the files are kept for a look
+            # only the disk or a hand can damage both files (or the newest's node record); a restart would
+            # fail the same way five times, so the robot keeps working afresh and the files are kept for a look
+            present = [p.name for p in slots.paths if p.exists()]
             slots.remove(suffix=".damaged")
             print(f"{self.rid}: its saved brain in {slots.folder} cannot be read ({exc}); moved to "
-                  f"{BRAIN_FILES[0]}.damaged and {BRAIN_FILES[1]}.damaged, starting afresh",
+                  f"{' and '.join(f'{name}.damaged' for name in present)}, starting afresh",
                   file=sys.stderr, flush=True)
             return
         for problem in slots.damaged():  # the other file: a save cut short, one save newer at most

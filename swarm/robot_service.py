@@ -77,7 +77,7 @@ class RobotNode(RobotFiles):
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
         self.slots = brain_slots(config.state_dir) if config.state_dir is not None else None
-        # robots save on different ticks: twenty fsyncs on one tick would stall that tick for everyone
+        # robots save on different ticks: twenty disk flushes on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         # the first frame, and the first after the world vanished, is taken whatever its tick: a world
         # restarted from its checkpoint replays ticks this robot (itself maybe restarted from a later save) ran
@@ -137,9 +137,11 @@ class RobotNode(RobotFiles):
             for task in tasks:
                 task.cancel()
             await asyncio.gather(*tasks, return_exceptions=True)
-            self.persist()
-            if self.slots is not None:
-                self.slots.close()
+            try:
+                self.persist()
+            finally:
+                if self.slots is not None:
+                    self.slots.close()
             self.publish_status(final=True)
             self.save_summary()
             for h in reversed(self._handles):

@@ -151,7 +151,8 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
 
     Two zones with affinity on (the scenario's default): the zone input and the affinity factor go
     over the wire too, where the 21-process test's single task runs without affinity."""
-    args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "2", "--quiet"]
+    # seed 14: the tool groups reach 3 and 3 at tick 300 and stay (split_tick 300; the world alone knows no tools)
+    args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "14", "--quiet"]
     sim = swarm_cmd("sim", *args, "--out", str(tmp_path / "sim"))
     subprocess.run(sim, check=True, capture_output=True, timeout=SIM)
     run = subprocess.run(swarm_cmd("run", "--router", *args, "--out", str(tmp_path / "run")), capture_output=True,
@@ -160,7 +161,7 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     s_run = json.loads((tmp_path / "run" / "summary.json").read_text())
     s_sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert s_run["trace_sha256"] == s_sim["trace_sha256"]
-    assert s_run["split_tick"] == s_sim["split_tick"] and s_run["tool_counts"] == s_sim["tool_counts"]
+    assert s_run["split_tick"] == s_sim["split_tick"] == 300 and s_run["tool_counts"] == s_sim["tool_counts"]
     tools = [[(r["robots_sweep"], r["robots_vacuum"])
               for r in csv.DictReader((tmp_path / part / "metrics.csv").read_text().splitlines())]
              for part in ("run", "sim")]
@@ -179,6 +180,14 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     ends = [np.load(tmp_path / part / "genomes_end.npz") for part in ("run", "sim")]
     for name in ("genome", "utility", "tool", "species"):
         np.testing.assert_array_equal(ends[0][name], ends[1][name])
+    # an interval a robot did not report (it was down) says nothing of the split: without r00's last rows
+    # the last interval has a tool group of 2, and only the intervals all six reported count
+    status = robots / "r00" / "status.jsonl"
+    kept = status.read_text()
+    status.write_text("".join(line + "\n" for line in kept.splitlines() if json.loads(line)["tick"] != 400))
+    assert subprocess.run(swarm_cmd("merge", str(tmp_path / "run")), capture_output=True).returncode == 0
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["split_tick"] == 300
+    status.write_text(kept)
     # a robot folder of another run (another seed, say) copied in by mistake is left out, and named
     info_path = robots / "r03" / "robot.json"
     info = json.loads(info_path.read_text())

@@ -69,8 +69,10 @@ def test_damaged_files_are_named_and_objects_refused(tmp_path):
         slots.load()
     slots.remove(suffix=".damaged")
     assert not slots.exists() and (tmp_path / "brain-a.state.damaged").exists()
-    with pytest.raises(TypeError, match="Python objects"):
+    with pytest.raises(TypeError, match="only plain arrays"):
         slots.save({"bad": np.array([object()])})
+    with pytest.raises(TypeError, match="only plain arrays"):  # its field names would be lost
+        slots.save({"bad": np.zeros(2, dtype=[("a", "<f8"), ("b", "<i4")])})
 
 
 @pytest.mark.parametrize("body", [b"\xc1", b"\x93\x01\x02\x03", b"\x81\xa1a\x93\xa2|O\x90\xc4\x00",
@@ -93,3 +95,44 @@ def test_a_damaged_sequence_number_does_not_pass_for_a_newer_save(tmp_path):
     older[8] = 99  # the first file's sequence number, 1, becomes 99
     slots.paths[0].write_bytes(bytes(older))
     assert same(StateSlots(tmp_path, "brain").load(), state(2))
+
+
+def test_a_write_the_disk_cuts_short_is_finished_or_refused_and_never_counts(tmp_path, monkeypatch):
+    """A full disk lets pwrite write part of a record and return the count: the rest is written, or the
+    save fails; a save cut short must never count as the newest (the next would overwrite the only good one)."""
+    import os
+
+    slots = StateSlots(tmp_path, "brain")
+    slots.save(state(1))
+    slots.save(state(2))
+    real = os.pwrite
+    monkeypatch.setattr(os, "pwrite", lambda fd, data, offset: real(fd, bytes(data)[:100], offset))
+    slots.save(state(3))  # 100 bytes at a time, to the end
+    monkeypatch.setattr(os, "pwrite", lambda fd, data, offset: real(fd, bytes(data)[:100], offset) if offset == 0
+                        else 0)
+    with pytest.raises(OSError, match="no room"):
+        slots.save(state(4))
+    monkeypatch.setattr(os, "pwrite", real)
+    slots.save(state(5))  # goes over the torn save 4, not over save 3
+    slots.close()
+    assert same(StateSlots(tmp_path, "brain").load(), state(5))
+    slots.paths[1].write_bytes(b"")  # save 5's file lost: save 3 is still whole
+    assert same(StateSlots(tmp_path, "brain").load(), state(3))
+
+
+def test_a_state_file_that_cannot_be_written_is_a_state_error(tmp_path, monkeypatch):
+    """A file left read-only (made by another user, say): one clear error, not a PermissionError traceback."""
+    import os
+
+    real = os.open
+
+    def refuse_the_second_file(path, *args):
+        if str(path).endswith("brain-b.state"):
+            raise PermissionError(13, "Permission denied")
+        return real(path, *args)
+
+    monkeypatch.setattr(os, "open", refuse_the_second_file)
+    slots = StateSlots(tmp_path, "brain")
+    slots.save(state(1))  # the first file
+    with pytest.raises(StateError, match="brain-b.state cannot be written"):
+        slots.save(state(2))
