@@ -23,9 +23,11 @@ from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor
+from swarm.world_files import DONE
 
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
+WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
 
 
 class LaunchError(RuntimeError):
@@ -137,7 +139,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     out.mkdir(parents=True, exist_ok=True)
     if part.runs_world:
         clear_results(out)
-        for stale in ("world_checkpoint.npz", "membership.jsonl", "world_done.json"):
+        for stale in ("world_checkpoint.npz", "membership.jsonl", DONE):
             (out / stale).unlink(missing_ok=True)
         _drop_other_runs_robots(out, all_ids)
     for rid in part.ids:  # a fresh run: robots must not resume an older run's state
@@ -162,6 +164,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         signal.signal(s, interrupted)
     world, robots = None, []
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
+    world_hung = False  # the world wrote its results but did not exit, and was stopped
     try:
         if net.router:
             sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
@@ -176,8 +179,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
             robots.append(sup.spawn(rid, argv, argv + ["--resume"]))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
-        _supervise_until_done(sup, world, robots, out, spec, progress)
-        if world is not None and world.proc.returncode != 0:
+        world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
+        if world is not None and world.proc.returncode != 0 and not world_hung:
             raise LaunchError(f"the world exited with status {world.proc.returncode}; see {world.log}")
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
             sup.wait_all(5.0)
@@ -196,7 +199,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                   robot_rss_mb_max=max(rss) if rss else None, robot_rss_mb_mean=sum(rss) / len(rss) if rss else None,
                   supervision=sup.report(), supervision_events=sup.events,
                   restarts=sum(len(c.restarts) for c in sup.children),
-                  dead=[c.name for c in sup.children if c.dead], interrupted=interrupted)
+                  dead=[c.name for c in sup.children if c.dead], interrupted=interrupted,
+                  world_stopped_after_its_results=world_hung)
     if interrupted and part.runs_world and not (out / "summary.json").exists():
         raise KeyboardInterrupt  # stopped before the world wrote anything to merge
     if not part.runs_world:
@@ -222,18 +226,29 @@ def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:
 
 
 def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
-                          progress: Callable[[int, int], None] | None) -> None:
-    """Poll until the world is done (or, for a robots-only part, every robot is)."""
+                          progress: Callable[[int, int], None] | None) -> bool:
+    """Poll until the world is done (or, for a robots-only part, every robot is). True when the world
+    wrote its results but did not exit within WORLD_EXIT_GRACE, and was stopped: its Zenoh session's
+    close can hang under a heavy load (a hundred processes that cannot all link), and the run is over."""
     last_sample = 0.0
+    finished: float | None = None  # when the world's DONE file appeared while it was still running
     while not (world.done if world is not None else all(c.done for c in robots)):
         time.sleep(0.1)
         sup.supervise()
         now = time.monotonic()
+        if world is not None and world.proc.poll() is None and (out / DONE).exists():
+            finished = finished or now
+            if now - finished > WORLD_EXIT_GRACE:
+                print(f"swarm: the world wrote its results but had not exited {WORLD_EXIT_GRACE:.0f} s later "
+                      f"(see {world.log}); stopping it", file=sys.stderr, flush=True)
+                sup.stop_all()
+                return True
         if now - last_sample > 1.0:
             sup.sample_memory()
             last_sample = now
             if progress is not None and world is not None:
                 progress(ticks_done(out), spec.steps)
+    return False
 
 
 def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:

@@ -131,7 +131,7 @@ def router_main(args: argparse.Namespace) -> int:
     """A Zenoh router from the same library, until SIGTERM/SIGINT; prints its id and, with
     --status-every, the peers and routers it is linked to."""
     tune_runtime()
-    from swarm.zenoh_transport import check_listen, config_from_args, open_session
+    from swarm.zenoh_transport import check_listen, close_session, config_from_args, open_session
 
     for endpoint in args.listen or ([] if args.config else args._listen_default):  # a config file names its own
         check_listen(endpoint)  # a port in use or out of range: one line before Zenoh says it its way
@@ -143,7 +143,8 @@ def router_main(args: argparse.Namespace) -> int:
     for sig in STOP_SIGNALS:  # before the session opens: Zenoh's threads inherit the handlers
         signal.signal(sig, on_signal)
     conf = config_from_args(args)
-    with open_session(conf) as session:
+    session = open_session(conf)
+    try:
         info = session.info
         listen = json.loads(conf.get_json("listen/endpoints"))  # as the session got them: flags, or the config file
         print(json.dumps({"router": str(info.zid()), "listen": listen}), flush=True)
@@ -154,6 +155,8 @@ def router_main(args: argparse.Namespace) -> int:
                 last = time.monotonic()
                 print(json.dumps({"routers": [str(z) for z in info.routers_zid()],
                                   "peers": [str(z) for z in info.peers_zid()]}), flush=True)
+    finally:
+        close_session(session)
     return 0
 
 

@@ -14,6 +14,7 @@ import json
 import os
 import re
 import socket
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -226,6 +227,19 @@ def open_session(config: Any) -> Any:
                                "(check the -l/--listen and -e/--connect endpoints and the config)") from None
 
 
+def close_session(session: Any) -> None:
+    """Close a session; one that does not close in time (Zenoh gives up on its links' close under a
+    heavy load: a hundred processes on two cores) is said in one line, and the process exits as it
+    meant to, not with a traceback and status 1 that its supervisor would take for a crash."""
+    import zenoh
+
+    try:
+        session.close()
+    except zenoh.ZError as exc:
+        print(f"zenoh: the session did not close cleanly ({zenoh_message(exc)}); exiting anyway",
+              file=sys.stderr, flush=True)
+
+
 class ZenohTransport(Transport):
     def __init__(self, config: Any):
         import zenoh
@@ -307,4 +321,4 @@ class ZenohTransport(Transport):
             except Exception:
                 pass
         self._publishers.clear()
-        self.session.close()
+        close_session(self.session)

@@ -108,3 +108,23 @@ def test_systemd_unit_runs_a_command_line_the_cli_accepts(unit):
             assert f"/etc/asico/tls/{who}/" in conf.get_json(f"transport/link/tls/{key}")
     if args.command == "robot":
         assert args.id == "r07" and args.state_dir == Path("/var/lib/asico/r07")
+
+
+def test_a_session_that_does_not_close_in_time_is_one_line_not_a_crash(capsys):
+    """Under a heavy load Zenoh's close gives up ("close operation timed out!"); a robot must still exit
+    with the status it meant (3, 0), not a traceback and status 1 its supervisor takes for a crash. The
+    timeout cannot be made on demand, so a session stands in for it here; a real one closes as usual."""
+    from swarm.zenoh_transport import close_session
+
+    class TimesOut:
+        def close(self) -> None:
+            raise zenoh.ZError("close operation timed out! at /root/.cargo/zenoh/src/api/builders/close.rs:135.")
+
+    close_session(TimesOut())
+    assert capsys.readouterr().err == ("zenoh: the session did not close cleanly (close operation timed out!); "
+                                       "exiting anyway\n")
+    conf = zenoh.Config.from_json5('{"mode": "peer", "scouting": {"multicast": {"enabled": false}}, '
+                                   '"listen": {"endpoints": []}}')
+    session = zenoh.open(conf)
+    close_session(session)
+    assert capsys.readouterr().err == "" and session.is_closed()
