@@ -166,6 +166,8 @@ class RobotNode(RobotFiles):
         self.frames.push_threadsafe(None)
 
     def _world_seen(self, alive: bool) -> None:
+        if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
+            return
         self.world_alive = alive
         if not alive:
             self._accept_any_tick = True

@@ -315,3 +315,19 @@ def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clea
     resumed._resume()
     assert resumed.last_tick == 49 and resumed.resumes == 1
     assert "resuming from the other save" in capsys.readouterr().err
+
+
+def test_a_world_seen_after_the_robot_stopped_asks_nothing_of_a_closed_session(clean):
+    """The liveliness callback is handed to the loop, which may run it at its close, after the session's
+    close: asking the world's run then raised "session closed" into asyncio's log (a 100-robot mesh)."""
+    body = Body.of(clean.with_overrides(robots=1))
+
+    class Closed(MemoryTransport):
+        def query(self, *args, **kwargs) -> None:
+            raise RuntimeError("session closed")
+
+    node = RobotNode(Closed(MemoryBus()), Brains([0], BrainParams(), body, 1),
+                     RobotConfig(rid="r0", run_id="0123456789abcdef"))
+    node.stop()
+    node._world_seen(True)  # raised before
+    assert not node.world_alive
