@@ -35,6 +35,7 @@ from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_fr
 
 WORK = ("none", "decode", "brain", "act", "save")  # each rung does the work of the rungs before it too
 SWARM = "bench"
+DEADLINE = 2.0  # s the bare world waits for a tick's acts: `swarm world --deadline`'s default
 SENSE = wire.encode_sense(wire.Sense("r00", 0, 10.0, 10.0, 0.5, (0, 1, 0, 2), 40.0, False, 0, 30.0, []))
 ACT = wire.encode_act(wire.Act("r00", 0, 0.25, 1))
 
@@ -157,13 +158,18 @@ async def world(args) -> dict:
         while len(present) < len(ids):
             await asyncio.sleep(0.05)
 
+        given_up = [0]
+
         async def tick() -> None:
             with lock:
                 pending.update(ids)
                 all_in.clear()
             for p in pubs:
                 p(SENSE)
-            await asyncio.wait_for(all_in.wait(), 10.0)
+            try:  # as the runtime's world: a lost frame or act costs one deadline, and is counted, not fatal
+                await asyncio.wait_for(all_in.wait(), DEADLINE)
+            except TimeoutError:
+                given_up[0] += 1
 
         for _ in range(100):  # warm up the links
             await tick()
@@ -171,7 +177,8 @@ async def world(args) -> dict:
         for _ in range(args.ticks):
             await tick()
         elapsed = time.perf_counter() - start
-        return {"robots": args.robots, "ticks": args.ticks, "steps_per_second": args.ticks / elapsed}
+        return {"robots": args.robots, "ticks": args.ticks, "steps_per_second": args.ticks / elapsed,
+                "ticks_given_up": given_up[0]}
     finally:
         for h in handles:
             h.close()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from bare_harness import clean_spec, median_run  # noqa: E402
+from bare_harness import DEADLINE, clean_spec, median_run  # noqa: E402
 from bare_harness import measure as measure_bare  # noqa: E402
 
 from swarm import __version__  # noqa: E402
@@ -63,10 +63,13 @@ def main() -> int:
     for n in [int(x) for x in args.robots.split(",")]:
         bares: dict[str, list[float]] = {t: [] for t in topologies}
         fulls: dict[str, list[dict]] = {t: [] for t in topologies}
+        given_up = dict.fromkeys(topologies, 0)  # bare ticks whose acts did not all come within the deadline
         for _ in range(args.repeat):  # alternated, so a slow spell of the machine hits both sides
             for topology in topologies:  # each topology beside a bare harness of the same topology
                 router = topology == "router"
-                bares[topology].append(measure_bare(n, args.ticks, router=router)["steps_per_second"])
+                bare_run = measure_bare(n, args.ticks, router=router)
+                bares[topology].append(bare_run["steps_per_second"])
+                given_up[topology] += bare_run.get("ticks_given_up", 0)
                 fulls[topology].append(measure_full(n, args.ticks, seed=args.seed, router=router))
         for topology in topologies:
             runs, bare_runs = fulls[topology], bares[topology]
@@ -76,13 +79,16 @@ def main() -> int:
             row = {"robots": n, "topology": topology, "ticks": args.ticks, "repeat": args.repeat, "seed": args.seed,
                    "version": __version__, "bare_steps_per_second": bare, **full,
                    "ratio": full["steps_per_second"] / bare, "pair_ratios": pairs, "bare_runs": bare_runs,
-                   "full_runs": [f["steps_per_second"] for f in runs]}
+                   "full_runs": [f["steps_per_second"] for f in runs], "bare_ticks_given_up": given_up[topology]}
             rows.append(row)
             spread = f"{min(pairs):.2f}-{max(pairs):.2f}"
             print(f"{n:>6} {topology:>8} {bare:>10.1f} {row['steps_per_second']:>10.1f} "
                   f"{row['ratio']:>6.2f} {spread:>11} {row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
                   f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f} "
                   f"{row['queries_failed']:>6} / {row['queries_made']:<6}", flush=True)
+            if given_up[topology]:
+                print(f"  (the bare harness gave up on {given_up[topology]} ticks after {DEADLINE:.0f} s: a frame "
+                      "or act was lost)", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

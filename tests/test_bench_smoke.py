@@ -33,6 +33,7 @@ def test_distributed_bench_prints_both_harnesses(tmp_path):
         assert len(row["bare_runs"]) == 2 and len(row["full_runs"]) == 2 and len(row["pair_ratios"]) == 2
         assert row["bare_steps_per_second"] == max(row["bare_runs"])  # the upper median of two
         assert row["steps_per_second"] in row["full_runs"]
+        assert type(row["bare_ticks_given_up"]) is int and row["bare_ticks_given_up"] >= 0  # counted, not fatal
 
 
 @pytest.mark.slow
