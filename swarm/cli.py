@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -382,6 +383,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def os_error_line(exc: OSError, out: object = None) -> str:
+    """One line for an error of the file system: what, where (the file, else the output folder), and
+    for a full disk, that it is full."""
+    where = f"{exc.filename}: " if exc.filename else (f"writing into {out}: " if out else "")
+    what = exc.strerror or str(exc)  # numpy's short writes carry no errno ("2000 requested and 1008 written")
+    full = exc.errno in (errno.ENOSPC, errno.EDQUOT) or (exc.errno is None and "written" in what)
+    return f"{where}{what}" + (" (the disk is full: free some space, or give --out on another disk)" if full else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
@@ -397,6 +407,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `swarm watch | head`: the reader left; no traceback on the way out
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # the machine's doing (a full disk, a folder taken away), not a mistake in the flags
+        print(f"swarm: error: {os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal a command turned into one (swarm.sweep.Stopped)
         print(f"swarm: {str(exc) or 'interrupted'}", file=sys.stderr)
         return 128 + getattr(exc, "signum", 2)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm import wire
-from swarm.persist import StateError, StateSlots
+from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
@@ -114,6 +114,5 @@ class RobotFiles:
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
                "resumes": self.resumes, "saves": self.saves, "run": self.cfg.run_id}
-        tmp = self.cfg.state_dir / "robot.json.tmp"
-        tmp.write_text(json.dumps(out, indent=1))
-        os.replace(tmp, self.cfg.state_dir / "robot.json")
+        text = json.dumps(out, indent=1).encode()
+        write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))

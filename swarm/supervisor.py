@@ -129,8 +129,11 @@ class Supervisor:
                 c.due = now + min(self.policy.backoff * 2 ** len(recent), self.policy.backoff_max)
                 self.events.append({"t": time.time(), "child": c.name, "event": "failed", "status": code})
             elif now >= c.due:
-                with open(c.log, "ab") as fh:
-                    fh.write(f"\n--- supervisor: restart {len(c.restarts) + 1} after status {code}\n".encode())
+                try:  # a note for the reader of the log: a full disk must not stop the restart
+                    with open(c.log, "ab") as fh:
+                        fh.write(f"\n--- supervisor: restart {len(c.restarts) + 1} after status {code}\n".encode())
+                except OSError:
+                    pass
                 c.proc = self._popen(c.resume_argv, c.log, "ab", c.env)
                 c.restarts.append(now)
                 c.due = None
