@@ -80,6 +80,7 @@ class StateSlots:
 
     MAGIC = b"ASICOST1"
     HEADER = struct.Struct("<8sQII")  # magic, sequence number, body length, CRC-32 (see `checksum`)
+    CHECK_EVERY = 8  # saves between checks that the file still exists (see `_fd`)
 
     def __init__(self, folder: Path, stem: str):
         self.folder = Path(folder)
@@ -87,6 +88,7 @@ class StateSlots:
         self._fds: list[int | None] = [None, None]
         self._newest: tuple[int, int] | None = None  # (sequence, slot) of the newest valid record on disk
         self._lock = threading.Lock()
+        self._uses = 0  # saves through `_fd`, for its checks
 
     def exists(self) -> bool:
         return any(p.exists() for p in self.paths)
@@ -144,6 +146,14 @@ class StateSlots:
 
     def _fd(self, slot: int) -> int:
         fd = self._fds[slot]
+        self._uses += 1
+        # a file deleted under us (its folder taken away) is made again: saves must land on disk, not in an
+        # unlinked file. Not every save: right after an fdatasync a stat costs ~30 µs of CPU on ext4, a third
+        # of the whole save, so one in CHECK_EVERY (a deletion costs at most that many saves)
+        if fd is not None and self._uses % self.CHECK_EVERY == 0 and os.fstat(fd).st_nlink == 0:
+            self._fds[slot] = None
+            os.close(fd)
+            fd = None
         if fd is None:
             path = self.paths[slot]
             created = not path.exists()

@@ -136,3 +136,19 @@ def test_a_state_file_that_cannot_be_written_is_a_state_error(tmp_path, monkeypa
     slots.save(state(1))  # the first file
     with pytest.raises(StateError, match="brain-b.state cannot be written"):
         slots.save(state(2))
+
+
+def test_a_folder_taken_away_mid_run_is_made_again_by_the_next_save(tmp_path):
+    """The files stay open between saves: one deleted under them must be made again, or every later
+    save would go into an unlinked file and be lost with the process."""
+    import shutil
+
+    folder = tmp_path / "robots" / "r03"
+    slots = StateSlots(folder, "brain")
+    slots.save(state(1))
+    slots.save(state(2))
+    shutil.rmtree(folder)
+    for k in range(3, 3 + StateSlots.CHECK_EVERY):  # within CHECK_EVERY saves the files are made again
+        slots.save(state(k))
+    assert same(StateSlots(folder, "brain").load(), state(2 + StateSlots.CHECK_EVERY))
+    slots.close()
