@@ -98,7 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
         summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
-                            policy=policy, progress=lambda done, total: bar(done, total, {}))
+                            policy=policy, progress=lambda done, total: bar(done, total, {}), resume=args.resume)
     except LaunchError as exc:
         raise UsageError(str(exc)) from None
     if args.only == "robots":
@@ -313,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", choices=["on-failure", "never"], default="on-failure",
                    help="restart a process that fails (default: on-failure)")
     p.add_argument("--max-restarts", type=positive_int, default=5, help="restarts per process within --restart-window")
+    p.add_argument("--resume", action="store_true", help="carry on the interrupted run in --out, started with the "
+                   "same flags: the world from its checkpoint, each robot from its saved brain")
     p.add_argument("--restart-window", type=positive_float, default=60.0, help="seconds (default: 60)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:<a free port>"])
     p.set_defaults(func=cmd_run)

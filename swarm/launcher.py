@@ -8,6 +8,7 @@ and pictures, each robot its own `robots/<id>/` folder; the world's part merges 
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import socket
@@ -124,8 +125,11 @@ def _python_cli(*args: str) -> list[str]:
 
 def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: list[str] | None = None,
               progress: Callable[[int, int], None] | None = None, robot_ids: list[str] | None = None,
-              only: str = "all", net: Network | None = None, policy: RestartPolicy | None = None) -> dict[str, Any]:
-    """Run a swarm, or one part of it; returns the merged summary (the robots' part: its own report)."""
+              only: str = "all", net: Network | None = None, policy: RestartPolicy | None = None,
+              resume: bool = False) -> dict[str, Any]:
+    """Run a swarm, or one part of it; returns the merged summary (the robots' part: its own report).
+    With `resume`, carry on the run this folder holds: nothing is cleared, and every process starts
+    with --resume (the world from its checkpoint, each robot from its saved brain)."""
     if only not in PARTS:
         raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
     all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
@@ -137,17 +141,22 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                           "with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
-    if part.runs_world:
-        clear_results(out)
-        for stale in ("world_checkpoint.npz", "membership.jsonl", DONE):
-            (out / stale).unlink(missing_ok=True)
-        _drop_other_runs_robots(out, all_ids)
-    for rid in part.ids:  # a fresh run: robots must not resume an older run's state
-        for stale in (*BRAIN_FILES, "brain.npz", "status.jsonl", "robot.json"):  # brain.npz: older versions
-            (out / "robots" / rid / stale).unlink(missing_ok=True)
     # each part its own: in a folder shared by hosts, a robots part of another seed must not change the world's
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")
+    if resume:
+        _check_resumable(run_config, spec)
+    else:
+        if part.runs_world:
+            clear_results(out)
+            for stale in ("world_checkpoint.npz", "membership.jsonl", DONE):
+                (out / stale).unlink(missing_ok=True)
+        for rid in part.ids:  # a fresh run: robots must not resume an older run's state
+            for stale in (*BRAIN_FILES, "brain.npz", "status.jsonl", "robot.json"):  # brain.npz: older versions
+                (out / "robots" / rid / stale).unlink(missing_ok=True)
+    if part.runs_world:
+        _drop_other_runs_robots(out, all_ids)
     write_json_atomic(run_config, spec.to_config("distributed", swarm=swarm))
+    first = ["--resume"] if resume else []  # a restart always resumes
     started = time.perf_counter()
     sup = Supervisor(out / "logs", policy)
     pids_file = out / ("processes.json" if only == "all" else f"processes-{part.name}.json")
@@ -172,11 +181,11 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
                                "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
-            world = sup.spawn("world", argv, argv + ["--resume"])
+            world = sup.spawn("world", argv + first, argv + ["--resume"])
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid))
-            robots.append(sup.spawn(rid, argv, argv + ["--resume"]))
+            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"]))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
         world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
@@ -212,6 +221,21 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     summary.update(engine="distributed", world_rss_mb=world.rss_max or None, **report)
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def _check_resumable(run_config: Path, spec: RunSpec) -> None:
+    """--resume carries on the run a folder holds, and only that one: the same seed, steps, scenario and
+    brain (its run id), or each process would find state of another run and quietly start afresh."""
+    try:
+        held = json.loads(run_config.read_text()).get("run_id")
+    except FileNotFoundError:
+        raise LaunchError(f"--resume: {run_config.parent} holds no run to resume (no {run_config.name}); "
+                          "run without --resume to start one") from None
+    except (OSError, ValueError, AttributeError) as exc:
+        raise LaunchError(f"--resume: {run_config} cannot be read ({exc})") from None
+    if held != spec.run_id:
+        raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
+                          f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:

@@ -212,3 +212,33 @@ def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):
                               capture_output=True, text=True, timeout=SHORT)
     assert view.returncode == 0, view.stderr
     assert "robots 3/3 live" in view.stdout
+
+
+def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_path):
+    """Ctrl-C in the middle, then `swarm run --resume` with the same flags: the world carries on from
+    the checkpoint it wrote when stopped, each robot from its saved brain, and the whole run's trace,
+    lineage and metrics equal `swarm sim`'s. --resume refuses a folder of another run, or of none."""
+    args = ["--robots", "5", "--steps", "6000", "--seed", "3", "--quiet"]
+    out = tmp_path / "run"
+    subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), check=True, capture_output=True,
+                   timeout=SIM)
+    with running("run", *args, "--out", str(out), log=tmp_path / "first.log") as proc:
+        wait_for(lambda: ticks_done(out) >= 1000, TICKING, "1000 ticks")
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(SHORT) == 130
+    first = json.loads((out / "summary.json").read_text())
+    assert first["interrupted"] and 1000 <= first["steps_run"] < 6000
+    again = subprocess.run(swarm_cmd("run", *args, "--out", str(out), "--resume"), capture_output=True, text=True,
+                           timeout=SIM)
+    assert again.returncode == 0, again.stderr
+    s_run, s_sim = (json.loads((tmp_path / part / "summary.json").read_text()) for part in ("run", "sim"))
+    assert s_run["steps_run"] == 6000 and not s_run["interrupted"] and s_run["world_resumes"] == 1
+    assert s_run["trace_sha256"] == s_sim["trace_sha256"]
+    for name in ("lineage.csv", "metrics.csv"):
+        assert (out / name).read_text() == (tmp_path / "sim" / name).read_text(), name
+    other = subprocess.run(swarm_cmd("run", "--robots", "5", "--steps", "6000", "--seed", "4", "--out", str(out),
+                                     "--resume"), capture_output=True, text=True, timeout=SHORT)
+    assert other.returncode == 2 and "holds another run" in other.stderr and "Traceback" not in other.stderr
+    none = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "empty"), "--resume"), capture_output=True,
+                          text=True, timeout=SHORT)
+    assert none.returncode == 2 and "holds no run to resume" in none.stderr
