@@ -94,6 +94,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
                            window=args.restart_window)
+    if args.resume and not out.is_dir():  # before prepare_out makes it
+        raise UsageError(f"--resume: {out} holds no run to resume (no such folder); run without --resume to start one")
     prepare_out(out)  # after every flag is checked: a rejected command leaves no folder behind
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:

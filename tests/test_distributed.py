@@ -241,4 +241,4 @@ def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_
     assert other.returncode == 2 and "holds another run" in other.stderr and "Traceback" not in other.stderr
     none = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "empty"), "--resume"), capture_output=True,
                           text=True, timeout=SHORT)
-    assert none.returncode == 2 and "holds no run to resume" in none.stderr
+    assert none.returncode == 2 and "holds no run to resume" in none.stderr and not (tmp_path / "empty").exists()
