@@ -284,18 +284,24 @@ class ChaosRun:
         return report
 
     def _pause_checks(self, members: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """For each pause: how soon the world marked the robot absent, and how soon it was back after SIGCONT."""
+        """For each pause: how soon the world marked the robot absent, and how soon it was back after SIGCONT,
+        or after the kill that ended the pause sooner (the SIGCONT then reaches no process: the robot's
+        restarted process may well be back before it)."""
         pauses = []
         for p in (e for e in self.log if e["event"] == "pause"):
             cont = next((e["t"] for e in self.log if e["event"] == "continue" and e["target"] == p["target"]
                          and e["t"] > p["t"]), None)
+            killed = next((e["t"] for e in self.log if e["event"] == "kill-robot" and e["target"] == p["target"]
+                           and p["t"] < e["t"] < (cont or float("inf"))), None)
+            end = killed or cont
             left = next((m["t"] for m in members if m["robot"] == p["target"] and not m["joined"] and m["t"] > p["t"]),
                         None)
-            rejoin = next((m["t"] for m in members if m["robot"] == p["target"] and m["joined"] and cont
-                           and m["t"] > cont), None)
+            rejoin = next((m["t"] for m in members if m["robot"] == p["target"] and m["joined"] and end
+                           and m["t"] > end), None)
             pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
-                           "back_after_continue": rejoin and cont and round(rejoin - cont, 3),
-                           "paused_seconds": cont and round(cont - p["t"], 3), "lease_seconds": self.lease})
+                           "back_after_continue": rejoin and end and round(rejoin - end, 3),
+                           "ended_by": "kill" if killed else "continue",
+                           "paused_seconds": end and round(end - p["t"], 3), "lease_seconds": self.lease})
         return pauses
 
     def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -161,3 +161,21 @@ def test_the_cli_refuses_a_late_world_kill_in_one_line(tmp_path, capsys):
 def test_mostly_on_time_is_skipped_in_real_time_where_ticks_run_on_the_clock():
     ok, skipped = verdicts(_facts(mode="realtime", tick_wait_p50_ms=None), DEADLINE, BACK_WITHIN)
     assert "mostly_on_time" in skipped and "mostly_on_time" not in ok
+
+
+def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(tmp_path):
+    """Seen in a soak: r05 paused at 42 s, killed at 50 s (its restarted process rejoined 0.8 s later),
+    and SIGCONT at 57 s reached no process. Measured from the SIGCONT, "back" waited for the next join
+    (the world's restart at 65 s) and failed paused_robots_back."""
+    run = ChaosRun(tmp_path, [], [], lease=2.0)
+    run.log = [{"event": "pause", "target": "r05", "t": 42.0}, {"event": "kill-robot", "target": "r05", "t": 50.0},
+               {"event": "continue", "target": "r05", "t": 57.0},
+               {"event": "pause", "target": "r12", "t": 80.0}, {"event": "continue", "target": "r12", "t": 95.0}]
+    members = [{"robot": "r05", "joined": False, "t": 44.0}, {"robot": "r05", "joined": True, "t": 50.8},
+               {"robot": "r05", "joined": True, "t": 65.5}, {"robot": "r12", "joined": False, "t": 82.0},
+               {"robot": "r12", "joined": True, "t": 95.1}]
+    killed, continued = run._pause_checks(members)
+    assert killed["ended_by"] == "kill" and killed["back_after_continue"] == 0.8 and killed["paused_seconds"] == 8.0
+    assert continued["ended_by"] == "continue" and continued["back_after_continue"] == 0.1
+    ok, _ = verdicts(_facts(pauses=[killed, continued]), DEADLINE, BACK_WITHIN)
+    assert ok["paused_robots_back"]
