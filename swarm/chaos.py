@@ -43,6 +43,7 @@ from swarm.params import ParamsError
 from swarm.persist import StateError
 from swarm.robot_files import brain_slots
 from swarm.supervisor import kill_run_leftovers
+from swarm.world_files import MEMBERSHIP
 
 
 class ScheduleError(ParamsError):
@@ -170,7 +171,7 @@ class ChaosRun:
         """Give robots killed near the end their `back_within` to return before the harness stops them."""
         end = time.monotonic() + self.back_within
         while time.monotonic() < end and proc.poll() is None:
-            present = membership(_read_jsonl(self.out / "membership.jsonl"))
+            present = membership(_read_jsonl(self.out / MEMBERSHIP))
             if present and all(present.values()):
                 return
             time.sleep(0.1)
@@ -249,7 +250,7 @@ class ChaosRun:
     # ----------------------------------------------------------------- checks
     def check(self, exits: dict[str, float | None], status: int | None) -> dict[str, Any]:
         summary = _read_json(self.out / "summary.json") or {}
-        members = _read_jsonl(self.out / "membership.jsonl")
+        members = _read_jsonl(self.out / MEMBERSHIP)
         kills = [e for e in self.log if e["event"] == "kill-robot"]
         back = []
         for k in kills:

@@ -24,7 +24,7 @@ from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor
-from swarm.world_files import DONE
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP
 
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
@@ -148,7 +148,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     else:
         if part.runs_world:
             clear_results(out)
-            for stale in ("world_checkpoint.npz", "membership.jsonl", DONE):
+            for stale in (CHECKPOINT, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
             for stale in (*BRAIN_FILES, "brain.npz", "status.jsonl", "robot.json"):  # brain.npz: older versions

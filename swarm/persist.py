@@ -42,7 +42,12 @@ def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:
     except BaseException:  # a full disk, say: no half-written temporary file left behind
         tmp.unlink(missing_ok=True)
         raise
-    fd = os.open(path.parent, os.O_RDONLY)
+    fsync_folder(path.parent)
+
+
+def fsync_folder(folder: Path) -> None:
+    """A new name in a folder (a file made or renamed) survives a crash only once the folder is synced."""
+    fd = os.open(folder, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
@@ -74,7 +79,7 @@ class StateSlots:
     A save overwrites the file that does not hold the newest record, in place, with one `pwrite` of
     a header (magic, sequence number, length, CRC-32) and a msgpack body, then `fdatasync`s it. A
     robot saves every few dozen ticks: a new `.npz`, a rename and two fsyncs cost it about 0.6 ms
-    of CPU a save, this about 0.07 (`bench/save_cost.py`). Loading takes the valid record with the
+    of CPU a save, this about 0.09 (`bench/save_cost.py`). Loading takes the valid record with the
     highest sequence number, so a save cut short (power lost mid-write) costs one save, no more.
     """
 
@@ -162,12 +167,8 @@ class StateSlots:
                 fd = self._fds[slot] = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
             except PermissionError as exc:
                 raise StateError(f"{path} cannot be written ({exc.strerror}): its state could not be saved") from None
-            if created:  # a new name in the folder survives a crash only once the folder is synced
-                dir_fd = os.open(self.folder, os.O_RDONLY)
-                try:
-                    os.fsync(dir_fd)
-                finally:
-                    os.close(dir_fd)
+            if created:
+                fsync_folder(self.folder)
         return fd
 
     def _scan(self) -> tuple[list[tuple[int, int, dict[str, np.ndarray]]], list[str]]:

@@ -13,6 +13,7 @@ from swarm.persist import StateError, load_npz, save_npz_atomic
 
 log = logging.getLogger("swarm.world")
 CHECKPOINT = "world_checkpoint.npz"
+MEMBERSHIP = "membership.jsonl"  # every join and leave, appended (it outlives a world restart)
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
 
 

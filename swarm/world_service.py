@@ -28,11 +28,10 @@ from swarm import wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
-from swarm.world_files import DONE, WorldFiles
+from swarm.world_files import DONE, MEMBERSHIP, WorldFiles
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
-MEMBERSHIP = "membership.jsonl"
 RECONCILE_SECONDS = 0.5  # how often the world checks the liveliness stream against a liveliness query
 
 
