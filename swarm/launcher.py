@@ -198,7 +198,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        sup.stop_all()
+        # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
+        sup.stop_all(first=world, first_grace=WORLD_EXIT_GRACE)
         write_pids()
         for s, handler in previous.items():
             signal.signal(s, handler)

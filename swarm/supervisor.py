@@ -154,10 +154,19 @@ class Supervisor:
             time.sleep(0.05)
         return not self.alive()
 
-    def stop_all(self, grace: float = GRACE_SECONDS) -> None:
+    def stop_all(self, grace: float = GRACE_SECONDS, first: Child | None = None, first_grace: float = 0.0) -> None:
+        """SIGTERM every child, SIGKILL what is left after `grace`. `first` is stopped alone before the
+        rest and given `first_grace` to exit: the world, so that it ends the tick in hand with every
+        robot still there to act on it and to answer its peers (a robot stopped mid-tick leaves the
+        others' judgements of that tick without its state, and a resumed run would not be the same run)."""
         self.stopping = True
         for c in self.children:
             c.due = None
+        if first is not None and first.proc.poll() is None:
+            signal_group(first.proc, signal.SIGTERM)
+            end = time.monotonic() + first_grace
+            while first.proc.poll() is None and time.monotonic() < end:
+                time.sleep(0.02)
         for c in self.alive():
             signal_group(c.proc, signal.SIGTERM)
         if not self.wait_all(grace):

@@ -122,6 +122,35 @@ def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigte
     assert failing.restarts == [] and failing.due is None  # the pending restart was dropped
 
 
+def test_stop_all_stops_the_first_child_alone_and_waits_for_it(tmp_path):
+    """A Ctrl-C stops the world first: it ends the tick in hand while every robot is still there to act
+    and answer its peers. A robot stopped at the same moment left a resumed run unlike the run."""
+    import time
+
+    sup = Supervisor(tmp_path / "logs", RestartPolicy())
+    done = tmp_path / "world-finished-its-tick"
+    # the "world" takes 0.5 s over its last tick after SIGTERM: long enough that a robot stopped at the
+    # same time would see no file yet, short against the 10 s first grace
+    world = sup.spawn("world", [sys.executable, "-c",
+                                "import pathlib, signal, sys, time\n"
+                                "def end(*_):\n time.sleep(0.5); pathlib.Path(sys.argv[1]).write_text('x'); "
+                                "sys.exit(0)\n"
+                                "signal.signal(signal.SIGTERM, end); print('ready', flush=True); time.sleep(60)",
+                                str(done)])
+    robot = sup.spawn("robot", [sys.executable, "-c",
+                                "import pathlib, signal, sys\n"
+                                "def end(*_):\n print('world done' if pathlib.Path(sys.argv[1]).exists() "
+                                "else 'world busy', flush=True); sys.exit(0)\n"
+                                "signal.signal(signal.SIGTERM, end); print('ready', flush=True); signal.pause()",
+                                str(done)])
+    deadline = time.monotonic() + 30  # the children's interpreters starting on a loaded machine
+    while not all("ready" in c.log.read_text() for c in (world, robot)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sup.stop_all(first=world, first_grace=10.0)
+    assert world.proc.returncode == 0 and robot.proc.returncode == 0
+    assert "world done" in robot.log.read_text()  # the robot was stopped only once the world had left
+
+
 def test_a_child_ends_when_its_supervisor_is_killed(tmp_path):
     """Children live in sessions of their own (a Ctrl-C to the terminal is the supervisor's alone), so
     a SIGKILLed supervisor's group kill cannot reach them: the parent-death signal must."""
