@@ -29,6 +29,8 @@ from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
 WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
+WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
+# close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
 
 
 class LaunchError(RuntimeError):
@@ -199,7 +201,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         interrupted = True
     finally:
         # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
-        sup.stop_all(first=world, first_grace=WORLD_EXIT_GRACE)
+        sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
         write_pids()
         for s, handler in previous.items():
             signal.signal(s, handler)
