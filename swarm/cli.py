@@ -13,8 +13,9 @@ from typing import Any
 from swarm import __version__
 from swarm.argtypes import non_negative_float, positive_float, positive_int, seed, swarm_name
 from swarm.params import ParamsError
-from swarm.persist import StateError
+from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, add_run_arguments, prepare_out, resolve_run
+from swarm.world_files import WORLD_LOCK
 from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
@@ -38,8 +39,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
     scenario, params, steps, out = resolve_run(args)
     prepare_out(out)
     bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
-    summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
-    draw_report(out)
+    with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
+        summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
+        draw_report(out)
     print(summary_line(summary, out))
     return 0
 
@@ -405,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(unknown)}{hint}")
     try:
         return args.func(args)
-    except (UsageError, ScenarioError, ParamsError, ZenohConfigError, StateError) as exc:
+    except (UsageError, ScenarioError, ParamsError, ZenohConfigError, StateError, FolderInUse) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `swarm watch | head`: the reader left; no traceback on the way out

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
+from swarm.persist import hold_folder
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor
-from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK
 
 PARTS = ("all", "world", "robots")
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
@@ -143,6 +144,17 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                           "with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
+    with hold_folder(out, f".run-{part.name}.lock", f"swarm run{'' if only == 'all' else ' --only ' + only}"):
+        if part.runs_world:  # a `swarm sim` or `swarm world` writing here now: clearing would spoil its results
+            with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
+                pass
+        return _run_part(spec, out, swarm, world_flags, progress, part, all_ids, net, policy, resume)
+
+
+def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | None,
+              progress: Callable[[int, int], None] | None, part: Part, all_ids: list[str], net: Network,
+              policy: RestartPolicy, resume: bool) -> dict[str, Any]:
+    only = part.only
     # each part its own: in a folder shared by hosts, a robots part of another seed must not change the world's
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")
     if resume:

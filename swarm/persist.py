@@ -3,19 +3,22 @@
 - `write_atomic` / `save_npz_atomic`: a temporary file, fsynced, renamed over the old one, and the
   folder fsynced (world checkpoints, summaries);
 - `StateSlots`: a state saved often (a robot's brain), in place into two files in turn, each record
-  with its sequence number and checksum: a torn or lost save leaves the other file, one save older.
+  with its sequence number and checksum: a torn or lost save leaves the other file, one save older;
+- `hold_folder`: one writer a folder (a second process saving into it would overwrite the first's).
 """
 
 from __future__ import annotations
 
 import errno
+import fcntl
 import io
 import os
 import struct
 import threading
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO
 
@@ -25,6 +28,41 @@ import numpy as np
 
 class StateError(ValueError):
     """A state file that cannot be read back (missing, torn or of another format)."""
+
+
+class FolderInUse(Exception):
+    """Another live process writes into this folder."""
+
+
+@contextmanager
+def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[None]:
+    """Hold `folder` for this process while the block runs: a second process taking the same lock gets
+    FolderInUse, naming the holder's pid. A flock, so a killed holder (even SIGKILL) frees it at once and
+    a stale lock file means nothing. Where the file system has no locks, the block runs unguarded."""
+    path = Path(folder) / lock_name
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError:  # an unwritable folder: the writes themselves will say so, in their own words
+        yield
+        return
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "not known yet"
+            raise FolderInUse(f"{folder} is in use by another {what} (pid {holder}): two processes writing "
+                              "into one folder would overwrite each other's files") from None
+        except OSError:  # ENOLCK, EOPNOTSUPP: a file system without locks
+            pass
+        else:
+            try:  # the pid is for the message a second process prints; a full disk may refuse it
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            except OSError:
+                pass
+        yield
+    finally:
+        os.close(fd)  # and with it the lock
 
 
 def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:

@@ -16,12 +16,16 @@ import signal
 import sys
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from swarm.argtypes import non_negative_int, positive_float, positive_int, swarm_name
+from swarm.persist import hold_folder
+from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
+from swarm.world_files import WORLD_LOCK
 from swarm.zenoh_transport import tune_runtime
 
 if TYPE_CHECKING:
@@ -84,7 +88,8 @@ def world_main(args: argparse.Namespace) -> int:
     def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
-    summary = asyncio.run(_serve(factory, args))
+    with hold_folder(out, WORLD_LOCK, "world or swarm sim"):
+        summary = asyncio.run(_serve(factory, args))
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]
         print(json.dumps({k: summary.get(k) for k in keys}))
@@ -118,7 +123,9 @@ def robot_main(args: argparse.Namespace) -> int:
         nodes.append(RobotNode(transport, brains, cfg))
         return nodes[-1]
 
-    asyncio.run(_serve(factory, args))
+    held = hold_folder(args.state_dir, ROBOT_LOCK, "robot process") if args.state_dir is not None else nullcontext()
+    with held:
+        asyncio.run(_serve(factory, args))
     if nodes and nodes[0].other_run:
         return RUN_MISMATCH
     if nodes and nodes[0].gave_up:

@@ -16,6 +16,7 @@ from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
+ROBOT_LOCK = ".robot.lock"  # held by the one robot process saving into a state folder
 
 
 def brain_slots(folder: Path) -> StateSlots:

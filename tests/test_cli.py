@@ -232,3 +232,31 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     node.persist()  # a saved brain of another run, and no robot.json
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 0 and "left out 1 robot folders of another run (r01)" in r.stderr
+
+
+@pytest.mark.parametrize("lock, who, commands", [
+    (".robot.lock", "robot process", [["robot", "--id", "r00", "--robots", "5", "--state-dir", "{held}"]]),
+    (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{held}"],
+                                           ["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
+    (".run-all.lock", "swarm run", [["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
+])
+def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who, commands, tmp_path):
+    """Two robot processes with one state folder, or a run started into a folder a run (or a sim) is
+    writing, would overwrite each other's saves and results: the second is refused, naming the pid."""
+    held = tmp_path / "held"
+    held.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
+                               "with hold_folder(sys.argv[1], sys.argv[2], sys.argv[3]):\n"
+                               " print('held', flush=True); time.sleep(120)", str(held), lock, who],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        (held / "summary.json").write_text("{}")  # what the first writer wrote must still be there after
+        for args in commands:
+            r = swarm(*[a.format(held=held) for a in args], timeout=60)
+            assert r.returncode == 2, (args, r.stderr)
+            assert f"is in use by another {who} (pid {holder.pid})" in r.stderr and "Traceback" not in r.stderr
+        assert (held / "summary.json").read_text() == "{}"
+    finally:
+        holder.kill()
+        holder.wait(30)

@@ -1,9 +1,14 @@
 """swarm.persist: the two-file state a robot saves often, and what a cut-short save leaves."""
 
+import os
+import signal
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from swarm.persist import StateError, StateSlots
+from swarm.persist import FolderInUse, StateError, StateSlots, hold_folder
 
 
 def state(k: int) -> dict[str, np.ndarray]:
@@ -152,3 +157,35 @@ def test_a_folder_taken_away_mid_run_is_made_again_by_the_next_save(tmp_path):
         slots.save(state(k))
     assert same(StateSlots(folder, "brain").load(), state(2 + StateSlots.CHECK_EVERY))
     slots.close()
+
+
+def test_a_folder_held_by_one_process_is_refused_to_a_second_until_it_lets_go(tmp_path):
+    with hold_folder(tmp_path, ".x.lock", "robot process"):
+        with pytest.raises(FolderInUse, match=rf"in use by another robot process \(pid {os.getpid()}\)"):
+            with hold_folder(tmp_path, ".x.lock", "robot process"):  # a second open of the file: a second holder
+                pass
+        with hold_folder(tmp_path, ".other.lock", "world"):  # another lock name is another role's
+            pass
+    with hold_folder(tmp_path, ".x.lock", "robot process"):  # let go: free again, though the file stays
+        assert (tmp_path / ".x.lock").exists()
+
+
+def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
+    """A SIGKILLed robot's restart must not find its own folder taken: the kernel drops a flock with
+    the last descriptor, with no stale file to clean up."""
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
+                               "with hold_folder(sys.argv[1], '.x.lock', 'robot process'):\n"
+                               " print('held', flush=True); time.sleep(60)", str(tmp_path)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(FolderInUse, match=rf"pid {holder.pid}\)"):
+            with hold_folder(tmp_path, ".x.lock", "robot process"):
+                pass
+        holder.send_signal(signal.SIGKILL)
+        holder.wait(30)
+        with hold_folder(tmp_path, ".x.lock", "robot process"):
+            pass
+    finally:
+        holder.kill()
+        holder.wait(30)
