@@ -9,6 +9,7 @@ and pictures, each robot its own `robots/<id>/` folder; the world's part merges 
 from __future__ import annotations
 
 import json
+import random
 import shutil
 import signal
 import socket
@@ -33,15 +34,36 @@ WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (i
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
 # close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
 
+FIRST_CHOSEN_PORT = 20000  # free_port draws from here up to the ephemeral range (clear of the usual 7447)
+
 
 class LaunchError(RuntimeError):
     pass
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free now, for a world started a moment later. Drawn below the kernel's ephemeral range:
+    a port the kernel hands out itself (to the robots' `:0` listeners, to every outgoing connection)
+    could be taken in the second before the world binds it; one below is taken only by a bind that
+    names it."""
+    low = _ephemeral_low()
+    rng = random.SystemRandom()
+    for _ in range(64):
+        port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 else 0
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return s.getsockname()[1]
+    raise LaunchError("no free TCP port on 127.0.0.1 for the world; give it one with -l tcp/127.0.0.1:PORT")
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):  # not Linux: the usual IANA range starts here
+        return 49152
 
 
 @dataclass(frozen=True)

@@ -206,3 +206,19 @@ def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run
         assert launcher._supervise_until_done(sup, world, [], tmp_path, None, None) is hung
         # the grace, then SIGTERM (ignored) and SIGKILL after GRACE_SECONDS, and a start-up to spare
         assert world.proc.poll() is not None and time.monotonic() - began < 1.0 + 3.0 + 3.0
+
+
+def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself():
+    """The world binds its port a second after the launcher picked it, while its robots take `:0`
+    ports and open connections: a port from the kernel's own range could be gone by then."""
+    import socket
+    from pathlib import Path
+
+    from swarm.launcher import FIRST_CHOSEN_PORT, free_port
+
+    low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    ports = {free_port() for _ in range(20)}
+    assert all(FIRST_CHOSEN_PORT <= p < low for p in ports) and len(ports) > 1  # drawn, not one fixed port
+    for p in ports:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", p))  # and free
