@@ -241,7 +241,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(summary_line(summary, out / f"seed-{summary['seed']}"), flush=True)
 
     try:
-        agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
+        with hold_folder(out, ".sweep.lock", "swarm sweep"):
+            agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
     for key in ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species"]:

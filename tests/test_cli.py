@@ -239,6 +239,7 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{held}"],
                                            ["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
     (".run-all.lock", "swarm run", [["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
+    (".sweep.lock", "swarm sweep", [["sweep", "--seeds", "1-2", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
 ])
 def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who, commands, tmp_path):
     """Two robot processes with one state folder, or a run started into a folder a run (or a sim) is
