@@ -218,7 +218,8 @@ def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_
     """Ctrl-C in the middle, then `swarm run --resume` with the same flags: the world carries on from
     the checkpoint it wrote when stopped, each robot from its saved brain, and the whole run's trace,
     lineage and metrics equal `swarm sim`'s. --resume refuses a folder of another run, or of none."""
-    args = ["--robots", "5", "--steps", "6000", "--seed", "3", "--quiet"]
+    # 20 robots: a stop that caught a robot mid-tick spoiled the resumed trace in 4 runs of 4 (at 5 robots, one in two)
+    args = ["--robots", "20", "--steps", "3000", "--seed", "7", "--quiet"]
     out = tmp_path / "run"
     subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), check=True, capture_output=True,
                    timeout=SIM)
@@ -227,16 +228,16 @@ def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_
         proc.send_signal(signal.SIGINT)
         assert proc.wait(SHORT) == 130
     first = json.loads((out / "summary.json").read_text())
-    assert first["interrupted"] and 1000 <= first["steps_run"] < 6000
+    assert first["interrupted"] and 1000 <= first["steps_run"] < 3000
     again = subprocess.run(swarm_cmd("run", *args, "--out", str(out), "--resume"), capture_output=True, text=True,
                            timeout=SIM)
     assert again.returncode == 0, again.stderr
     s_run, s_sim = (json.loads((tmp_path / part / "summary.json").read_text()) for part in ("run", "sim"))
-    assert s_run["steps_run"] == 6000 and not s_run["interrupted"] and s_run["world_resumes"] == 1
+    assert s_run["steps_run"] == 3000 and not s_run["interrupted"] and s_run["world_resumes"] == 1
     assert s_run["trace_sha256"] == s_sim["trace_sha256"]
     for name in ("lineage.csv", "metrics.csv"):
         assert (out / name).read_text() == (tmp_path / "sim" / name).read_text(), name
-    other = subprocess.run(swarm_cmd("run", "--robots", "5", "--steps", "6000", "--seed", "4", "--out", str(out),
+    other = subprocess.run(swarm_cmd("run", "--robots", "20", "--steps", "3000", "--seed", "4", "--out", str(out),
                                      "--resume"), capture_output=True, text=True, timeout=SHORT)
     assert other.returncode == 2 and "holds another run" in other.stderr and "Traceback" not in other.stderr
     none = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "empty"), "--resume"), capture_output=True,
