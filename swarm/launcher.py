@@ -9,6 +9,7 @@ and pictures, each robot its own `robots/<id>/` folder; the world's part merges 
 from __future__ import annotations
 
 import json
+import os
 import random
 import shutil
 import signal
@@ -16,14 +17,15 @@ import socket
 import sys
 import time
 from collections.abc import Callable
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.persist import hold_folder
+from swarm.persist import HELD_LOCK_ENV, hold_folder
 from swarm.recorder import clear_results, write_json_atomic
-from swarm.robot_files import BRAIN_FILES
+from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK
@@ -166,16 +168,28 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
                           "with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
     policy = policy or RestartPolicy()
     out.mkdir(parents=True, exist_ok=True)
-    with hold_folder(out, f".run-{part.name}.lock", f"swarm run{'' if only == 'all' else ' --only ' + only}"):
-        if part.runs_world:  # a `swarm sim` or `swarm world` writing here now: clearing would spoil its results
-            with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
-                pass
-        return _run_part(spec, out, swarm, world_flags, progress, part, all_ids, net, policy, resume)
+    what = f"swarm run{'' if only == 'all' else ' --only ' + only}"
+    with ExitStack() as held:
+        # before anything is cleared, and to the end of the merge: the world's lock and each robot's are
+        # taken here and handed to the children (a restart too), so no other writer gets in between
+        held.enter_context(hold_folder(out, f".run-{part.name}.lock", what))
+        locks = {"world": held.enter_context(hold_folder(out, WORLD_LOCK, what))} if part.runs_world else {}
+        for rid in part.ids:
+            (out / "robots" / rid).mkdir(parents=True, exist_ok=True)
+            locks[rid] = held.enter_context(hold_folder(out / "robots" / rid, ROBOT_LOCK, what))
+        return _run_part(spec, out, swarm, world_flags, progress, part, all_ids, net, policy, resume, locks)
+
+
+def _handing_over(fd: int | None) -> dict[str, Any]:
+    """spawn() arguments that give a child the lock its parent holds for it."""
+    if fd is None:
+        return {}
+    return {"env": {**os.environ, HELD_LOCK_ENV: str(fd)}, "pass_fds": (fd,)}
 
 
 def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | None,
               progress: Callable[[int, int], None] | None, part: Part, all_ids: list[str], net: Network,
-              policy: RestartPolicy, resume: bool) -> dict[str, Any]:
+              policy: RestartPolicy, resume: bool, locks: dict[str, int | None]) -> dict[str, Any]:
     only = part.only
     # each part its own: in a folder shared by hosts, a robots part of another seed must not change the world's
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")
@@ -217,11 +231,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
                                "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
-            world = sup.spawn("world", argv + first, argv + ["--resume"])
+            world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid))
-            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"]))
+            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
         world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
@@ -234,6 +248,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        for s in previous:  # a second Ctrl-C must not cut the stop short and leave robots running
+            signal.signal(s, signal.SIG_IGN)
         # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
         sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
         write_pids()

@@ -34,35 +34,68 @@ class FolderInUse(Exception):
     """Another live process writes into this folder."""
 
 
+HELD_LOCK_ENV = "SWARM_HELD_LOCK_FD"  # a lock a parent holds for this child (`swarm run` for its world, its robots)
+
+
 @contextmanager
-def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[None]:
+def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[int | None]:
     """Hold `folder` for this process while the block runs: a second process taking the same lock gets
-    FolderInUse, naming the holder's pid. A flock, so a killed holder (even SIGKILL) frees it at once and
-    a stale lock file means nothing. Where the file system has no locks, the block runs unguarded."""
+    FolderInUse, naming the holder (`what`) and its pid. A flock, so a killed holder (even SIGKILL) frees
+    it at once and a stale lock file means nothing. Yields the locked descriptor, for a parent to hand
+    to a child (HELD_LOCK_ENV, pass_fds): the child then holds the same lock, and the folder has no
+    writer-free moment between the parent's checks and the child's start, or after the child exits.
+    Where the file system has no locks, the block runs unguarded (and yields None)."""
     path = Path(folder) / lock_name
+    inherited = _inherited_lock(path)
+    if inherited is not None:
+        _mark_holder(inherited, what)  # the process a second writer's message should name is this one
+        yield inherited  # the parent's lock, shared: it is not ours to let go
+        return
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
     except OSError:  # an unwritable folder: the writes themselves will say so, in their own words
-        yield
+        yield None
         return
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "not known yet"
-            raise FolderInUse(f"{folder} is in use by another {what} (pid {holder}): two processes writing "
-                              "into one folder would overwrite each other's files") from None
+            pid, _, holder = os.pread(fd, 200, 0).decode(errors="replace").strip().partition(" ")
+            raise FolderInUse(f"{folder} is in use by another {holder or what} (pid {pid or 'not known yet'}): "
+                              "two processes writing into one folder would overwrite each other's files") from None
         except OSError:  # ENOLCK, EOPNOTSUPP: a file system without locks
-            pass
-        else:
-            try:  # the pid is for the message a second process prints; a full disk may refuse it
-                os.ftruncate(fd, 0)
-                os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-            except OSError:
-                pass
-        yield
+            yield None
+            return
+        _mark_holder(fd, what)
+        yield fd
     finally:
         os.close(fd)  # and with it the lock
+
+
+def _mark_holder(fd: int, what: str) -> None:
+    """Who holds the lock, for the message a second process prints; a full disk may refuse it."""
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {what}\n".encode(), 0)
+    except OSError:
+        pass
+
+
+def _inherited_lock(path: Path) -> int | None:
+    """The descriptor HELD_LOCK_ENV names, if it is this very lock file (same device and inode)."""
+    raw = os.environ.get(HELD_LOCK_ENV, "")
+    try:
+        fd = int(raw)
+        held, want = os.fstat(fd), os.stat(path)
+    except (ValueError, OSError):
+        return None
+    if (held.st_dev, held.st_ino) != (want.st_dev, want.st_ino):
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # the parent's lock: taken at once, it is the same one
+    except OSError:
+        return None
+    return fd
 
 
 def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:

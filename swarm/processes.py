@@ -88,7 +88,7 @@ def world_main(args: argparse.Namespace) -> int:
     def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
-    with hold_folder(out, WORLD_LOCK, "world or swarm sim"):
+    with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
         summary = asyncio.run(_serve(factory, args))
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]

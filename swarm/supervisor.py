@@ -53,7 +53,7 @@ class RestartPolicy:
     backoff_max: float = 4.0
     # exit statuses no restart can help: 4, a robot started for another run than its world's
     # (swarm.robot_service.RUN_MISMATCH); marked dead at once instead of failing max_restarts times
-    final_statuses: frozenset[int] = frozenset({4})
+    final_statuses: frozenset[int] = frozenset({2, 4})  # 2: a usage error (a folder in use); 4: another run
 
     @classmethod
     def never(cls) -> RestartPolicy:
@@ -73,6 +73,7 @@ class Child:
     due: float | None = None  # when a pending restart is due
     dead: bool = False  # past its restart budget
     env: dict[str, str] | None = None
+    pass_fds: tuple[int, ...] = ()  # descriptors the child inherits, at every restart (a lock held for it)
 
     @property
     def done(self) -> bool:
@@ -91,19 +92,21 @@ class Supervisor:
     stopping: bool = False
 
     def spawn(self, name: str, argv: list[str], resume_argv: list[str] | None = None,
-              env: dict[str, str] | None = None) -> Child:
+              env: dict[str, str] | None = None, pass_fds: tuple[int, ...] = ()) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
-        child = Child(name, argv, resume_argv or argv, log, self._popen(argv, log, "wb", env), env=env)
+        child = Child(name, argv, resume_argv or argv, log, self._popen(argv, log, "wb", env, pass_fds), env=env,
+                      pass_fds=pass_fds)
         self.children.append(child)
         self._changed()
         return child
 
     @staticmethod
-    def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None) -> subprocess.Popen:
+    def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None,
+               pass_fds: tuple[int, ...] = ()) -> subprocess.Popen:
         with open(log, mode) as fh:
             return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, preexec_fn=_die_with_parent, env=env)
+                                    start_new_session=True, preexec_fn=_die_with_parent, env=env, pass_fds=pass_fds)
 
     def _changed(self) -> None:
         if self.on_change is not None:
@@ -134,7 +137,7 @@ class Supervisor:
                         fh.write(f"\n--- supervisor: restart {len(c.restarts) + 1} after status {code}\n".encode())
                 except OSError:
                     pass
-                c.proc = self._popen(c.resume_argv, c.log, "ab", c.env)
+                c.proc = self._popen(c.resume_argv, c.log, "ab", c.env, c.pass_fds)
                 c.restarts.append(now)
                 c.due = None
                 self.events.append({"t": time.time(), "child": c.name, "event": "restarted", "pid": c.proc.pid})

@@ -234,30 +234,39 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     assert r.returncode == 0 and "left out 1 robot folders of another run (r01)" in r.stderr
 
 
+RUN_5 = ["run", "--robots", "5", "--steps", "10", "--out", "{out}"]
+
+
 @pytest.mark.parametrize("lock, who, commands", [
-    (".robot.lock", "robot process", [["robot", "--id", "r00", "--robots", "5", "--state-dir", "{held}"]]),
-    (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{held}"],
-                                           ["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
-    (".run-all.lock", "swarm run", [["run", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
-    (".sweep.lock", "swarm sweep", [["sweep", "--seeds", "1-2", "--robots", "5", "--steps", "10", "--out", "{held}"]]),
+    (".robot.lock", "robot process", [["robot", "--id", "r00", "--robots", "5", "--state-dir", "{out}"]]),
+    # a run whose robot r00 is alive: another run into the folder would clear that robot's saves
+    ("robots/r00/.robot.lock", "robot process", [RUN_5, ["run", "--only", "robots", "-e", "tcp/127.0.0.1:1",
+                                                          "--robots", "5", "--steps", "10", "--out", "{out}"]]),
+    (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{out}"], RUN_5]),
+    (".run-all.lock", "swarm run", [RUN_5]),
+    (".sweep.lock", "swarm sweep", [["sweep", "--seeds", "1-2", "--robots", "5", "--steps", "10", "--out", "{out}"]]),
 ])
 def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who, commands, tmp_path):
     """Two robot processes with one state folder, or a run started into a folder a run (or a sim) is
-    writing, would overwrite each other's saves and results: the second is refused, naming the pid."""
-    held = tmp_path / "held"
-    held.mkdir()
+    writing, would overwrite each other's saves and results: the second is refused, naming the pid,
+    before it clears or writes anything."""
+    out = tmp_path / "held"
+    held = (out / lock).parent
+    held.mkdir(parents=True)
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
                                "with hold_folder(sys.argv[1], sys.argv[2], sys.argv[3]):\n"
-                               " print('held', flush=True); time.sleep(120)", str(held), lock, who],
+                               " print('held', flush=True); time.sleep(120)", str(held), Path(lock).name, who],
                               stdout=subprocess.PIPE, text=True)
     try:
         assert holder.stdout.readline().strip() == "held"
-        (held / "summary.json").write_text("{}")  # what the first writer wrote must still be there after
+        # what the first writer wrote (results, or a robot's rows) must still be there after
+        for name in ("summary.json", "status.jsonl"):
+            (held / name).write_text("{}")
         for args in commands:
-            r = swarm(*[a.format(held=held) for a in args], timeout=60)
+            r = swarm(*[a.format(out=out) for a in args], timeout=60)
             assert r.returncode == 2, (args, r.stderr)
             assert f"is in use by another {who} (pid {holder.pid})" in r.stderr and "Traceback" not in r.stderr
-        assert (held / "summary.json").read_text() == "{}"
+        assert all((held / name).read_text() == "{}" for name in ("summary.json", "status.jsonl"))
     finally:
         holder.kill()
         holder.wait(30)

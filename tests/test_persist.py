@@ -189,3 +189,28 @@ def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
     finally:
         holder.kill()
         holder.wait(30)
+
+
+def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refused(tmp_path):
+    """`swarm run` holds its world's and robots' locks from before it clears anything to its merge,
+    and hands each child its own: the child's hold_folder takes the same lock, a stranger's does not."""
+    from swarm.persist import HELD_LOCK_ENV
+
+    take = ("import sys; from swarm.persist import FolderInUse, hold_folder\n"
+            "try:\n"
+            " with hold_folder(sys.argv[1], '.x.lock', 'robot process'): print('took it')\n"
+            "except FolderInUse as e: print(e)")
+    with hold_folder(tmp_path, ".x.lock", "swarm run") as fd:
+        assert fd is not None
+        child = subprocess.run([sys.executable, "-c", take, str(tmp_path)], capture_output=True, text=True,
+                               env={**os.environ, HELD_LOCK_ENV: str(fd)}, pass_fds=(fd,), timeout=60)
+        stranger = subprocess.run([sys.executable, "-c", take, str(tmp_path)], capture_output=True, text=True,
+                                  timeout=60)
+        assert child.stdout.strip() == "took it", child.stderr
+        # the child wrote itself in as the holder while it held the lock; the parent still holds it
+        assert "in use by another robot process" in stranger.stdout
+        with pytest.raises(FolderInUse):
+            with hold_folder(tmp_path, ".x.lock", "robot process"):
+                pass
+    with hold_folder(tmp_path, ".x.lock", "robot process"):  # let go by both: free
+        pass
