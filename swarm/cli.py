@@ -104,7 +104,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
                             policy=policy, progress=lambda done, total: bar(done, total, {}), resume=args.resume)
     except LaunchError as exc:
-        raise UsageError(str(exc)) from None
+        print(f"swarm: error: {exc}", file=sys.stderr)
+        return exc.status
     if args.only == "robots":
         which = args.ids if ids else f"all {spec.robots}"
         print(f"robots {which}: restarts={summary['restarts']} dead={summary['dead']} "

@@ -40,7 +40,11 @@ FIRST_CHOSEN_PORT = 20000  # free_port draws from here up to the ephemeral range
 
 
 class LaunchError(RuntimeError):
-    pass
+    """A run that cannot start or go on; `status` is the exit status `swarm run` gives for it."""
+
+    def __init__(self, message: str, status: int = 2) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 def free_port() -> int:
@@ -240,7 +244,9 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         write_pids()
         world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
         if world is not None and world.proc.returncode != 0 and not world_hung:
-            raise LaunchError(f"the world exited with status {world.proc.returncode}; see {world.log}")
+            # the world's own one-line error says why (a full disk, say), and its status is the run's
+            raise LaunchError(f"the world exited with status {world.proc.returncode}{_last_error(world.log)}; "
+                              f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
             sup.wait_all(5.0)
         elif only == "world":
@@ -289,6 +295,16 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
     if held != spec.run_id:
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
                           f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
+
+
+def _last_error(log: Path) -> str:
+    """': <what>' from a child's last `swarm: error: <what>` line, or nothing."""
+    try:
+        lines = log.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    last = lines[-1] if lines else ""
+    return f": {last.removeprefix('swarm: error: ')}" if last.startswith("swarm: error: ") else ""
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:
