@@ -248,7 +248,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             raise LaunchError(f"the world exited with status {world.proc.returncode}{_last_error(world.log)}; "
                               f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
-            sup.wait_all(5.0)
+            sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
         elif only == "world":
             _wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
     except KeyboardInterrupt:

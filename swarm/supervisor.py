@@ -53,7 +53,9 @@ class RestartPolicy:
     backoff_max: float = 4.0
     # exit statuses no restart can help: 4, a robot started for another run than its world's
     # (swarm.robot_service.RUN_MISMATCH); marked dead at once instead of failing max_restarts times
-    final_statuses: frozenset[int] = frozenset({2, 4})  # 2: a usage error (a folder in use); 4: another run
+    # 4: another run's robot. Not 2: it is also a robot that could not reach its router yet (a Zenoh
+    # session that cannot connect), which the next try fixes
+    final_statuses: frozenset[int] = frozenset({4})
 
     @classmethod
     def never(cls) -> RestartPolicy:
@@ -151,11 +153,14 @@ class Supervisor:
     def alive(self) -> list[Child]:
         return [c for c in self.children if c.proc.poll() is None]
 
-    def wait_all(self, timeout: float) -> bool:
+    def wait_all(self, timeout: float, among: list[Child] | None = None) -> bool:
+        """Wait until every child (or every one of `among`) has exited, at most `timeout` seconds."""
         end = time.monotonic() + timeout
-        while self.alive() and time.monotonic() < end:
+        waiting = lambda: [c for c in (among if among is not None else self.children)  # noqa: E731
+                           if c.proc.poll() is None]
+        while waiting() and time.monotonic() < end:
             time.sleep(0.05)
-        return not self.alive()
+        return not waiting()
 
     def stop_all(self, grace: float = GRACE_SECONDS, first: Child | None = None, first_grace: float = 0.0) -> None:
         """SIGTERM every child, SIGKILL what is left after `grace`. `first` is stopped alone before the

@@ -222,3 +222,31 @@ def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself():
     for p in ports:
         with socket.socket() as s:
             s.bind(("127.0.0.1", p))  # and free
+
+
+def test_status_2_is_restarted_since_a_robot_may_have_tried_its_router_too_early(tmp_path):
+    """Exit 2 is also "cannot open a Zenoh session": robots started a moment before the router listens
+    exit so, and the next try joins. Made final once, two robots of a --router run stayed dead and
+    the world waited its whole start timeout for them."""
+    sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
+    child = sup.spawn("r00", [sys.executable, "-c", "raise SystemExit(2)"])
+    try:
+        _supervise(sup, POLL_SECONDS)
+    finally:
+        sup.stop_all()
+    assert len(child.restarts) == 2 and child.exits[:2] == [2, 2]
+
+
+def test_wait_all_among_some_children_does_not_wait_for_the_others(tmp_path):
+    """At a run's end the launcher waits for its robots to leave, not for the router, which never does."""
+    import time
+
+    sup = Supervisor(tmp_path / "logs", RestartPolicy())
+    quick = sup.spawn("r00", [sys.executable, "-c", "pass"])
+    router = sup.spawn("router", [sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        t0 = time.monotonic()
+        assert sup.wait_all(30.0, among=[quick]) and time.monotonic() - t0 < 20  # the interpreter's start
+        assert router.proc.poll() is None
+    finally:
+        sup.stop_all()
