@@ -15,7 +15,7 @@ from swarm.argtypes import non_negative_float, positive_float, positive_int, see
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, add_run_arguments, prepare_out, resolve_run
-from swarm.world_files import WORLD_LOCK
+from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
@@ -39,7 +39,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     scenario, params, steps, out = resolve_run(args)
     prepare_out(out)
     bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
-    with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
+    with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
         summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
         draw_report(out)
     print(summary_line(summary, out))

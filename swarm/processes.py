@@ -25,7 +25,7 @@ from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
-from swarm.world_files import WORLD_LOCK
+from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_transport import tune_runtime
 
 if TYPE_CHECKING:
@@ -88,7 +88,7 @@ def world_main(args: argparse.Namespace) -> int:
     def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
-    with hold_folder(out, WORLD_LOCK, "swarm sim or world"):
+    with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
         summary = asyncio.run(_serve(factory, args))
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]

@@ -52,9 +52,8 @@ class RestartPolicy:
     backoff: float = 0.2  # seconds before the first restart: a killed robot is back well within 5 s
     backoff_max: float = 4.0
     # exit statuses no restart can help: 4, a robot started for another run than its world's
-    # (swarm.robot_service.RUN_MISMATCH); marked dead at once instead of failing max_restarts times
-    # 4: another run's robot. Not 2: it is also a robot that could not reach its router yet (a Zenoh
-    # session that cannot connect), which the next try fixes
+    # (swarm.robot_service.RUN_MISMATCH); marked dead at once instead of failing max_restarts times.
+    # Not 2: it is also a robot that could not reach its router yet, which the next try fixes
     final_statuses: frozenset[int] = frozenset({4})
 
     @classmethod
@@ -156,11 +155,10 @@ class Supervisor:
     def wait_all(self, timeout: float, among: list[Child] | None = None) -> bool:
         """Wait until every child (or every one of `among`) has exited, at most `timeout` seconds."""
         end = time.monotonic() + timeout
-        waiting = lambda: [c for c in (among if among is not None else self.children)  # noqa: E731
-                           if c.proc.poll() is None]
-        while waiting() and time.monotonic() < end:
+        pool = self.children if among is None else among
+        while any(c.proc.poll() is None for c in pool) and time.monotonic() < end:
             time.sleep(0.05)
-        return not waiting()
+        return all(c.proc.poll() is not None for c in pool)
 
     def stop_all(self, grace: float = GRACE_SECONDS, first: Child | None = None, first_grace: float = 0.0) -> None:
         """SIGTERM every child, SIGKILL what is left after `grace`. `first` is stopped alone before the
@@ -172,9 +170,7 @@ class Supervisor:
             c.due = None
         if first is not None and first.proc.poll() is None:
             signal_group(first.proc, signal.SIGTERM)
-            end = time.monotonic() + first_grace
-            while first.proc.poll() is None and time.monotonic() < end:
-                time.sleep(0.02)
+            self.wait_all(first_grace, among=[first])
         for c in self.alive():
             signal_group(c.proc, signal.SIGTERM)
         if not self.wait_all(grace):
