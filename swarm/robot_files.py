@@ -91,8 +91,11 @@ class RobotFiles:
         status = self.status(final)
         try:
             self.t.put(self.keys.observe_robot(self.rid), wire.encode_status(status))
-        except Exception:  # a status is a best-effort report: the row below is what is kept
-            pass
+        except Exception as exc:  # a status is a best-effort report: the row below is what is kept
+            self.counters["status_puts_failed"] += 1
+            if self.counters["status_puts_failed"] == 1:  # said once: a closed session fails every later put too
+                print(f"{self.rid}: could not publish its status ({type(exc).__name__}: {exc}); "
+                      "its status rows are still written", file=sys.stderr, flush=True)
         self._append_status(status)
 
     def _append_status(self, s: wire.Status, resumed: bool = False) -> None:

@@ -236,3 +236,20 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
     summary = asyncio.run(go())
     assert summary["world_counters"]["tokens_unknown_robot"] == 1
     assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
+
+
+def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(clean, tmp_path, capsys):
+    """A status is best-effort on the wire, but its failure is not silent, and the row is still kept."""
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+
+    def refuse(key: str, payload: bytes) -> None:
+        raise RuntimeError("session closed")
+
+    node.t.put = refuse
+    node.publish_status()
+    node.publish_status(final=True)
+    rows = (tmp_path / "status.jsonl").read_text().splitlines()
+    said = [line for line in capsys.readouterr().err.splitlines() if "could not publish its status" in line]
+    assert len(rows) == 2 and node.counters["status_puts_failed"] == 2
+    assert len(said) == 1 and "RuntimeError: session closed" in said[0]
