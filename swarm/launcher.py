@@ -31,6 +31,7 @@ from swarm.supervisor import Child, RestartPolicy, Supervisor
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK
 
 PARTS = ("all", "world", "robots")
+ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
 WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
@@ -230,8 +231,9 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     world_hung = False  # the world wrote its results but did not exit, and was stopped
     try:
         if net.router:
-            sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
-                                            *net.zenoh_flags, *net.identity("router")))
+            router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
+                                                     *net.zenoh_flags, *net.identity("router")))
+            _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
                                "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
@@ -295,6 +297,33 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
     if held != spec.run_id:
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
                           f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
+
+
+def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:
+    """Until a TCP connection to one of `endpoints` (tcp/ or tls/, host:port) is accepted. A router that
+    exits first is an error; one that is slow is left to its clients' restarts."""
+    addresses = [a for a in map(_tcp_address, endpoints) if a is not None]
+    end = time.monotonic() + timeout
+    while addresses and time.monotonic() < end:
+        if child.proc.poll() is not None:
+            raise LaunchError(f"the {child.name} exited with status {child.proc.returncode} before it listened"
+                              f"{_last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
+        for host, port in addresses:
+            try:
+                socket.create_connection((host, port), timeout=0.2).close()
+                return
+            except OSError:
+                pass
+        time.sleep(0.02)
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """('host', port) of a tcp/ or tls/ endpoint (`tcp/[::1]:7447#iface=lo` too), else None."""
+    scheme, _, rest = endpoint.partition("/")
+    host, _, port = rest.split("#")[0].split("?")[0].rpartition(":")
+    if scheme not in ("tcp", "tls") or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
 
 
 def _last_error(log: Path) -> str:

@@ -250,3 +250,32 @@ def test_wait_all_among_some_children_does_not_wait_for_the_others(tmp_path):
         assert router.proc.poll() is None
     finally:
         sup.stop_all()
+
+
+def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_first_is_an_error(tmp_path):
+    """Clients started before their router listens cannot open a session and exit 2 (restarted, but
+    noise in the logs); the launcher waits for the router's port instead, and names a router that fails."""
+    import socket
+
+    import pytest
+
+    from swarm.launcher import LaunchError, _tcp_address, _wait_listening, free_port
+
+    assert _tcp_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert _tcp_address("tls/[::1]:7447#iface=lo") == ("::1", 7447)
+    assert _tcp_address("udp/127.0.0.1:7447") is None and _tcp_address("tcp/host") is None
+    port = free_port()
+    sup = Supervisor(tmp_path / "logs", RestartPolicy())
+    late = sup.spawn("router", [sys.executable, "-c",  # listens 0.5 s after it starts: long past a first try
+                                "import socket, time; time.sleep(0.5); s = socket.socket(); "
+                                f"s.bind(('127.0.0.1', {port})); s.listen(); time.sleep(60)"])
+    failing = sup.spawn("router2", [sys.executable, "-c",
+                                    "print('swarm: error: cannot listen on tcp/127.0.0.1:1: in use'); "
+                                    "raise SystemExit(1)"])
+    try:
+        _wait_listening(late, (f"tcp/127.0.0.1:{port}",), 30.0)  # 30: the interpreter's start on a busy host
+        socket.create_connection(("127.0.0.1", port), timeout=1).close()
+        with pytest.raises(LaunchError, match="router2 exited with status 1 before it listened: cannot listen"):
+            _wait_listening(failing, ("tcp/127.0.0.1:1",), 30.0)
+    finally:
+        sup.stop_all()
