@@ -48,7 +48,7 @@ def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[int | None]
     path = Path(folder) / lock_name
     inherited = _inherited_lock(path)
     if inherited is not None:
-        _mark_holder(inherited, what)  # the process a second writer's message should name is this one
+        _mark_holder(inherited, what, os.getppid())  # the process a second writer's message should name
         yield inherited  # the parent's lock, shared: it is not ours to let go
         return
     try:
@@ -60,9 +60,8 @@ def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[int | None]
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            pid, _, holder = os.pread(fd, 200, 0).decode(errors="replace").strip().partition(" ")
-            raise FolderInUse(f"{folder} is in use by another {holder or what} (pid {pid or 'not known yet'}): "
-                              "two processes writing into one folder would overwrite each other's files") from None
+            raise FolderInUse(f"{folder} is in use by {_holder(os.pread(fd, 200, 0), what)}: two processes "
+                              "writing into one folder would overwrite each other's files") from None
         except OSError:  # ENOLCK, EOPNOTSUPP: a file system without locks
             yield None
             return
@@ -72,13 +71,35 @@ def hold_folder(folder: Path, lock_name: str, what: str) -> Iterator[int | None]
         os.close(fd)  # and with it the lock
 
 
-def _mark_holder(fd: int, what: str) -> None:
-    """Who holds the lock, for the message a second process prints; a full disk may refuse it."""
+def _mark_holder(fd: int, what: str, parent: int | None = None) -> None:
+    """Who holds the lock, for the message a second process prints: "PID WHAT", and the pid of the parent
+    that handed it the lock on a second line. A full disk may refuse it."""
     try:
         os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()} {what}\n".encode(), 0)
+        os.pwrite(fd, f"{os.getpid()} {what}\n{parent or ''}".encode(), 0)
     except OSError:
         pass
+
+
+def _holder(line: bytes, what: str) -> str:
+    """'another robot process (pid N)', from a lock file's holder line. A child that was handed its lock
+    and has exited leaves the lock with its parent (a `swarm run` between two restarts): name the parent."""
+    first, _, parent = line.decode(errors="replace").partition("\n")
+    pid, _, holder = first.strip().partition(" ")
+    holder, parent = holder or what, parent.strip()
+    if parent.isdigit() and pid.isdigit() and not _alive(int(pid)):
+        return f"pid {parent}, which started its {holder} (pid {pid}, exited) and holds the folder for it"
+    return f"another {holder} (pid {pid or 'not known yet'}{f', started by pid {parent}' if parent else ''})"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's: alive
+        pass
+    return True
 
 
 def _inherited_lock(path: Path) -> int | None:

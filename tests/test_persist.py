@@ -196,9 +196,9 @@ def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refuse
     and hands each child its own: the child's hold_folder takes the same lock, a stranger's does not."""
     from swarm.persist import HELD_LOCK_ENV
 
-    take = ("import sys; from swarm.persist import FolderInUse, hold_folder\n"
+    take = ("import os, sys; from swarm.persist import FolderInUse, hold_folder\n"
             "try:\n"
-            " with hold_folder(sys.argv[1], '.x.lock', 'robot process'): print('took it')\n"
+            " with hold_folder(sys.argv[1], '.x.lock', 'robot process'): print('took it', os.getpid())\n"
             "except FolderInUse as e: print(e)")
     with hold_folder(tmp_path, ".x.lock", "swarm run") as fd:
         assert fd is not None
@@ -206,9 +206,11 @@ def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refuse
                                env={**os.environ, HELD_LOCK_ENV: str(fd)}, pass_fds=(fd,), timeout=60)
         stranger = subprocess.run([sys.executable, "-c", take, str(tmp_path)], capture_output=True, text=True,
                                   timeout=60)
-        assert child.stdout.strip() == "took it", child.stderr
-        # the child wrote itself in as the holder while it held the lock; the parent still holds it
-        assert "in use by another robot process" in stranger.stdout
+        said, child_pid = child.stdout.split()[:2], child.stdout.split()[-1]
+        assert said == ["took", "it"], child.stderr
+        # the child wrote itself in as the holder and exited; the parent still holds the lock, and is named
+        assert f"in use by pid {os.getpid()}, which started its robot process (pid {child_pid}, exited)" \
+            in stranger.stdout, stranger.stdout
         with pytest.raises(FolderInUse):
             with hold_folder(tmp_path, ".x.lock", "robot process"):
                 pass
