@@ -89,7 +89,17 @@ def _holder(line: bytes, what: str) -> str:
     holder, parent = holder or what, parent.strip()
     if parent.isdigit() and pid.isdigit() and not _alive(int(pid)):
         return f"pid {parent}, which started its {holder} (pid {pid}, exited) and holds the folder for it"
-    return f"another {holder} (pid {pid or 'not known yet'}{f', started by pid {parent}' if parent else ''})"
+    paused = pid.isdigit() and _paused(int(pid))
+    return (f"another {holder} (pid {pid or 'not known yet'}{f', started by pid {parent}' if parent else ''}"
+            f"{f', paused by a signal: kill -CONT {pid} lets it go on, or kill -9 {pid} ends it' if paused else ''})")
+
+
+def _paused(pid: int) -> bool:
+    """A stopped process (SIGSTOP, Ctrl-Z): say so, or the refusal looks like a hung writer. Linux only."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()[0] == "T"
+    except (OSError, IndexError):
+        return False
 
 
 def _alive(pid: int) -> bool:

@@ -4,6 +4,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -180,6 +182,14 @@ def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(FolderInUse, match=rf"pid {holder.pid}\)"):
+            with hold_folder(tmp_path, ".x.lock", "robot process"):
+                pass
+        holder.send_signal(signal.SIGSTOP)  # a paused leftover (of a SIGKILLed swarm run, say) is named so
+        deadline = time.monotonic() + 30
+        while Path(f"/proc/{holder.pid}/stat").read_text().rpartition(")")[2].split()[0] != "T":
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        with pytest.raises(FolderInUse, match=rf"pid {holder.pid}, paused by a signal: kill -CONT {holder.pid}"):
             with hold_folder(tmp_path, ".x.lock", "robot process"):
                 pass
         holder.send_signal(signal.SIGKILL)
