@@ -28,16 +28,26 @@ TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivale
               "steady_dirt_vacuum_per_cell", "recovery_steps", "steps_per_second", "trace_sha256"]
 
 
+# A sweep makes a folder per seed; 100,000 is far past any real sweep, and a typo such as 1-100000000
+# would otherwise hang building the list (and its Counter) before the first seed starts.
+MAX_SEEDS = 100_000
+
+
 def parse_seeds(text: str) -> list[int]:
-    """'1-10', '3,5,7' or '1-3,9'."""
+    """'1-10', '3,5,7' or '1-3,9'. Each range's size is checked before it is expanded, so an
+    unbounded one is refused at once instead of filling memory."""
     seeds: list[int] = []
     for part in text.split(","):
         lo, sep, hi = part.strip().partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
+        if not (lo.isascii() and lo.isdigit()) or (sep and not (hi.isascii() and hi.isdigit())):
             raise ValueError(f"bad seed list {text!r}: use forms like 1-10 or 1,2,5")
-        seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
-    if not seeds:
-        raise ValueError("no seeds given")
+        first, last = int(lo), int(hi) if sep else int(lo)
+        if last < first:
+            raise ValueError(f"--seeds {part.strip()}: a range goes from low to high ({last}-{first})")
+        if len(seeds) + last - first + 1 > MAX_SEEDS:
+            raise ValueError(f"--seeds {text}: more than {MAX_SEEDS:,} seeds (a folder each); "
+                             "sweep fewer at a time")
+        seeds.extend(range(first, last + 1))
     if twice := sorted(s for s, n in Counter(seeds).items() if n > 1):
         raise ValueError(f"seed {twice[0]} is given twice in {text!r}: two runs of it would share one folder")
     return seeds
@@ -152,8 +162,8 @@ def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: l
     other = []
     for d in sorted(out.glob("seed-*")):
         number = d.name.removeprefix("seed-")
-        if not (d.is_dir() and number.isascii() and number.isdigit()) or int(number) in seeds:
-            continue
+        if not (d.is_dir() and number.isascii() and number.isdigit()):
+            continue  # a seed folder is judged whether in `seeds` or not: rerunning it would delete another's results
         try:
             config = json.loads((d / "config.json").read_text())
         except (OSError, ValueError):

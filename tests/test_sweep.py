@@ -99,6 +99,27 @@ def test_seed_lists():
         parse_seeds("3-")
     with pytest.raises(ValueError, match="seed 2 is given twice"):
         parse_seeds("1-3,2")
+    with pytest.raises(ValueError, match=r"--seeds 5-1: a range goes from low to high \(1-5\)"):
+        parse_seeds("1,5-1")
+
+
+def test_an_unbounded_seed_range_is_refused_before_it_is_expanded():
+    """1-10**12 would fill memory if expanded first: refused at once, also when only the sum is too many."""
+    from swarm.sweep import MAX_SEEDS
+
+    assert len(parse_seeds(f"1-{MAX_SEEDS}")) == MAX_SEEDS
+    with pytest.raises(ValueError, match="more than 100,000 seeds"):
+        parse_seeds(f"1-{10**12}")
+    with pytest.raises(ValueError, match="more than 100,000 seeds"):
+        parse_seeds(f"1-{MAX_SEEDS // 2},{MAX_SEEDS}-{2 * MAX_SEEDS}")
+
+
+def test_the_cli_refuses_bad_seed_lists_in_one_line():
+    for seeds, reason in [("1-100000000", "more than 100,000 seeds"), ("5-1", "a range goes from low to high")]:
+        r = subprocess.run(swarm_cmd("sweep", "--seeds", seeds, "--out", "/nonexistent/sweep", "--quiet"),
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and r.stderr.startswith("swarm: error: ") and reason in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
 def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
@@ -124,6 +145,23 @@ def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
     assert (out / "seed-1" / "trace.npy").exists() and not (out / "seed-4").exists()
     sweep(scenario, BrainParams(), [2], 30, out, jobs=1)  # seed 2 again: its old results go first
     assert (out / "seed-2" / "marker").exists() and np.load(out / "seed-2" / "trace.npy").size == 30
+
+
+def test_a_sweep_of_the_same_seeds_in_another_configuration_is_refused_with_nothing_deleted(tmp_path):
+    """Seeds in the new list are judged too: a rerun of seeds 1-2 at other steps would replace them."""
+    from swarm.params import BrainParams
+    from swarm.sweep import SweepError, sweep
+    from worldsim.scenario import load_scenario
+
+    scenario = load_scenario("clean").with_overrides(robots=3)
+    out = tmp_path / "sweep"
+    sweep(scenario, BrainParams(), [1, 2], 30, out, jobs=1)
+    for seeds in ([1, 2], [2, 3]):  # all of them in the new list, or one of them
+        with pytest.raises(SweepError, match="2 seed folders of another configuration"):
+            sweep(scenario, BrainParams(), seeds, 40, out, jobs=1)
+        assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2"}
+        assert all(np.load(out / f"seed-{s}" / "trace.npy").size == 30 for s in (1, 2))
+        assert (out / "sweep.json").exists()
 
 
 def test_the_cli_refuses_a_sweep_into_a_folder_of_another_configuration_in_one_line(tmp_path):
