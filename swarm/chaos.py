@@ -40,10 +40,11 @@ import numpy as np
 
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
-from swarm.persist import StateError
-from swarm.robot_files import brain_slots
-from swarm.supervisor import kill_run_leftovers
-from swarm.world_files import MEMBERSHIP
+from swarm.persist import StateError, hold_folder
+from swarm.robot_files import ROBOT_LOCK, brain_slots
+from swarm.runargs import UsageError
+from swarm.supervisor import kill_run_leftovers, last_error, run_pids
+from swarm.world_files import MEMBERSHIP, WORLD_LOCK
 
 
 class ScheduleError(ParamsError):
@@ -125,11 +126,17 @@ class ChaosRun:
         return event
 
     def pids(self) -> dict[str, int]:
-        return json.loads((self.out / "processes.json").read_text())["pids"]
+        """The swarm's processes now, as its processes.json lists them: only those that are this run's."""
+        return run_pids(self.out)
 
     # ----------------------------------------------------------------- running
     def run(self, duration: float) -> dict[str, Any]:
         self.out.mkdir(parents=True, exist_ok=True)
+        with hold_folder(self.out, CHAOS_LOCK, "swarm chaos"):
+            _refuse_if_in_use(self.out)  # before it writes a file: another run's folder is not the harness's
+            return self._run(duration)
+
+    def _run(self, duration: float) -> dict[str, Any]:
         self.duration, self.applied = duration, 0
         (self.out / "chaos_log.jsonl").unlink(missing_ok=True)
         (self.out / "chaos_schedule.json").write_text(json.dumps({"settings": self.settings,
@@ -137,10 +144,11 @@ class ChaosRun:
                                                                  indent=1))
         argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
                                 "--quiet"]
+        began = time.time()
         with open(self.out / "chaos_swarm.log", "wb") as fh:
             proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
         try:
-            self._wait_started(proc)
+            self._wait_started(proc, began)
             t0 = time.monotonic()
             self._event(event="started", pids=self.pids())
             pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
@@ -176,13 +184,20 @@ class ChaosRun:
                 return
             time.sleep(0.1)
 
-    def _wait_started(self, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    def _wait_started(self, proc: subprocess.Popen, began: float, timeout: float = 120.0) -> None:
+        """Until this swarm's own processes.json and metrics.csv are there: written since `began` (an
+        earlier run's files in the folder would hand the faults to its pids, reused by others by now)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end and proc.poll() is None:
-            if (self.out / "processes.json").exists() and (self.out / "metrics.csv").exists():
+            if all(_written_since(self.out / name, began) for name in ("processes.json", "metrics.csv")) \
+                    and "world" in self.pids():
                 return
             time.sleep(0.1)
-        raise RuntimeError(f"the swarm did not start; see {self.out / 'chaos_swarm.log'}")
+        log = self.out / "chaos_swarm.log"
+        if proc.poll() is not None:  # refused, say: its own one line says why
+            raise UsageError(f"the swarm run exited with status {proc.returncode} before it started"
+                             f"{last_error(log)}; see {log}")
+        raise UsageError(f"the swarm did not start within {timeout:.0f} s; see {log}")
 
     def _apply(self, f: Fault) -> bool:
         """Begin a fault; True when it has an end to undo later."""
@@ -190,14 +205,17 @@ class ChaosRun:
             self._event(event="skipped", kind=f.kind, target=f.target, why="no network adapter")
             return False
         self.applied += 1
+        pid = self.pids().get(f.target) if f.kind in ("kill-robot", "kill-world", "pause-robot") else None
+        if pid is None and f.kind in ("kill-robot", "kill-world", "pause-robot"):  # between exit and restart
+            self.applied -= 1
+            self._event(event="skipped", kind=f.kind, target=f.target, why="not running now")
+            return False
         if f.kind in ("kill-robot", "kill-world"):
-            pid = self.pids()[f.target]
             _signal(pid, signal.SIGKILL)
             _wait_gone(pid, 2.0)
             self._event(event=f.kind, target=f.target, pid=pid, saved=self._saved(f.target))
             return False
         if f.kind == "pause-robot":
-            pid = self.pids()[f.target]
             _signal(pid, signal.SIGSTOP)
             self._event(event="pause", target=f.target, pid=pid)
             self.paused[f] = pid
@@ -211,7 +229,9 @@ class ChaosRun:
 
     def _undo(self, f: Fault) -> bool:
         if f.kind == "pause-robot":
-            _signal(self.paused.pop(f), signal.SIGCONT)
+            pid = self.paused.pop(f)
+            if pid in self.pids().values():  # not a pid reused since a kill ended the pause
+                _signal(pid, signal.SIGCONT)
             self._event(event="continue", target=f.target)
         elif self.network is not None:
             self.network.heal(f.target)
@@ -236,7 +256,7 @@ class ChaosRun:
         pids = self.pids()
         self._event(event="stopping")
         robots = {name: pid for name, pid in pids.items() if name != "world"}
-        for group in (robots, {"world": pids["world"]}):
+        for group in (robots, {"world": pids["world"]} if "world" in pids else {}):
             t0 = time.monotonic()
             for pid in group.values():
                 _signal(pid, signal.SIGCONT)  # a paused process cannot handle SIGTERM
@@ -337,6 +357,24 @@ class ChaosRun:
 
 def genome_sha(genome: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(genome, dtype="<f8").tobytes()).hexdigest()
+
+
+CHAOS_LOCK = ".chaos.lock"
+
+
+def _refuse_if_in_use(out: Path) -> None:
+    """FolderInUse when a run, a sim or a world is writing into `out`: its own swarm run would be refused,
+    and the faults would go to the processes of that other run."""
+    for lock in [out / WORLD_LOCK, *sorted(out.glob(".run-*.lock")), *sorted(out.glob(f"robots/*/{ROBOT_LOCK}"))]:
+        with hold_folder(lock.parent, lock.name, "swarm chaos"):
+            pass
+
+
+def _written_since(path: Path, began: float) -> bool:
+    try:
+        return path.stat().st_mtime >= began
+    except OSError:
+        return False
 
 
 def _signal(pid: int, sig: int) -> None:

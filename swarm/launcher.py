@@ -27,7 +27,7 @@ from swarm.persist import HELD_LOCK_ENV, hold_folder
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
-from swarm.supervisor import Child, RestartPolicy, Supervisor
+from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK
 
 PARTS = ("all", "world", "robots")
@@ -247,7 +247,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
         if world is not None and world.proc.returncode != 0 and not world_hung:
             # the world's own one-line error says why (a full disk, say), and its status is the run's
-            raise LaunchError(f"the world exited with status {world.proc.returncode}{_last_error(world.log)}; "
+            raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
                               f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
             sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
@@ -307,7 +307,7 @@ def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) ->
     while addresses and time.monotonic() < end:
         if child.proc.poll() is not None:
             raise LaunchError(f"the {child.name} exited with status {child.proc.returncode} before it listened"
-                              f"{_last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
+                              f"{last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
         for host, port in addresses:
             try:
                 socket.create_connection((host, port), timeout=0.2).close()
@@ -324,16 +324,6 @@ def _tcp_address(endpoint: str) -> tuple[str, int] | None:
     if scheme not in ("tcp", "tls") or not port.isdigit():
         return None
     return host.strip("[]"), int(port)
-
-
-def _last_error(log: Path) -> str:
-    """': <what>' from a child's last `swarm: error: <what>` line, or nothing."""
-    try:
-        lines = log.read_text(errors="replace").strip().splitlines()
-    except OSError:
-        return ""
-    last = lines[-1] if lines else ""
-    return f": {last.removeprefix('swarm: error: ')}" if last.startswith("swarm: error: ") else ""
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:

@@ -185,21 +185,43 @@ class Supervisor:
 
 def kill_run_leftovers(folder: Path) -> None:
     """SIGKILL what a `swarm run` in `folder` may have left when it was itself killed: each child is in a
-    session of its own, and gets only a SIGTERM when its parent dies (which a paused one never acts on).
-    Only the pids in this folder's processes.json whose command line names this folder (the world's
-    --out, a robot's --state-dir) are touched, so a reused pid or another run's process is left alone."""
+    session of its own, and gets only a SIGTERM when its parent dies (which a paused one never acts on)."""
+    for pid in run_pids(folder).values():
+        try:
+            os.killpg(pid, signal.SIGKILL)
+        except OSError:
+            pass
+
+
+def run_pids(folder: Path) -> dict[str, int]:
+    """The processes this folder's processes.json lists that are still this run's: those whose command
+    line names this folder (the world's --out, a robot's --state-dir). A reused pid, or the file of an
+    earlier run whose pids now belong to others, is left out: nothing signals a process not its own."""
     try:
-        pids = json.loads((folder / "processes.json").read_text())["pids"].values()
-    except (OSError, ValueError, KeyError, AttributeError):
-        return
+        pids = json.loads((folder / "processes.json").read_text())["pids"]
+        listed = {str(name): int(pid) for name, pid in pids.items()}
+    except (OSError, ValueError, KeyError, AttributeError, TypeError):
+        return {}
     names = {str(folder).encode(), str(folder.resolve()).encode()}
-    for pid in pids:
+    ours = {}
+    for name, pid in listed.items():
         try:
             argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-            if b"swarm.cli" in argv and any(name in arg for arg in argv for name in names):
-                os.killpg(pid, signal.SIGKILL)
-        except (OSError, ValueError, TypeError):
-            pass
+        except OSError:
+            continue
+        if b"swarm.cli" in argv and any(n in arg for arg in argv for n in names):
+            ours[name] = pid
+    return ours
+
+
+def last_error(log: Path) -> str:
+    """': <what>' from a child's last `swarm: error: <what>` line, or nothing."""
+    try:
+        lines = log.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    last = lines[-1] if lines else ""
+    return f": {last.removeprefix('swarm: error: ')}" if last.startswith("swarm: error: ") else ""
 
 
 def signal_group(proc: subprocess.Popen, sig: int) -> None:

@@ -1,6 +1,8 @@
 """Chaos over real processes: a supervised swarm under a seeded fault schedule loses nothing."""
 
 import json
+import subprocess
+import sys
 
 import pytest
 
@@ -45,3 +47,46 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
     assert pause["absent_after"] <= lease_ms / 1000 + 0.5, detail  # 0.5 s: the lease's own check interval
     assert pause["back_after_continue"] <= 1.0, detail
     assert report["final_tick"] > report["ticks_run"] > 0  # the restarted world carried on from its checkpoint
+
+
+def _chaos(out, *run_args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "swarm.cli", "chaos", "--duration", "5", "--out", str(out), "--",
+                           *run_args], capture_output=True, text=True, timeout=120)
+
+
+def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal_is_one_line(tmp_path):
+    """An earlier run's processes.json lists pids that others may hold by now (here a live `sleep`):
+    the harness must not take them for its swarm's. Its swarm refused (no -e for --only robots) is
+    that swarm's own line, not a traceback."""
+    out = tmp_path / "chaos"
+    out.mkdir()
+    bystander = subprocess.Popen(["sleep", "120"])
+    try:
+        (out / "processes.json").write_text(json.dumps({"pids": {"world": bystander.pid, "r00": bystander.pid}}))
+        (out / "metrics.csv").write_text("tick\n")
+        r = _chaos(out, "--only", "robots")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert "the swarm run exited with status 2 before it started: --only robots: give the world part" \
+            in r.stderr, r.stderr
+        assert bystander.poll() is None  # neither killed, nor stopped
+    finally:
+        bystander.kill()
+        bystander.wait(30)
+
+
+def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_signals_anything(tmp_path):
+    out = tmp_path / "busy"
+    out.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
+                               "with hold_folder(sys.argv[1], '.run-all.lock', 'swarm run'):\n"
+                               " print('held', flush=True); time.sleep(120)", str(out)],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        (out / "processes.json").write_text(json.dumps({"pids": {"world": holder.pid}}))
+        r = _chaos(out, "--robots", "5")
+        assert r.returncode == 2 and f"in use by another swarm run (pid {holder.pid})" in r.stderr, r.stderr
+        assert holder.poll() is None and not list(out.glob("chaos_*"))
+    finally:
+        holder.kill()
+        holder.wait(30)
