@@ -90,9 +90,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
 
     try:
         if args.config:
-            if not args.config.is_file():
-                raise ZenohConfigError(f"zenoh config file {args.config} does not exist")
-            conf = zenoh.Config.from_file(str(args.config))
+            conf = config_from_file(args.config)
         else:
             conf = zenoh.Config()
         if args.mode or not args.config:
@@ -127,6 +125,32 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     except Exception as exc:  # zenoh reports bad keys and values as generic errors
         raise ZenohConfigError(f"bad zenoh configuration: {zenoh_message(exc)}") from None
     return conf
+
+
+TOP_LEVEL_KINDS = {list: "a list", str: "a string", bool: "a boolean", int: "a number", float: "a number",
+                   type(None): "null"}
+
+
+def config_from_file(path: Path) -> zenoh.Config:
+    """Zenoh's config from `-c path`; a file Zenoh refuses is one line that names it and, when Zenoh
+    says, the line and column."""
+    import zenoh
+
+    if not path.is_file():
+        raise ZenohConfigError(f"zenoh config file {path} does not exist")
+    try:  # plain JSON says its top-level type cheaply; Zenoh takes a list as a struct's fields in order
+        top = json.loads(path.read_text(encoding="utf-8"))
+    except (ValueError, OSError):
+        top = {}  # JSON5 (comments, bare keys, ...) or unreadable: Zenoh's own error says what is wrong
+    if not isinstance(top, dict):
+        raise ZenohConfigError(f"-c {path}: a Zenoh config is a JSON5 object, this file holds "
+                               f"{TOP_LEVEL_KINDS.get(type(top), type(top).__name__)}")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:
+        message, where = zenoh_error(exc)
+        at = f"line {where[0]}, column {where[1]}: " if where else ""
+        raise ZenohConfigError(f"-c {path}: {at}{message}") from None
 
 
 def check_zenoh_flags(args: argparse.Namespace, *endpoints: str, client_needs_router: bool = True) -> None:
@@ -174,15 +198,46 @@ def check_listen(endpoint: str) -> None:
 
 
 def zenoh_message(exc: BaseException) -> str:
-    """Zenoh's own words from one of its errors, without the Rust wrapping and source locations."""
+    """Zenoh's own words from one of its errors, on one line, without the Rust wrapping and source locations."""
+    return zenoh_error(exc)[0]
+
+
+PEST_AT = re.compile(r"-->\s*(\d+):(\d+)")  # a JSON5 syntax error's position, over the drawing of its line
+SERDE_AT = re.compile(r"location: Some\(Location \{ line: (\d+), column: (\d+) \}\)")  # a wrong value's
+RUST_MSG = re.compile(r'msg: "((?:[^"\\]|\\.)*)"')  # a Rust Debug string: \" and \\ and \n escaped
+RUST_ESCAPE = re.compile(r"\\(u\{[0-9a-fA-F]+\}|.)")
+
+
+def rust_unescape(text: str) -> str:
+    def one(m: re.Match[str]) -> str:
+        c = m.group(1)
+        if c.startswith("u{"):
+            return chr(int(c[2:-1], 16))
+        return {"n": "\n", "t": "\t", "r": "\r", "0": "\0"}.get(c, c)
+    return RUST_ESCAPE.sub(one, text)
+
+
+def zenoh_error(exc: BaseException) -> tuple[str, tuple[int, int] | None]:
+    """zenoh_message, and the (line, column) Zenoh names for it, if any: the JSON5 parser draws the
+    line with the position above it (` --> 1:17`) and says what is wrong on the last line
+    (`= expected ...`); serde puts it in a `Location { line, column }`."""
     text = str(exc)
-    inner = re.search(r'msg: "(.*?)"', text)
+    where = None
+    inner = RUST_MSG.search(text)
+    serde_at = SERDE_AT.search(text)
     if inner:
-        text = inner.group(1)
-    if "\\n" in text:  # a JSON5 parse error draws the value over escaped lines; the last says what is wrong
-        text = text.split("\\n")[-1].strip().lstrip("= ")
+        text = rust_unescape(inner.group(1))
+    pest_at = PEST_AT.search(text)
+    if pest_at or serde_at:
+        where = (int((pest_at or serde_at).group(1)), int((pest_at or serde_at).group(2)))
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    said = [line for line in lines if line.startswith("= ")]
+    if pest_at and said:  # the parser's drawing: only its last line says what is wrong
+        text = said[-1][2:]
+    else:
+        text = " ".join(lines)
     text = re.sub(r" at /\S+:\d+\.?", "", text).strip()
-    return re.sub(r'^Str\("(.*)"\)$', r"\1", text)  # a bare Rust string, e.g. Str("unknown key")
+    return re.sub(r'^Str\("(.*)"\)$', r"\1", text), where
 
 
 class _Handle(Closeable):

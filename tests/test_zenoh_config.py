@@ -65,6 +65,36 @@ def test_bad_zenoh_flags_are_user_errors(argv, message):
     with pytest.raises(ZenohConfigError, match=message) as caught:
         parse(*argv)
     assert ".cargo" not in str(caught.value) and "\\n" not in str(caught.value)  # Zenoh's words, not its wrapping
+    assert "\n" not in str(caught.value)
+
+
+@pytest.mark.parametrize("text,message", [
+    ('{ mode: "peer", ', "line 1, column 17: expected identifier or string"),  # Zenoh draws this over 6 lines
+    ('{\n  mode: "peer",\n  listen: ,\n}', "line 3, column 11: expected array, boolean, null, number, object, or "
+                                             "string"),
+    ('{ mode: "martian" }', "line 1, column 9: unknown variant `martian`, expected one of `router`, `peer`, `client`"),
+    ("'s'", 'line 1, column 1: invalid type: string "s", expected struct Config'),  # not cut at the escaped quote
+    ("[1, 2]", "a Zenoh config is a JSON5 object, this file holds a list"),  # not "expected An hex string"
+    ('["abc"]', "a Zenoh config is a JSON5 object, this file holds a list"),  # Zenoh takes it: id abc
+    ("[]", "a Zenoh config is a JSON5 object, this file holds a list"),
+    ('"peer"', "a Zenoh config is a JSON5 object, this file holds a string"),
+    ("3", "a Zenoh config is a JSON5 object, this file holds a number"),
+    ("", "Empty config file"),
+])
+def test_a_config_file_zenoh_refuses_is_one_line_naming_the_file(tmp_path, text, message):
+    path = tmp_path / "bad.json5"
+    path.write_text(text)
+    with pytest.raises(ZenohConfigError) as caught:
+        parse("-c", str(path))
+    said = str(caught.value)
+    assert said.startswith(f"-c {path}: {message}") and "\n" not in said and ".cargo" not in said, said
+
+
+def test_a_json5_config_file_still_loads(tmp_path):
+    """Comments and bare keys are JSON5, not JSON: the top-level check leaves such a file to Zenoh."""
+    path = tmp_path / "ok.json5"
+    path.write_text('// a comment\n{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] }, }\n')
+    assert json.loads(parse("-c", str(path)).get_json("mode")) == "client"
 
 
 def test_a_session_that_cannot_open_is_a_user_error_naming_the_endpoints():
