@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.persist import HELD_LOCK_ENV, hold_folder
+from swarm.persist import HELD_LOCK_ENV, StateError, hold_folder
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
-from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, check_checkpoint
 
 PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
@@ -200,6 +200,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")
     if resume:
         _check_resumable(run_config, spec)
+        if part.runs_world:
+            try:
+                check_checkpoint(out)
+            except StateError as exc:
+                raise LaunchError(str(exc)) from None
     else:
         if part.runs_world:
             clear_results(out)
@@ -249,6 +254,14 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             # the world's own one-line error says why (a full disk, say), and its status is the run's
             raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
                               f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
+        if world is not None and not world_hung and not (out / DONE).exists():
+            # the world left cleanly before its last tick: a signal from outside this run (an admin's kill, a
+            # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
+            left_at = (_read_json(out / "summary.json") or {}).get("final_tick", ticks_done(out))
+            print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
+                  f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
+                  file=sys.stderr, flush=True)
+            raise KeyboardInterrupt
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
             sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
         elif only == "world":
@@ -367,6 +380,14 @@ def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end and not all((out / "robots" / rid / "robot.json").exists() for rid in ids):
         time.sleep(0.1)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        found = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return found if isinstance(found, dict) else None
 
 
 def ticks_done(out: Path) -> int:

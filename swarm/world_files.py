@@ -19,6 +19,21 @@ WORLD_WRITER = "swarm sim or world"  # how a second writer's refusal names that 
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
 
 
+def unresumable(path: Path, why: object) -> str:
+    return (f"cannot resume: {path} is damaged ({str(why).removeprefix(f'{path} ')}); run without --resume "
+            "to start the run over")
+
+
+def check_checkpoint(out: Path) -> None:
+    """StateError when `out` holds a checkpoint that cannot be read: said before any process starts."""
+    path = out / CHECKPOINT
+    if path.exists():
+        try:
+            json.loads(str(load_npz(path)["node.meta"]))
+        except (StateError, KeyError, ValueError, TypeError) as exc:
+            raise StateError(unresumable(path, exc)) from None
+
+
 class WorldFiles:
     """The WorldNode's checkpoints (a mixin: it reads the node's config, world, recorder and counters)."""
 
@@ -50,9 +65,10 @@ class WorldFiles:
             self.world.load_state(state)
             self.recorder.restore(state)
         except (StateError, KeyError, ValueError, TypeError) as exc:
+            # not a crash's doing (the checkpoint is replaced atomically), and a world started over beside
+            # robots resuming their evolved brains would be neither this run nor a new one
             self.world.load_state(fresh)
-            log.error("cannot resume from %s (%s): starting over", path, exc)
-            return 0
+            raise StateError(unresumable(path, exc)) from None
         self.counters.update(node["counters"])
         self.received_by_kind.update(node["received_by_kind"])
         self.rejects.update(node["rejects"])

@@ -86,6 +86,35 @@ def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
     assert np.load(out / "trace.npy").size == s["final_tick"]
 
 
+def test_a_world_stopped_from_outside_ends_the_run_as_interrupted_not_finished(tmp_path):
+    """An admin's `kill` or a service stop of the world alone: it checkpoints and leaves cleanly, but the
+    run is not done, and must not be reported (exit 0, plots, `interrupted: false`) as if it were."""
+    out = tmp_path / "run"
+    with running("run", "--robots", "3", "--steps", "100000", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log") as proc:
+        procs = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
+        os.kill(procs["pids"]["world"], signal.SIGTERM)
+        assert proc.wait(SHORT) == 130
+    said = (tmp_path / "run.log").read_text()
+    assert "the world left at tick" in said and "stopped from outside this run" in said and "--resume" in said
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] is True and 100 <= s["final_tick"] < 100000 and not (out / "dirt.png").exists()
+
+
+def test_resume_refuses_a_damaged_world_checkpoint_in_one_line_before_it_starts_a_process(tmp_path):
+    """Not a world that starts over at tick 0 beside robots resuming their evolved brains."""
+    args = ["--robots", "2", "--steps", "100", "--out", str(tmp_path / "run")]
+    subprocess.run(swarm_cmd("run", *args, "--quiet"), check=True, capture_output=True, timeout=SIM)
+    (tmp_path / "run" / "world_done.json").unlink()
+    (tmp_path / "run" / "world_checkpoint.npz").write_text("xx")
+    logs_before = {p: p.stat().st_mtime for p in (tmp_path / "run" / "logs").iterdir()}
+    r = subprocess.run(swarm_cmd("run", *args, "--resume"), capture_output=True, text=True, timeout=SHORT)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "cannot resume:" in r.stderr and "world_checkpoint.npz is damaged (is not a state file" in r.stderr
+    assert {p: p.stat().st_mtime for p in (tmp_path / "run" / "logs").iterdir()} == logs_before  # nothing ran
+
+
 CLIENT = textwrap.dedent('''
     # An independent client, written from docs/protocol.md alone: plain zenoh and msgpack.
     import json, sys, time

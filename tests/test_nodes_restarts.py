@@ -215,9 +215,12 @@ def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, 
 
 
 def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_path):
-    """A checkpoint whose world part loads but whose recorder part is missing: the world starts over at
-    tick 0, not at the checkpoint's tick with an empty trace (the recorder and the world out of step)."""
-    from swarm.persist import save_npz_atomic
+    """A checkpoint whose world part loads but whose recorder part is missing: the world does not resume
+    at the checkpoint's tick with an empty trace (the recorder and the world out of step), nor start over
+    quietly beside robots that resume their brains: it says so and stays at tick 0."""
+    import pytest
+
+    from swarm.persist import StateError, save_npz_atomic
     from swarm.recorder import Recorder
     from swarm.world_files import CHECKPOINT
 
@@ -229,7 +232,8 @@ def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_
     cfg = WorldConfig(steps=100, out=tmp_path, resume=True, run_id="run-a")
     node = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
     node.recorder = Recorder(None, node.world, 100, 10, {}, Genomes(GenomeLayout()))
-    assert node._resume() == 0
+    with pytest.raises(StateError, match=rf"cannot resume: {tmp_path / CHECKPOINT} is damaged .*without --resume"):
+        node._resume()
     assert node.world.tick == 0 and node.resumes == 0
 
 
