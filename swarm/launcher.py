@@ -118,6 +118,17 @@ class Network:
         flags = list(self.zenoh_flags)
         return self.router or any(a == "--mode" and b == "client" for a, b in zip(flags, flags[1:], strict=False))
 
+    def router_flags(self) -> list[str]:
+        """zenoh_flags less a --mode: the router is a router, whatever mode its clients were given."""
+        flags, keep, i = list(self.zenoh_flags), [], 0
+        while i < len(flags):
+            if flags[i] == "--mode":  # child_zenoh_flags gives it as a pair
+                i += 2
+                continue
+            keep.append(flags[i])
+            i += 1
+        return keep
+
     def _client_flags(self) -> list[str]:
         mode = ["--mode", "client"] if self.router else []  # else --mode client is in zenoh_flags already
         return [*mode, *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
@@ -237,7 +248,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     try:
         if net.router:
             router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
-                                                     *net.zenoh_flags, *net.identity("router")))
+                                                     *net.router_flags(), *net.identity("router")))
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,

@@ -279,3 +279,14 @@ def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_fir
             _wait_listening(failing, ("tcp/127.0.0.1:1",), 30.0)
     finally:
         sup.stop_all()
+
+
+def test_the_router_of_a_router_run_is_never_given_its_clients_mode():
+    """`swarm run --mode client --router`: --mode client went to the router too, which then could not
+    start ('no peer specified'), and every process restarted five times."""
+    from swarm.launcher import Network
+
+    net = Network(zenoh_flags=("--mode", "client", "--cfg", "timestamping/enabled:true", "--lease-ms", "2000"),
+                  router=True)
+    assert net.router_flags() == ["--cfg", "timestamping/enabled:true", "--lease-ms", "2000"]
+    assert "--mode" in net.robot_flags() and net.robot_flags()[net.robot_flags().index("--mode") + 1] == "client"
