@@ -198,19 +198,25 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from swarm.watch import WORLD_DEFAULT, latest_run, run_endpoint, run_layout, watch
+    from swarm.watch import WORLD_DEFAULT, finished_line, finished_tick, latest_run, run_endpoint, run_layout, watch
 
     folder = args.run
     if folder is None and not args.connect and not args.config:
         folder = latest_run()
+    args.folder = args.run  # the run watched, if watch knows it: its end ends the watch
     if folder is not None:
+        tick = finished_tick(folder)
+        if tick is not None:  # nothing to watch: a finished run's world is gone, and its pictures are drawn
+            latest = "" if args.run else " (the latest under runs/; --run FOLDER or -e ENDPOINT watches another)"
+            print(finished_line(folder, tick) + latest)
+            return 0
         found = run_endpoint(folder)
         if found is None:
             if args.run is not None:
                 raise UsageError(f"--run {folder}: no processes.json there (the output folder of a swarm run)")
         elif not args.connect:
             endpoint, swarm, tls_dir = found
-            args.connect, args.swarm = [endpoint], args.swarm or swarm
+            args.connect, args.swarm, args.folder = [endpoint], args.swarm or swarm, folder
             if tls_dir:  # a --tls-dir run: present its `watch` identity (deploy/make-test-ca.sh makes one)
                 from swarm.launcher import Network
 
@@ -292,8 +298,28 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+class DefaultsShown(argparse.HelpFormatter):
+    """Help that names a flag's default, unless its text already does or it has none worth naming."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text, default = action.help, action.default
+        if (not action.option_strings or text is None or text == argparse.SUPPRESS or "default" in text
+                or default is None or default is False or default == argparse.SUPPRESS or default in ("", [])):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class SwarmParser(argparse.ArgumentParser):
+    """The parser of `swarm` and of each of its commands (add_subparsers makes them of this class too): flags
+    only in full, since with abbreviations `swarm sweep --seed 3` was taken for --seeds 3, and defaults shown."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", DefaultsShown)
+        super().__init__(*args, allow_abbrev=False, **kwargs)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="swarm", description="ASiCo swarm: robots that evolve while they work")
+    parser = SwarmParser(prog="swarm", description="ASiCo swarm: robots that evolve while they work")
     parser.add_argument("--version", action="version", version=f"swarm {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("sim", help="run world and robots in one process (the embedded engine)")
@@ -303,7 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm.zenoh_transport import add_zenoh_arguments
 
     p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
-    add_run_arguments(p, out_default="runs/<scenario>-<policy>-s<seed>-distributed")
+    add_run_arguments(p, out_default="runs/<scenario>-<policy>-s<seed>-distributed",
+                      log_every_help="ticks per row of metrics.csv and of each robot's status.jsonl")
     p.add_argument("--swarm", type=swarm_name, default="default", help="swarm name: the key prefix asico/<swarm>/")
     add_pace_arguments(p)
     p.add_argument("--only", choices=["all", "world", "robots"], default="all",
@@ -345,26 +372,35 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the routers and peers linked to it every N seconds (Zenoh lists no clients; 0: never)")
     p.set_defaults(func=cmd_router)
     p = sub.add_parser("world", help="the world simulator process")
-    add_run_arguments(p, out_default="runs/<scenario>-<policy>-s<seed>-distributed")
+    add_run_arguments(p, out_default="runs/<scenario>-<policy>-s<seed>-distributed",
+                      quiet_help="no effect: the world draws no progress bar (swarm run passes --quiet to it)")
     add_process_arguments(p)
     add_world_arguments(p)
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"])
     p.set_defaults(func=cmd_world)
     p = sub.add_parser("robot", help="one robot process")
-    add_run_arguments(p, out_default=None)
+    add_run_arguments(p, out_default=None,
+                      log_every_help="ticks between this robot's status reports: its rows of status.jsonl and "
+                      "the observer stream that swarm watch shows",
+                      quiet_help="no effect: a robot draws no progress bar (accepted: deploy/'s unit passes it)")
     add_process_arguments(p)
     add_robot_arguments(p)
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_robot)
+    from swarm.watch import ONCE_WAIT, WORLD_DEFAULT
+
     p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)",
                        description="Without --run, -e or -c: the run under ./runs/ whose processes.json changed last, "
-                       "else a world on tcp/127.0.0.1:7447.")
+                       f"else a world on {WORLD_DEFAULT}. A run that finished is not watched: watch says so and "
+                       "exits, as it does when the run it watches ends.")
     p.add_argument("--run", type=Path, metavar="FOLDER",
                    help="watch the swarm run writing into FOLDER (its endpoint and swarm from FOLDER/processes.json)")
     p.add_argument("--swarm", type=swarm_name, help="swarm name (default: the run's, else default)")
     p.add_argument("--interval", type=positive_float, default=0.5, help="seconds between refreshes")
-    p.add_argument("--seconds", type=positive_float, help="stop after this long")
-    p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit")
+    p.add_argument("--seconds", type=positive_float,
+                   help=f"stop after this long (with --once: give up, default {ONCE_WAIT:.0f})")
+    p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit "
+                   "(status 1 if it is not seen within --seconds)")
     add_zenoh_arguments(p)
     p.set_defaults(func=cmd_watch)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
@@ -376,14 +412,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", type=Path, help="the run folder of the world's part")
     p.set_defaults(func=cmd_merge)
     p = sub.add_parser("report", help="redraw the plots of a run folder")
-    p.add_argument("folder", type=Path)
+    p.add_argument("folder", type=Path, help="the output folder (--out) of a swarm sim, run, world or sweep")
     p.set_defaults(func=cmd_report)
     p = sub.add_parser("bench", help="embedded steps per second for several swarm sizes")
-    p.add_argument("--scenario", default="clean")
+    p.add_argument("--scenario", default="clean", help=f"a shipped scenario ({', '.join(list_scenarios())}) "
+                   "or a .toml file; for more robots than it has, its arena grows to keep its cells per robot")
     p.add_argument("--robots", default="20,100,1000", help="comma-separated sizes (default 20,100,1000)")
     p.add_argument("--steps", type=positive_int, default=3000,
                    help="timed ticks per size (above 100 robots: a 20th, at least 50)")
-    p.add_argument("--policy", choices=["evolve", "random"], default="evolve")
+    p.add_argument("--policy", choices=["evolve", "random"], default="evolve",
+                   help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline)")
     p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("scenarios", help="list the shipped scenarios")

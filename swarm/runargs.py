@@ -31,8 +31,10 @@ def _param(text: str) -> tuple[str, Any]:
 
 
 def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "runs/<scenario>-<policy>-s<seed>",
-                      with_seed: bool = True) -> None:
-    """Flags shared by `swarm sim`, `run`, `sweep`, `world` and `robot` (no --out where it would do nothing)."""
+                      with_seed: bool = True, log_every_help: str = "ticks per row of metrics.csv",
+                      quiet_help: str = "no progress bar, only the summary line") -> None:
+    """Flags shared by `swarm sim`, `run`, `sweep`, `world` and `robot` (no --out where it would do nothing;
+    --log-every and --quiet say what they do for that command)."""
     p.add_argument("--scenario", default="clean", help=f"a shipped scenario ({', '.join(list_scenarios())}) "
                    "or a .toml file (default: clean)")
     p.add_argument("--robots", type=positive_int, help="number of robots (default: the scenario's)")
@@ -48,8 +50,8 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "run
                    "two-zones-separate, as in the paper, else on)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="KEY=VALUE",
                    help="override a brain parameter (repeatable), e.g. --param max_age=800")
-    p.add_argument("--log-every", type=positive_int, default=100, help="ticks per row of metrics.csv")
-    p.add_argument("--quiet", action="store_true", help="no progress bar, only the summary line")
+    p.add_argument("--log-every", type=positive_int, default=100, help=f"{log_every_help} (default: %(default)s)")
+    p.add_argument("--quiet", action="store_true", help=quiet_help)
 
 
 def default_out(scenario: str, params: BrainParams, seed_value: int, suffix: str = "") -> Path:

@@ -7,6 +7,7 @@ any host that reaches the swarm and never slows the run down.
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import threading
 import time
@@ -19,11 +20,17 @@ from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
 from swarm.species import species_labels
 from swarm.transport import Transport
+from swarm.world_files import DONE
 
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
+TOOLS = {1: "sweep", 2: "vacuum"}
 MAX_ROWS = 40  # arena rows drawn at most: a frame claiming a huge arena still fits the terminal
 HINT_AFTER = 3.0  # seconds with no world frame before saying where else to look (frames come every ~0.1 s)
 WORLD_DEFAULT = "tcp/127.0.0.1:7447"  # where `swarm world` listens by default
+# seconds --once waits for a first world frame before it gives up: a session links in about 1 s and a ticking world
+# sends a frame every --observe-every (10) ticks, about 0.1 s; even 10 lockstep ticks that each wait the 2 s
+# --deadline for lagging robots take 20 s. A world still waiting for its robots sends none: --seconds waits longer
+ONCE_WAIT = 30.0
 
 
 def run_endpoint(folder: Path) -> tuple[str, str, str | None] | None:
@@ -52,6 +59,21 @@ def run_layout(folder: Path) -> GenomeLayout | None:
     return None
 
 
+def finished_tick(folder: Path) -> int | None:
+    """The last tick of the run in `folder` if it reached its end (the world writes DONE then; a new run into
+    the folder removes it before it starts), else None."""
+    try:
+        return int(json.loads((folder / DONE).read_text())["final_tick"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def finished_line(folder: Path | None, tick: int) -> str:
+    if folder is None:
+        return f"the world finished its run at tick {tick}"
+    return f"the run in {folder}/ finished at tick {tick}; `swarm report {folder}` draws it"
+
+
 def latest_run(root: Path = Path("runs")) -> Path | None:
     """The run folder under `root` whose processes file changed last (the one most likely running)."""
     files = [*root.glob("*/processes.json"), *root.glob("*/processes-world.json")]
@@ -67,6 +89,7 @@ class Watcher:
         self.robots: dict[str, wire.Status] = {}
         self.rejected = 0
         self.history: list[tuple[int, float]] = []
+        self.last_frame = 0.0  # time.monotonic() of the last world frame
         self._handles = [transport.subscribe(self.keys.observe_world, self._on_world),
                          transport.subscribe(self.keys.observe_robots, self._on_robot)]
 
@@ -77,7 +100,7 @@ class Watcher:
             self.rejected += 1
             return
         with self.lock:
-            self.world = frame
+            self.world, self.last_frame = frame, time.monotonic()
             self.history.append((frame.tick, frame.total_dirt))
             del self.history[:-200]
 
@@ -122,12 +145,15 @@ class Watcher:
         lines.append("+" + "-" * w + "+")
         lines += ["|" + "".join(row) + "|" for row in reversed(grid)]
         lines.append("+" + "-" * w + "+  letters: species, '.': parked")
-        lines.append(f"{'robot':<6} {'species':>7} {'tool':>6} {'gen':>4} {'utility':>8} {'energy':>7} {'queries':>8}")
+        # a single-task world sends no dirt by zone, and there any tool cleans: its robots' tools mean nothing
+        two_task = world.dirt_sweep is not None
+        tool_header = f" {'tool':>6}" if two_task else ""
+        lines.append(f"{'robot':<6} {'species':>7}{tool_header} {'gen':>4} {'utility':>8} {'energy':>7} {'queries':>8}")
         for rid in sorted(robots)[:40]:
             s = robots[rid]
             util = f"{s.utility:8.2f}" if s.utility is not None else "       -"
-            tool = {1: "sweep", 2: "vacuum"}.get(s.tool, "?")
-            lines.append(f"{rid:<6} {labels.get(rid, '?'):>7} {tool:>6} {s.generation:>4} {util} {s.energy:7.0f} "
+            tool = f" {TOOLS.get(s.tool, '?'):>6}" if two_task else ""
+            lines.append(f"{rid:<6} {labels.get(rid, '?'):>7}{tool} {s.generation:>4} {util} {s.energy:7.0f} "
                          f"{s.counters.get('queries_made', 0):>8}")
         return "\n".join(lines)
 
@@ -139,32 +165,85 @@ def sparkline(values: list[float]) -> str:
     return "".join(bars[int((v - lo) / span * (len(bars) - 1))] for v in values) + f"  {values[-1]:,.0f}"
 
 
+def accepts_tcp(endpoints: list[str]) -> bool | None:
+    """Whether one of the tcp/ or tls/ `endpoints` accepts a connection (None: none of them is one), to tell
+    a world that sends nothing from no world there at all."""
+    from swarm.launcher import _tcp_address
+
+    addresses = [a for a in map(_tcp_address, endpoints) if a is not None]
+    for host, port in addresses:
+        try:
+            socket.create_connection((host, port), timeout=1.0).close()
+            return True
+        except OSError:
+            pass
+    return False if addresses else None
+
+
+def no_frame_line(args: Any, within: float | None = None) -> str:
+    """Why no world frame came, as far as watch can tell, and what the user can do about it: a user who named
+    the run is not told to name it."""
+    folder: Path | None = getattr(args, "folder", None)
+    through = ", ".join(args.connect) or "the config file's endpoints"
+    seen = "no world frame " + (f"within {within:.0f} s" if within else "yet")
+    listening = accepts_tcp(args.connect)
+    if folder is not None:
+        where = f"{seen} from the run in {folder}/ (through {through}, swarm {args.swarm!r})"
+        why = ("nothing listens there: it is not up yet, or it stopped before its end" if listening is False else
+               "it may still be starting (a world sends nothing until its robots are in), or be stopped")
+        if not getattr(args, "run", None):
+            why += " (the latest under runs/; --run FOLDER or -e ENDPOINT watches another)"
+        if within:
+            why += f"; --seconds N waits longer than {within:.0f} s"
+        return f"{where}: {why}"
+    where = f"{seen}: nothing listens on {through}" if listening is False else \
+        f"{seen} through {through} for swarm {args.swarm!r}"
+    return f"{where}; `swarm run` listens on a free port, written in <its --out>/processes.json: --run FOLDER finds it"
+
+
 def watch(args: Any) -> int:
+    """Refresh the view until stopped, --seconds pass or the run ends; with --once, print the first view of the
+    world, or one line and exit status 1 if none comes within --seconds (default ONCE_WAIT)."""
     from swarm.zenoh_transport import ZenohTransport, config_from_args, tune_runtime
 
     tune_runtime()
+    folder: Path | None = getattr(args, "folder", None)
     transport = ZenohTransport(config_from_args(args))
     watcher = Watcher(transport, args.swarm, getattr(args, "layout", None))
     interactive = sys.stdout.isatty() and not args.once
     started = time.monotonic()
-    end = started + args.seconds if args.seconds else None
+    limit = args.seconds or (ONCE_WAIT if args.once else None)
+    end = started + limit if limit else None
     hinted = False
     try:
         while True:
             time.sleep(args.interval)
-            view = watcher.render()
-            if watcher.world is None and not hinted and time.monotonic() - started > HINT_AFTER:
+            now = time.monotonic()
+            view, world = watcher.render(), watcher.world
+            if world is not None and world.tick >= world.steps:
+                finished = world.tick
+            else:  # the world's last frame may never come: a watch started late, or a frame lost
+                finished = finished_tick(folder) if folder is not None else None
+            if world is not None and args.once:
+                print(view)
+                return 0
+            if not args.once:
+                if world is not None and now - watcher.last_frame > HINT_AFTER:
+                    view += f"\nlast world frame {now - watcher.last_frame:.0f} s ago"
+                print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)
+            if finished is not None:
+                print(finished_line(folder, finished), flush=True)
+                return 0
+            if world is None and not hinted and now - started > HINT_AFTER:
                 hinted = True
-                print(f"swarm watch: no world frame yet through {', '.join(args.connect) or 'the config'} for swarm "
-                      f"{args.swarm!r}; `swarm run` listens on a free port, written in <its --out>/processes.json: "
-                      "pass --run FOLDER or -e ENDPOINT", file=sys.stderr, flush=True)
-            if args.once:
-                if watcher.world is not None or (end and time.monotonic() > end):
-                    print(view)
-                    return 0 if watcher.world is not None else 1
-                continue
-            print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)
-            if end and time.monotonic() > end:
+                # with --once, its last line says why: here only that it waits
+                hint = f"no world frame yet; waiting up to {limit:.0f} s" if args.once else \
+                    f"{no_frame_line(args)}; still waiting"
+                print(f"swarm watch: {hint}", file=sys.stderr, flush=True)
+            if end and now > end:
+                if args.once:
+                    print(f"swarm: error: {no_frame_line(args, within=limit)}", file=sys.stderr)
+                    return 1
                 return 0
     except KeyboardInterrupt:
         return 0

@@ -270,3 +270,45 @@ def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who
     finally:
         holder.kill()
         holder.wait(30)
+
+
+def test_flags_are_taken_only_in_full(tmp_path):
+    """With abbreviations, `sweep --seeds 1-2 --seed 3` ran seed 3 only (--seed taken for --seeds) and
+    `--rob 5` was --robots 5: every parser of swarm refuses a flag it does not have in full."""
+    import argparse
+
+    from swarm.cli import build_parser
+
+    parser = build_parser()
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert not parser.allow_abbrev and not [name for name, p in commands.items() if p.allow_abbrev]
+    for args, unknown in ((["sweep", "--seeds", "1-2", "--seed", "3", "--jobs", "1"], "--seed 3"),
+                          (["sim", "--rob", "2"], "--rob 2")):
+        r = swarm(*args, "--steps", "5", "--out", str(tmp_path / args[0]), "--quiet")
+        assert r.returncode == 2 and f"unrecognized arguments: {unknown}" in r.stderr, r.stderr
+        assert not (tmp_path / args[0]).exists()
+
+
+def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch):
+    import argparse
+
+    from swarm.cli import build_parser
+
+    monkeypatch.setenv("COLUMNS", "1000")  # one line a flag
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    for name, p in commands.items():
+        missing = [a.dest for a in p._actions if not a.help]
+        assert not missing, (name, missing)
+
+    def help_of(name: str, flag: str) -> str:
+        """The flag's entry in the help: its line, and the next when its text starts on a line of its own."""
+        lines = commands[name].format_help().splitlines()
+        at = next(i for i, line in enumerate(lines) if line.startswith(f"  {flag} "))
+        more = lines[at + 1] if at + 1 < len(lines) and lines[at + 1].startswith(" " * 6) else ""
+        return " ".join(f"{lines[at]} {more}".split())
+
+    for name, flag, default in [("run", "--deadline", "2.0"), ("run", "--max-restarts", "5"), ("run", "--swarm",
+                                "default"), ("run", "--log-every", "100"), ("robot", "--query-timeout", "0.5"),
+                                ("robot", "--world-timeout", "30.0"), ("bench", "--policy", "evolve")]:
+        assert help_of(name, flag).endswith(f"(default: {default})"), (name, flag)
+    assert "no effect" in help_of("robot", "--quiet")

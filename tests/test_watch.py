@@ -1,0 +1,110 @@
+"""`swarm watch` ends: on a finished run at once, with --once after a bounded wait, and its lines name
+what the user gave (a user who passed --run is not told to pass it)."""
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from swarm import wire
+from swarm.transport import MemoryBus, MemoryTransport
+from swarm.watch import Watcher
+from swarm.world_files import DONE
+
+QUICK = 60  # s a watch that should end on its own gets before the test calls it hung
+
+
+def free_port() -> int:
+    """A port nothing listens on (bound, then let go)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_folder(folder, finished_at: int | None = None):
+    """A `swarm run` output folder as watch reads it; with `finished_at`, one whose world reached its end."""
+    folder.mkdir(parents=True)
+    (folder / "processes.json").write_text(json.dumps({"endpoint": f"tcp/127.0.0.1:{free_port()}",
+                                                       "swarm": "default", "pids": {}}))
+    if finished_at is not None:
+        (folder / DONE).write_text(json.dumps({"run": "0123456789abcdef", "final_tick": finished_at}))
+        (folder / "summary.json").write_text(json.dumps({"final_tick": finished_at}))
+    return folder
+
+
+def watch(*args, cwd=None, once_wait=None):
+    """`swarm watch ARGS` as a real process; `once_wait` stands in for ONCE_WAIT, to test it in seconds."""
+    code = "import sys; import swarm.watch; from swarm.cli import main\n"
+    if once_wait is not None:
+        code += f"swarm.watch.ONCE_WAIT = {once_wait}\n"
+    code += "sys.exit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, "watch", *args], capture_output=True, text=True,
+                          timeout=QUICK, cwd=cwd)
+
+
+@pytest.mark.parametrize("once", [["--once"], []])
+def test_watch_on_a_finished_run_says_where_its_results_are_and_exits_0(once, tmp_path):
+    folder = run_folder(tmp_path / "r5", finished_at=300)
+    r = watch("--run", str(folder), *once)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == f"the run in {folder}/ finished at tick 300; `swarm report {folder}` draws it"
+    # with no flags: the latest run under ./runs/, named as such
+    run_folder(tmp_path / "runs" / "old", finished_at=300)
+    r = watch(*once, cwd=tmp_path)
+    assert r.returncode == 0 and "the run in runs/old/ finished at tick 300" in r.stdout
+    assert "the latest under runs/" in r.stdout
+
+
+def test_watch_once_gives_up_in_one_line_and_does_not_ask_for_the_run_it_was_given(tmp_path):
+    folder = run_folder(tmp_path / "stopped")  # its world is gone, and it did not reach its end
+    r = watch("--run", str(folder), "--once", "--interval", "0.2", once_wait=4)
+    assert r.returncode == 1
+    errors = [line for line in r.stderr.splitlines() if line.startswith("swarm: error:")]
+    assert len(errors) == 1 and "Traceback" not in r.stderr
+    assert errors[0].startswith(f"swarm: error: no world frame within 4 s from the run in {folder}/")
+    assert "nothing listens there" in errors[0] and "--run" not in r.stderr
+
+
+def test_live_watch_waits_for_a_run_not_up_and_says_so_without_asking_for_it(tmp_path):
+    folder = run_folder(tmp_path / "starting")
+    r = watch("--run", str(folder), "--seconds", "4", "--interval", "0.5")
+    assert r.returncode == 0, r.stderr
+    hint = [line for line in r.stderr.splitlines() if line.startswith("swarm watch:")]
+    assert len(hint) == 1 and f"no world frame yet from the run in {folder}/" in hint[0]
+    assert hint[0].endswith("still waiting") and "--run" not in hint[0]
+
+
+def test_a_watch_through_an_endpoint_where_nothing_listens_says_so():
+    from swarm.watch import no_frame_line
+
+    port = free_port()
+    args = argparse.Namespace(connect=[f"tcp/127.0.0.1:{port}"], swarm="default", folder=None, run=None)
+    line = no_frame_line(args, within=30)
+    assert line.startswith(f"no world frame within 30 s: nothing listens on tcp/127.0.0.1:{port}")
+    assert "--run FOLDER finds it" in line  # a user who gave -e may not know where `swarm run` listens
+
+
+def test_the_tool_column_is_shown_only_for_a_two_task_world():
+    """In a single-task arena any tool cleans: a column of `sweep` for every robot would say otherwise."""
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    keys = wire.Keys("default")
+    status = wire.Status(robot="r00", tick=9, utility=1.5, energy=300.0, generation=2, tool=2, deaths=0,
+                         embryo_updates=0, genome=np.zeros(3))
+    world.put(keys.observe_robot("r00"), wire.encode_status(status))
+
+    def table_header(**zones) -> str:
+        frame = wire.WorldFrame(tick=10, steps=100, total_dirt=5.0, cells=4, width=2, height=2, robots=["r00"],
+                                pos=np.array([[0.5, 0.5]]), active=np.array([True]), **zones)
+        world.put(keys.observe_world, wire.encode_world(frame))
+        lines = watcher.render().splitlines()
+        return "\n".join(lines[[i for i, line in enumerate(lines) if line.startswith("robot ")][0]:])
+
+    assert "tool" not in table_header() and "vacuum" not in table_header()  # clean: no dirt by zone
+    table = table_header(dirt_sweep=2.0, dirt_vacuum=3.0)
+    assert "tool" in table and "vacuum" in table
+    watcher.close()
