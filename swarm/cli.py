@@ -25,7 +25,7 @@ def summary_line(summary: dict[str, Any], out: Path) -> str:
     def fmt(v: Any) -> str:
         if isinstance(v, float):
             return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"
-        return str(v)
+        return "-" if v is None else str(v)  # not settled, or not measured (a run stopped before its window)
 
     parts = [f"{k}={fmt(summary[k])}" for k in keys]
     return f"{summary['scenario']} seed {summary['seed']}: " + " ".join(parts) + f"\nresults in {out}/"
@@ -88,6 +88,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.only == "world" and not args.listen and not args.config and args.mode != "client":
         print("note: the world part listens on loopback only; give -l tcp/<this host's address>:7447 for robots on "
               "other hosts", file=sys.stderr)
+    if args.router and args.mode not in (None, "client"):
+        raise UsageError(f"--router makes the world and every robot a client of its router: drop --mode {args.mode}")
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
     # here, not in a child restarting five times on a bad flag
@@ -102,10 +104,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
         summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
-                            policy=policy, progress=lambda done, total: bar(done, total, {}), resume=args.resume)
+                            policy=policy, progress=bar, resume=args.resume)
     except LaunchError as exc:
+        bar.close()
         print(f"swarm: error: {exc}", file=sys.stderr)
         return exc.status
+    finally:  # the bar, sampled once a second, may stop short of its total: what follows starts a line
+        bar.close()
     if args.only == "robots":
         which = args.ids if ids else f"all {spec.robots}"
         print(f"robots {which}: restarts={summary['restarts']} dead={summary['dead']} "
@@ -117,6 +122,11 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"`swarm report {out}` draws the pictures", file=sys.stderr)
         return 130
     draw_report(out)
+    if summary.get("robots_reporting", spec.robots) < spec.robots:  # a world part, its robots' folders elsewhere
+        print(summary_line({**summary, "species": None}, out))
+        print(f"note: {summary.get('robots_reporting')} of {spec.robots} robots' folders are here: copy robots/<id>/ "
+              "from their hosts and `swarm merge` for the species and lineage", file=sys.stderr)
+        return 0
     print(summary_line(summary, out))
     return 0
 
@@ -159,6 +169,8 @@ def cmd_merge(args: argparse.Namespace) -> int:
     from swarm.runconfig import load_run_config
 
     out = args.folder
+    if not out.is_dir():
+        raise UsageError(f"{out}: no such folder (give the output folder of the world's part)")
     if not (out / "summary.json").exists():
         raise UsageError(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
     # the world writes config.json when it starts: the run its summary.json is of (a run_config.json may be

@@ -269,6 +269,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             # the world left cleanly before its last tick: a signal from outside this run (an admin's kill, a
             # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
             left_at = (_read_json(out / "summary.json") or {}).get("final_tick", ticks_done(out))
+            _end_progress(progress)
             print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
                   f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
                   file=sys.stderr, flush=True)
@@ -326,7 +327,7 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
 def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:
     """Until a TCP connection to one of `endpoints` (tcp/ or tls/, host:port) is accepted. A router that
     exits first is an error; one that is slow is left to its clients' restarts."""
-    addresses = [a for a in map(_tcp_address, endpoints) if a is not None]
+    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
     end = time.monotonic() + timeout
     while addresses and time.monotonic() < end:
         if child.proc.poll() is not None:
@@ -341,7 +342,7 @@ def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) ->
         time.sleep(0.02)
 
 
-def _tcp_address(endpoint: str) -> tuple[str, int] | None:
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
     """('host', port) of a tcp/ or tls/ endpoint (`tcp/[::1]:7447#iface=lo` too), else None."""
     scheme, _, rest = endpoint.partition("/")
     host, _, port = rest.split("#")[0].split("?")[0].rpartition(":")
@@ -375,6 +376,7 @@ def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Chi
         if world is not None and world.proc.poll() is None and (out / DONE).exists():
             finished = finished or now
             if now - finished > WORLD_EXIT_GRACE:
+                _end_progress(progress)
                 print(f"swarm: the world wrote its results but had not exited {WORLD_EXIT_GRACE:.0f} s later "
                       f"(see {world.log}); stopping it", file=sys.stderr, flush=True)
                 sup.stop_all()
@@ -391,6 +393,13 @@ def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end and not all((out / "robots" / rid / "robot.json").exists() for rid in ids):
         time.sleep(0.1)
+
+
+def _end_progress(progress: Callable[[int, int], None] | None) -> None:
+    """End a progress bar's line (swarm.progress.ProgressBar) before a line of the launcher's own."""
+    close = getattr(progress, "close", None)
+    if close is not None:
+        close()
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:

@@ -168,9 +168,9 @@ def sparkline(values: list[float]) -> str:
 def accepts_tcp(endpoints: list[str]) -> bool | None:
     """Whether one of the tcp/ or tls/ `endpoints` accepts a connection (None: none of them is one), to tell
     a world that sends nothing from no world there at all."""
-    from swarm.launcher import _tcp_address
+    from swarm.launcher import tcp_address
 
-    addresses = [a for a in map(_tcp_address, endpoints) if a is not None]
+    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
     for host, port in addresses:
         try:
             socket.create_connection((host, port), timeout=1.0).close()

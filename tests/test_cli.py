@@ -95,6 +95,8 @@ def test_report_redraws_the_plots(tmp_path):
     (["run", "--ids", "r00"], "use it with --only robots"),  # else the world waits its start timeout for r01..
     (["run", "--only", "robots"], "give the world part's endpoint with -e"),  # else they dial a random port
     (["router", "--mode", "client"], "cannot open a Zenoh session: No peer specified"),
+    (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
+    (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
@@ -312,3 +314,12 @@ def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch):
                                 ("robot", "--world-timeout", "30.0"), ("bench", "--policy", "evolve")]:
         assert help_of(name, flag).endswith(f"(default: {default})"), (name, flag)
     assert "no effect" in help_of("robot", "--quiet")
+
+
+def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none():
+    from swarm.cli import summary_line
+
+    line = summary_line({"scenario": "clean", "seed": 1, "steady_dirt_per_cell": 81.26, "revisit_interval": None,
+                         "steps_to_stable": None, "species": 3, "steps_per_second": 550.4}, Path("runs/x"))
+    assert line.splitlines()[0] == ("clean seed 1: steady_dirt_per_cell=81.26 revisit_interval=- steps_to_stable=- "
+                                    "species=3 steps_per_second=550.4")

@@ -259,11 +259,11 @@ def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_fir
 
     import pytest
 
-    from swarm.launcher import LaunchError, _tcp_address, _wait_listening, free_port
+    from swarm.launcher import LaunchError, _wait_listening, free_port, tcp_address
 
-    assert _tcp_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
-    assert _tcp_address("tls/[::1]:7447#iface=lo") == ("::1", 7447)
-    assert _tcp_address("udp/127.0.0.1:7447") is None and _tcp_address("tcp/host") is None
+    assert tcp_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert tcp_address("tls/[::1]:7447#iface=lo") == ("::1", 7447)
+    assert tcp_address("udp/127.0.0.1:7447") is None and tcp_address("tcp/host") is None
     port = free_port()
     sup = Supervisor(tmp_path / "logs", RestartPolicy())
     late = sup.spawn("router", [sys.executable, "-c",  # listens 0.5 s after it starts: long past a first try

@@ -1,0 +1,28 @@
+"""The terminal progress bar: a summary printed after it starts a line of its own."""
+
+import io
+
+from swarm.progress import ProgressBar
+
+
+def test_a_bar_that_stopped_short_of_its_total_ends_its_line_on_close_and_only_once():
+    out = io.StringIO()
+    bar = ProgressBar("run clean", enabled=True, stream=out)
+    bar(1200, 1500, {})  # `swarm run` samples metrics.csv once a second: its last sample may be short
+    assert not out.getvalue().endswith("\n")
+    bar.close()
+    bar.close()
+    assert out.getvalue().endswith("\n") and not out.getvalue().endswith("\n\n")
+
+
+def test_a_finished_bar_has_ended_its_line_already_and_a_silent_one_writes_nothing():
+    out = io.StringIO()
+    bar = ProgressBar("sim", enabled=True, stream=out)
+    bar(10, 10, {})
+    bar.close()
+    assert out.getvalue().count("\n") == 1
+    quiet = io.StringIO()
+    silent = ProgressBar("sim", enabled=False, stream=quiet)
+    silent(5, 10, {})
+    silent.close()
+    assert quiet.getvalue() == ""
