@@ -264,6 +264,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
+    except KeyboardInterrupt as exc:  # say what is kept, as swarm run does
+        kept = sum((p / "summary.json").exists() for p in out.glob("seed-*"))
+        stop = KeyboardInterrupt(f"{str(exc) or 'interrupted'}: the {kept} seeds finished are kept in {out}/; "
+                                 f"`swarm report {out}` draws them")
+        stop.signum = getattr(exc, "signum", 2)  # type: ignore[attr-defined]
+        raise stop from None
     for key in ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species"]:
         if key in agg:
             a = agg[key]
@@ -294,6 +300,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         sizes = [int(x) for x in args.robots.split(",")]
     except ValueError:
         raise UsageError(f"--robots wants a comma-separated list of integers, got {args.robots!r}") from None
+    for n in sizes:  # each size checked before the table starts
+        scenario.with_overrides(robots=n)
     print(f"{'robots':>7} {'arena':>9} {'steps':>6} {'steps/s':>9}")
     for n in sizes:
         r = measure(scenario, n, args.steps if n <= 100 else max(50, args.steps // 20), seed=args.seed,

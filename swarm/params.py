@@ -77,17 +77,22 @@ class BrainParams:
         if self.policy not in POLICIES:
             problems.append(f"policy {self.policy!r} is not one of {POLICIES}")
         if self.max_age < 1 or self.maturity_age < 0 or self.maturity_age >= self.max_age:
-            problems.append("need 0 <= maturity_age < max_age")
+            problems.append(f"need 0 <= maturity_age < max_age (maturity_age={self.maturity_age}, "
+                            f"max_age={self.max_age})")
         if not 0 <= self.lifespan_jitter < 1:
-            problems.append("lifespan_jitter must be in [0, 1)")
+            problems.append(f"lifespan_jitter must be in [0, 1) (lifespan_jitter={self.lifespan_jitter})")
         if not 0 < self.crossover_spread < 0.5:
-            problems.append("crossover_spread must be in (0, 0.5) or crossover would blend")
-        if not 0 <= self.crossover_bias <= 1 or not 0 <= self.mutation_rate <= 1:
-            problems.append("crossover_bias and mutation_rate are probabilities")
+            problems.append(f"crossover_spread must be in (0, 0.5) or crossover would blend "
+                            f"(crossover_spread={self.crossover_spread})")
+        for name in ("crossover_bias", "mutation_rate"):
+            if not 0 <= getattr(self, name) <= 1:
+                problems.append(f"{name} is a probability, from 0 to 1 ({name}={getattr(self, name)})")
         if self.centres < 1 or self.memory_max < 1:
-            problems.append("centres and memory_max must be at least 1")
+            problems.append(f"centres and memory_max must be at least 1 (centres={self.centres}, "
+                            f"memory_max={self.memory_max})")
         if self.energy_initial <= 0 or self.energy_max < self.energy_initial:
-            problems.append("need 0 < energy_initial <= energy_max")
+            problems.append(f"need 0 < energy_initial <= energy_max (energy_initial={self.energy_initial}, "
+                            f"energy_max={self.energy_max})")
         if problems:
             raise ParamsError("; ".join(problems))
 

@@ -120,6 +120,8 @@ def parse_robot_ids(text: str, robots: int) -> list[str]:
             b = int(hi.removeprefix("r")) if sep else a
         except ValueError:
             raise ValueError(f"{item!r} is not a robot id or a range such as r00-r09") from None
+        if a > b:
+            raise ValueError(f"{item!r}: a range goes from low to high ({robot_id(b, robots)}-{robot_id(a, robots)})")
         if not 0 <= a <= b < robots:
             last = robot_id(robots - 1, robots)
             raise ValueError(f"{item!r} is outside a swarm of {robots} robots ({robot_id(0, robots)}..{last})")

@@ -57,7 +57,8 @@ def test_report_redraws_the_plots(tmp_path):
     (["sim", "--scenario", "nowhere"], "unknown scenario"),
     (["sim", "--steps", "0"], "must be at least 1"),
     (["sim", "--param", "no_such=1"], "unknown brain parameters"),
-    (["sim", "--param", "max_age=-5"], "maturity_age"),
+    (["sim", "--param", "max_age=-5"], "maturity_age < max_age (maturity_age=100, max_age=-5)"),
+    (["sim", "--param", "mutation_rate=2"], "mutation_rate is a probability, from 0 to 1 (mutation_rate=2"),
     (["sim", "--robots", "5000"], "do not fit"),
     (["report", "/nonexistent/folder"], "is not a folder"),
     (["sim", "--scenario", "BAD_TYPE_TOML"], "must be an integer"),
@@ -97,6 +98,7 @@ def test_report_redraws_the_plots(tmp_path):
     (["router", "--mode", "client"], "cannot open a Zenoh session: No peer specified"),
     (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
+    (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
@@ -110,6 +112,7 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_pa
     r = swarm(*[files.get(a, a) for a in args])
     assert r.returncode == 2
     assert message in r.stderr
+    assert r.stdout == "" or args[0] == "router", r.stdout  # nothing half-printed before the error (a table's header)
     assert "Traceback" not in r.stderr
 
 

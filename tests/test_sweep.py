@@ -90,7 +90,9 @@ def test_ctrl_c_to_the_group_is_handled_by_the_parent_alone(tmp_path):
     assert not left, f"still running after {GONE_TIMEOUT} s: {left}\n{output}"
     assert status == 130
     assert "SpawnPoolWorker" not in output and "Traceback" not in output, output
-    assert output.strip().splitlines()[-1] == "swarm: interrupted", output
+    last = output.strip().splitlines()[-1]
+    assert last.startswith("swarm: interrupted: the ") and "seeds finished are kept in" in last, output
+    assert "`swarm report " in last, output
 
 
 def test_seed_lists():

@@ -392,3 +392,8 @@ def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end():
         with pytest.raises(ValueError):
             wire.parse_robot_ids(bad, 20)
     assert wire.robot_index("r07") == 7 and wire.parse_robot_ids("r01-r02", 20) == ["r01", "r02"]
+
+
+def test_a_reversed_robot_range_says_it_is_reversed():
+    with pytest.raises(ValueError, match=r"'r05-r01': a range goes from low to high \(r01-r05\)"):
+        wire.parse_robot_ids("r05-r01", 10)
