@@ -38,6 +38,12 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
     if getattr(args, "run_config", None):
+        given = [flag for flag, value, default in (
+            ("--scenario", args.scenario, "clean"), ("--robots", args.robots, None), ("--steps", args.steps, None),
+            ("--seed", args.seed, 1), ("--policy", args.policy, None), ("--affinity", args.affinity, None),
+            ("--param", args.param, []), ("--log-every", args.log_every, 100)) if value != default]
+        if given:  # else quietly overridden: a world told --robots 7 would wait for the config's 5
+            raise UsageError(f"--run-config {args.run_config} gives the run: leave out {', '.join(given)}")
         return load_run_config(args.run_config)
     scenario, params, steps, _ = resolve_run(args)
     return RunSpec(scenario, params, args.seed, steps, args.log_every)

@@ -87,6 +87,7 @@ def test_report_redraws_the_plots(tmp_path):
     (["sim", "--scenario", "missing.toml"], "no scenario file missing.toml"),
     (["sim", "--scenario", "NEG_TOML"], "arena -3x36 must be between"),
     (["world", "--run-config", "NOT_A_CONFIG"], "is not a run's config.json"),
+    (["world", "--run-config", "NOT_A_CONFIG", "--robots", "7"], "gives the run: leave out --robots"),
     (["run", "--out", "A_FILE/sub"], "a file is in the way"),
     (["sim", "--policy", "random", "--param", "policy=evolve"], "disagree: give one"),
     (["watch", "--run", "TMP"], "no processes.json there"),
