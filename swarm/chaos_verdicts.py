@@ -6,6 +6,14 @@ from __future__ import annotations
 from typing import Any
 
 SLACK_MS = 250.0  # scheduling slack on a loaded 2-core machine, on top of the world's deadline
+STOPPED_FROM_OUTSIDE = 130  # `swarm run`'s status when its world was stopped by another process: the harness's stop
+
+
+def _completed(r: dict[str, Any]) -> bool:
+    """The run reached its end (0), or the harness's own stop ended it (its world SIGTERMed last, which
+    `swarm run` reports as a world stopped from outside), and its summary is merged."""
+    stopped_by_harness = r["swarm_status"] == STOPPED_FROM_OUTSIDE and not r.get("ended_early")
+    return (r["swarm_status"] == 0 or stopped_by_harness) and r["summary_written"]
 
 
 def _pause_ok(p: dict[str, Any], back_within: float) -> bool:
@@ -30,7 +38,7 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
     stall = r.get("tick_wait_max_ms")
     exits = r.get("exit_seconds") or {}
     rows: list[tuple[str, str | None, Any]] = [  # name, why there is nothing to check (or None), the verdict
-        ("completed", None, lambda: r["swarm_status"] == 0 and r["summary_written"]),
+        ("completed", None, lambda: _completed(r)),
         ("schedule_carried_out", None if r["faults_scheduled"] else "no faults were scheduled",
          lambda: r["faults_applied"] >= r["faults_scheduled"]),
         ("never_stalled", None if stall is not None else ("no tick ran" if r["summary_written"] else

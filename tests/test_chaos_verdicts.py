@@ -61,6 +61,8 @@ def test_failures_still_fail():
 
 @pytest.mark.parametrize("check, bad", [
     ("completed", {"swarm_status": 1}),
+    # 130 before the harness stopped it: someone else stopped its world
+    ("completed", {"swarm_status": 130, "ended_early": {"after_seconds": 3.0, "status": 130}}),
     ("completed", {"summary_written": False}),
     ("schedule_carried_out", {"faults_applied": 1}),
     ("mostly_on_time", {"tick_wait_p50_ms": DEADLINE * 1000 - 10}),  # waits out the deadline every tick
@@ -179,3 +181,10 @@ def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(
     assert continued["ended_by"] == "continue" and continued["back_after_continue"] == 0.1
     ok, _ = verdicts(_facts(pauses=[killed, continued]), DEADLINE, BACK_WITHIN)
     assert ok["paused_robots_back"]
+
+
+def test_a_run_ended_by_the_harnesss_own_stop_is_completed():
+    """The harness SIGTERMs the robots and then the world: `swarm run` reports a world stopped from
+    outside (130), and that is the end the harness asked for."""
+    ok, _ = verdicts(_facts(swarm_status=130), DEADLINE, BACK_WITHIN)
+    assert ok["completed"]
