@@ -298,10 +298,11 @@ def test_flags_are_taken_only_in_full(tmp_path):
 def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch):
     import argparse
 
-    from swarm.cli import build_parser
+    from swarm.cli import COMMANDS, build_parser
 
     monkeypatch.setenv("COLUMNS", "1000")  # one line a flag
     commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)).choices
+    assert set(commands) == set(COMMANDS)  # every sub-parser runs a command, and every command has one
     for name, p in commands.items():
         missing = [a.dest for a in p._actions if not a.help]
         assert not missing, (name, missing)
