@@ -204,20 +204,21 @@ class ChaosRun:
         if f.kind not in ("kill-robot", "kill-world", "pause-robot") and self.network is None:
             self._event(event="skipped", kind=f.kind, target=f.target, why="no network adapter")
             return False
-        self.applied += 1
-        pid = self.pids().get(f.target) if f.kind in ("kill-robot", "kill-world", "pause-robot") else None
-        if pid is None and f.kind in ("kill-robot", "kill-world", "pause-robot"):  # between exit and restart
-            self.applied -= 1
+        signalled = f.kind in ("kill-robot", "kill-world", "pause-robot")
+        pid = self.pids().get(f.target) if signalled else None
+        if signalled and pid is None:  # between an exit and its restart
             self._event(event="skipped", kind=f.kind, target=f.target, why="not running now")
             return False
+        self.applied += 1
+        at = time.time()  # the fault's time is the signal's: a process may be back before the event is written
         if f.kind in ("kill-robot", "kill-world"):
             _signal(pid, signal.SIGKILL)
             _wait_gone(pid, 2.0)
-            self._event(event=f.kind, target=f.target, pid=pid, saved=self._saved(f.target))
+            self._event(event=f.kind, target=f.target, pid=pid, saved=self._saved(f.target), t=at)
             return False
         if f.kind == "pause-robot":
             _signal(pid, signal.SIGSTOP)
-            self._event(event="pause", target=f.target, pid=pid)
+            self._event(event="pause", target=f.target, pid=pid, t=at)
             self.paused[f] = pid
             return True
         if f.kind == "partition-host":
@@ -230,9 +231,11 @@ class ChaosRun:
     def _undo(self, f: Fault) -> bool:
         if f.kind == "pause-robot":
             pid = self.paused.pop(f)
-            if pid in self.pids().values():  # not a pid reused since a kill ended the pause
+            ours = pid in self.pids().values()  # not a pid reused since a kill ended the pause
+            at = time.time()  # before the signal: the robot may rejoin before the event is written (it did, 43 ms)
+            if ours:
                 _signal(pid, signal.SIGCONT)
-            self._event(event="continue", target=f.target)
+            self._event(event="continue", target=f.target, t=at)
         elif self.network is not None:
             self.network.heal(f.target)
             self._event(event="heal", target=f.target, kind=f.kind)
