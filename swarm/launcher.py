@@ -23,12 +23,12 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.persist import HELD_LOCK_ENV, StateError, hold_folder
+from swarm.persist import HELD_LOCK_ENV, hold_folder
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
-from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, check_checkpoint
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresumable, check_checkpoint
 
 PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
@@ -214,7 +214,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if part.runs_world:
             try:
                 check_checkpoint(out)
-            except StateError as exc:
+            except Unresumable as exc:
                 raise LaunchError(str(exc)) from None
     else:
         if part.runs_world:

@@ -25,7 +25,7 @@ from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
-from swarm.world_files import WORLD_LOCK, WORLD_WRITER
+from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
 from swarm.zenoh_transport import tune_runtime
 
 if TYPE_CHECKING:
@@ -95,7 +95,13 @@ def world_main(args: argparse.Namespace) -> int:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
 
     with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
-        summary = asyncio.run(_serve(factory, args))
+        try:
+            if args.resume:
+                check_checkpoint(out)
+            summary = asyncio.run(_serve(factory, args))
+        except Unresumable as exc:  # its own status: a supervisor or unit must not restart it in a loop
+            print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
+            return UNRESUMABLE
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]
         print(json.dumps({k: summary.get(k) for k in keys}))

@@ -52,9 +52,10 @@ class RestartPolicy:
     backoff: float = 0.2  # seconds before the first restart: a killed robot is back well within 5 s
     backoff_max: float = 4.0
     # exit statuses no restart can help: 4, a robot started for another run than its world's
-    # (swarm.robot_service.RUN_MISMATCH); marked dead at once instead of failing max_restarts times.
-    # Not 2: it is also a robot that could not reach its router yet, which the next try fixes
-    final_statuses: frozenset[int] = frozenset({4})
+    # (swarm.robot_service.RUN_MISMATCH); 5, a world whose checkpoint is damaged (swarm.world_files.UNRESUMABLE).
+    # Marked dead at once instead of failing max_restarts times. Not 2: it is also a robot that could not
+    # reach its router yet, which the next try fixes
+    final_statuses: frozenset[int] = frozenset({4, 5})
 
     @classmethod
     def never(cls) -> RestartPolicy:

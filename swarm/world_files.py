@@ -19,19 +19,26 @@ WORLD_WRITER = "swarm sim or world"  # how a second writer's refusal names that 
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
 
 
-def unresumable(path: Path, why: object) -> str:
-    return (f"cannot resume: {path} is damaged ({str(why).removeprefix(f'{path} ')}); run without --resume "
-            "to start the run over")
+UNRESUMABLE = 5  # exit status of a world whose checkpoint cannot be read: no restart can help (supervisor, unit)
+
+
+class Unresumable(StateError):
+    """A damaged checkpoint: not a crash's doing (it is replaced atomically), so the run cannot be carried on."""
+
+    def __init__(self, path: Path, why: object) -> None:
+        super().__init__(f"cannot resume: {path} is damaged ({str(why).removeprefix(f'{path} ')}); start the "
+                         "run over (swarm run without --resume, or an empty --out)")
 
 
 def check_checkpoint(out: Path) -> None:
-    """StateError when `out` holds a checkpoint that cannot be read: said before any process starts."""
+    """Unresumable when `out` holds a checkpoint that cannot be read: said before a session opens, the
+    robots are waited for, or the recorder clears the results the run has."""
     path = out / CHECKPOINT
     if path.exists():
         try:
             json.loads(str(load_npz(path)["node.meta"]))
         except (StateError, KeyError, ValueError, TypeError) as exc:
-            raise StateError(unresumable(path, exc)) from None
+            raise Unresumable(path, exc) from None
 
 
 class WorldFiles:
@@ -68,7 +75,7 @@ class WorldFiles:
             # not a crash's doing (the checkpoint is replaced atomically), and a world started over beside
             # robots resuming their evolved brains would be neither this run nor a new one
             self.world.load_state(fresh)
-            raise StateError(unresumable(path, exc)) from None
+            raise Unresumable(path, exc) from None
         self.counters.update(node["counters"])
         self.received_by_kind.update(node["received_by_kind"])
         self.rejects.update(node["rejects"])

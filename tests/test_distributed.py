@@ -113,6 +113,13 @@ def test_resume_refuses_a_damaged_world_checkpoint_in_one_line_before_it_starts_
     assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "cannot resume:" in r.stderr and "world_checkpoint.npz is damaged (is not a state file" in r.stderr
     assert {p: p.stat().st_mtime for p in (tmp_path / "run" / "logs").iterdir()} == logs_before  # nothing ran
+    # the world alone (as its systemd unit runs it): at once, with the status its unit does not restart,
+    # and before it clears a result
+    world = subprocess.run(swarm_cmd("world", "--run-config", str(tmp_path / "run" / "run_config.json"), "--out",
+                                     str(tmp_path / "run"), "--resume", "-l", "tcp/127.0.0.1:0"),
+                           capture_output=True, text=True, timeout=SHORT)
+    assert world.returncode == 5 and "cannot resume:" in world.stderr and "Traceback" not in world.stderr
+    assert (tmp_path / "run" / "summary.json").exists() and (tmp_path / "run" / "trace.npy").exists()
 
 
 CLIENT = textwrap.dedent('''

@@ -232,7 +232,7 @@ def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_
     cfg = WorldConfig(steps=100, out=tmp_path, resume=True, run_id="run-a")
     node = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
     node.recorder = Recorder(None, node.world, 100, 10, {}, Genomes(GenomeLayout()))
-    with pytest.raises(StateError, match=rf"cannot resume: {tmp_path / CHECKPOINT} is damaged .*without --resume"):
+    with pytest.raises(StateError, match=rf"cannot resume: {tmp_path / CHECKPOINT} is damaged .*start the run over"):
         node._resume()
     assert node.world.tick == 0 and node.resumes == 0
 

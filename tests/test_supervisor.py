@@ -20,6 +20,7 @@ def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path):
     sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
     failing = sup.spawn("failing", [sys.executable, "-c", "raise SystemExit(1)"])
     other_run = sup.spawn("other-run", [sys.executable, "-c", "raise SystemExit(4)"])
+    damaged = sup.spawn("world", [sys.executable, "-c", "raise SystemExit(5)"])
     try:
         _supervise(sup, POLL_SECONDS)
     finally:
@@ -27,6 +28,7 @@ def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path):
     assert len(failing.restarts) == 2 and failing.dead  # its budget of restarts, then dead
     assert other_run.restarts == [] and other_run.dead  # status 4: another run's robot, dead at once
     assert other_run.exits == [4]
+    assert damaged.restarts == [] and damaged.dead and damaged.exits == [5]  # a world's damaged checkpoint
 
 
 def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_path):
