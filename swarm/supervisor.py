@@ -194,25 +194,36 @@ def kill_run_leftovers(folder: Path) -> None:
             pass
 
 
+# where each process of a `swarm run` names its folder F: the world's --out F and --run-config F/run_config.json,
+# a robot's --run-config F/run_config.json and --state-dir F/robots/<id>
+RUN_FOLDER_OF = {b"--out": lambda p: p, b"--run-config": lambda p: p.parent, b"--state-dir": lambda p: p.parent.parent}
+
+
 def run_pids(folder: Path) -> dict[str, int]:
-    """The processes this folder's processes.json lists that are still this run's: those whose command
-    line names this folder (the world's --out, a robot's --state-dir). A reused pid, or the file of an
-    earlier run whose pids now belong to others, is left out: nothing signals a process not its own."""
+    """The processes this folder's processes.json lists that are still this run's: those whose flags name
+    this very folder as their run's (paths resolved against the process's own working directory). A
+    reused pid, the file of an earlier run whose pids now belong to others, or a run in `runs/chaos-s10`
+    beside `runs/chaos-s1`, is left out: nothing signals a process not its own."""
     try:
         pids = json.loads((folder / "processes.json").read_text())["pids"]
         listed = {str(name): int(pid) for name, pid in pids.items()}
     except (OSError, ValueError, KeyError, AttributeError, TypeError):
         return {}
-    names = {str(folder).encode(), str(folder.resolve()).encode()}
-    ours = {}
-    for name, pid in listed.items():
-        try:
-            argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        except OSError:
-            continue
-        if b"swarm.cli" in argv and any(n in arg for arg in argv for n in names):
-            ours[name] = pid
-    return ours
+    home = folder.resolve()
+    return {name: pid for name, pid in listed.items() if home in _run_folders(pid)}
+
+
+def _run_folders(pid: int) -> set[Path]:
+    """The run folders a swarm process's flags name (see RUN_FOLDER_OF); none for another program."""
+    try:
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        cwd = Path(os.readlink(f"/proc/{pid}/cwd"))
+    except OSError:
+        return set()
+    if b"swarm.cli" not in argv:
+        return set()
+    return {RUN_FOLDER_OF[flag]((cwd / os.fsdecode(value)).resolve())
+            for flag, value in zip(argv, argv[1:], strict=False) if flag in RUN_FOLDER_OF and value}
 
 
 def last_error(log: Path) -> str:

@@ -292,3 +292,33 @@ def test_the_router_of_a_router_run_is_never_given_its_clients_mode():
                   router=True)
     assert net.router_flags() == ["--cfg", "timestamping/enabled:true", "--lease-ms", "2000"]
     assert "--mode" in net.robot_flags() and net.robot_flags()[net.robot_flags().index("--mode") + 1] == "client"
+
+
+def test_a_runs_pids_are_those_that_name_this_very_folder_relative_paths_too(tmp_path):
+    """`runs/chaos-s10` is not `runs/chaos-s1` (a substring match took it for it), and a child started
+    with a relative --out in another working directory is still this run's."""
+    import json
+    import subprocess
+
+    from swarm.supervisor import run_pids
+
+    sleep = "import time; time.sleep(60)"
+    home, sibling = tmp_path / "runs" / "chaos-s1", tmp_path / "runs" / "chaos-s10"
+    for f in (home, sibling):
+        (f / "robots").mkdir(parents=True)
+    procs = {
+        "world": subprocess.Popen([sys.executable, "-c", sleep, "swarm.cli", "world", "--out", "runs/chaos-s1"],
+                                  cwd=tmp_path),  # relative, from the folder above
+        "r00": subprocess.Popen([sys.executable, "-c", sleep, "swarm.cli", "robot", "--state-dir",
+                                 str(home / "robots" / "r00")]),
+        "r01": subprocess.Popen([sys.executable, "-c", sleep, "swarm.cli", "robot", "--state-dir",
+                                 str(sibling / "robots" / "r01")]),  # the sibling run's
+        "r02": subprocess.Popen([sys.executable, "-c", sleep, "--state-dir", str(home / "robots" / "r02")]),
+    }  # r02: not a swarm process
+    try:
+        (home / "processes.json").write_text(json.dumps({"pids": {n: p.pid for n, p in procs.items()}}))
+        assert run_pids(home) == {"world": procs["world"].pid, "r00": procs["r00"].pid}
+    finally:
+        for p in procs.values():
+            p.kill()
+            p.wait(10)
