@@ -112,6 +112,20 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def lock_held(path: Path) -> bool | None:
+    """Whether some process holds the flock on `path`, read from /proc/locks without taking it (a probe
+    that took it could make the next writer's own try fail). None where that cannot be told."""
+    try:
+        st = os.stat(path)
+        table = Path("/proc/locks").read_text()
+    except FileNotFoundError:
+        return False if not Path(path).exists() else None
+    except OSError:
+        return None
+    want = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+    return any(len(f) > 5 and f[1] == "FLOCK" and f[5] == want for f in map(str.split, table.splitlines()))
+
+
 def _inherited_lock(path: Path) -> int | None:
     """The descriptor HELD_LOCK_ENV names, if it is this very lock file (same device and inode)."""
     raw = os.environ.get(HELD_LOCK_ENV, "")

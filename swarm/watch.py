@@ -18,9 +18,10 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
+from swarm.persist import lock_held
 from swarm.species import species_labels
 from swarm.transport import Transport
-from swarm.world_files import DONE
+from swarm.world_files import DONE, WORLD_LOCK
 
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
 TOOLS = {1: "sweep", 2: "vacuum"}
@@ -66,6 +67,23 @@ def finished_tick(folder: Path) -> int | None:
         return int(json.loads((folder / DONE).read_text())["final_tick"])
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def run_gone(folder: Path) -> bool:
+    """No process writes the run in `folder` any more: no `swarm run` part and no world holds its lock
+    (read from /proc/locks, never taken). A run stopped before its end writes no DONE, and would be
+    watched for ever; a world between two restarts still has its `swarm run` holding the folder."""
+    locks = [folder / WORLD_LOCK, *folder.glob(".run-*.lock")]
+    return all(lock_held(lock) is False for lock in locks)
+
+
+def stopped_line(folder: Path, tick: int) -> str:
+    try:
+        tick = int(json.loads((folder / "summary.json").read_text())["final_tick"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return (f"the run in {folder}/ stopped at tick {tick}, before its end; `swarm run --resume` with its flags "
+            "carries it on")
 
 
 def finished_line(folder: Path | None, tick: int) -> str:
@@ -233,6 +251,9 @@ def watch(args: Any) -> int:
                 print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)
             if finished is not None:
                 print(finished_line(folder, finished), flush=True)
+                return 0
+            if folder is not None and world is not None and now - watcher.last_frame > HINT_AFTER and run_gone(folder):
+                print(stopped_line(folder, world.tick), flush=True)
                 return 0
             if world is None and not hinted and now - started > HINT_AFTER:
                 hinted = True

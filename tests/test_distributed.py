@@ -234,6 +234,30 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     assert merged["robots_reporting"] == 5 and merged["robots_of_another_run"] == ["r03"]
 
 
+def test_a_live_watch_ends_when_its_run_stops_before_its_end(tmp_path):
+    """A stopped run writes no world_done.json: the watch must see that no process holds the folder any
+    more, say where the run stopped, and exit, not redraw a stale view for ever."""
+    out = tmp_path / "run"
+    with running("run", "--robots", "3", "--steps", "100000", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log") as proc:
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
+        with open(tmp_path / "watch.log", "wb") as log:
+            view = subprocess.Popen(swarm_cmd("watch", "--run", str(out), "--interval", "0.5"), stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
+        try:
+            wait_for(lambda: "robots 3/3 live" in (tmp_path / "watch.log").read_text(), SHORT, "the first view")
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(SHORT) == 130
+            assert view.wait(SHORT) == 0  # HINT_AFTER (3 s) without a frame, then the folder's locks are free
+        finally:
+            if view.poll() is None:
+                os.killpg(view.pid, signal.SIGKILL)
+    said = (tmp_path / "watch.log").read_text().strip().splitlines()[-1]
+    final = json.loads((out / "summary.json").read_text())["final_tick"]
+    assert said == (f"the run in {out}/ stopped at tick {final}, before its end; `swarm run --resume` with its "
+                    "flags carries it on"), said
+
+
 def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):
     """`swarm watch --run DIR` on a --tls-dir run: it presents the CA folder's `watch` identity over TLS."""
     ca, out = tmp_path / "tls", tmp_path / "run"
