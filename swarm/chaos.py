@@ -207,7 +207,7 @@ class ChaosRun:
         signalled = f.kind in ("kill-robot", "kill-world", "pause-robot")
         pid = self.pids().get(f.target) if signalled else None
         if signalled and pid is None:  # between an exit and its restart
-            self._event(event="skipped", kind=f.kind, target=f.target, why="not running now")
+            self._event(event="skipped", kind=f.kind, target=f.target, why=NOT_RUNNING)
             return False
         self.applied += 1
         at = time.time()  # the fault's time is the signal's: a process may be back before the event is written
@@ -292,6 +292,8 @@ class ChaosRun:
             # lockstep: the longest wait for one tick's actions; real time: the latest a tick ran
             "tick_wait_max_ms": summary.get("tick_wait_max_ms", summary.get("lateness_max_ms")),
             "faults_scheduled": len(self.schedule), "faults_applied": self.applied,
+            # a fault whose target was between its exit and its restart: the schedule's coincidence, not the swarm's
+            "faults_on_no_process": sum(1 for e in self.log if e.get("why") == NOT_RUNNING),
             "ended_early": early and {"after_seconds": early.get("after_seconds"), "status": early["status"],
                                       "duration": self.duration},
             "kills": len(kills), "kills_with_saved_state": sum(1 for k in kills if k["saved"]),
@@ -363,6 +365,7 @@ def genome_sha(genome: np.ndarray) -> str:
 
 
 CHAOS_LOCK = ".chaos.lock"
+NOT_RUNNING = "not running now"  # why a kill or pause was skipped: its target was between exit and restart
 
 
 def _refuse_if_in_use(out: Path) -> None:

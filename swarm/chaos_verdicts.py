@@ -40,7 +40,7 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
     rows: list[tuple[str, str | None, Any]] = [  # name, why there is nothing to check (or None), the verdict
         ("completed", None, lambda: _completed(r)),
         ("schedule_carried_out", None if r["faults_scheduled"] else "no faults were scheduled",
-         lambda: r["faults_applied"] >= r["faults_scheduled"]),
+         lambda: r["faults_applied"] + r.get("faults_on_no_process", 0) >= r["faults_scheduled"]),
         ("never_stalled", None if stall is not None else ("no tick ran" if r["summary_written"] else
                                                           "no summary.json to read the tick waits from"),
          lambda: stall <= deadline * 1000 + SLACK_MS),

@@ -180,11 +180,14 @@ def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def load_npz(path: Path) -> dict[str, np.ndarray]:
-    if Path(path).is_file() and not zipfile.is_zipfile(path):  # else numpy reads it as a pickle, and says so
-        raise StateError(f"{path} is not a state file (not an .npz archive)")
     try:
+        with open(path, "rb") as fh:  # opened here: is_zipfile says False for a file it cannot read, too
+            if not zipfile.is_zipfile(fh):  # else numpy reads it as a pickle, and says so
+                raise StateError(f"{path} is not a state file (not an .npz archive)")
         with np.load(Path(path), allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
+    except StateError:
+        raise
     except FileNotFoundError:
         raise StateError(f"{path} does not exist") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:

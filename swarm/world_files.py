@@ -100,6 +100,7 @@ class WorldFiles:
         except (OSError, ValueError):
             return False
         if info.get("run") != self.cfg.run_id:
+            done.unlink(missing_ok=True)  # another run's end: a watch must not take this run for finished
             return False
         log.info("this run finished at tick %s already (%s): nothing to resume", info.get("final_tick"), done)
         return True

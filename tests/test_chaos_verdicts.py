@@ -188,3 +188,8 @@ def test_a_run_ended_by_the_harnesss_own_stop_is_completed():
     outside (130), and that is the end the harness asked for."""
     ok, _ = verdicts(_facts(swarm_status=130), DEADLINE, BACK_WITHIN)
     assert ok["completed"]
+
+
+def test_a_fault_whose_target_was_between_exit_and_restart_is_the_schedules_coincidence():
+    ok, _ = verdicts(_facts(faults_applied=1, faults_on_no_process=1), DEADLINE, BACK_WITHIN)
+    assert ok["schedule_carried_out"]

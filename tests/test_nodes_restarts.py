@@ -335,3 +335,19 @@ def test_a_world_seen_after_the_robot_stopped_asks_nothing_of_a_closed_session(c
     node.stop()
     node._world_seen(True)  # raised before
     assert not node.world_alive
+
+
+def test_another_runs_end_mark_is_removed_when_a_world_resumes_a_new_run(clean, tmp_path):
+    """A deployed world given a new run config (its unit always resumes): the old run's world_done.json
+    would make `swarm watch` call the new run finished at once."""
+    import json
+
+    from swarm.world_files import DONE
+
+    (tmp_path / DONE).write_text(json.dumps({"run": "run-a", "final_tick": 100}))
+    cfg = WorldConfig(steps=100, out=tmp_path, resume=True, run_id="run-b")
+    node = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=2), 1), cfg,
+                     Genomes(GenomeLayout()))
+    assert not node._done_already() and not (tmp_path / DONE).exists()
+    (tmp_path / DONE).write_text(json.dumps({"run": "run-b", "final_tick": 100}))
+    assert node._done_already() and (tmp_path / DONE).exists()  # its own end stays

@@ -226,3 +226,20 @@ def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refuse
                 pass
     with hold_folder(tmp_path, ".x.lock", "robot process"):  # let go by both: free
         pass
+
+
+def test_an_npz_that_cannot_be_read_is_named_for_what_it_is(tmp_path):
+    """Not numpy's pickle advice for a file that is no archive, nor 'no archive' for one it may not read."""
+    from swarm.persist import load_npz, save_npz_atomic
+
+    garbage = tmp_path / "g.npz"
+    garbage.write_text("xx")
+    with pytest.raises(StateError, match=r"g\.npz is not a state file \(not an \.npz archive\)$"):
+        load_npz(garbage)
+    good = tmp_path / "s.npz"
+    save_npz_atomic(good, {"a": np.arange(3)})
+    assert list(load_npz(good)["a"]) == [0, 1, 2]
+    if os.geteuid() != 0:  # root reads a file whatever its mode
+        good.chmod(0)
+        with pytest.raises(StateError, match="is not a readable state file: .*Permission denied"):
+            load_npz(good)
