@@ -119,7 +119,8 @@ class Network:
         return self.router or any(a == "--mode" and b == "client" for a, b in zip(flags, flags[1:], strict=False))
 
     def router_flags(self) -> list[str]:
-        """zenoh_flags less a --mode: the router is a router, whatever mode its clients were given."""
+        """zenoh_flags with --mode router: the router is a router, whatever mode its clients were given (a
+        --mode, or a -c FILE that says `mode: "client"`, which the flag overrides)."""
         flags, keep, i = list(self.zenoh_flags), [], 0
         while i < len(flags):
             if flags[i] == "--mode":  # child_zenoh_flags gives it as a pair
@@ -127,7 +128,7 @@ class Network:
                 continue
             keep.append(flags[i])
             i += 1
-        return keep
+        return [*keep, "--mode", "router"]
 
     def _client_flags(self) -> list[str]:
         mode = ["--mode", "client"] if self.router else []  # else --mode client is in zenoh_flags already

@@ -290,7 +290,7 @@ def test_the_router_of_a_router_run_is_never_given_its_clients_mode():
 
     net = Network(zenoh_flags=("--mode", "client", "--cfg", "timestamping/enabled:true", "--lease-ms", "2000"),
                   router=True)
-    assert net.router_flags() == ["--cfg", "timestamping/enabled:true", "--lease-ms", "2000"]
+    assert net.router_flags() == ["--cfg", "timestamping/enabled:true", "--lease-ms", "2000", "--mode", "router"]
     assert "--mode" in net.robot_flags() and net.robot_flags()[net.robot_flags().index("--mode") + 1] == "client"
 
 
