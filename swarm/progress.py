@@ -15,14 +15,22 @@ class ProgressBar:
             enabled = stream.isatty() and not os.environ.get("CI")
         self.enabled = enabled
         self._start = time.perf_counter()
+        self._first: tuple[float, int] | None = None  # the first tick seen: the rate counts from it, not start-up
         self._open = False  # a bar line is on the terminal without its newline
 
     def __call__(self, done: int, total: int, row: dict[str, Any] | None = None) -> None:
         if not self.enabled:
             return
         frac = done / max(total, 1)
-        elapsed = time.perf_counter() - self._start
-        rate = done / elapsed if elapsed > 0 else 0.0
+        now = time.perf_counter()
+        if self._first is None and done > 0:
+            self._first = (now, done)
+        since, base = self._first or (self._start, 0)
+        # steps/s from the first tick on, as the summary counts: a swarm run's processes start for seconds first
+        if now > since and done > base:
+            rate = (done - base) / (now - since)
+        else:  # the first sample: nothing to count from yet but the start
+            rate = done / (now - self._start) if now > self._start else 0.0
         eta = (total - done) / rate if rate > 0 else 0.0
         bar = "#" * int(frac * 30)
         extra = ""

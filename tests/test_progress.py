@@ -26,3 +26,14 @@ def test_a_finished_bar_has_ended_its_line_already_and_a_silent_one_writes_nothi
     silent(5, 10, {})
     silent.close()
     assert quiet.getvalue() == ""
+
+
+def test_the_rate_counts_from_the_first_tick_not_from_start_up(monkeypatch):
+    """`swarm run` starts its processes for seconds before a tick: the bar's rate must not count them."""
+    clock = iter([0.0, 10.0, 11.0])  # the bar made at 0; the first tick seen 10 s later; 500 more 1 s after
+    monkeypatch.setattr("swarm.progress.time.perf_counter", lambda: next(clock))
+    out = io.StringIO()
+    bar = ProgressBar("run clean", enabled=True, stream=out)
+    bar(100, 2000, {})
+    bar(600, 2000, {})
+    assert "    500 steps/s" in out.getvalue().split("\r")[-1]

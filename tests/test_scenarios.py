@@ -68,3 +68,18 @@ def test_recovery_is_the_time_back_to_the_level_before_the_switch():
     assert 800 < r < 1500  # the dirt is back near 110 at about 1000 + 200 + 720; the average lags a little
     assert recovery_steps(np.concatenate([np.full(1000, 100.0), np.full(1000, 300.0)]), 1000) is None
     assert recovery_steps(np.full(3000, 100.0), 1000) == 0
+
+
+def test_a_scenario_files_errors_name_the_file_whatever_name_it_gives_itself(tmp_path):
+    """One scenario's errors said 'bad4' (the file) and another's 'x' (the name inside): the file is what to fix."""
+    import pytest
+
+    from worldsim.scenario import ScenarioError, load_scenario
+
+    for body, what in (('name = "x"\nwidth = -3\n', "arena -3x36"), ('name = "x"\nfoo = 1\n', "unknown scenario keys"),
+                       ('name = "x"\nwidth = \n', "is not valid TOML")):
+        path = tmp_path / "bad4.toml"
+        path.write_text(body)
+        with pytest.raises(ScenarioError, match=rf"^scenario file {path}(: | is not valid TOML).*") as err:
+            load_scenario(str(path))
+        assert what in str(err.value) and "'x'" not in str(err.value)

@@ -159,6 +159,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     path = Path(name_or_path)
     if path.suffix == ".toml" and path.exists():
         text, name = path.read_text(), path.stem
+        where = f"scenario file {name_or_path}"  # the file to fix, whatever name it gives itself
     else:
         entry = _scenario_dir() / f"{name_or_path}.toml"
         if not entry.is_file() and (path.suffix == ".toml" or len(path.parts) > 1):
@@ -169,13 +170,14 @@ def load_scenario(name_or_path: str) -> Scenario:
                 "(or give the path of a .toml file)"
             )
         text, name = entry.read_text(), name_or_path
+        where = f"scenario {name!r}"
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"scenario {name!r} is not valid TOML: {exc}") from exc
+        raise ScenarioError(f"{where} is not valid TOML: {exc}") from exc
     raw.setdefault("name", name)
     try:
         return Scenario.from_dict(raw)
-    except ScenarioError as exc:
-        message = str(exc)
-        raise ScenarioError(message if message.startswith("scenario ") else f"scenario {name!r}: {message}") from None
+    except ScenarioError as exc:  # validate's own "scenario '<its name>': " gives way to where it came from
+        message = str(exc).removeprefix(f"scenario {raw.get('name')!r}: ")
+        raise ScenarioError(f"{where}: {message}") from None
