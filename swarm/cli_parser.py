@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("robot", help="one robot process")
     add_run_arguments(p, out_default=None,
                       log_every_help="ticks between this robot's status reports: its rows of status.jsonl and "
-                      "the observer stream that swarm watch shows",
+                      "the observer stream that swarm watch shows (with --run-config, the config's log_every)",
                       quiet_help="no effect: a robot draws no progress bar (accepted: deploy/'s unit passes it)")
     add_process_arguments(p)
     add_robot_arguments(p)
