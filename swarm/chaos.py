@@ -42,7 +42,6 @@ from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
 from swarm.persist import StateError, hold_folder
 from swarm.robot_files import ROBOT_LOCK, brain_slots
-from swarm.runargs import UsageError
 from swarm.supervisor import kill_run_leftovers, last_error, run_pids
 from swarm.world_files import MEMBERSHIP, WORLD_LOCK
 
@@ -194,10 +193,10 @@ class ChaosRun:
                 return
             time.sleep(0.1)
         log = self.out / "chaos_swarm.log"
-        if proc.poll() is not None:  # refused, say: its own one line says why
-            raise UsageError(f"the swarm run exited with status {proc.returncode} before it started"
-                             f"{last_error(log)}; see {log}")
-        raise UsageError(f"the swarm did not start within {timeout:.0f} s; see {log}")
+        if proc.poll() is not None:  # refused, say: its own one line says why, and its status is chaos's
+            raise SwarmDidNotStart(f"the swarm run exited with status {proc.returncode} before it started"
+                                   f"{last_error(log)}; see {log}", proc.returncode if proc.returncode > 0 else 1)
+        raise SwarmDidNotStart(f"the swarm did not start within {timeout:.0f} s; see {log}", 1)
 
     def _apply(self, f: Fault) -> bool:
         """Begin a fault; True when it has an end to undo later."""
@@ -362,6 +361,14 @@ class ChaosRun:
 
 def genome_sha(genome: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(genome, dtype="<f8").tobytes()).hexdigest()
+
+
+class SwarmDidNotStart(Exception):
+    """The swarm run under test never started: `status` is the exit status swarm chaos gives (the swarm's own)."""
+
+    def __init__(self, message: str, status: int) -> None:
+        super().__init__(message)
+        self.status = status
 
 
 CHAOS_LOCK = ".chaos.lock"

@@ -134,7 +134,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_chaos(args: argparse.Namespace) -> int:
     from swarm import wire
-    from swarm.chaos import ChaosRun, make_schedule
+    from swarm.chaos import ChaosRun, SwarmDidNotStart, make_schedule
     from swarm.chaos_verdicts import verdict_lines
 
     run_args = [a for a in args.run_args if a != "--"]
@@ -154,8 +154,12 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     settings = {"seed": args.seed, "duration": args.duration, "kill_every": args.kill_every,
                 "pause_every": args.pause_every, "pause_seconds": args.pause_seconds,
                 "kill_world_at": list(kill_world_at), "back_within": args.back_within, "run_args": run_args}
-    report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline,
-                      lease=probe.lease_ms / 1000 if probe.lease_ms else 10.0, settings=settings).run(args.duration)
+    try:
+        report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline,
+                          lease=probe.lease_ms / 1000 if probe.lease_ms else 10.0, settings=settings).run(args.duration)
+    except SwarmDidNotStart as exc:  # a usage error of its swarm (2), or a full disk (1): the swarm's own status
+        print(f"swarm: error: {exc}", file=sys.stderr)
+        return exc.status
     for line in verdict_lines(report):
         print(line)
     print(f"kills {report['kills']}, back within {max((b for b in report['back_seconds'] if b), default=0):.2f} s, "
