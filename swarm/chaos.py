@@ -40,7 +40,7 @@ import numpy as np
 
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
-from swarm.persist import StateError, hold_folder
+from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.supervisor import kill_run_leftovers, last_error, run_pids
 from swarm.world_files import MEMBERSHIP, WORLD_LOCK
@@ -271,7 +271,7 @@ class ChaosRun:
 
     # ----------------------------------------------------------------- checks
     def check(self, exits: dict[str, float | None], status: int | None) -> dict[str, Any]:
-        summary = _read_json(self.out / "summary.json") or {}
+        summary = read_json(self.out / "summary.json") or {}
         members = _read_jsonl(self.out / MEMBERSHIP)
         kills = [e for e in self.log if e["event"] == "kill-robot"]
         back = []
@@ -346,7 +346,7 @@ class ChaosRun:
         """Each robot's number of births and the problems in their order."""
         problems: dict[str, tuple[int, list[str]]] = {}
         for folder in sorted((self.out / "robots").glob("*")):
-            info = _read_json(folder / "robot.json") or {}
+            info = read_json(folder / "robot.json") or {}
             index = int(folder.name.removeprefix("r"))
             issues = []
             births = info.get("births", [])
@@ -408,13 +408,6 @@ def _wait_gone(pid: int, timeout: float) -> bool:
             return True
         time.sleep(0.01)
     return False
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.persist import HELD_LOCK_ENV, hold_folder
+from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
@@ -269,7 +269,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if world is not None and not world_hung and not (out / DONE).exists():
             # the world left cleanly before its last tick: a signal from outside this run (an admin's kill, a
             # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
-            left_at = (_read_json(out / "summary.json") or {}).get("final_tick", ticks_done(out))
+            written = read_json(out / "summary.json")
+            left_at = written.get("final_tick", ticks_done(out)) if isinstance(written, dict) else ticks_done(out)
             _end_progress(progress)
             print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
                   f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
@@ -328,19 +329,26 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
 def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:
     """Until a TCP connection to one of `endpoints` (tcp/ or tls/, host:port) is accepted. A router that
     exits first is an error; one that is slow is left to its clients' restarts."""
-    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
     end = time.monotonic() + timeout
-    while addresses and time.monotonic() < end:
+    while time.monotonic() < end:
         if child.proc.poll() is not None:
             raise LaunchError(f"the {child.name} exited with status {child.proc.returncode} before it listened"
                               f"{last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
-        for host, port in addresses:
-            try:
-                socket.create_connection((host, port), timeout=0.2).close()
-                return
-            except OSError:
-                pass
+        if accepts_tcp(endpoints, 0.2) is not False:  # listening, or no tcp/tls endpoint to try
+            return
         time.sleep(0.02)
+
+
+def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) -> bool | None:
+    """Whether one of the tcp/ or tls/ `endpoints` accepts a connection (None: none of them is one)."""
+    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
+    for host, port in addresses:
+        try:
+            socket.create_connection((host, port), timeout=timeout).close()
+            return True
+        except OSError:
+            pass
+    return False if addresses else None
 
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
@@ -401,14 +409,6 @@ def _end_progress(progress: Callable[[int, int], None] | None) -> None:
     close = getattr(progress, "close", None)
     if close is not None:
         close()
-
-
-def _read_json(path: Path) -> dict[str, Any] | None:
-    try:
-        found = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    return found if isinstance(found, dict) else None
 
 
 def ticks_done(out: Path) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import errno
 import fcntl
 import io
+import json
 import os
 import struct
 import threading
@@ -20,7 +21,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import msgpack
 import numpy as np
@@ -141,6 +142,15 @@ def _inherited_lock(path: Path) -> int | None:
     except OSError:
         return None
     return fd
+
+
+def read_json(path: Path) -> Any:
+    """The JSON in `path`, or None when it is missing, unreadable or not JSON (a file a process may be
+    writing, or one that is gone: the caller decides what its absence means)."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:

@@ -7,7 +7,6 @@ any host that reaches the swarm and never slows the run down.
 from __future__ import annotations
 
 import json
-import socket
 import sys
 import threading
 import time
@@ -183,27 +182,14 @@ def sparkline(values: list[float]) -> str:
     return "".join(bars[int((v - lo) / span * (len(bars) - 1))] for v in values) + f"  {values[-1]:,.0f}"
 
 
-def accepts_tcp(endpoints: list[str]) -> bool | None:
-    """Whether one of the tcp/ or tls/ `endpoints` accepts a connection (None: none of them is one), to tell
-    a world that sends nothing from no world there at all."""
-    from swarm.launcher import tcp_address
-
-    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
-    for host, port in addresses:
-        try:
-            socket.create_connection((host, port), timeout=1.0).close()
-            return True
-        except OSError:
-            pass
-    return False if addresses else None
-
-
 def no_frame_line(args: Any, within: float | None = None) -> str:
     """Why no world frame came, as far as watch can tell, and what the user can do about it: a user who named
     the run is not told to name it."""
     folder: Path | None = getattr(args, "folder", None)
     through = ", ".join(args.connect) or "the config file's endpoints"
     seen = "no world frame " + (f"within {within:.0f} s" if within else "yet")
+    from swarm.launcher import accepts_tcp  # to tell a world that sends nothing from no world there at all
+
     listening = accepts_tcp(args.connect)
     if folder is not None:
         where = f"{seen} from the run in {folder}/ (through {through}, swarm {args.swarm!r})"

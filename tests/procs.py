@@ -61,3 +61,19 @@ def pid_alive(pid: int) -> bool:
             return fh.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+@contextmanager
+def folder_holder(folder: Path, lock_name: str, what: str):
+    """Another process holding `folder`'s lock `lock_name` as `what` (swarm.persist.hold_folder) until the
+    block ends: the first writer a second one must be refused by. Yields the holder's Popen."""
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
+                               "with hold_folder(sys.argv[1], sys.argv[2], sys.argv[3]):\n"
+                               " print('held', flush=True); time.sleep(120)", str(folder), lock_name, what],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        yield holder
+    finally:
+        holder.kill()
+        holder.wait(30)

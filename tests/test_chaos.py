@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import pytest
+from procs import folder_holder
 
 from swarm.chaos import ChaosRun, Fault, make_schedule
 
@@ -77,16 +78,8 @@ def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal
 def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_signals_anything(tmp_path):
     out = tmp_path / "busy"
     out.mkdir()
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
-                               "with hold_folder(sys.argv[1], '.run-all.lock', 'swarm run'):\n"
-                               " print('held', flush=True); time.sleep(120)", str(out)],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with folder_holder(out, ".run-all.lock", "swarm run") as holder:
         (out / "processes.json").write_text(json.dumps({"pids": {"world": holder.pid}}))
         r = _chaos(out, "--robots", "5")
         assert r.returncode == 2 and f"in use by another swarm run (pid {holder.pid})" in r.stderr, r.stderr
         assert holder.poll() is None and not list(out.glob("chaos_*"))
-    finally:
-        holder.kill()
-        holder.wait(30)

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from procs import folder_holder
 
 SUMMARY_KEYS = {
     "scenario", "seed", "robots", "steps", "cells", "initial_dirt_per_cell", "steady_dirt_per_cell",
@@ -259,12 +260,7 @@ def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who
     out = tmp_path / "held"
     held = (out / lock).parent
     held.mkdir(parents=True)
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
-                               "with hold_folder(sys.argv[1], sys.argv[2], sys.argv[3]):\n"
-                               " print('held', flush=True); time.sleep(120)", str(held), Path(lock).name, who],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with folder_holder(held, Path(lock).name, who) as holder:
         # what the first writer wrote (results, or a robot's rows) must still be there after
         for name in ("summary.json", "status.jsonl"):
             (held / name).write_text("{}")
@@ -273,9 +269,6 @@ def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who
             assert r.returncode == 2, (args, r.stderr)
             assert f"is in use by another {who} (pid {holder.pid})" in r.stderr and "Traceback" not in r.stderr
         assert all((held / name).read_text() == "{}" for name in ("summary.json", "status.jsonl"))
-    finally:
-        holder.kill()
-        holder.wait(30)
 
 
 def test_flags_are_taken_only_in_full(tmp_path):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import folder_holder
 
 from swarm.persist import FolderInUse, StateError, StateSlots, hold_folder
 
@@ -175,12 +176,7 @@ def test_a_folder_held_by_one_process_is_refused_to_a_second_until_it_lets_go(tm
 def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
     """A SIGKILLed robot's restart must not find its own folder taken: the kernel drops a flock with
     the last descriptor, with no stale file to clean up."""
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"
-                               "with hold_folder(sys.argv[1], '.x.lock', 'robot process'):\n"
-                               " print('held', flush=True); time.sleep(60)", str(tmp_path)],
-                              stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "held"
+    with folder_holder(tmp_path, ".x.lock", "robot process") as holder:
         with pytest.raises(FolderInUse, match=rf"pid {holder.pid}\)"):
             with hold_folder(tmp_path, ".x.lock", "robot process"):
                 pass
@@ -196,9 +192,6 @@ def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
         holder.wait(30)
         with hold_folder(tmp_path, ".x.lock", "robot process"):
             pass
-    finally:
-        holder.kill()
-        holder.wait(30)
 
 
 def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refused(tmp_path):
