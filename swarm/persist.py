@@ -240,6 +240,10 @@ class StateSlots:
         self._newest = (seq, slot)
         return arrays
 
+    def records(self) -> list[dict[str, np.ndarray]]:
+        """Every valid record, the newest first (a robot's checkpoints keep the last two on purpose)."""
+        return [arrays for _, _, arrays in sorted(self._scan()[0], key=lambda r: r[0], reverse=True)]
+
     def damaged(self) -> list[str]:
         """What is wrong with each present file that holds no valid record."""
         return self._scan()[1]

@@ -1,6 +1,7 @@
 """What a robot keeps and reports: the whole brain state, saved into two files in turn
-(swarm.persist.StateSlots) and resumed only when it is this robot's and this run's; its status
-reports, published and kept as rows in its state folder; and its summary (`robot.json`)."""
+(swarm.persist.StateSlots) and resumed only when it is this robot's and this run's; its states at the
+world's last two checkpoints, to return to when the world replays from one; its status reports,
+published and kept as rows in its state folder; and its summary (`robot.json`)."""
 
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
+CHECKPOINT_STEM = "checkpoint"  # checkpoint-a.state and checkpoint-b.state: the states at the last two
+KEPT_CHECKPOINTS = 2  # the world's newest checkpoint on disk is one of the last two it announced
 ROBOT_LOCK = ".robot.lock"  # held by the one robot process saving into a state folder
 
 
@@ -24,11 +27,19 @@ def brain_slots(folder: Path) -> StateSlots:
     return StateSlots(folder, BRAIN_STEM)
 
 
+def checkpoint_slots(folder: Path) -> StateSlots:
+    """A robot state folder's states at the world's last two checkpoints (what `save_checkpoint` writes)."""
+    return StateSlots(folder, CHECKPOINT_STEM)
+
+
 class RobotFiles:
     """The RobotNode's files and status reports (a mixin: it reads the node's config, brain, counters
     and transport)."""
 
     slots: StateSlots | None  # the saved brain (None: no state folder), set by the node
+    checkpoint_slots: StateSlots | None  # its states at the world's last two checkpoints, likewise
+    # tick -> public state after it, for the ticks of those two states: what peers of a world's replay ask for
+    at_checkpoints: dict[int, tuple[np.ndarray, float | None, str]]
 
     def persist(self) -> None:
         """Save the whole brain state and this node's counters (see swarm.persist.StateSlots)."""
@@ -37,9 +48,62 @@ class RobotFiles:
         with self._counting:
             node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
                     "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
-                    "resumes": self.resumes, "run": self.cfg.run_id}
+                    "resumes": self.resumes, "rollbacks": self.rollbacks, "run": self.cfg.run_id}
         self.slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
         self.saves += 1
+
+    def save_checkpoint(self, tick: int) -> None:
+        """The whole state after acting on `tick`, which the world checkpoints on (Sense.checkpoint).
+        Saved before the act goes out: the world writes its checkpoint only once every act is in, so a
+        world checkpoint on disk always finds its robots' states on disk too, whatever crashes when."""
+        if self.checkpoint_slots is None:
+            return
+        genome, utility, name = self.brains.public(0)
+        node = {"robot": self.rid, "last_tick": tick, "run": self.cfg.run_id, "utility": utility, "name": name}
+        self.checkpoint_slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
+        self.at_checkpoints[tick] = (genome, utility, name)
+        for old in sorted(self.at_checkpoints)[:-KEPT_CHECKPOINTS]:
+            del self.at_checkpoints[old]
+
+    def _checkpoints_on_disk(self) -> list[tuple[dict, dict[str, np.ndarray]]]:
+        """(node record, state) of each readable checkpoint state of this robot and run, the newest first."""
+        if self.checkpoint_slots is None:
+            return []
+        found = []
+        for state in self.checkpoint_slots.records():
+            try:
+                node = json.loads(str(state["node"]))
+            except (KeyError, ValueError):
+                continue
+            if isinstance(node, dict) and node.get("robot") == self.rid and node.get("run") == self.cfg.run_id:
+                found.append((node, state))
+        return found
+
+    def _resume_checkpoints(self) -> None:
+        """On --resume: the public states at the kept checkpoints, which peers may ask for as a world
+        restarted from one replays (before this robot has returned to it itself)."""
+        for node, state in self._checkpoints_on_disk()[:KEPT_CHECKPOINTS]:
+            self.at_checkpoints[int(node["last_tick"])] = (state["genome"][0].copy(), node["utility"], node["name"])
+
+    def return_to_checkpoint(self, tick: int) -> bool:
+        """Take up the state kept after `tick`, if this robot kept one (this process, or the one it
+        resumed): a world restarted from its checkpoint of that tick replays the ticks after it, and
+        with its robots back there too the run goes on as if nothing had stopped."""
+        if tick not in self.at_checkpoints:  # only states of this run's life: never an older attempt's files
+            return False
+        state = next((s for node, s in self._checkpoints_on_disk() if node["last_tick"] == tick), None)
+        if state is None:
+            return False
+        self.brains.load_state(state)
+        with self._public:
+            self.last_tick = tick
+            self.history.clear()
+            self._generation = -1  # the genome may have changed: _remember copies it again
+            self._remember(tick)
+        self.rollbacks += 1
+        print(f"{self.rid}: the world replays from tick {tick + 1}; carrying on from its own state kept then",
+              file=sys.stderr, flush=True)
+        return True
 
     def _resume(self) -> None:
         slots = self.slots
@@ -79,6 +143,8 @@ class RobotFiles:
         self.peers_answered.update(node["peers_answered"])
         self.rejects.update(node["rejected"])
         self.resumes = node["resumes"] + 1
+        self.rollbacks = node.get("rollbacks", 0)
+        self._resume_checkpoints()
 
     def status(self, final: bool = False) -> wire.Status:
         b = self.brains
@@ -117,6 +183,6 @@ class RobotFiles:
                "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
-               "resumes": self.resumes, "saves": self.saves, "run": self.cfg.run_id}
+               "resumes": self.resumes, "rollbacks": self.rollbacks, "saves": self.saves, "run": self.cfg.run_id}
         text = json.dumps(out, indent=1).encode()
         write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))

@@ -28,7 +28,7 @@ import numpy as np
 from swarm import wire
 from swarm.brain import Brains
 from swarm.meetings import Meeting
-from swarm.robot_files import RobotFiles, brain_slots
+from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
 from swarm.transport import Inbox, Query, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -77,6 +77,9 @@ class RobotNode(RobotFiles):
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
         self.slots = brain_slots(config.state_dir) if config.state_dir is not None else None
+        self.checkpoint_slots = checkpoint_slots(config.state_dir) if config.state_dir is not None else None
+        self.at_checkpoints = {}
+        self.rollbacks = 0  # returns to a state kept at a world checkpoint, as a restarted world replayed
         # robots save on different ticks: twenty disk flushes on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         # the first frame, and the first after the world vanished, is taken whatever its tick: a world
@@ -140,8 +143,9 @@ class RobotNode(RobotFiles):
             try:
                 self.persist()
             finally:
-                if self.slots is not None:
-                    self.slots.close()
+                for slots in (self.slots, self.checkpoint_slots):
+                    if slots is not None:
+                        slots.close()
             self.publish_status(final=True)
             self.save_summary()
             for h in reversed(self._handles):
@@ -284,6 +288,8 @@ class RobotNode(RobotFiles):
         if frame.tick <= self.last_tick and not self._accept_any_tick:
             self.counters["late_frames"] += 1
             return None
+        if self._accept_any_tick and frame.tick != self.last_tick + 1:  # a world restarted from a checkpoint
+            self.return_to_checkpoint(frame.tick - 1)
         self._accept_any_tick = False
         self.counters["frames"] += 1
         return frame
@@ -301,6 +307,8 @@ class RobotNode(RobotFiles):
             with self._public:
                 self.last_tick = frame.tick
                 self._remember(frame.tick)
+                if frame.checkpoint:
+                    self.save_checkpoint(frame.tick)
                 self._put_act(wire.encode_act(wire.Act(self.rid, frame.tick, turn, tool)))
                 if every and (born or (frame.tick + 1 + self._stagger) % every == 0):
                     # after the act (the world need not wait for the disk) but before the lock is let go:
@@ -379,7 +387,8 @@ class RobotNode(RobotFiles):
             with self._public:
                 if tick is None and self.history:
                     tick = max(self.history)
-                state = self.history.get(tick) if tick is not None else None
+                # a state kept at a world checkpoint: asked for by a peer that returned to it first
+                state = self.history.get(tick) or self.at_checkpoints.get(tick) if tick is not None else None
             if state is None:
                 self._count("queries_missing")
                 q.reply_err(f"no public state for tick {tick}".encode())

@@ -253,12 +253,18 @@ class Sense:
     zone: int
     reward: float
     met: list[str]
+    # the world checkpoints once this tick's acts are in: the robot keeps its state after this tick, to
+    # return to when a world restarted from that checkpoint replays the ticks after it
+    checkpoint: bool = False
 
 
 def encode_sense(m: Sense) -> bytes:
-    return _pack({"t": "sense", "robot": m.robot, "tick": m.tick, "x": m.x, "y": m.y, "heading": m.heading,
-                  "quadrants": list(m.quadrants), "dirt": m.dirt_here, "collision": m.collision, "zone": m.zone,
-                  "reward": m.reward, "met": list(m.met)})
+    fields = {"t": "sense", "robot": m.robot, "tick": m.tick, "x": m.x, "y": m.y, "heading": m.heading,
+              "quadrants": list(m.quadrants), "dirt": m.dirt_here, "collision": m.collision, "zone": m.zone,
+              "reward": m.reward, "met": list(m.met)}
+    if m.checkpoint:  # only then: the field is optional, and a tick's frames are the runtime's hot path
+        fields["checkpoint"] = True
+    return _pack(fields)
 
 
 def decode_sense(raw: bytes) -> Sense:
@@ -276,6 +282,9 @@ def _sense_fast(o: dict[str, Any]) -> Sense | None:
                                                          o["reward"], o["met"])
     except KeyError:
         return None
+    checkpoint = o.get("checkpoint", False)
+    if type(checkpoint) is not bool:
+        return None
     if not (type(x) is float and type(y) is float and type(heading) is float and type(dirt) is float
             and type(reward) is float and type(tick) is int and type(zone) is int and type(collision) is bool
             and type(robot) is str and type(quadrants) is list and type(met) is list and len(quadrants) == 4):
@@ -288,7 +297,7 @@ def _sense_fast(o: dict[str, Any]) -> Sense | None:
             and 0 <= q0 < 2**31 and 0 <= q1 < 2**31 and 0 <= q2 < 2**31 and 0 <= q3 < 2**31
             and ROBOT_ID.match(robot) is not None and (not met or (len(met) <= 10_000 and all(map(_is_rid, met))))):
         return None
-    return Sense(robot, tick, x, y, heading, (q0, q1, q2, q3), dirt, collision, zone, reward, met)
+    return Sense(robot, tick, x, y, heading, (q0, q1, q2, q3), dirt, collision, zone, reward, met, checkpoint)
 
 
 def _sense_checked(o: dict[str, Any]) -> Sense:
@@ -302,7 +311,8 @@ def _sense_checked(o: dict[str, Any]) -> Sense:
     return Sense(robot=_rid(o, "robot", w), tick=_int(o, "tick", w), x=_num(o, "x", w), y=_num(o, "y", w),
                  heading=_num(o, "heading", w, -4.0, 4.0), quadrants=tuple(quadrants),
                  dirt_here=_num(o, "dirt", w, 0.0), collision=_get(o, "collision", bool, w),
-                 zone=_int(o, "zone", w, 0, 2), reward=_num(o, "reward", w, 0.0), met=met)
+                 zone=_int(o, "zone", w, 0, 2), reward=_num(o, "reward", w, 0.0), met=met,
+                 checkpoint=_get(o, "checkpoint", bool, w) if "checkpoint" in o else False)
 
 
 @dataclass

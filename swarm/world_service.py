@@ -267,7 +267,19 @@ class WorldNode(WorldFiles):
             if bool(w.active[i]) != want:
                 w.set_active(i, want)
 
-    def _send_frames(self) -> None:
+    def _checkpoint_due(self, index: int) -> bool:
+        """Whether the world checkpoints once tick `index`'s acts are in: decided before its frames go
+        out, since they tell every robot to keep its state after this tick (Sense.checkpoint)."""
+        every = self.cfg.checkpoint_every
+        if not (every and self.cfg.out is not None and (index + 1) % every == 0 and index + 1 < self.cfg.steps):
+            return False
+        now = time.monotonic()
+        if now - self._last_checkpoint < self.cfg.checkpoint_min_seconds:
+            return False
+        self._last_checkpoint = now
+        return True
+
+    def _send_frames(self, checkpoint: bool = False) -> None:
         w = self.world
         pairs = w.met_pairs[: w.met_count].tolist()
         met: dict[int, list[str]] = {}
@@ -278,11 +290,11 @@ class WorldNode(WorldFiles):
         coll, zone, reward = w.collision.tolist(), w.zone_here.tolist(), w.reward.tolist()
         for i in np.flatnonzero(w.active).tolist():
             msg = wire.Sense(self.ids[i], tick, pos[i][0], pos[i][1], heading[i], tuple(quad[i]), dirt[i], coll[i],
-                             zone[i], reward[i], met.get(i, []))
+                             zone[i], reward[i], met.get(i, []), checkpoint)
             self._sense_pubs[i](wire.encode_sense(msg))
             self.counters["frames_sent"] += 1
 
-    def _advance(self, index: int) -> None:
+    def _advance(self, index: int, checkpoint: bool) -> None:
         with self._acts:
             self.world.step(self.turn, self.tool)
             self.turn[:] = 0.0  # a robot that does not answer the next tick keeps its heading
@@ -292,13 +304,9 @@ class WorldNode(WorldFiles):
             rec.record_interval(index, self.empty_robots)
         if (index + 1) % self.cfg.observe_every == 0 or index + 1 == self.cfg.steps:
             self._publish_observation()
-        every = self.cfg.checkpoint_every
-        if every and self.cfg.out is not None and (index + 1) % every == 0 and index + 1 < self.cfg.steps:
-            now = time.monotonic()
-            if now - self._last_checkpoint >= self.cfg.checkpoint_min_seconds:
-                with self._acts:
-                    self._checkpoint()
-                self._last_checkpoint = now
+        if checkpoint:
+            with self._acts:
+                self._checkpoint()
 
     async def _lockstep(self, first: int = 0) -> None:
         for index in range(first, self.cfg.steps):
@@ -314,7 +322,8 @@ class WorldNode(WorldFiles):
             active = np.flatnonzero(self.world.active).tolist()
             self._await_acts(self.world.tick, active)
             began = time.perf_counter()
-            self._send_frames()
+            checkpoint = self._checkpoint_due(index)
+            self._send_frames(checkpoint)
             if active:
                 try:
                     await asyncio.wait_for(self._all_in.wait(), self.cfg.deadline)
@@ -324,7 +333,7 @@ class WorldNode(WorldFiles):
                         self.counters["acts_missing"] += len(self.pending)
                         self.missing_ticks.append((self.world.tick, len(self.pending)))
             self.tick_wait.append(time.perf_counter() - began)
-            self._advance(index)
+            self._advance(index, checkpoint)
 
     async def _wait_for_any_robot(self) -> None:
         log.warning("tick %d: no robot is here; the world holds its clock until one comes (SIGTERM or Ctrl-C "
@@ -342,7 +351,8 @@ class WorldNode(WorldFiles):
             self._sync_active()
             tick = self.world.tick
             self._await_acts(tick, np.flatnonzero(self.world.active).tolist())
-            self._send_frames()
+            checkpoint = self._checkpoint_due(index)
+            self._send_frames(checkpoint)
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
             self.lateness.append(max(0.0, loop.time() - due))
@@ -351,7 +361,7 @@ class WorldNode(WorldFiles):
             if missed:
                 self.counters["acts_missing"] += missed
                 self.missing_ticks.append((tick, missed))
-            self._advance(index)
+            self._advance(index, checkpoint)
 
     def _publish_observation(self) -> None:
         w = self.world
