@@ -101,6 +101,7 @@ class RobotFiles:
             self._generation = -1  # the genome may have changed: _remember copies it again
             self._remember(tick)
         self.rollbacks += 1
+        self.persist()  # a kill from here on resumes this state, not the future the world abandoned
         print(f"{self.rid}: the world replays from tick {tick + 1}; carrying on from its own state kept then",
               file=sys.stderr, flush=True)
         return True
