@@ -102,7 +102,8 @@ genomes = arrays("<f8", st.integers(0, 120), elements=finite)
 
 senses = st.builds(wire.Sense, robot=rids, tick=ticks, x=finite, y=finite, heading=st.floats(-4.0, 4.0),
                    quadrants=st.tuples(*[st.integers(0, 2**31 - 1)] * 4), dirt_here=positive,
-                   collision=st.booleans(), zone=st.integers(0, 2), reward=positive, met=st.lists(rids, max_size=20))
+                   collision=st.booleans(), zone=st.integers(0, 2), reward=positive, met=st.lists(rids, max_size=20),
+                   checkpoint=st.booleans())
 acts = st.builds(wire.Act, robot=rids, tick=ticks, turn=st.floats(-10.0, 10.0), tool=st.integers(1, 2))
 publics = st.builds(wire.PublicState, robot=rids, tick=st.integers(-1, 2**62), genome=genomes, utility=maybe,
                     individual=st.text(max_size=128))
@@ -120,7 +121,8 @@ controls = st.builds(wire.Control, cmd=st.sampled_from(["start", "end"]), tick=t
 MESSAGES = {
     "sense": (wire.encode_sense, wire.decode_sense, senses,
               {"robot": "str", "tick": "int", "x": "num", "y": "num", "heading": "num", "quadrants": "list",
-               "dirt": "num", "collision": "bool", "zone": "int", "reward": "num", "met": "list"}),
+               "dirt": "num", "collision": "bool", "zone": "int", "reward": "num", "met": "list",
+               "checkpoint": "optbool"}),
     "act": (wire.encode_act, wire.decode_act, acts, {"robot": "str", "tick": "int", "turn": "num", "tool": "int"}),
     "public": (wire.encode_public, wire.decode_public, publics,
                {"robot": "str", "tick": "int", "genome": "array", "utility": "optnum", "individual": "str"}),
@@ -136,7 +138,7 @@ MESSAGES = {
 }
 KINDS = sorted(MESSAGES)
 ALLOWED = {"int": {int}, "num": {int, float}, "optnum": {int, float, type(None)}, "str": {str}, "bool": {bool},
-           "list": {list}, "map": {dict}, "array": {dict}}
+           "optbool": {bool}, "list": {list}, "map": {dict}, "array": {dict}}
 NUMBERS = {"int", "num", "optnum"}
 
 leaves = (st.none() | st.booleans() | st.integers(-2**63, 2**64 - 1) | st.floats() | st.text(max_size=20)
@@ -236,7 +238,7 @@ def test_a_field_of_the_wrong_type_or_a_missing_field_is_refused(kind, data):
     name = data.draw(st.sampled_from(sorted(fields)))
     d[name] = data.draw(values.filter(lambda v: type(v) not in ALLOWED[fields[name]]))
     _refused(kind, d)
-    required = sorted(f for f, t in fields.items() if t != "optnum")  # a missing optional number is nil
+    required = sorted(f for f, t in fields.items() if not t.startswith("opt"))  # optional: nil, or false if absent
     d = _map(kind, data.draw)
     del d[data.draw(st.sampled_from(required))]
     _refused(kind, d)
@@ -397,3 +399,13 @@ def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end():
 def test_a_reversed_robot_range_says_it_is_reversed():
     with pytest.raises(ValueError, match=r"'r05-r01': a range goes from low to high \(r01-r05\)"):
         wire.parse_robot_ids("r05-r01", 10)
+
+
+def test_a_frame_without_the_checkpoint_mark_is_not_a_checkpoint_and_a_plain_one_leaves_it_out():
+    """Optional, so a world in another language may leave it out; left out by ours when false, since
+    every tick's frames are the runtime's hot path."""
+    plain = wire.Sense("r01", 7, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, [])
+    assert "checkpoint" not in msgpack.unpackb(wire.encode_sense(plain))
+    assert wire.decode_sense(wire.encode_sense(plain)).checkpoint is False
+    marked = wire.Sense("r01", 7, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, [], checkpoint=True)
+    assert wire.decode_sense(wire.encode_sense(marked)).checkpoint is True
