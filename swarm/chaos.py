@@ -287,6 +287,7 @@ class ChaosRun:
         report = {
             "swarm_status": status, "summary_written": bool(summary), "ticks_run": summary.get("ticks_run"),
             "final_tick": summary.get("final_tick"), "world_resumes": summary.get("world_resumes"),
+            "robot_rollbacks": summary.get("robot_rollbacks"),
             "restarts": summary.get("restarts"), "dead": summary.get("dead"),
             # lockstep: the longest wait for one tick's actions; real time: the latest a tick ran
             "tick_wait_max_ms": summary.get("tick_wait_max_ms", summary.get("lateness_max_ms")),

@@ -163,7 +163,8 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     for line in verdict_lines(report):
         print(line)
     print(f"kills {report['kills']}, back within {max((b for b in report['back_seconds'] if b), default=0):.2f} s, "
-          f"restarts {report['restarts']}, ticks {report['ticks_run']}; report in {out}/chaos_report.json")
+          f"restarts {report['restarts']}, ticks {report['ticks_run']}, robots back at the world's checkpoint "
+          f"{report['robot_rollbacks'] or 0}; report in {out}/chaos_report.json")
     return 0 if report["passed"] else 1
 
 

@@ -44,6 +44,7 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
     assert not report["skipped"], report["skipped"]  # every check looked at something
     assert report["kills"] == 6 and report["genomes_checked"] == 6, detail
     assert report["world_resumes"] == 1 and report["restarts"] == 7
+    assert report["robot_rollbacks"] >= 1  # the robots up at the world's kill went back to its checkpoint with it
     (pause,) = report["pauses"]
     assert pause["absent_after"] <= lease_ms / 1000 + 0.5, detail  # 0.5 s: the lease's own check interval
     assert pause["back_after_continue"] <= 1.0, detail
