@@ -25,7 +25,7 @@ from typing import Any
 from swarm import wire
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
-from swarm.robot_files import BRAIN_FILES, ROBOT_LOCK
+from swarm.robot_files import BRAIN_FILES, CHECKPOINT_FILES, ROBOT_LOCK
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresumable, check_checkpoint
@@ -223,7 +223,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             for stale in (CHECKPOINT, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
-            for stale in (*BRAIN_FILES, "brain.npz", "status.jsonl", "robot.json"):  # brain.npz: older versions
+            for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, "brain.npz", "status.jsonl", "robot.json"):  # .npz: older
                 (out / "robots" / rid / stale).unlink(missing_ok=True)
     if part.runs_world:
         _drop_other_runs_robots(out, all_ids)

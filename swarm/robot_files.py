@@ -5,6 +5,7 @@ published and kept as rows in its state folder; and its summary (`robot.json`)."
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import sys
@@ -18,6 +19,7 @@ from swarm.persist import StateError, StateSlots, write_atomic
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
 CHECKPOINT_STEM = "checkpoint"  # checkpoint-a.state and checkpoint-b.state: the states at the last two
+CHECKPOINT_FILES = (f"{CHECKPOINT_STEM}-a.state", f"{CHECKPOINT_STEM}-b.state")
 KEPT_CHECKPOINTS = 2  # the world's newest checkpoint on disk is one of the last two it announced
 ROBOT_LOCK = ".robot.lock"  # held by the one robot process saving into a state folder
 
@@ -48,7 +50,7 @@ class RobotFiles:
         with self._counting:
             node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
                     "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
-                    "resumes": self.resumes, "rollbacks": self.rollbacks, "run": self.cfg.run_id}
+                    "resumes": self.resumes, "rollbacks": self.rollbacks, "run": self.cfg.run_id, "life": self.life}
         self.slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
         self.saves += 1
 
@@ -59,40 +61,52 @@ class RobotFiles:
         if self.checkpoint_slots is None:
             return
         genome, utility, name = self.brains.public(0)
-        node = {"robot": self.rid, "last_tick": tick, "run": self.cfg.run_id, "utility": utility, "name": name}
+        node = {"robot": self.rid, "last_tick": tick, "run": self.cfg.run_id, "life": self.life, "utility": utility,
+                "name": name}
         self.checkpoint_slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
         self.at_checkpoints[tick] = (genome, utility, name)
         for old in sorted(self.at_checkpoints)[:-KEPT_CHECKPOINTS]:
             del self.at_checkpoints[old]
 
-    def _checkpoints_on_disk(self) -> list[tuple[dict, dict[str, np.ndarray]]]:
-        """(node record, state) of each readable checkpoint state of this robot and run, the newest first."""
+    def _checkpoints_on_disk(self) -> dict[int, tuple[dict[str, np.ndarray], tuple[np.ndarray, float | None, str]]]:
+        """tick -> (state, public state) of each readable checkpoint state of this life of this robot (the
+        newest of a tick). The life id (in every save) passes from a process to the one that resumes its
+        brain: a fresh start never takes up an earlier attempt's files, which may have gone otherwise."""
         if self.checkpoint_slots is None:
-            return []
-        found = []
-        for state in self.checkpoint_slots.records():
+            return {}
+        found = {}
+        for state in reversed(self.checkpoint_slots.records()):  # oldest first: the newest of a tick stays
             try:
                 node = json.loads(str(state["node"]))
-            except (KeyError, ValueError):
+                mine = node["robot"] == self.rid and node["run"] == self.cfg.run_id and node["life"] == self.life
+                tick, public = int(node["last_tick"]), (state["genome"][0].copy(), node["utility"], node["name"])
+            except (KeyError, ValueError, TypeError, IndexError):  # only a hand makes a valid record without them
                 continue
-            if isinstance(node, dict) and node.get("robot") == self.rid and node.get("run") == self.cfg.run_id:
-                found.append((node, state))
+            if mine:
+                found[tick] = (state, public)
         return found
 
     def _resume_checkpoints(self) -> None:
         """On --resume: the public states at the kept checkpoints, which peers may ask for as a world
         restarted from one replays (before this robot has returned to it itself)."""
-        for node, state in self._checkpoints_on_disk()[:KEPT_CHECKPOINTS]:
-            self.at_checkpoints[int(node["last_tick"])] = (state["genome"][0].copy(), node["utility"], node["name"])
+        kept = self._checkpoints_on_disk()
+        for tick in sorted(kept)[-KEPT_CHECKPOINTS:]:
+            self.at_checkpoints[tick] = kept[tick][1]
 
     def return_to_checkpoint(self, tick: int) -> bool:
         """Take up the state kept after `tick`, if this robot kept one (this process, or the one it
         resumed): a world restarted from its checkpoint of that tick replays the ticks after it, and
         with its robots back there too the run goes on as if nothing had stopped."""
-        if tick not in self.at_checkpoints:  # only states of this run's life: never an older attempt's files
+        if tick not in self.at_checkpoints:
             return False
-        state = next((s for node, s in self._checkpoints_on_disk() if node["last_tick"] == tick), None)
+        state = self._checkpoints_on_disk().get(tick, (None,))[0]
         if state is None:
+            return False
+        try:
+            copy.deepcopy(self.brains).load_state(state)  # a state that does not fit fails here, not half loaded
+        except (KeyError, ValueError, TypeError) as exc:
+            print(f"{self.rid}: its state kept at tick {tick} does not load ({exc}); carrying on from its own",
+                  file=sys.stderr, flush=True)
             return False
         self.brains.load_state(state)
         with self._public:
@@ -100,6 +114,11 @@ class RobotFiles:
             self.history.clear()
             self._generation = -1  # the genome may have changed: _remember copies it again
             self._remember(tick)
+            # the later ones never made it into a world checkpoint on disk (the world died writing one, or
+            # before): forgotten, and this one saved again, so the next announced one overwrites one of them
+            # and not this, the world's newest on disk
+            self.at_checkpoints = {t: s for t, s in self.at_checkpoints.items() if t < tick}
+            self.save_checkpoint(tick)
         self.rollbacks += 1
         self.persist()  # a kill from here on resumes this state, not the future the world abandoned
         print(f"{self.rid}: the world replays from tick {tick + 1}; carrying on from its own state kept then",
@@ -145,6 +164,7 @@ class RobotFiles:
         self.rejects.update(node["rejected"])
         self.resumes = node["resumes"] + 1
         self.rollbacks = node.get("rollbacks", 0)
+        self.life = node.get("life", self.life)  # this process carries that one's life on
         self._resume_checkpoints()
 
     def status(self, final: bool = False) -> wire.Status:

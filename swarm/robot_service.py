@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import os
 import sys
 import threading
 from dataclasses import dataclass
@@ -80,11 +81,15 @@ class RobotNode(RobotFiles):
         self.checkpoint_slots = checkpoint_slots(config.state_dir) if config.state_dir is not None else None
         self.at_checkpoints = {}
         self.rollbacks = 0  # returns to a state kept at a world checkpoint, as a restarted world replayed
+        self.life = os.urandom(8).hex()  # this robot's life in this run: carried on by a resume (RobotFiles)
         # robots save on different ticks: twenty disk flushes on one tick would stall that tick for everyone
         self._stagger = brains.indices[0] * 7 % max(1, config.persist_every)
         # the first frame, and the first after the world vanished, is taken whatever its tick: a world
         # restarted from its checkpoint replays ticks this robot (itself maybe restarted from a later save) ran
         self._accept_any_tick = True
+        # until a frame comes after the world's token is back: the vanished world's last frame, taken after the
+        # news of its end (it waited for the frame before), must not use up the one frame taken whatever its tick
+        self._world_back = True
         # the public history: written by whoever handles a frame, read by the query server (receive
         # threads), and held from storing a birth's state until that state is on disk (see _act)
         self._public = threading.Lock()
@@ -173,6 +178,7 @@ class RobotNode(RobotFiles):
         if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
             return
         self.world_alive = alive
+        self._world_back = alive
         if not alive:
             self._accept_any_tick = True
         elif self.cfg.run_id:
@@ -290,7 +296,8 @@ class RobotNode(RobotFiles):
             return None
         if self._accept_any_tick and frame.tick != self.last_tick + 1:  # a world restarted from a checkpoint
             self.return_to_checkpoint(frame.tick - 1)
-        self._accept_any_tick = False
+        if self._world_back:
+            self._accept_any_tick = False
         self.counters["frames"] += 1
         return frame
 
@@ -302,7 +309,9 @@ class RobotNode(RobotFiles):
                     self.brains.judge(0, state.genome, state.utility, state.individual)
             generation = int(self.brains.generation[0])
             turn, tool = self.step(frame)
-            every = self.cfg.persist_every
+            # not on the run's last tick: a save of that tick says the run is over (see run()), and it comes with
+            # the world's end, which the world puts only once its results are written
+            every = self.cfg.persist_every if frame.tick + 1 != self.cfg.steps else 0
             born = int(self.brains.generation[0]) != generation
             with self._public:
                 self.last_tick = frame.tick

@@ -217,8 +217,10 @@ class WorldNode(WorldFiles):
             if self.cfg.checkpoint_every and self.cfg.out is not None and self.world.tick < self.cfg.steps:
                 with self._acts:  # stopped early (SIGTERM, a reboot): a --resume carries on from this very tick
                     self._checkpoint()
-            t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
-            return self._finish(elapsed)
+            try:  # the results and the end mark first: a world that dies here is done, not replayed to robots gone
+                return self._finish(elapsed)
+            finally:
+                t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
         finally:
             reconcile.cancel()
             for h in reversed(handles):

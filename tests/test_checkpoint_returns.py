@@ -6,19 +6,21 @@ import asyncio
 import json
 import shutil
 
+import numpy as np
 import pytest
-from memnodes import START
+from memnodes import START, sense_frame
 
 from swarm import wire
 from swarm.brain import Body, Brains
 from swarm.engine import simulate
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
-from swarm.robot_files import checkpoint_slots
+from swarm.robot_files import brain_slots, checkpoint_slots
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
 from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import load_scenario
 from worldsim.world import World
 
 ROBOTS, SEED, STEPS = 4, 3, 400
@@ -136,15 +138,129 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run, tmp
     assert summary["trace_sha256"] == uninterrupted
 
 
-def test_a_robot_keeps_its_states_at_the_last_two_checkpoints_and_no_others(clean, tmp_path):
-    """The world's newest checkpoint on disk is one of the last two it announced (it may die writing
-    the last): a robot keeps both, and a frame without the mark saves nothing."""
-    node = RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), Body.of(clean), 1),
-                     RobotConfig(rid="r00", state_dir=tmp_path, run_id="run-a"))
-    for tick in (99, 199, 299):
-        node.brains.advance_one(tick, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0)
+def lone(folder, bus: MemoryBus | None = None, resume: bool = False, steps: int | None = None) -> RobotNode:
+    """Robot r00 of a 4-robot swarm on its own, saving into `folder`."""
+    scenario = load_scenario("clean").with_overrides(robots=ROBOTS)
+    return RobotNode(MemoryTransport(bus or MemoryBus()), Brains([0], BrainParams(), Body.of(scenario), SEED),
+                     RobotConfig(rid="r00", state_dir=folder, run_id="run-a", resume=resume, steps=steps))
+
+
+def live_to(node: RobotNode, ticks: tuple[int, ...], checkpoints: tuple[int, ...] = ()) -> None:
+    """Step through `ticks` as frames would, keeping a state after each of `checkpoints`."""
+    for tick in ticks:
+        node.brains.advance_one(tick, 1.5 + tick % 7, 1.5, 0.0, (0, 0, 0, 0), 0.5, False, 0, 0.25)
         node.last_tick = tick
-        node.save_checkpoint(tick)
-    kept = [json.loads(str(s["node"]))["last_tick"] for s in checkpoint_slots(tmp_path).records()]
-    assert kept == [299, 199] and sorted(node.at_checkpoints) == [199, 299]
-    assert not node.return_to_checkpoint(99) and node.return_to_checkpoint(199) and node.last_tick == 199
+        node._remember(tick)
+        if tick in checkpoints:
+            node.save_checkpoint(tick)
+
+
+def kept_on_disk(folder) -> list[int]:
+    return [json.loads(str(s["node"]))["last_tick"] for s in checkpoint_slots(folder).records()]
+
+
+def test_a_robot_keeps_its_states_at_the_last_two_checkpoints(tmp_path):
+    """The world's newest checkpoint on disk is one of the last two it announced (it may die writing
+    the last): a robot keeps both, and returns to one of them only."""
+    node = lone(tmp_path)
+    live_to(node, tuple(range(300)), checkpoints=(99, 199, 299))
+    assert kept_on_disk(tmp_path) == [299, 199] and sorted(node.at_checkpoints) == [199, 299]
+    assert not node.return_to_checkpoint(99)
+    genome_then = node.at_checkpoints[199][0]
+    assert node.return_to_checkpoint(199) and node.last_tick == 199 and node.rollbacks == 1
+    assert np.array_equal(node.brains.genome[0], genome_then)
+    # saved as its brain at once: a kill now resumes the state it returned to, not the abandoned one
+    assert json.loads(str(brain_slots(tmp_path).load()["node"]))["last_tick"] == 199
+
+
+def test_a_checkpoint_the_world_never_wrote_does_not_push_out_the_one_it_did(tmp_path):
+    """Announced 299 and died before writing it: the robots return to 199. When the replay announces
+    299 again and the world dies once more before writing it, 199 must still be there to return to."""
+    node = lone(tmp_path)
+    live_to(node, tuple(range(300)), checkpoints=(199, 299))
+    assert node.return_to_checkpoint(199)
+    live_to(node, tuple(range(200, 300)), checkpoints=(299,))
+    assert sorted(kept_on_disk(tmp_path)) == [199, 299] and sorted(node.at_checkpoints) == [199, 299]
+    assert node.return_to_checkpoint(199) and node.rollbacks == 2
+
+
+def test_a_fresh_attempt_never_takes_up_an_earlier_attempts_states(tmp_path):
+    """An earlier attempt at the same run (same seed and flags, another fate) left its states in the
+    folder: the new attempt, restarted and resumed, neither serves them to peers nor returns to them."""
+    earlier = lone(tmp_path)
+    live_to(earlier, tuple(range(200)), checkpoints=(199,))
+    fresh = lone(tmp_path)
+    live_to(fresh, tuple(range(151)), checkpoints=(99,))
+    fresh.persist()
+    resumed = lone(tmp_path, resume=True)
+    resumed._resume()
+    assert sorted(kept_on_disk(tmp_path)) == [99, 199]  # both on disk,
+    assert sorted(resumed.at_checkpoints) == [99]  # only its own life's taken up
+    assert not resumed.return_to_checkpoint(199) and resumed.return_to_checkpoint(99)
+
+
+def test_a_resumed_robot_serves_its_kept_states_to_peers_that_returned_first(tmp_path):
+    """During the world's replay from tick 200, a peer that returned first asks for this robot's state
+    of tick 199 before this robot has had its own frame of tick 200."""
+    node = lone(tmp_path)
+    live_to(node, tuple(range(230)), checkpoints=(199,))
+    node.persist()
+    bus = MemoryBus()
+    resumed = lone(tmp_path, bus, resume=True)
+    resumed._resume()
+    assert resumed.last_tick == 229 and 199 not in resumed.history
+    resumed.t.queryable(resumed.keys.genome("r00"), resumed._serve_query)
+    (reply,) = MemoryTransport(bus).get(f"{resumed.keys.genome('r00')}?tick=199", 1.0)
+    state = wire.decode_public(reply.ok, resumed.genes)
+    assert state.tick == 199 and np.array_equal(state.genome, node.at_checkpoints[199][0])
+
+
+def test_the_vanished_worlds_last_frame_does_not_use_up_the_replays_free_pass(tmp_path):
+    """The dead world's last frame, queued behind the one in hand, is taken after the news of its end:
+    the restarted world's first frame (a tick already run) must still be taken, and returned to."""
+    node = lone(tmp_path)
+    live_to(node, tuple(range(230)), checkpoints=(199,))
+    node._accept_any_tick = False  # well into the run
+    node._world_seen(False)
+    assert node._admit(sense_frame(230)) is not None  # the last frame of the world that died
+    node.last_tick = 230
+    node._world_seen(True)  # the restarted world's token
+    assert node._admit(sense_frame(200)) is not None and node.last_tick == 199 and node.rollbacks == 1
+    assert node._admit(sense_frame(150)) is None and node.counters["late_frames"] == 1  # that pass was the one
+
+
+def test_the_world_puts_its_end_only_once_its_results_are_written(clean, tmp_path):
+    """A world that dies between its end and its results would be resumed, and replay its last
+    ticks to robots that had all left, finished: so the end mark is on disk first."""
+    from swarm.world_files import DONE
+
+    scenario, bus, seen = clean.with_overrides(robots=1), MemoryBus(), []
+    world = WorldNode(MemoryTransport(bus), World(scenario, 1),
+                      WorldConfig(steps=20, deadline=1.0, start_timeout=START, out=tmp_path / "world"),
+                      Genomes(GenomeLayout()))
+    robot = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(scenario), 1),
+                      RobotConfig(rid="r00", world_timeout=2))
+    watcher = MemoryTransport(bus)
+    watcher.subscribe(world.keys.control, lambda key, raw: seen.append(
+        (wire.decode_control(raw).cmd, (tmp_path / "world" / DONE).exists())))
+
+    async def go():
+        task = asyncio.create_task(robot.run())
+        await asyncio.wait_for(world.run(), 30)
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(go())
+    assert ("end", True) in seen and ("end", False) not in seen
+
+
+def test_only_the_save_on_the_worlds_end_says_the_run_is_over(tmp_path):
+    """r00 saves every 50 ticks, the run's last (99) among them; a resumed robot whose save is of the last
+    tick leaves at once, finished. Made before the world's results, such a save would leave a world
+    resumed after a power loss with no robot to replay its last ticks to."""
+    node = lone(tmp_path, steps=100)
+    node._put_act = lambda raw: None
+    for tick in range(100):
+        node._turn.acquire()  # as a receive thread does before it hands a frame on (_act lets go of it)
+        node._act(wire.decode_sense(sense_frame(tick)), [])
+    assert node.last_tick == 99
+    assert json.loads(str(brain_slots(tmp_path).load()["node"]))["last_tick"] < 99
