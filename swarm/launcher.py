@@ -34,6 +34,9 @@ PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
 WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
+# s every robot may be gone for good before the world, holding its clock with none to step, is stopped: robots
+# leave on the world's `end`, which comes after its results, so a finished run never waits on this
+ROBOTS_GONE_GRACE = 2.0
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
 # close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
 
@@ -262,6 +265,9 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
         world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
+        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
+            _end_progress(progress)
+            _robots_gone(robots)
         if world is not None and world.proc.returncode != 0 and not world_hung:
             # the world's own one-line error says why (a full disk, say), and its status is the run's
             raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
@@ -378,10 +384,17 @@ def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Chi
     close can hang under a heavy load (a hundred processes that cannot all link), and the run is over."""
     last_sample = 0.0
     finished: float | None = None  # when the world's DONE file appeared while it was still running
+    gone: float | None = None  # since when every robot has been gone for good, the world still running
     while not (world.done if world is not None else all(c.done for c in robots)):
         time.sleep(0.1)
         sup.supervise()
         now = time.monotonic()
+        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
+            gone = gone or now
+            if now - gone > ROBOTS_GONE_GRACE:  # it would hold its clock forever
+                return False
+        else:
+            gone = None
         if world is not None and world.proc.poll() is None and (out / DONE).exists():
             finished = finished or now
             if now - finished > WORLD_EXIT_GRACE:
@@ -396,6 +409,21 @@ def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Chi
             if progress is not None and world is not None:
                 progress(ticks_done(out), spec.steps)
     return False
+
+
+def _robots_gone(robots: list[Child]) -> None:
+    """Every robot left for good before the world's end: one line that says how, then the run ends as
+    interrupted (all exited 0: stopped from outside, or each saved state says the run is over) or failed."""
+    failed = {c.name: c.proc.returncode for c in robots if c.proc.returncode != 0}
+    if failed:
+        shown = ", ".join(f"{name} (status {code})" for name, code in list(failed.items())[:5])
+        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+        raise LaunchError(f"every robot of this run is gone for good, {len(failed)} of them failed: "
+                          f"{shown}{more} (see {robots[0].log.parent}/); the world had none left to step", status=1)
+    print("swarm: every robot of this run left, each with status 0: stopped from outside this run, "
+          "or its saved state says the run is over; the world had none left to step, so it is stopped. "
+          "`swarm run --resume` with the same flags carries the run on", file=sys.stderr, flush=True)
+    raise KeyboardInterrupt
 
 
 def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:

@@ -79,3 +79,24 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(tmp_path
                            timeout=RUN)
     assert again.returncode == 0, again.stderr
     assert_uninterrupted(out, sim)
+
+
+@pytest.mark.parametrize("sig,status,says", [
+    (signal.SIGTERM, 130, "every robot of this run left, each with status 0: stopped from outside this run"),
+    (signal.SIGKILL, 1, "every robot of this run is gone for good, 2 of them failed: r00 (status -9), r01 (status -9)"),
+])
+def test_a_run_whose_robots_are_all_gone_for_good_ends_instead_of_holding_its_clock(tmp_path, sig, status, says):
+    """No restart is coming (SIGTERM is a clean exit; --restart never): the world would hold its clock
+    for a robot to come back, forever. The run ends in one line: interrupted, or failed."""
+    out = tmp_path / "run"
+    with running("run", "--robots", "2", "--steps", "1000000", "--restart", "never", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log") as proc:
+        pids = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")["pids"]
+        wait_for(lambda: ticks_done(out) >= 100, TICKING, "100 ticks")
+        for rid in ("r00", "r01"):
+            os.kill(pids[rid], sig)
+        assert proc.wait(RUN) == status
+    log = (tmp_path / "run.log").read_text()
+    assert says in log and "Traceback" not in log
+    if status == 130:
+        assert json.loads((out / "summary.json").read_text())["interrupted"]
