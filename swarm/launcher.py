@@ -26,6 +26,7 @@ from swarm import wire
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, CHECKPOINT_FILES, ROBOT_LOCK
+from swarm.run_end import end_progress, robots_gone, supervise_until_done, ticks_done, wait_for_robot_reports
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresumable, check_checkpoint
@@ -33,10 +34,6 @@ from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresuma
 PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
-WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
-# s every robot may be gone for good before the world, holding its clock with none to step, is stopped: robots
-# leave on the world's `end`, which comes after its results, so a finished run never waits on this
-ROBOTS_GONE_GRACE = 2.0
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
 # close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
 
@@ -264,10 +261,14 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
-        world_hung = _supervise_until_done(sup, world, robots, out, spec, progress)
+        world_hung = supervise_until_done(sup, world, robots, out, spec, progress)
         if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
-            _end_progress(progress)
-            _robots_gone(robots)
+            end_progress(progress)
+            line, failed = robots_gone(robots)
+            if failed:
+                raise LaunchError(line, status=1)
+            print(f"swarm: {line}", file=sys.stderr, flush=True)
+            raise KeyboardInterrupt
         if world is not None and world.proc.returncode != 0 and not world_hung:
             # the world's own one-line error says why (a full disk, say), and its status is the run's
             raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
@@ -277,7 +278,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
             written = read_json(out / "summary.json")
             left_at = written.get("final_tick", ticks_done(out)) if isinstance(written, dict) else ticks_done(out)
-            _end_progress(progress)
+            end_progress(progress)
             print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
                   f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
                   file=sys.stderr, flush=True)
@@ -285,7 +286,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
             sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
         elif only == "world":
-            _wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
+            wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -375,75 +376,3 @@ def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:
     for log in (out / "logs").glob("r*.log"):
         if log.stem not in keep and log.stem[1:].isdigit():
             log.unlink(missing_ok=True)
-
-
-def _supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
-                          progress: Callable[[int, int], None] | None) -> bool:
-    """Poll until the world is done (or, for a robots-only part, every robot is). True when the world
-    wrote its results but did not exit within WORLD_EXIT_GRACE, and was stopped: its Zenoh session's
-    close can hang under a heavy load (a hundred processes that cannot all link), and the run is over."""
-    last_sample = 0.0
-    finished: float | None = None  # when the world's DONE file appeared while it was still running
-    gone: float | None = None  # since when every robot has been gone for good, the world still running
-    while not (world.done if world is not None else all(c.done for c in robots)):
-        time.sleep(0.1)
-        sup.supervise()
-        now = time.monotonic()
-        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
-            gone = gone or now
-            if now - gone > ROBOTS_GONE_GRACE:  # it would hold its clock forever
-                return False
-        else:
-            gone = None
-        if world is not None and world.proc.poll() is None and (out / DONE).exists():
-            finished = finished or now
-            if now - finished > WORLD_EXIT_GRACE:
-                _end_progress(progress)
-                print(f"swarm: the world wrote its results but had not exited {WORLD_EXIT_GRACE:.0f} s later "
-                      f"(see {world.log}); stopping it", file=sys.stderr, flush=True)
-                sup.stop_all()
-                return True
-        if now - last_sample > 1.0:
-            sup.sample_memory()
-            last_sample = now
-            if progress is not None and world is not None:
-                progress(ticks_done(out), spec.steps)
-    return False
-
-
-def _robots_gone(robots: list[Child]) -> None:
-    """Every robot left for good before the world's end: one line that says how, then the run ends as
-    interrupted (all exited 0: stopped from outside, or each saved state says the run is over) or failed."""
-    failed = {c.name: c.proc.returncode for c in robots if c.proc.returncode != 0}
-    if failed:
-        shown = ", ".join(f"{name} (status {code})" for name, code in list(failed.items())[:5])
-        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
-        raise LaunchError(f"every robot of this run is gone for good, {len(failed)} of them failed: "
-                          f"{shown}{more} (see {robots[0].log.parent}/); the world had none left to step", status=1)
-    print("swarm: every robot of this run left, each with status 0: stopped from outside this run, "
-          "or its saved state says the run is over; the world had none left to step, so it is stopped. "
-          "`swarm run --resume` with the same flags carries the run on", file=sys.stderr, flush=True)
-    raise KeyboardInterrupt
-
-
-def _wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end and not all((out / "robots" / rid / "robot.json").exists() for rid in ids):
-        time.sleep(0.1)
-
-
-def _end_progress(progress: Callable[[int, int], None] | None) -> None:
-    """End a progress bar's line (swarm.progress.ProgressBar) before a line of the launcher's own."""
-    close = getattr(progress, "close", None)
-    if close is not None:
-        close()
-
-
-def ticks_done(out: Path) -> int:
-    """The last tick written to a run's metrics.csv (0 before the first interval)."""
-    try:
-        with open(out / "metrics.csv") as fh:
-            lines = fh.read().splitlines()
-        return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
-    except (OSError, ValueError):
-        return 0

@@ -12,7 +12,7 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-from swarm.launcher import ticks_done  # noqa: F401  (re-exported for the tests)
+from swarm.run_end import ticks_done  # noqa: F401  (re-exported for the tests)
 from swarm.supervisor import kill_run_leftovers
 
 

@@ -193,10 +193,10 @@ def test_a_child_ends_when_its_supervisor_is_killed(tmp_path):
 def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run_goes_on(tmp_path, monkeypatch):
     """Seen at 100 robot processes whose mesh never formed: the world wrote summary.json and its DONE
     file, then hung for minutes in its Zenoh session's close, and `swarm run` waited for it."""
-    from swarm import launcher
+    from swarm import run_end
     from swarm.world_files import DONE
 
-    monkeypatch.setattr(launcher, "WORLD_EXIT_GRACE", 1.0)  # s: the real grace is 15
+    monkeypatch.setattr(run_end, "WORLD_EXIT_GRACE", 1.0)  # s: the real grace is 15
     hangs = ("import pathlib, signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
              "pathlib.Path(sys.argv[1]).write_text('{}'); time.sleep(20)")  # 20 s: without the grace, it fails
     leaves = "import pathlib, sys; pathlib.Path(sys.argv[1]).write_text('{}')"
@@ -205,7 +205,7 @@ def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run
         sup = Supervisor(tmp_path / "logs")
         world = sup.spawn("world", [sys.executable, "-c", script, str(tmp_path / DONE)])
         began = time.monotonic()
-        assert launcher._supervise_until_done(sup, world, [], tmp_path, None, None) is hung
+        assert run_end.supervise_until_done(sup, world, [], tmp_path, None, None) is hung
         # the grace, then SIGTERM (ignored) and SIGKILL after GRACE_SECONDS, and a start-up to spare
         assert world.proc.poll() is not None and time.monotonic() - began < 1.0 + 3.0 + 3.0
 

@@ -1,0 +1,90 @@
+"""How a supervised `swarm run` part ends: the world done, the world stuck after its results, or
+every robot gone for good with the world still waiting; and how far it got (`ticks_done`)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from swarm.runconfig import RunSpec
+from swarm.supervisor import Child, Supervisor
+from swarm.world_files import DONE
+
+WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
+# s every robot may be gone for good before the world, holding its clock with none to step, is stopped: robots
+# leave on the world's `end`, which comes after its results, so a finished run never waits on this
+ROBOTS_GONE_GRACE = 2.0
+
+
+def supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
+                          progress: Callable[[int, int], None] | None) -> bool:
+    """Poll until the world is done (or, for a robots-only part, every robot is). True when the world
+    wrote its results but did not exit within WORLD_EXIT_GRACE, and was stopped: its Zenoh session's
+    close can hang under a heavy load (a hundred processes that cannot all link), and the run is over."""
+    last_sample = 0.0
+    finished: float | None = None  # when the world's DONE file appeared while it was still running
+    gone: float | None = None  # since when every robot has been gone for good, the world still running
+    while not (world.done if world is not None else all(c.done for c in robots)):
+        time.sleep(0.1)
+        sup.supervise()
+        now = time.monotonic()
+        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
+            gone = gone or now
+            if now - gone > ROBOTS_GONE_GRACE:  # it would hold its clock forever
+                return False
+        else:
+            gone = None
+        if world is not None and world.proc.poll() is None and (out / DONE).exists():
+            finished = finished or now
+            if now - finished > WORLD_EXIT_GRACE:
+                end_progress(progress)
+                print(f"swarm: the world wrote its results but had not exited {WORLD_EXIT_GRACE:.0f} s later "
+                      f"(see {world.log}); stopping it", file=sys.stderr, flush=True)
+                sup.stop_all()
+                return True
+        if now - last_sample > 1.0:
+            sup.sample_memory()
+            last_sample = now
+            if progress is not None and world is not None:
+                progress(ticks_done(out), spec.steps)
+    return False
+
+
+def robots_gone(robots: list[Child]) -> tuple[str, bool]:
+    """Every robot left for good before the world's end: the one line that says how, and whether the run
+    failed (some robot did) or was interrupted (all exited 0: stopped from outside, or each saved state
+    says the run is over)."""
+    failed = {c.name: c.proc.returncode for c in robots if c.proc.returncode != 0}
+    if failed:
+        shown = ", ".join(f"{name} (status {code})" for name, code in list(failed.items())[:5])
+        more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+        return (f"every robot of this run is gone for good, {len(failed)} of them failed: {shown}{more} "
+                f"(see {robots[0].log.parent}/); the world had none left to step"), True
+    return ("every robot of this run left, each with status 0: stopped from outside this run, or its saved state "
+            "says the run is over; the world had none left to step, so it is stopped. `swarm run --resume` with "
+            "the same flags carries the run on"), False
+
+
+def wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not all((out / "robots" / rid / "robot.json").exists() for rid in ids):
+        time.sleep(0.1)
+
+
+def end_progress(progress: Callable[[int, int], None] | None) -> None:
+    """End a progress bar's line (swarm.progress.ProgressBar) before a line of the launcher's own."""
+    close = getattr(progress, "close", None)
+    if close is not None:
+        close()
+
+
+def ticks_done(out: Path) -> int:
+    """The last tick written to a run's metrics.csv (0 before the first interval)."""
+    try:
+        with open(out / "metrics.csv") as fh:
+            lines = fh.read().splitlines()
+        return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
+    except (OSError, ValueError):
+        return 0
