@@ -26,7 +26,15 @@ from swarm import wire
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, CHECKPOINT_FILES, ROBOT_LOCK
-from swarm.run_end import end_progress, robots_gone, supervise_until_done, ticks_done, wait_for_robot_reports
+from swarm.run_end import (
+    ROBOTS_GONE,
+    WORLD_HUNG,
+    end_progress,
+    robots_gone,
+    supervise_until_done,
+    ticks_done,
+    wait_for_robot_reports,
+)
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresumable, check_checkpoint
@@ -261,8 +269,9 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
-        world_hung = supervise_until_done(sup, world, robots, out, spec, progress)
-        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
+        ended = supervise_until_done(sup, world, robots, out, spec, progress)
+        world_hung = ended == WORLD_HUNG
+        if ended == ROBOTS_GONE:
             end_progress(progress)
             line, failed = robots_gone(robots)
             if failed:

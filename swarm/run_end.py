@@ -18,22 +18,29 @@ WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (i
 ROBOTS_GONE_GRACE = 2.0
 
 
+WORLD_DONE = "done"  # the world exited (or, for a robots-only part, every robot did)
+WORLD_HUNG = "world hung"  # the world wrote its results but did not exit within WORLD_EXIT_GRACE, and was stopped
+ROBOTS_GONE = "robots gone"  # every robot left for good; the world, still running, has none to step
+
+
 def supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
-                          progress: Callable[[int, int], None] | None) -> bool:
-    """Poll until the world is done (or, for a robots-only part, every robot is). True when the world
-    wrote its results but did not exit within WORLD_EXIT_GRACE, and was stopped: its Zenoh session's
-    close can hang under a heavy load (a hundred processes that cannot all link), and the run is over."""
+                          progress: Callable[[int, int], None] | None) -> str:
+    """Poll until the world is done (or, for a robots-only part, every robot is); says how it ended.
+    WORLD_HUNG: a world's Zenoh session's close can hang under a heavy load (a hundred processes that
+    cannot all link), and the run is over. ROBOTS_GONE: the world would hold its clock for a robot to
+    come back, forever; the caller stops it."""
+    began = time.time()
     last_sample = 0.0
     finished: float | None = None  # when the world's DONE file appeared while it was still running
-    gone: float | None = None  # since when every robot has been gone for good, the world still running
+    gone: float | None = None  # since when every robot has been gone for good, the world still stepping
     while not (world.done if world is not None else all(c.done for c in robots)):
         time.sleep(0.1)
         sup.supervise()
         now = time.monotonic()
-        if world is not None and robots and all(c.done for c in robots) and not (out / DONE).exists():
+        if world is not None and robots and all(c.done for c in robots) and not _world_leaving(out, began):
             gone = gone or now
-            if now - gone > ROBOTS_GONE_GRACE:  # it would hold its clock forever
-                return False
+            if now - gone > ROBOTS_GONE_GRACE:
+                return ROBOTS_GONE
         else:
             gone = None
         if world is not None and world.proc.poll() is None and (out / DONE).exists():
@@ -43,13 +50,22 @@ def supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Chil
                 print(f"swarm: the world wrote its results but had not exited {WORLD_EXIT_GRACE:.0f} s later "
                       f"(see {world.log}); stopping it", file=sys.stderr, flush=True)
                 sup.stop_all()
-                return True
+                return WORLD_HUNG
         if now - last_sample > 1.0:
             sup.sample_memory()
             last_sample = now
             if progress is not None and world is not None:
                 progress(ticks_done(out), spec.steps)
-    return False
+    return WORLD_DONE
+
+
+def _world_leaving(out: Path, since: float) -> bool:
+    """The world has written its results since `since` (at its end, or when stopped early: a SIGTERM from
+    outside), and is on its way out: its robots left on the `end` it put after them."""
+    try:
+        return (out / DONE).exists() or (out / "summary.json").stat().st_mtime >= since
+    except OSError:
+        return False
 
 
 def robots_gone(robots: list[Child]) -> tuple[str, bool]:

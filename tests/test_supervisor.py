@@ -205,7 +205,8 @@ def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run
         sup = Supervisor(tmp_path / "logs")
         world = sup.spawn("world", [sys.executable, "-c", script, str(tmp_path / DONE)])
         began = time.monotonic()
-        assert run_end.supervise_until_done(sup, world, [], tmp_path, None, None) is hung
+        ended = run_end.supervise_until_done(sup, world, [], tmp_path, None, None)
+        assert ended == (run_end.WORLD_HUNG if hung else run_end.WORLD_DONE)
         # the grace, then SIGTERM (ignored) and SIGKILL after GRACE_SECONDS, and a start-up to spare
         assert world.proc.poll() is not None and time.monotonic() - began < 1.0 + 3.0 + 3.0
 
