@@ -14,8 +14,10 @@ from swarm.world_files import DONE
 
 WORLD_EXIT_GRACE = 15.0  # s a world that wrote its results may take to leave (its Zenoh close is well under 1 s)
 # s every robot may be gone for good before the world, holding its clock with none to step, is stopped: robots
-# leave on the world's `end`, which comes after its results, so a finished run never waits on this
-ROBOTS_GONE_GRACE = 2.0
+# leave on the world's `end`, which comes after its results, so a finished run never waits on this. Long enough
+# for a world stopped from outside after its robots (swarm chaos does that, a service stop may) to checkpoint and
+# write its results, which stop this: at 2 s, a loaded world was taken for one holding its clock
+ROBOTS_GONE_GRACE = 10.0
 
 
 WORLD_DONE = "done"  # the world exited (or, for a robots-only part, every robot did)
