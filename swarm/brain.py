@@ -212,22 +212,30 @@ class Brains:
         return out
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
+        """All or nothing: a state that does not fit this bank raises before any field of it changes."""
         meta = json.loads(str(state["meta"]))
         if meta["indices"] != self.indices:
             raise ValueError(f"state of robots {meta['indices']} loaded into a bank of {self.indices}")
+        arrays = {}
         for name in self.STATE_ARRAYS:
             value = np.asarray(state[name])
             target = getattr(self, name)
             if value.shape != target.shape or value.dtype != target.dtype:
                 raise ValueError(f"state field {name}: {value.dtype}{value.shape}, "
                                  f"expected {target.dtype}{target.shape}")
-            target[...] = value
-        self.embryo_parents = [tuple(p) for p in meta["embryo_parents"]]
-        self.deaths, self.embryo_updates, self.judgements = meta["deaths"], meta["embryo_updates"], meta["judgements"]
-        self._random_pos = meta["random_pos"]
+            arrays[name] = value
+        parents = [tuple(p) for p in meta["embryo_parents"]]
+        counts = meta["deaths"], meta["embryo_updates"], meta["judgements"]
+        random_pos = meta["random_pos"]
+        births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in meta["births"]]
+        for rng, st in zip(self.rngs, meta["rngs"], strict=True):
+            type(rng.bit_generator)().state = st  # a bad stream state raises here, on a throw-away generator
+        for name, value in arrays.items():
+            getattr(self, name)[...] = value
+        self.embryo_parents, (self.deaths, self.embryo_updates, self.judgements) = parents, counts
+        self._random_pos, self.births = random_pos, births
         for rng, st in zip(self.rngs, meta["rngs"], strict=True):
             rng.bit_generator.state = st
-        self.births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in meta["births"]]
         self._decode_all()
 
     # ----------------------------------------------------------------- tick

@@ -5,7 +5,6 @@ published and kept as rows in its state folder; and its summary (`robot.json`)."
 
 from __future__ import annotations
 
-import copy
 import json
 import os
 import sys
@@ -103,12 +102,11 @@ class RobotFiles:
         if state is None:
             return False
         try:
-            copy.deepcopy(self.brains).load_state(state)  # a state that does not fit fails here, not half loaded
+            self.brains.load_state(state)  # all or nothing: one that does not fit leaves the brain as it was
         except (KeyError, ValueError, TypeError) as exc:
             print(f"{self.rid}: its state kept at tick {tick} does not load ({exc}); carrying on from its own",
                   file=sys.stderr, flush=True)
             return False
-        self.brains.load_state(state)
         with self._public:
             self.last_tick = tick
             self.history.clear()
