@@ -216,7 +216,18 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from swarm.watch import WORLD_DEFAULT, finished_line, finished_tick, latest_run, run_endpoint, run_layout, watch
+    from swarm.watch import (
+        START_WAIT,
+        WORLD_DEFAULT,
+        finished_line,
+        finished_tick,
+        latest_run,
+        run_endpoint,
+        run_gone,
+        run_layout,
+        wait_for_endpoint,
+        watch,
+    )
 
     folder = args.run
     if folder is None and not args.connect and not args.config:
@@ -229,6 +240,10 @@ def cmd_watch(args: argparse.Namespace) -> int:
             print(finished_line(folder, tick) + latest)
             return 0
         found = run_endpoint(folder)
+        if found is None and not run_gone(folder):  # a run just started: it spawns its processes, then writes it
+            print(f"the run in {folder}/ is starting: waiting up to {START_WAIT:.0f} s for its processes",
+                  file=sys.stderr)
+            found = wait_for_endpoint(folder, START_WAIT)
         if found is None:
             if args.run is not None:
                 raise UsageError(f"--run {folder}: no processes.json there (the output folder of a swarm run)")

@@ -98,9 +98,9 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm.watch import ONCE_WAIT, WORLD_DEFAULT
 
     p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)",
-                       description="Without --run, -e or -c: the run under ./runs/ whose processes.json changed last, "
-                       f"else a world on {WORLD_DEFAULT}. A run that finished is not watched: watch says so and "
-                       "exits, as it does when the run it watches ends.")
+                       description="Without --run, -e or -c: the swarm run under ./runs/ that started, or restarted a "
+                       f"process, last, else a world on {WORLD_DEFAULT}. A run that finished is not watched: watch "
+                       "says so and exits, as it does when the run it watches ends.")
     p.add_argument("--run", type=Path, metavar="FOLDER",
                    help="watch the swarm run writing into FOLDER (its endpoint and swarm from FOLDER/processes.json)")
     p.add_argument("--swarm", type=swarm_name, help="swarm name (default: the run's, else default)")

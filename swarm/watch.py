@@ -31,6 +31,9 @@ WORLD_DEFAULT = "tcp/127.0.0.1:7447"  # where `swarm world` listens by default
 # sends a frame every --observe-every (10) ticks, about 0.1 s; even 10 lockstep ticks that each wait the 2 s
 # --deadline for lagging robots take 20 s. A world still waiting for its robots sends none: --seconds waits longer
 ONCE_WAIT = 30.0
+# seconds watch waits for a starting run's processes file: a --router run spawns its processes once the router
+# listens, which `swarm run` waits up to 10 s for (it takes ~0.5 s), and spawning 21 processes takes about a second
+START_WAIT = 20.0
 
 
 def run_endpoint(folder: Path) -> tuple[str, str, str | None] | None:
@@ -92,9 +95,26 @@ def finished_line(folder: Path | None, tick: int) -> str:
 
 
 def latest_run(root: Path = Path("runs")) -> Path | None:
-    """The run folder under `root` whose processes file changed last (the one most likely running)."""
-    files = [*root.glob("*/processes.json"), *root.glob("*/processes-world.json")]
-    return max(files, key=lambda f: f.stat().st_mtime).parent if files else None
+    """The run folder under `root` that a `swarm run` started or changed last (the one most likely running): its
+    run config is written as it starts, its processes file only once its processes are spawned, which behind a
+    --router's router can take seconds, and a processes file alone would point at the run before."""
+    stamps: dict[Path, float] = {}
+    for name in ("processes.json", "processes-world.json", "run_config.json"):
+        for f in root.glob(f"*/{name}"):
+            try:
+                stamps[f.parent] = max(stamps.get(f.parent, 0.0), f.stat().st_mtime)
+            except OSError:  # gone since the glob: a run clearing its folder
+                continue
+    return max(stamps, key=stamps.__getitem__) if stamps else None
+
+
+def wait_for_endpoint(folder: Path, seconds: float) -> tuple[str, str, str | None] | None:
+    """`run_endpoint(folder)`, waiting up to `seconds` for a run that holds the folder but has not written its
+    processes file yet; None at once for a folder no run holds."""
+    give_up = time.monotonic() + seconds
+    while (found := run_endpoint(folder)) is None and not run_gone(folder) and time.monotonic() < give_up:
+        time.sleep(0.1)
+    return found
 
 
 class Watcher:

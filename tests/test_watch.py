@@ -3,16 +3,20 @@ what the user gave (a user who passed --run is not told to pass it)."""
 
 import argparse
 import json
+import os
 import socket
 import subprocess
 import sys
+import threading
+import time
 
 import numpy as np
 import pytest
+from procs import folder_holder
 
 from swarm import wire
 from swarm.transport import MemoryBus, MemoryTransport
-from swarm.watch import Watcher
+from swarm.watch import Watcher, latest_run, wait_for_endpoint
 from swarm.world_files import DONE
 
 QUICK = 60  # s a watch that should end on its own gets before the test calls it hung
@@ -25,9 +29,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_folder(folder, finished_at: int | None = None):
+def run_folder(folder, finished_at: int | None = None, exist_ok: bool = False):
     """A `swarm run` output folder as watch reads it; with `finished_at`, one whose world reached its end."""
-    folder.mkdir(parents=True)
+    folder.mkdir(parents=True, exist_ok=exist_ok)
     (folder / "processes.json").write_text(json.dumps({"endpoint": f"tcp/127.0.0.1:{free_port()}",
                                                        "swarm": "default", "pids": {}}))
     if finished_at is not None:
@@ -76,6 +80,38 @@ def test_live_watch_waits_for_a_run_not_up_and_says_so_without_asking_for_it(tmp
     hint = [line for line in r.stderr.splitlines() if line.startswith("swarm watch:")]
     assert len(hint) == 1 and f"no world frame yet from the run in {folder}/" in hint[0]
     assert hint[0].endswith("still waiting") and "--run" not in hint[0]
+
+
+def test_with_no_flags_watch_takes_a_run_just_started_not_the_one_before(tmp_path):
+    """A `swarm run` writes its run config as it starts, and its processes file only once its processes are
+    spawned (behind --router's router, seconds later): a watch between the two watches the new run, waiting for
+    its processes file, and does not call the previous run the latest and finished."""
+    old = run_folder(tmp_path / "runs" / "old", finished_at=300)
+    os.utime(old / "processes.json", (1000, 1000))
+    new = tmp_path / "runs" / "new"
+    new.mkdir()
+    (new / "run_config.json").write_text("{}")
+    with folder_holder(new, ".run-all.lock", "swarm run"):
+        assert latest_run(tmp_path / "runs") == new
+        # the run's processes come up while watch waits (0.5 s: well after watch has started waiting)
+        writer = threading.Timer(0.5, lambda: run_folder(new, exist_ok=True))
+        writer.start()
+        try:
+            r = watch("--once", "--interval", "0.2", cwd=tmp_path, once_wait=2)
+        finally:
+            writer.join()
+    assert "finished" not in r.stdout, r.stdout
+    assert "the run in runs/new/ is starting" in r.stderr and "watching the run in runs/new/" in r.stderr
+    assert r.returncode == 1 and "no world frame within 2 s from the run in runs/new/" in r.stderr  # none runs
+
+
+def test_waiting_for_a_processes_file_ends_at_once_where_no_run_holds_the_folder(tmp_path):
+    folder = tmp_path / "left"
+    folder.mkdir()
+    (folder / "run_config.json").write_text("{}")
+    began = time.monotonic()
+    assert wait_for_endpoint(folder, 30.0) is None
+    assert time.monotonic() - began < 10  # not the 30 s: nothing holds the folder, so nothing will come
 
 
 def test_a_watch_through_an_endpoint_where_nothing_listens_says_so():
