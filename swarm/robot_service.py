@@ -9,7 +9,7 @@ finds another in hand waits in a ThreadInbox for the frame thread, in order. A f
 sends its queries and returns; the last query's end carries it on (swarm.meetings), on whichever
 thread delivers it. No frame goes through the event loop and no thread blocks on a peer: each hop
 to another thread is a wake-up on the tick's critical path. Peers' genome queries are answered on
-the receive thread they come in on; the loop keeps control and the world's liveliness. What
+the receive thread they come in on (swarm.peers); the loop keeps control and the world's liveliness. What
 several threads touch (the public history, the shared counters) is under locks.
 """
 
@@ -29,8 +29,9 @@ import numpy as np
 from swarm import wire
 from swarm.brain import Brains
 from swarm.meetings import Meeting
+from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
-from swarm.transport import Inbox, Query, Reply, ThreadInbox, Transport
+from swarm.transport import Inbox, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
@@ -53,7 +54,7 @@ class RobotConfig:
     steps: int | None = None  # the run's length: a robot resumed past its last tick has nothing to do
 
 
-class RobotNode(RobotFiles):
+class RobotNode(PeerExchange, RobotFiles):
     def __init__(self, transport: Transport, brains: Brains, config: RobotConfig):
         if brains.n != 1:
             raise ValueError("a robot node drives exactly one robot")
@@ -341,80 +342,6 @@ class RobotNode(RobotFiles):
             self._generation = int(b.generation[0])
         self.history[tick] = (self._genome_copy, b.public_utility(0), b.individual_name(0))
         self.history.pop(tick - PUBLIC_HISTORY, None)
-
-    # ----------------------------------------------------------------- peers
-    def _ask_all(self, frame: wire.Sense) -> None:
-        """Ask every peer met for its public state as of the tick before, all at once; the last
-        query's end (or the watchdog) carries the frame on, in `_met_all`."""
-        meeting = Meeting(frame, frame.met, self._met_all)
-        self._meeting = meeting
-        tick = frame.tick - 1
-        for peer, replies in zip(meeting.peers, meeting.replies, strict=True):
-            self.counters["queries_made"] += 1
-            try:
-                self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, replies.append,
-                             meeting.one_done)
-            except Exception:  # a transport error is a failed query, never a dead robot
-                meeting.one_done()
-
-    def _met_all(self, meeting: Meeting) -> None:
-        self._meeting = None
-        tick = meeting.frame.tick - 1
-        try:
-            states = [self._answer(peer, tick, replies) for peer, replies in
-                      zip(meeting.peers, meeting.replies, strict=True)]
-        except BaseException as exc:
-            self._fail(exc)
-            return
-        self._act(meeting.frame, states)
-
-    def _answer(self, peer: str, tick: int, replies: list) -> wire.PublicState | None:
-        found = None
-        for r in list(replies):  # every reply is checked, so each bad one is counted
-            if r.ok is None:
-                continue
-            try:
-                state = wire.decode_public(r.ok, self.genes)
-            except wire.WireError:
-                self._reject("public")
-                continue
-            if state.robot != peer or state.tick != tick:  # not the state asked for
-                self._reject("public")
-            elif found is None:
-                found = state
-        if found is None:
-            self._count("queries_failed")
-        else:
-            self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
-        return found
-
-    def _serve_query(self, q: Query) -> None:
-        """A peer's genome query, answered on the receive thread it came in on: on the asker's
-        critical path, a hop through this robot's event loop cost a wake-up each way."""
-        try:
-            tick = wire.parse_query_tick(q.parameters)
-            with self._public:
-                if tick is None and self.history:
-                    tick = max(self.history)
-                # a state kept at a world checkpoint: asked for by a peer that returned to it first
-                state = self.history.get(tick) or self.at_checkpoints.get(tick) if tick is not None else None
-            if state is None:
-                self._count("queries_missing")
-                q.reply_err(f"no public state for tick {tick}".encode())
-            else:
-                genome, utility, name = state
-                q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
-                self._count("queries_served")
-        except wire.WireError:
-            self._reject("genome_query")
-            try:
-                q.reply_err(b"bad query")
-            except Exception:
-                pass
-        except Exception:
-            self._count("queries_failed")
-        finally:
-            q.finish()
 
     # ----------------------------------------------------------------- reports
     def _reject(self, kind: str) -> None:

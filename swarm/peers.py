@@ -1,0 +1,104 @@
+"""A robot's side of its meetings, robot to robot: asking the peers a frame met for their public state
+as of the tick before (swarm.meetings carries the frame on), checking their answers, and answering
+theirs from its own public history (a mixin of swarm.robot_service.RobotNode)."""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from swarm import wire
+from swarm.meetings import Meeting
+from swarm.transport import Query, Transport
+
+
+class PeerExchange:
+    """Reads the node's transport, keys, config, counters, public history and kept checkpoint states;
+    `_act`, `_fail`, `_reject` and `_count` are the node's."""
+
+    t: Transport
+    keys: wire.Keys
+    cfg: Any  # swarm.robot_service.RobotConfig
+    rid: str
+    genes: int
+    counters: dict[str, int]
+    peers_answered: dict[str, int]
+    history: dict[int, tuple[np.ndarray, float | None, str]]
+    at_checkpoints: dict[int, tuple[np.ndarray, float | None, str]]
+    _public: threading.Lock
+    _meeting: Meeting | None
+
+    def _ask_all(self, frame: wire.Sense) -> None:
+        """Ask every peer met for its public state as of the tick before, all at once; the last
+        query's end (or the watchdog) carries the frame on, in `_met_all`."""
+        meeting = Meeting(frame, frame.met, self._met_all)
+        self._meeting = meeting
+        tick = frame.tick - 1
+        for peer, replies in zip(meeting.peers, meeting.replies, strict=True):
+            self.counters["queries_made"] += 1
+            try:
+                self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, replies.append,
+                             meeting.one_done)
+            except Exception:  # a transport error is a failed query, never a dead robot
+                meeting.one_done()
+
+    def _met_all(self, meeting: Meeting) -> None:
+        self._meeting = None
+        tick = meeting.frame.tick - 1
+        try:
+            states = [self._answer(peer, tick, replies) for peer, replies in
+                      zip(meeting.peers, meeting.replies, strict=True)]
+        except BaseException as exc:
+            self._fail(exc)
+            return
+        self._act(meeting.frame, states)
+
+    def _answer(self, peer: str, tick: int, replies: list) -> wire.PublicState | None:
+        found = None
+        for r in list(replies):  # every reply is checked, so each bad one is counted
+            if r.ok is None:
+                continue
+            try:
+                state = wire.decode_public(r.ok, self.genes)
+            except wire.WireError:
+                self._reject("public")
+                continue
+            if state.robot != peer or state.tick != tick:  # not the state asked for
+                self._reject("public")
+            elif found is None:
+                found = state
+        if found is None:
+            self._count("queries_failed")
+        else:
+            self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
+        return found
+
+    def _serve_query(self, q: Query) -> None:
+        """A peer's genome query, answered on the receive thread it came in on: on the asker's
+        critical path, a hop through this robot's event loop cost a wake-up each way."""
+        try:
+            tick = wire.parse_query_tick(q.parameters)
+            with self._public:
+                if tick is None and self.history:
+                    tick = max(self.history)
+                # a state kept at a world checkpoint: asked for by a peer that returned to it first
+                state = self.history.get(tick) or self.at_checkpoints.get(tick) if tick is not None else None
+            if state is None:
+                self._count("queries_missing")
+                q.reply_err(f"no public state for tick {tick}".encode())
+            else:
+                genome, utility, name = state
+                q.reply(q.key, wire.encode_public(wire.PublicState(self.rid, tick, genome, utility, name)))
+                self._count("queries_served")
+        except wire.WireError:
+            self._reject("genome_query")
+            try:
+                q.reply_err(b"bad query")
+            except Exception:
+                pass
+        except Exception:
+            self._count("queries_failed")
+        finally:
+            q.finish()
