@@ -16,6 +16,7 @@ Per tick, in this order (the lockstep tick of DESIGN.md section 4):
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -25,6 +26,7 @@ from swarm.controller import decode_centres, rbf_turn, rbf_turn_one
 from swarm.genome import GenomeLayout, Genomes
 from swarm.operators import affinity, bipolar_crossover, mutate
 from swarm.params import BrainParams
+from worldsim.portable_math import power, sincos
 from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, Scenario
 
 # the zone input: sweep 0, vacuum 1, no zone (single task) 0.5
@@ -79,13 +81,14 @@ class Brains:
         self.lifespan = np.array([self._draw_lifespan(k) for k in range(n)], dtype=np.int64)
         self.cleaned = np.zeros(n)
         self.generation = np.zeros(n, dtype=np.int64)
-        self.hist = np.zeros((n, params.memory_max), dtype=np.complex128)  # past positions x + iy
+        self.hist = np.zeros((n, params.memory_max + 1), dtype=np.complex128)  # positions x + iy, now and past
         self.hist_len = np.zeros(n, dtype=np.int64)
         self.births: list[Birth] = []
         self.deaths = 0
         self.embryo_updates = 0
         self.judgements = 0
         self._x = np.zeros((n, g.layout.inputs))
+        self._sin_h, self._cos_h = np.empty(n), np.empty(n)  # of each robot's heading, this tick
         self._rows = np.arange(n)
         self._random_buf = np.zeros((n, RANDOM_BLOCK))
         self._random_pos = RANDOM_BLOCK
@@ -164,7 +167,7 @@ class Brains:
         self.judgements += 1
         value = 0.5 * (own + peer_utility)
         if self.params.affinity:
-            value *= affinity(self.genome[k], peer_genome, self.genomes) ** float(self.affinity_k[k])
+            value *= power(affinity(self.genome[k], peer_genome, self.genomes), float(self.affinity_k[k]))
         if not value > self.pre_utility[k]:
             return False
         mine_better = own >= peer_utility
@@ -265,7 +268,7 @@ class Brains:
                 for k in np.flatnonzero(dead):
                     self._birth(int(k), tick)
         # memory: the vector from the position `memory` ticks ago (a ring indexed by tick)
-        m = p.memory_max
+        m = p.memory_max + 1  # the ring holds this tick's position and the memory_max before it
         z = x + 1j * y
         self.hist[:, tick % m] = z
         hl = self.hist_len
@@ -273,12 +276,19 @@ class Brains:
         np.minimum(hl, m, out=hl)
         lag = np.minimum(self.memory, hl - 1)
         v = z - self.hist[self._rows, (tick - lag) % m]
-        rel = np.angle(v) - heading
+        vx, vy = v.real, v.imag
+        dist = np.sqrt(vx * vx + vy * vy)
+        from swarm.bank_kernels import sincos_of  # numba: only a bank loads it, never a robot process
+
+        sh, ch = self._sin_h, self._cos_h
+        sincos_of(np.ascontiguousarray(heading, dtype=np.float64), sh, ch)
+        moved = dist > 0.0  # not moved: the angle of v is taken as 0, as atan2(0, 0) is
+        safe = np.where(moved, dist, 1.0)
         xin = self._x
         xin[:, 0:4] = quadrants
-        xin[:, 4] = np.abs(v) / np.maximum(lag, 1)
-        xin[:, 5] = np.sin(rel)
-        xin[:, 6] = np.cos(rel)
+        xin[:, 4] = dist / np.maximum(lag, 1)
+        xin[:, 5] = np.where(moved, (vy * ch - vx * sh) / safe, -sh)  # sin(angle of v - heading)
+        xin[:, 6] = np.where(moved, (vx * ch + vy * sh) / safe, ch)  # cos(angle of v - heading)
         xin[:, 7] = dirt_here
         xin[:, 8] = x
         xin[:, 9] = y
@@ -311,7 +321,7 @@ class Brains:
             self.energy[0] = e
             if e <= 0 or age >= self.lifespan[0]:
                 self._birth(0, tick)
-        m = p.memory_max
+        m = p.memory_max + 1
         z = complex(x, y)
         hist = self.hist[0]
         hist[tick % m] = z
@@ -322,10 +332,16 @@ class Brains:
         tool = int(self.tool[0])
         if p.policy == "random":
             return float(self._random_turns()[0]), tool
-        rel = float(np.arctan2(v.imag, v.real)) - heading
+        vx, vy = v.real, v.imag
+        dist = math.sqrt(vx * vx + vy * vy)
+        sh, ch = sincos(heading)
+        if dist > 0.0:
+            sin_rel, cos_rel = (vy * ch - vx * sh) / dist, (vx * ch + vy * sh) / dist
+        else:
+            sin_rel, cos_rel = -sh, ch
         q0, q1, q2, q3 = quadrants
-        inputs = (q0, q1, q2, q3, float(np.abs(v)) / max(lag, 1), float(np.sin(rel)), float(np.cos(rel)), dirt_here,
-                  x, y, float(collision), ZONE_INPUT_LIST[zone])
+        inputs = (q0, q1, q2, q3, dist / max(lag, 1), sin_rel, cos_rel, dirt_here, x, y, float(collision),
+                  ZONE_INPUT_LIST[zone])
         solo = self._solo
         if solo is None:  # made again after each birth (and load): the controller as Python floats
             solo = self._solo = (self.c_centres[0].tolist(), self.scale_sq.tolist(), self.c_neg_inv_width[0].tolist(),

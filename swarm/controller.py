@@ -8,12 +8,10 @@ per birth, so the hot path needs no per-input normalisation.
 
 `rbf_turn` (a batch: the embedded engine) and `rbf_turn_one` (one robot on floats: a robot
 process) give bit-identical turns, which is what makes a distributed run's trace equal to the
-embedded engine's; a test checks it. The arithmetic is IEEE in both. Both sums run strictly left
-to right: the batch sums along a slow axis, which numpy does row by row (along the fast axis it
-sums pairwise). Every transcendental is the same numpy ufunc in both, whose result for an element
-does not depend on the array around it. The one-robot path does its arithmetic on Python floats
-because a robot process steps one robot a tick: there, a dozen numpy calls on one-row arrays cost
-more than the arithmetic (in place, 49-54 against 61-69 us of CPU a tick for the whole brain step).
+embedded engine's; a test checks it. Both do the same IEEE operations in the same order, both sums
+strictly left to right; exp and tanh are worldsim.portable_math's, which give the same bits on every
+machine (numpy's own differ by CPU). The batch runs compiled (swarm.bank_kernels, numba); the one
+robot on Python floats, since a robot process steps one robot a tick and never loads numba.
 """
 
 from __future__ import annotations
@@ -21,6 +19,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+
+from worldsim.portable_math import exp, tanh
 
 
 def decode_centres(norm_centres: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -38,16 +38,9 @@ def rbf_turn(
     omega_max: float,
 ) -> np.ndarray:
     """x: (n, D) raw inputs; centres: (n, K, D) raw; scale_sq: (D,); neg_inv_width, weights: (n, K)."""
-    n, k, d = centres.shape
-    # laid out (D, K, n), so both sums run over the first axis: numpy adds along a slow axis one row
-    # at a time, in order (pairwise summation is only for the fast axis)
-    diff = np.empty((d, k, n))
-    np.subtract(x.T[:, None, :], centres.transpose(2, 1, 0), out=diff)
-    diff *= diff
-    diff *= scale_sq[:, None, None]
-    phi = np.exp(np.add.reduce(diff, axis=0) * neg_inv_width.T)
-    phi *= weights.T
-    return omega_max * np.tanh(np.add.reduce(phi, axis=0) + bias)
+    from swarm.bank_kernels import turns  # numba: only a bank loads it, never a robot process
+
+    return turns(x, centres, scale_sq, neg_inv_width, weights, bias, omega_max)
 
 
 def rbf_turn_one(
@@ -60,7 +53,7 @@ def rbf_turn_one(
     omega_max: float,
 ) -> float:
     """`rbf_turn` for one robot: the same operations in the same order, on Python floats."""
-    exponents = []
+    phi = []
     for c, niw in zip(centres, neg_inv_width, strict=True):
         pairs = zip(x, c, scale_sq, strict=True)
         xi, ci, si = next(pairs)
@@ -69,9 +62,8 @@ def rbf_turn_one(
         for xi, ci, si in pairs:
             d = xi - ci
             acc += d * d * si
-        exponents.append(acc * niw)
-    phi = np.exp(exponents).tolist()
+        phi.append(exp(acc * niw))
     total = phi[0] * weights[0]
     for k in range(1, len(phi)):
         total += phi[k] * weights[k]
-    return omega_max * float(np.tanh(total + bias))
+    return omega_max * tanh(total + bias)

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worldsim.portable_math import exp_array, log
 from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM
 
 INPUTS = (
@@ -49,7 +50,7 @@ class GenomeLayout:
         lo, hi = np.empty(self.size), np.empty(self.size)
         ranges = {
             "centres": (-0.2, 1.2),  # inputs are normalised to [0, 1]
-            "log_inv_width": (np.log(0.5), np.log(50.0)),
+            "log_inv_width": (log(0.5), log(50.0)),
             "weights": (-3.0, 3.0),
             "bias": (-3.0, 3.0),
             "memory": (1.0, float(self.memory_max)),
@@ -80,7 +81,7 @@ class Genomes:
         return g[..., self.sl["centres"]].reshape(*g.shape[:-1], self.layout.centres, self.layout.inputs)
 
     def inv_width(self, g: np.ndarray) -> np.ndarray:
-        return np.exp(g[..., self.sl["log_inv_width"]])
+        return exp_array(g[..., self.sl["log_inv_width"]])
 
     def weights(self, g: np.ndarray) -> np.ndarray:
         return g[..., self.sl["weights"]]

@@ -7,11 +7,14 @@ import math
 
 import numpy as np
 
+from worldsim.portable_math import expm1_array
+
 
 def dirt_curve(age: np.ndarray | float, d_max: float, tau_c: float) -> np.ndarray:
     """d(tau) = d_max * (1 - exp(-(tau / tau_c)^2))."""
     age = np.asarray(age, dtype=np.float64)
-    return d_max * -np.expm1(-((age / tau_c) ** 2))
+    a = age / tau_c
+    return d_max * -expm1_array(-(a * a))
 
 
 def periodic_mean_dirt(interval: float, d_max: float, tau_c: float) -> float:

@@ -14,6 +14,18 @@ from worldsim.cachedirs import prepare_numba_cache
 CACHE = prepare_numba_cache(Path(__file__).parent)  # before numba reads NUMBA_CACHE_DIR, at its import
 
 from numba import njit  # noqa: E402
+from numba.extending import register_jitable  # noqa: E402
+
+from worldsim import portable_math as pm  # noqa: E402
+
+# worldsim.portable_math compiled: each helper it calls is made callable from compiled code (its Python
+# function left as it is, for robot processes, which never import numba), then the functions compiled
+# from the same source give the same bits as in Python (no fast-math: IEEE order and rounding kept)
+for _helper in (pm._exp_poly, pm._expm1_poly, pm._sin_poly, pm._cos_poly, pm.exp, pm.expm1):
+    register_jitable(_helper)
+exp = njit(cache=CACHE)(pm.exp)
+tanh = njit(cache=CACHE)(pm.tanh)
+sincos = njit(cache=CACHE)(pm.sincos)  # the world's, and the brain's (not the C library's sin and cos)
 
 TWO_PI = 2.0 * math.pi
 
@@ -47,15 +59,16 @@ def move_bodies(pos, heading, turn, active, omega_max, speed, radius, width, hei
         h = heading[i] + t
         h = (h + math.pi) % TWO_PI - math.pi
         heading[i] = h
-        px = pos[i, 0] + speed * math.cos(h)
-        py = pos[i, 1] + speed * math.sin(h)
+        sin_h, cos_h = sincos(h)
+        px = pos[i, 0] + speed * cos_h
+        py = pos[i, 1] + speed * sin_h
         if px < radius or px > width - radius or py < radius or py > height - radius:
             blocked[i] = True
         elif cell_of(px, py, width, height, free_index) < 0:
             blocked[i] = True
         else:
             target[i, 0], target[i, 1] = px, py
-    limit = (2.0 * radius) ** 2
+    limit = (2.0 * radius) * (2.0 * radius)
     clash = np.zeros(n, dtype=np.bool_)
     for i in range(n):
         if not active[i] or blocked[i]:
@@ -125,7 +138,7 @@ def sense(pos, heading, active, meet_range, sense_range, near, quadrants, met_pa
             for j in range(n):
                 near[i, j] = False
             continue
-        c, s = math.cos(heading[i]), math.sin(heading[i])
+        s, c = sincos(heading[i])
         for j in range(n):
             if j == i or not active[j]:
                 near[i, j] = False
