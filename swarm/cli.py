@@ -85,7 +85,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"note: {spec.robots} robot processes in a peer mesh need {spec.robots * (spec.robots + 1) // 2} links; "
               "--router is much faster for large swarms", file=sys.stderr)
     if args.only == "robots" and not args.connect and not args.config and not args.cfg:
-        raise UsageError("--only robots: give the world part's endpoint with -e ENDPOINT (its processes.json has it)")
+        raise UsageError("--only robots: give the world part's endpoint with -e ENDPOINT (its "
+                         "processes-world.json has it)")
     if args.only == "world" and not args.listen and not args.config and args.mode != "client":
         print("note: the world part listens on loopback only; give -l tcp/<this host's address>:7447 for robots on "
               "other hosts", file=sys.stderr)
@@ -116,7 +117,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         which = args.ids if ids else f"all {spec.robots}"
         print(f"robots {which}: restarts={summary['restarts']} dead={summary['dead']} "
               f"exit codes={sorted(set(summary['robot_exit_codes'].values()), key=str)}")
-        return 130 if summary.get("interrupted") else 0
+        if summary.get("interrupted"):
+            return 130
+        return robots_part_status(summary["robot_exit_codes"], out)
     if summary.get("interrupted"):  # stopped: the summary is merged, the pictures wait (all gone within 5 s)
         print(summary_line(summary, out))
         print(f"swarm: interrupted at tick {summary.get('final_tick')}: summary.json covers the ticks that ran; "
@@ -130,6 +133,29 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 0
     print(summary_line(summary, out))
     return 0
+
+
+def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
+    """0 when every robot of a robots part left on the world's end; else one line on why they did not, and 2
+    when each found its world running another run (a user mistake: the parts' run flags differ), else 1."""
+    from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
+
+    failed = {rid: code for rid, code in codes.items() if code != 0}
+    if not failed:
+        return 0
+    shown = ", ".join(f"{rid} (status {code})" for rid, code in list(failed.items())[:5])
+    shown += f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+    kinds = set(failed.values())
+    if kinds == {RUN_MISMATCH}:
+        why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
+               "and brain flags (the world part's run_config.json has them)")
+    elif kinds == {WORLD_LOST}:
+        why = ("they found no world within --world-timeout: is the world part up, and does -e reach it from this "
+               "host? (with --tls-dir: does this host's certificate name its address?)")
+    else:
+        why = f"see {out / 'logs'}/"
+    print(f"swarm: error: {len(failed)} of {len(codes)} robots of this part failed: {shown}; {why}", file=sys.stderr)
+    return 2 if kinds == {RUN_MISMATCH} else 1
 
 
 def cmd_chaos(args: argparse.Namespace) -> int:

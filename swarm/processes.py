@@ -150,10 +150,21 @@ def router_main(args: argparse.Namespace) -> int:
     """A Zenoh router from the same library, until SIGTERM/SIGINT; prints its id and, with
     --status-every, the peers and routers it is linked to."""
     tune_runtime()
-    from swarm.zenoh_transport import check_listen, close_session, config_from_args, open_session
+    from swarm.zenoh_transport import (
+        check_connect,
+        check_listen,
+        check_protocol,
+        close_session,
+        config_from_args,
+        open_session,
+    )
 
     for endpoint in args.listen or ([] if args.config else args._listen_default):  # a config file names its own
+        check_protocol(endpoint)
         check_listen(endpoint)  # a port in use or out of range: one line before Zenoh says it its way
+    for endpoint in args.connect or ():
+        check_protocol(endpoint)
+        check_connect(endpoint)  # a router that dials nothing, for ever, would look up and linked
     stop = {"now": False}
 
     def on_signal(signum: int, frame: object) -> None:

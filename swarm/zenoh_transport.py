@@ -173,10 +173,37 @@ def check_zenoh_flags(args: argparse.Namespace, *endpoints: str, client_needs_ro
         except Exception as exc:
             raise ZenohConfigError(f"bad endpoint {endpoint!r}: {zenoh_message(exc)}") from None
     for endpoint in [*(args.listen or ()), *endpoints]:
+        check_protocol(endpoint)
         check_listen(endpoint)
+    for endpoint in args.connect or ():
+        check_protocol(endpoint)
+        check_connect(endpoint)
 
 
 LISTEN = re.compile(r"^(tcp|tls)/(\[[^\]]*\]|[^:/\[\]]*):([^#?]*)")
+# Zenoh's link protocols: a config with another passes Zenoh's own check, and the session then fails to open
+PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+HOST_PORT = ("tcp", "udp", "tls", "quic", "ws")  # those whose address is host:port
+
+
+def check_protocol(endpoint: str) -> None:
+    protocol = endpoint.partition("/")[0]
+    if protocol not in PROTOCOLS:
+        raise ZenohConfigError(f"bad endpoint {endpoint!r}: no Zenoh protocol {protocol!r} (one of "
+                               f"{', '.join(PROTOCOLS)}, as in tcp/192.168.1.10:7447)")
+
+
+def check_connect(endpoint: str) -> None:
+    """A host:port endpoint to dial: a host and a port from 1 to 65535 (Zenoh's config check passes a missing or
+    bad port, and the session then dials nothing, for ever). Whether the host is up is not checked: a world
+    part may start after its robots."""
+    protocol, _, rest = endpoint.partition("/")
+    if protocol not in HOST_PORT:
+        return
+    host, colon, port = rest.split("#")[0].split("?")[0].rpartition(":")
+    if not colon or not host.strip("[]") or not port.isdigit() or not 0 < int(port) <= 65535:
+        raise ZenohConfigError(f"cannot connect to {endpoint}: give a host and a port from 1 to 65535, as in "
+                               f"{protocol}/192.168.1.10:7447")
 
 
 def check_listen(endpoint: str) -> None:

@@ -94,6 +94,11 @@ def test_report_redraws_the_plots(tmp_path):
     (["watch", "--run", "TMP"], "no processes.json there"),
     (["run", "-l", "tcp/127.0.0.1:99999"], "the port must be a number from 0 to 65535"),  # Zenoh's check passes it
     (["run", "-l", "tcp/192.0.2.1:7447"], "cannot listen on tcp/192.0.2.1:7447"),  # not this host's address
+    (["run", "-e", "tcp/foo"], "cannot connect to tcp/foo: give a host and a port"),  # Zenoh's check passes it
+    (["run", "-e", "tcp/127.0.0.1:99999"], "a port from 1 to 65535"),
+    (["run", "--only", "robots", "-e", "tcp/127.0.0.1:abc"], "cannot connect to tcp/127.0.0.1:abc"),
+    (["run", "-e", "xyz/1.2.3.4:5"], "no Zenoh protocol 'xyz'"),  # else every robot fails to open a session
+    (["router", "-e", "tcp/foo"], "cannot connect to tcp/foo"),
     (["run", "--mode", "client"], "give the router to connect to"),
     (["run", "--ids", "r00"], "use it with --only robots"),  # else the world waits its start timeout for r01..
     (["run", "--only", "robots"], "give the world part's endpoint with -e"),  # else they dial a random port
