@@ -128,6 +128,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     if end is not None and len(last) == len(ids):  # as swarm sim's, once every robot has reported
         np.savez_compressed(out / "genomes_end.npz", genome=end.genome, utility=end.utility, tool=end.tool,
                             species=labels)
+    else:  # the world's own holds no genome (it reads none), and an earlier merge's robots this one leaves out
+        (out / "genomes_end.npz").unlink(missing_ok=True)
     summary.update(
         species=int(labels.max() + 1) if labels.size else 0, species_sizes=species_sizes(labels),
         deaths=end.deaths if end is not None else 0, embryo_updates=end.embryo_updates if end is not None else 0,

@@ -244,6 +244,8 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     node.persist()  # a saved brain of another run, and no robot.json
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 0 and "left out 1 robot folders of another run (r01)" in r.stderr
+    # the folder's genomes_end.npz listed every robot, r01's among them: with robots missing, none is kept
+    assert not (tmp_path / "genomes_end.npz").exists()
 
 
 RUN_5 = ["run", "--robots", "5", "--steps", "10", "--out", "{out}"]
