@@ -217,7 +217,8 @@ def sweep_title(scenario: str, policy: str, affinity: bool) -> str:
 
 
 def _sweep_info(folder: Path) -> tuple[list[int], str]:
-    """The seeds and title of a sweep: from sweep.json, or (a sweep stopped early) from its seed folders."""
+    """The seeds and title of a sweep: its seed folders, and those sweep.json lists (a sweep into a folder holding
+    another configuration's seed folders is refused, so every seed folder there is of this sweep's)."""
     if not (folder / "sweep.json").exists():
         return list(_seed_folders(folder)), folder.name
     info = read_json(folder / "sweep.json")
@@ -225,7 +226,7 @@ def _sweep_info(folder: Path) -> tuple[list[int], str]:
     if not isinstance(seeds, list) or not all(isinstance(x, int) for x in seeds):
         raise ReportError(f"{folder / 'sweep.json'} is damaged (no list of seeds)")
     title = sweep_title(str(info.get("scenario", "")), str(info.get("policy", "")), bool(info.get("affinity", True)))
-    return seeds, title
+    return sorted({*seeds, *_seed_folders(folder)}), title
 
 
 def draw_sweep_report(folder: Path, seeds: bool = True) -> list[Path]:

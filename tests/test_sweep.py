@@ -141,6 +141,10 @@ def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
     sweep(described, BrainParams(), [3], 30, out, jobs=1)  # the same result-wise: seeds 1 and 2 stay
     assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3", "seed-notes"}
     assert (out / "seed-1" / "trace.npy").exists()
+    from swarm.report import draw_report
+
+    drawn = draw_report(out)  # every seed the folder holds, not only sweep.json's (the last sweep's)
+    assert {p.parent.name for p in drawn if p.parent != out} == {"seed-1", "seed-2", "seed-3"}
     with pytest.raises(SweepError, match="3 seed folders of another configuration"):
         sweep(scenario, BrainParams(), [4], 40, out, jobs=1)  # other steps
     assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2", "seed-3", "seed-notes"}  # all kept
