@@ -37,7 +37,7 @@ from swarm.run_end import (
 )
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
-from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_LOCK, Unresumable, check_checkpoint
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
 PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
@@ -223,8 +223,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if part.runs_world:
             try:
                 check_checkpoint(out)
-            except Unresumable as exc:
-                raise LaunchError(str(exc)) from None
+            except Unresumable as exc:  # the world's own status for it, as `swarm world --resume` exits with
+                raise LaunchError(str(exc), status=UNRESUMABLE) from None
     else:
         if part.runs_world:
             clear_results(out)

@@ -110,7 +110,8 @@ def test_resume_refuses_a_damaged_world_checkpoint_in_one_line_before_it_starts_
     (tmp_path / "run" / "world_checkpoint.npz").write_text("xx")
     logs_before = {p: p.stat().st_mtime for p in (tmp_path / "run" / "logs").iterdir()}
     r = subprocess.run(swarm_cmd("run", *args, "--resume"), capture_output=True, text=True, timeout=SHORT)
-    assert r.returncode == 2 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    # the world's own status for it (UNRESUMABLE), as `swarm world --resume` below exits with
+    assert r.returncode == 5 and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert "cannot resume:" in r.stderr and "world_checkpoint.npz is damaged (is not a state file" in r.stderr
     assert {p: p.stat().st_mtime for p in (tmp_path / "run" / "logs").iterdir()} == logs_before  # nothing ran
     # the world alone (as its systemd unit runs it): at once, with the status its unit does not restart,
