@@ -141,6 +141,9 @@ class ChaosRun:
         (self.out / "chaos_schedule.json").write_text(json.dumps({"settings": self.settings,
                                                                   "faults": [asdict(f) for f in self.schedule]},
                                                                  indent=1))
+        # only now: a folder in use was refused in one line, before this one named a file not written
+        print(f"chaos: {len(self.schedule)} faults over {duration:.0f} s (schedule in {self.out}/chaos_schedule.json)",
+              flush=True)
         argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
                                 "--quiet"]
         began = time.time()

@@ -176,7 +176,6 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     schedule = make_schedule(args.seed, args.duration, ids, kill_every=args.kill_every, pause_every=args.pause_every,
                              pause_seconds=args.pause_seconds, kill_world_at=kill_world_at)
     out = prepare_out(args.out or Path("runs") / f"chaos-s{args.seed}")
-    print(f"chaos: {len(schedule)} faults over {args.duration:.0f} s (schedule in {out}/chaos_schedule.json)")
     settings = {"seed": args.seed, "duration": args.duration, "kill_every": args.kill_every,
                 "pause_every": args.pause_every, "pause_seconds": args.pause_seconds,
                 "kill_world_at": list(kill_world_at), "back_within": args.back_within, "run_args": run_args}

@@ -84,3 +84,4 @@ def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_sig
         r = _chaos(out, "--robots", "5")
         assert r.returncode == 2 and f"in use by another swarm run (pid {holder.pid})" in r.stderr, r.stderr
         assert holder.poll() is None and not list(out.glob("chaos_*"))
+        assert "chaos_schedule.json" not in r.stdout + r.stderr  # no line naming a file it never wrote
