@@ -254,6 +254,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     world, robots = None, []
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
     world_hung = False  # the world wrote its results but did not exit, and was stopped
+    failure: LaunchError | None = None  # every robot gone for good, some failed: the run's error, after the merge
     try:
         if net.router:
             router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
@@ -274,9 +275,10 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         if ended == ROBOTS_GONE:
             end_progress(progress)
             line, failed = robots_gone(robots)
-            if failed:
-                raise LaunchError(line, status=1)
-            print(f"swarm: {line}", file=sys.stderr, flush=True)
+            if failed:  # raised once what the world wrote is merged, as for an interrupted run
+                failure = LaunchError(line, status=1)
+            else:
+                print(f"swarm: {line}", file=sys.stderr, flush=True)
             raise KeyboardInterrupt
         if world is not None and world.proc.returncode != 0 and not world_hung:
             # the world's own one-line error says why (a full disk, say), and its status is the run's
@@ -315,7 +317,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
                   dead=[c.name for c in sup.children if c.dead], interrupted=interrupted,
                   world_stopped_after_its_results=world_hung)
     if interrupted and part.runs_world and not (out / "summary.json").exists():
-        raise KeyboardInterrupt  # stopped before the world wrote anything to merge
+        raise failure or KeyboardInterrupt()  # stopped before the world wrote anything to merge
     if not part.runs_world:
         write_json_atomic(out / f"{part.name}.json", report)
         return report
@@ -324,6 +326,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
     summary = merge_run(out, spec, all_ids)
     summary.update(engine="distributed", world_rss_mb=world.rss_max or None, **report)
     write_json_atomic(out / "summary.json", summary)
+    if failure is not None:
+        raise failure
     return summary
 
 

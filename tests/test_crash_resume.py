@@ -98,5 +98,5 @@ def test_a_run_whose_robots_are_all_gone_for_good_ends_instead_of_holding_its_cl
         assert proc.wait(RUN) == status
     log = (tmp_path / "run.log").read_text()
     assert says in log and "Traceback" not in log
-    if status == 130:
-        assert json.loads((out / "summary.json").read_text())["interrupted"]
+    summary = json.loads((out / "summary.json").read_text())  # merged, failed or not: the restart record too
+    assert summary["interrupted"] and "supervision" in summary and summary["robot_exit_codes"]
