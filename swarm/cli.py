@@ -339,15 +339,15 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from swarm.bench import measure
+    from swarm.bench import measure, scaled
 
     scenario = load_scenario(args.scenario)
     try:
         sizes = [int(x) for x in args.robots.split(",")]
     except ValueError:
         raise UsageError(f"--robots wants a comma-separated list of integers, got {args.robots!r}") from None
-    for n in sizes:  # each size checked before the table starts
-        scenario.with_overrides(robots=n)
+    for n in sizes:  # each size checked before the table starts, in the arena it runs in (scaled to keep the density)
+        scaled(scenario, n)
     print(f"{'robots':>7} {'arena':>9} {'steps':>6} {'steps/s':>9}")
     for n in sizes:
         r = measure(scenario, n, args.steps if n <= 100 else max(50, args.steps // 20), seed=args.seed,

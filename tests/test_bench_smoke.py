@@ -19,6 +19,17 @@ def test_embedded_bench_prints_steps_per_second():
     assert [row[0] for row in rows] == ["20", "100"] and all(float(row[3]) > 0 for row in rows)
 
 
+
+def test_swarm_bench_runs_a_swarm_bigger_than_the_scenarios_arena_in_a_bigger_one():
+    """The README's `swarm bench --robots 20,100,1000`: 1000 robots do not fit clean's 1584 cells, and were
+    refused before the table, though the bench runs each size in an arena scaled to the scenario's density."""
+    r = subprocess.run([sys.executable, "-m", "swarm.cli", "bench", "--robots", "20,1000", "--steps", "20"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rows = [line.split() for line in r.stdout.splitlines()[1:]]
+    assert [(row[0], row[1]) for row in rows] == [("20", "44x36"), ("1000", "311x255")]
+
+
 @pytest.mark.slow
 def test_distributed_bench_prints_both_harnesses(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",
