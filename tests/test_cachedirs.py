@@ -56,3 +56,31 @@ def test_a_temp_cache_folder_someone_else_could_write_is_not_used(tmp_path, monk
     else:
         planted.rmdir()
     assert private_temp_dir("numba") == planted  # free again: the lasting name is used
+
+
+def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_path):
+    """numba tells a stale cache by its function's own file only: the bank's compiled loop (swarm/bank_kernels.py)
+    kept the old worldsim/portable_math.py it was compiled with, and the embedded engine then disagreed with a
+    robot process's plain Python. The cache folder is named for the sources compiled together."""
+    src = tmp_path / "src"
+    for package in ("worldsim", "swarm"):
+        shutil.copytree(Path(worldsim.__file__).parent.parent / package, src / package,
+                        ignore=shutil.ignore_patterns("__pycache__"))
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(PYTHONPATH=str(src))
+    code = ("import numpy as np; from worldsim import kernels; from swarm.bank_kernels import sincos_of\n"
+            "s, c = np.empty(1), np.empty(1); sincos_of(np.array([0.3]), s, c)\n"
+            "print(kernels.sincos(0.3)[0].hex(), s[0].hex())")
+
+    def run() -> list[str]:
+        done = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
+                              timeout=300)  # seconds: compiling the kernels anew takes several
+        assert done.returncode == 0, done.stderr[-3000:]
+        return done.stdout.split()
+
+    direct, through_the_bank = run()
+    assert direct == through_the_bank and run() == [direct, through_the_bank]  # the second run: from the cache
+    math_file = src / "worldsim" / "portable_math.py"
+    math_file.write_text(math_file.read_text().replace("= (-_F[3], _F[5]", "= (-_F[3] * 1.001, _F[5]"))
+    edited, edited_through_the_bank = run()
+    assert edited != direct and edited_through_the_bank == edited

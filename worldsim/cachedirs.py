@@ -5,10 +5,12 @@ point at a private folder in the temp dir before numba reads its settings (at it
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 
@@ -49,17 +51,38 @@ def _user_cache(app: str) -> Path:
     return Path(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache")) / app
 
 
-def prepare_numba_cache(package_dir: Path) -> bool:
-    """Whether numba can cache the kernels of `package_dir`: NUMBA_CACHE_DIR set, the package's
-    __pycache__ or the user's cache writable, or else NUMBA_CACHE_DIR set here to a private temp folder.
-    False (compile every run) only when no folder at all can be written."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
+def sources_tag(sources: Sequence[Path]) -> str:
+    """A name for the contents of `sources`: 16 hex digits of their SHA-256."""
+    digest = hashlib.sha256()
+    for source in sources:
+        digest.update(source.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def prepare_numba_cache(package_dir: Path, sources: Sequence[Path] = ()) -> bool:
+    """Whether numba can cache the kernels of `package_dir`, in a folder named for the contents of
+    `sources`, set as NUMBA_CACHE_DIR: under the one the user set, else the package's __pycache__, else
+    the user's cache, else a private temp folder. False (compile every run) only when none can be written.
+
+    numba tells a stale cache by the time stamp of the cached function's own source file only, so a
+    compiled function that calls one of another file kept that file's old code: an edit of
+    worldsim/portable_math.py left the embedded engine's compiled controller as it was, and the two
+    engines then disagreed. A folder per content of the files compiled together avoids that."""
+    tag = f"asico-{sources_tag(sources)}"
+    given = os.environ.get("NUMBA_CACHE_DIR")
+    if given and Path(given).name == tag:  # set so by this process's parent: the same sources
         return True
-    if writable(package_dir / "__pycache__") or writable(_user_cache("numba")):
-        return True
+    bases = [Path(given)] if given else [package_dir / "__pycache__", _user_cache("numba")]
+    for base in bases:
+        if writable(base / tag):
+            return _use_cache(base / tag)
     folder = private_temp_dir("numba")
-    if folder is None:
+    if folder is None or not (_private(folder / tag) and writable(folder / tag)):
         return False
+    return _use_cache(folder / tag)
+
+
+def _use_cache(folder: Path) -> bool:
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
     config = sys.modules.get("numba.core.config")
     if config is not None:  # numba imported already: it read the environment then

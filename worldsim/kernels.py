@@ -11,7 +11,9 @@ import numpy as np
 
 from worldsim.cachedirs import prepare_numba_cache
 
-CACHE = prepare_numba_cache(Path(__file__).parent)  # before numba reads NUMBA_CACHE_DIR, at its import
+# before numba reads NUMBA_CACHE_DIR, at its import; named for the code compiled together (swarm.bank_kernels
+# calls these kernels, and numba itself notices an edit of that file)
+CACHE = prepare_numba_cache(Path(__file__).parent, [Path(__file__), Path(__file__).with_name("portable_math.py")])
 
 from numba import njit  # noqa: E402
 from numba.extending import register_jitable  # noqa: E402
