@@ -26,7 +26,7 @@ from swarm.controller import decode_centres, rbf_turn, rbf_turn_one
 from swarm.genome import GenomeLayout, Genomes
 from swarm.operators import affinity, bipolar_crossover, mutate
 from swarm.params import BrainParams
-from worldsim.portable_math import power, sincos
+from worldsim.portable_math import power, sincos, uniform
 from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, Scenario
 
 # the zone input: sweep 0, vacuum 1, no zone (single task) 0.5
@@ -105,7 +105,7 @@ class Brains:
 
     def _draw_lifespan(self, k: int) -> int:
         p = self.params
-        factor = self.rngs[k].uniform(1.0 - p.lifespan_jitter, 1.0 + p.lifespan_jitter)
+        factor = float(uniform(self.rngs[k], 1.0 - p.lifespan_jitter, 1.0 + p.lifespan_jitter))
         return max(p.maturity_age + 1, int(round(p.max_age * factor)))
 
     def _input_scale(self) -> tuple[np.ndarray, np.ndarray]:
@@ -306,8 +306,9 @@ class Brains:
 
         A robot process steps one robot per frame, where numpy's per-call overhead on arrays of
         length 1 is most of the cost. This does the same arithmetic in the same order on floats
-        (IEEE-identical), and the same numpy ufuncs for every transcendental, so its result is
-        bit-identical to `advance`; `swarm.conformance` checks it against a bank over a whole run.
+        (IEEE-identical), and worldsim.portable_math for every transcendental, the same functions that
+        `advance` runs compiled, so its result is bit-identical to `advance`; `swarm.conformance`
+        checks it against a bank over a whole run.
         """
         if self.n != 1:
             raise ValueError("advance_one drives a bank of exactly one robot")

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worldsim.portable_math import exp_array, log
+from worldsim.portable_math import exp_array, log, uniform
 from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM
 
 INPUTS = (
@@ -72,7 +72,7 @@ class Genomes:
         self.sl = layout.slices
 
     def random(self, rng: np.random.Generator) -> np.ndarray:
-        return rng.uniform(self.lo, self.hi)
+        return uniform(rng, self.lo, self.hi)
 
     def clip(self, g: np.ndarray) -> np.ndarray:
         return np.clip(g, self.lo, self.hi)

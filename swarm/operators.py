@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from swarm.genome import Genomes
+from worldsim.portable_math import uniform
 
 
 def affinity(a: np.ndarray, b: np.ndarray, genomes: Genomes) -> float:
@@ -26,7 +27,7 @@ def bipolar_crossover(
     take_better = rng.random(better.size) < bias
     pole = np.where(take_better, better, worse)
     gap = np.abs(better - worse)
-    child = pole + spread * gap * rng.uniform(-1.0, 1.0, size=better.size)
+    child = pole + spread * gap * uniform(rng, -1.0, 1.0, size=better.size)
     return genomes.clip(child)
 
 

@@ -155,7 +155,12 @@ class RobotFiles:
                   f"{self.cfg.run_id}: another seed, steps, scenario or brain); starting afresh",
                   file=sys.stderr, flush=True)
             return
-        self.brains.load_state(state)
+        try:
+            self.brains.load_state(state)  # all or nothing: a state that does not fit leaves the brain as it was
+        except (StateError, ValueError) as exc:  # saved by another version of the code: a restart cannot help
+            print(f"{self.rid}: its saved brain in {slots.folder} does not fit this robot's ({exc}); saved by "
+                  "another version of this code? starting afresh", file=sys.stderr, flush=True)
+            return
         self.last_tick = node["last_tick"]
         self.counters.update(node["counters"])
         self.peers_answered.update(node["peers_answered"])

@@ -304,3 +304,18 @@ def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_
     none = subprocess.run(swarm_cmd("run", *args, "--out", str(tmp_path / "empty"), "--resume"), capture_output=True,
                           text=True, timeout=SHORT)
     assert none.returncode == 2 and "holds no run to resume" in none.stderr and not (tmp_path / "empty").exists()
+
+
+def test_a_robot_process_never_loads_numba(tmp_path):
+    """numba is the embedded engine's and the world's (about 55 MB of resident memory more): a robot process
+    runs the same arithmetic in plain Python. Read from the live process's memory map once it has stepped its
+    brain (its warm-up) and opened its session."""
+    with running("robot", "--id", "r00", "--robots", "2", "--state-dir", str(tmp_path), "--world-timeout", "30",
+                 "-l", "tcp/127.0.0.1:0", log=tmp_path / "robot.log") as proc:
+        maps = Path(f"/proc/{proc.pid}/maps")
+        # the token is declared after the warm-up step: zenoh's library is mapped well before, so wait a second more
+        wait_for(lambda: "zenoh" in maps.read_text(), STARTED, "the robot's Zenoh session")
+        time.sleep(1.0)
+        mapped = maps.read_text()
+        assert proc.poll() is None, (tmp_path / "robot.log").read_text()
+    assert "numpy" in mapped and "numba" not in mapped and "llvmlite" not in mapped

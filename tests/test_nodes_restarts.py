@@ -300,6 +300,26 @@ def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean,
         node("r00", 0)._resume()
 
 
+def test_a_saved_brain_that_does_not_fit_starts_the_robot_afresh_not_a_crash_loop(clean, tmp_path, capsys):
+    """A save of another version of the code (here one whose memory ring is a position shorter, as before commit
+    5346d63): five restarts would fail alike, so the robot says so and starts afresh, as for a damaged save."""
+    body = Body.of(clean.with_overrides(robots=1))
+
+    def node(params: BrainParams) -> RobotNode:
+        return RobotNode(MemoryTransport(MemoryBus()), Brains([0], params, body, 1),
+                         RobotConfig(rid="r00", state_dir=tmp_path, resume=True))
+
+    older = node(BrainParams(memory_max=31))
+    older.last_tick = 299
+    older.persist()
+    current = node(BrainParams())
+    genome = current.brains.genome.copy()
+    current._resume()
+    assert current.last_tick == -1 and current.resumes == 0
+    assert np.array_equal(current.brains.genome, genome)  # nothing of the save was loaded
+    assert "does not fit this robot's" in capsys.readouterr().err
+
+
 def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clean, tmp_path, capsys):
     """Power lost mid-save tears one of the two files: the robot carries on from the other, one save older."""
     body = Body.of(clean.with_overrides(robots=1))

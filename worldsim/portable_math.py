@@ -11,9 +11,11 @@ the same operations in the same order, so a robot process (scalars) and the embe
 agree to the bit. The world's kernels and the embedded engine's controller run these same functions
 compiled by numba (worldsim.kernels), which keeps IEEE order and rounding: again the same bits.
 
-Accuracy: within a few units in the last place over the ranges used (exp and expm1 everywhere,
-sin and cos for |x| < 1e5, log for every positive float); none of this needs correct rounding, only
-one answer. Constants come from decimal expansions of ln 2 and pi, split as Cody and Waite do.
+Accuracy, against the C library: exp within 1 unit in the last place, tanh 3, log 2, expm1 8,
+power about |exponent * log(base)| units (exp of a rounded product); sin and cos within 1 unit on
+[-4, 4] but for their zeros, where the error is absolute, below 1e-22, as for |x| up to 1e5. None of
+this needs correct rounding, only one answer. Constants come from decimal expansions of ln 2 and
+pi, split as Cody and Waite do.
 """
 
 from __future__ import annotations
@@ -159,13 +161,23 @@ def sincos(x: float) -> tuple[float, float]:
     return -c, s
 
 
+def uniform(rng: np.random.Generator, low, high, size=None):
+    """`rng.uniform(low, high, size)` from the same stream, as low + (high - low) * u with each operation rounded
+    on its own: numpy's ARM64 and ppc64le builds let the compiler fuse its multiply and add into one FMA, which
+    rounds once (numpy issue 22993), and their draws then differ in the last bit from an x86-64 machine's."""
+    low, high = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
+    u = rng.random(np.broadcast_shapes(low.shape, high.shape) if size is None else size)
+    return low + (high - low) * u
+
+
 # ----------------------------------------------------------------- arrays (the embedded engine's banks)
 def exp_array(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     with np.errstate(over="ignore", under="ignore", invalid="ignore"):
         xc = np.clip(x, EXP_UNDERFLOW - 1.0, EXP_OVERFLOW + 1.0)
         n = np.floor(xc * INV_LN2 + 0.5)
-        out = np.ldexp(_exp_poly((xc - n * LN2_HI) - n * LN2_LO), np.nan_to_num(n).astype(np.int64))
+        # int32: ldexp takes a C int (or long, 32 bits on Windows); |n| stays below 1600 after the clip
+        out = np.ldexp(_exp_poly((xc - n * LN2_HI) - n * LN2_LO), np.nan_to_num(n).astype(np.int32))
         out = np.where(x < EXP_UNDERFLOW, 0.0, out)
         return np.where(x < EXP_OVERFLOW, out, np.where(np.isnan(x), x, np.inf))
 

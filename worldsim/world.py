@@ -13,6 +13,7 @@ import numpy as np
 
 from worldsim import kernels
 from worldsim.dirt import DirtField
+from worldsim.portable_math import uniform
 from worldsim.scenario import ZONE_ANY, ZONE_NAMES, ZONE_SWEEP, ZONE_VACUUM, Scenario
 
 
@@ -68,9 +69,9 @@ class World:
             raise ValueError(f"{self.n} robots do not fit in {self.cells} free cells")
         picks = self.free_cells[rng.choice(self.cells, size=self.n, replace=False)]
         xs, ys = picks % self.width, picks // self.width
-        jitter = rng.uniform(-0.05, 0.05, size=(self.n, 2))
+        jitter = uniform(rng, -0.05, 0.05, size=(self.n, 2))
         pos = np.column_stack([xs + 0.5, ys + 0.5]).astype(np.float64) + jitter
-        heading = rng.uniform(-np.pi, np.pi, size=self.n)
+        heading = uniform(rng, -np.pi, np.pi, size=self.n)
         return pos, heading
 
     def _cell(self, p: np.ndarray) -> int:
