@@ -87,9 +87,10 @@ class BrainParams:
         for name in ("crossover_bias", "mutation_rate"):
             if not 0 <= getattr(self, name) <= 1:
                 problems.append(f"{name} is a probability, from 0 to 1 ({name}={getattr(self, name)})")
-        if self.centres < 1 or self.memory_max < 1:
-            problems.append(f"centres and memory_max must be at least 1 (centres={self.centres}, "
-                            f"memory_max={self.memory_max})")
+        if self.centres < 1:
+            problems.append(f"centres must be at least 1 (centres={self.centres})")
+        if self.memory_max < 2:  # the memory gene spans 1..memory_max: an empty range divides the affinity by 0
+            problems.append(f"memory_max must be at least 2 (memory_max={self.memory_max})")
         if self.energy_initial <= 0 or self.energy_max < self.energy_initial:
             problems.append(f"need 0 < energy_initial <= energy_max (energy_initial={self.energy_initial}, "
                             f"energy_max={self.energy_max})")

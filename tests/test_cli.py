@@ -60,6 +60,7 @@ def test_report_redraws_the_plots(tmp_path):
     (["sim", "--param", "no_such=1"], "unknown brain parameters"),
     (["sim", "--param", "max_age=-5"], "maturity_age < max_age (maturity_age=100, max_age=-5)"),
     (["sim", "--param", "mutation_rate=2"], "mutation_rate is a probability, from 0 to 1 (mutation_rate=2"),
+    (["sim", "--param", "memory_max=1"], "memory_max must be at least 2 (memory_max=1)"),
     (["sim", "--robots", "5000"], "do not fit"),
     (["report", "/nonexistent/folder"], "is not a folder"),
     (["sim", "--scenario", "BAD_TYPE_TOML"], "must be an integer"),
