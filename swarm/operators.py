@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from swarm.genome import Genomes
-from worldsim.portable_math import uniform
+from worldsim.portable_math import normal, uniform
 
 
 def affinity(a: np.ndarray, b: np.ndarray, genomes: Genomes) -> float:
@@ -34,5 +34,5 @@ def bipolar_crossover(
 def mutate(g: np.ndarray, rng: np.random.Generator, genomes: Genomes, rate: float, sigma: float) -> np.ndarray:
     """Each gene, with probability `rate`, moves by a normal step of `sigma` times its range."""
     hit = rng.random(g.size) < rate
-    step = rng.normal(0.0, sigma, size=g.size) * genomes.span
+    step = normal(rng, sigma, g.size) * genomes.span
     return genomes.clip(np.where(hit, g + step, g))

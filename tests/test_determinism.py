@@ -37,10 +37,10 @@ def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean, tmp_pat
     np.testing.assert_array_equal(np.load(tmp_path / "trace.npy"), dirt_trace(scenario, BrainParams(), 4, 300))
 
 
-PINNED = {  # (scenario, policy, seed) -> trace_sha256 of 3000 ticks, as measured at commit 5346d63
-    ("clean", "evolve", 1): "b2a7a803055dc4608020e85e9b87635dae73c8f8afd4e6b58f8719062218f956",
-    ("two-zones-adjacent", "evolve", 2): "7bab3f796f53c7cf2465e4478f91ad24ae05fc65a9297ae8888b2d462886fc73",
-    ("clean", "random", 3): "6839a52e5ebb8044c146ccceafcc6645219f9924b46b1f42de98834a9826249e",
+PINNED = {  # (scenario, policy, seed) -> trace_sha256 of 3000 ticks, as measured when normal draws became portable
+    ("clean", "evolve", 1): "b13bfa41ef5e3912be30b1e41fa4c785277504ae6b721a628756266f9bcffd90",
+    ("two-zones-adjacent", "evolve", 2): "700874f04629d5350c643e1b34585f305cdf6ae52b9fdcfe88601f045cb286f7",
+    ("clean", "random", 3): "72f78cc76f7eb65e9fc75b8effbb4aabddb9bcc6949d589e079bec14f7c38c46",
 }
 
 

@@ -76,6 +76,15 @@ def test_constants_come_from_the_true_ln2_and_pi_split_as_documented():
         assert abs(float(true - pm.Fraction(hi) - pm.Fraction(lo))) < 1e-25
 
 
+def test_normal_draws_are_normal_and_use_two_uniform_draws_a_pair():
+    x = pm.normal(np.random.default_rng(5), 2.0, 200_001)
+    assert x.size == 200_001 and abs(x.mean()) < 0.02 and abs(x.std() - 2.0) < 0.02  # SE of the mean: 0.0045
+    assert abs((np.abs(x) > 4.0).mean() - 0.0455) < 0.003  # beyond 2 sigma, both tails: 4.55%
+    rng = np.random.default_rng(7)
+    pm.normal(rng, 1.0, 5)  # 3 pairs: 6 uniform draws, whatever they are (numpy's ziggurat takes a varying number)
+    assert rng.random() == np.random.default_rng(7).random(7)[6]
+
+
 def test_pinned_bits():
     """What this module answers, as hex: the same on every IEEE-754 machine. A CI on another CPU, libc or numpy
     build that differs here would give other traces for the same seed."""
@@ -93,5 +102,6 @@ def test_pinned_bits():
         "cos(3.1415)": (pm.sincos(3.1415)[1], "-0x1.ffffffdb21094p-1"),
         "log(50)": (pm.log(50.0), "0x1.f4bd2b7ac1bafp+1"),
         "power(0.83, 4.2)": (pm.power(0.83, 4.2), "0x1.d4323e689bd1bp-2"),
+        "normal, seed 5": (float(pm.normal(np.random.default_rng(5), 1.0, 1)[0]), "0x1.49a4336b4bdfap-1"),
     }
     assert {name: got.hex() for name, (got, _) in pins.items()} == {name: want for name, (_, want) in pins.items()}

@@ -170,6 +170,23 @@ def uniform(rng: np.random.Generator, low, high, size=None):
     return low + (high - low) * u
 
 
+TWO_PI = 2.0 * math.pi  # exact: a doubling
+
+
+def normal(rng: np.random.Generator, scale: float, size: int) -> np.ndarray:
+    """`size` draws of a normal of mean 0 and standard deviation `scale`, by Box and Muller's transform of pairs
+    of `rng.random` draws: numpy's own ziggurat takes the value of its tail draws (about 1 in 4000) from the C
+    library's log1p. A birth's mutation makes 88; this costs about 3 us a pair."""
+    pairs = (size + 1) // 2
+    u = rng.random(2 * pairs).tolist()
+    out = []
+    for i in range(0, 2 * pairs, 2):
+        radius = math.sqrt(-2.0 * log(1.0 - u[i]))  # 1 - u in (0, 1]: the log is finite
+        s, c = sincos(TWO_PI * u[i + 1])
+        out += (radius * c, radius * s)
+    return scale * np.array(out[:size])
+
+
 # ----------------------------------------------------------------- arrays (the embedded engine's banks)
 def exp_array(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
