@@ -188,8 +188,8 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
 
     Two zones with affinity on (the scenario's default): the zone input and the affinity factor go
     over the wire too, where the 21-process test's single task runs without affinity."""
-    # seed 14: the tool groups reach 3 and 3 at tick 300 and stay (split_tick 300; the world alone knows no tools)
-    args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "14", "--quiet"]
+    # seed 21: the tool groups reach 3 and 3 at tick 300 and stay (split_tick 300; the world alone knows no tools)
+    args = ["--scenario", "two-zones-adjacent", "--robots", "6", "--steps", "400", "--seed", "21", "--quiet"]
     sim = swarm_cmd("sim", *args, "--out", str(tmp_path / "sim"))
     subprocess.run(sim, check=True, capture_output=True, timeout=SIM)
     run = subprocess.run(swarm_cmd("run", "--router", *args, "--out", str(tmp_path / "run")), capture_output=True,
