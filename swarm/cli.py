@@ -148,7 +148,7 @@ def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
     kinds = set(failed.values())
     if kinds == {RUN_MISMATCH}:
         why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
-               "and brain flags (the world part's run_config.json has them)")
+               "and brain flags (the world part's run_config.json has them), and the same version of this code")
     elif kinds == {WORLD_LOST}:
         why = ("they found no world within --world-timeout: is the world part up, and does -e reach it from this "
                "host? (with --tls-dir: does this host's certificate name its address?)")

@@ -35,7 +35,7 @@ from swarm.run_end import (
     ticks_done,
     wait_for_robot_reports,
 )
-from swarm.runconfig import RunSpec
+from swarm.runconfig import TRACE_VERSION, RunSpec
 from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
@@ -335,12 +335,17 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
     """--resume carries on the run a folder holds, and only that one: the same seed, steps, scenario and
     brain (its run id), or each process would find state of another run and quietly start afresh."""
     try:
-        held = json.loads(run_config.read_text()).get("run_id")
+        config = json.loads(run_config.read_text())
+        held, version = config.get("run_id"), config.get("trace_version", 1)  # 1: written before there was one
     except FileNotFoundError:
         raise LaunchError(f"--resume: {run_config.parent} holds no run to resume (no {run_config.name}); "
                           "run without --resume to start one") from None
     except (OSError, ValueError, AttributeError) as exc:
         raise LaunchError(f"--resume: {run_config} cannot be read ({exc})") from None
+    if version != TRACE_VERSION:
+        raise LaunchError(f"--resume: {run_config.parent} holds a run of another version of this code (trace "
+                          f"version {version}, this one {TRACE_VERSION}), whose saved states would not carry the "
+                          "same run on: start it over, without --resume")
     if held != spec.run_id:
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
                           f"{spec.run_id}): give the flags it was started with (its config is {run_config})")

@@ -152,7 +152,7 @@ class RobotFiles:
             raise StateError(f"{slots.folder} holds the state of {node['robot']}, not {self.rid}")
         if node.get("run", self.cfg.run_id) != self.cfg.run_id:
             print(f"{self.rid}: {slots.folder} holds the state of another run (run id {node['run']}, this one "
-                  f"{self.cfg.run_id}: another seed, steps, scenario or brain); starting afresh",
+                  f"{self.cfg.run_id}: another seed, steps, scenario, brain or code version); starting afresh",
                   file=sys.stderr, flush=True)
             return
         try:

@@ -35,7 +35,7 @@ from swarm.transport import Inbox, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
-RUN_MISMATCH = 4  # exit status of a robot whose world runs another run (another seed, steps, scenario or brain)
+RUN_MISMATCH = 4  # exit status of a robot whose world runs another run (another seed, steps, scenario, brain or code)
 
 
 @dataclass
@@ -196,7 +196,7 @@ class RobotNode(PeerExchange, RobotFiles):
         if theirs and theirs != self.cfg.run_id and self.other_run is None:
             self.other_run = theirs
             print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
-                  "another seed, steps, scenario or brain); stopping", file=sys.stderr, flush=True)
+                  "another seed, steps, scenario, brain or code version); stopping", file=sys.stderr, flush=True)
             self.stop()
 
     async def _watch_control(self) -> None:

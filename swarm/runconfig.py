@@ -35,6 +35,12 @@ def code_commit() -> str | None:
     return head + ("+dirty" if dirty else "") if head else None
 
 
+# What a trace is computed with beyond the run's flags: raised when a change of the code moves every trace (2: the
+# portable arithmetic and draws of worldsim.portable_math). It is part of the run id, so a process of another
+# version (a host not yet upgraded, a run saved before) is refused as another run, not mixed into this one.
+TRACE_VERSION = 2
+
+
 @dataclass(frozen=True)
 class RunSpec:
     scenario: Scenario
@@ -49,16 +55,17 @@ class RunSpec:
 
     @property
     def run_id(self) -> str:
-        """What the run's result depends on (seed, steps, scenario, brain), hashed: saved states carry it,
-        so a process started for another run does not resume them."""
+        """What the run's result depends on (seed, steps, scenario, brain, TRACE_VERSION), hashed: saved states
+        carry it, so a process started for another run does not resume them."""
         key = {"seed": self.seed, "steps": self.steps, "scenario": self.scenario.to_dict(),
-               "brain": self.params.to_dict()}
+               "brain": self.params.to_dict(), "trace_version": TRACE_VERSION}
         return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
     def to_config(self, engine: str, **extra: Any) -> dict[str, Any]:
         return {
             "package": "asico-swarm", "version": __version__, "commit": code_commit(), "engine": engine,
-            "run_id": self.run_id, "seed": self.seed, "steps": self.steps, "robots": self.robots,
+            "run_id": self.run_id, "trace_version": TRACE_VERSION, "seed": self.seed, "steps": self.steps,
+            "robots": self.robots,
             "log_every": self.log_every,
             "policy": self.params.policy, "scenario": self.scenario.to_dict(), "brain": self.params.to_dict(),
             **extra,

@@ -329,3 +329,20 @@ def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none():
                          "steps_to_stable": None, "species": 3, "steps_per_second": 550.4}, Path("runs/x"))
     assert line.splitlines()[0] == ("clean seed 1: steady_dirt_per_cell=81.26 revisit_interval=- steps_to_stable=- "
                                     "species=3 steps_per_second=550.4")
+
+
+def test_resume_refuses_a_run_of_another_version_of_the_code_in_one_line(tmp_path):
+    """A run saved before a change that moved every trace (its config has no trace_version, or another): its
+    states would not carry the same run on, whatever the flags say."""
+    args = ["--robots", "2", "--steps", "40", "--out", str(tmp_path / "run"), "--quiet"]
+    assert swarm("run", *args).returncode == 0
+    path = tmp_path / "run" / "run_config.json"
+    config = json.loads(path.read_text())
+    from swarm.runconfig import TRACE_VERSION
+
+    assert config["trace_version"] == TRACE_VERSION
+    del config["trace_version"]  # as a run started before there was one wrote it
+    path.write_text(json.dumps(config))
+    r = swarm("run", *args, "--resume")
+    assert r.returncode == 2 and "holds a run of another version of this code (trace version 1" in r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
