@@ -364,10 +364,16 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    from swarm.conformance import run_checks
+
+    return run_checks()
+
+
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {  # one a sub-parser of swarm.cli_parser
     "sim": cmd_sim, "run": cmd_run, "chaos": cmd_chaos, "router": cmd_router, "world": cmd_world, "robot": cmd_robot,
     "watch": cmd_watch, "sweep": cmd_sweep, "merge": cmd_merge, "report": cmd_report, "bench": cmd_bench,
-    "scenarios": cmd_scenarios}
+    "scenarios": cmd_scenarios, "check": cmd_check}
 
 
 def os_error_line(exc: OSError, out: object = None) -> str:

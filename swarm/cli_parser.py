@@ -128,4 +128,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline)")
     p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     p = sub.add_parser("scenarios", help="list the shipped scenarios")
+    sub.add_parser("check", help="check that this machine gives the reference runs (a seed's trace is the same on "
+                   "every machine), that a seed gives one trace, and that the two engines agree")
     return parser

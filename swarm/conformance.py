@@ -1,7 +1,8 @@
 """Conformance checks shipped with the package (and used by its own tests), in the spirit of
-PettingZoo's seed test: two runs built from one seed must give identical trajectories, and a bank
+PettingZoo's seed test: two runs built from one seed must give identical trajectories, a bank
 of robots must behave exactly like the same robots each in a bank of their own (which is what
-the distributed runtime runs)."""
+the distributed runtime runs), and this machine must give the reference runs' traces (every
+machine gives the same bits: docs/algorithm.md, "Arithmetic"). `swarm check` runs all three."""
 
 from __future__ import annotations
 
@@ -84,3 +85,51 @@ def check_bank_equivalence(scenario: Scenario, params: BrainParams, seed: int, s
                 raise AssertionError(f"tick {tick} robot {i}: genome or embryo differ")
         w.step(turn, tool)
     return bank.embryo_updates
+
+
+REFERENCE_TICKS = 3000
+# (scenario, policy, seed) -> trace_sha256 of REFERENCE_TICKS ticks, the same on every machine. An intended change
+# of the algorithm changes them, says so in its commit, and raises swarm.runconfig.TRACE_VERSION.
+REFERENCE_TRACES = {
+    ("clean", "evolve", 1): "b13bfa41ef5e3912be30b1e41fa4c785277504ae6b721a628756266f9bcffd90",
+    ("two-zones-adjacent", "evolve", 2): "700874f04629d5350c643e1b34585f305cdf6ae52b9fdcfe88601f045cb286f7",
+    ("clean", "random", 3): "72f78cc76f7eb65e9fc75b8effbb4aabddb9bcc6949d589e079bec14f7c38c46",
+}
+
+
+def check_reference_traces() -> dict[tuple[str, str, int], tuple[str, str]]:
+    """The reference runs whose trace differs on this machine: {(scenario, policy, seed): (expected, got)}."""
+    from worldsim.scenario import load_scenario
+
+    wrong = {}
+    for (name, policy, seed), expected in REFERENCE_TRACES.items():
+        got = _trace_hash(load_scenario(name), BrainParams(policy=policy), seed, REFERENCE_TICKS)
+        if got != expected:
+            wrong[(name, policy, seed)] = (expected, got)
+    return wrong
+
+
+def run_checks() -> int:
+    """`swarm check`: each check's line, then status 0 if all passed, else 1."""
+    from worldsim.scenario import load_scenario
+
+    failed = 0
+    wrong = check_reference_traces()
+    for (name, policy, seed), (expected, got) in wrong.items():
+        print(f"FAILED: {name} {policy} seed {seed}: trace {got[:12]}..., the reference {expected[:12]}...: this "
+              "machine gives other runs for a seed (please report its CPU, OS and numpy build)")
+    print(f"{'FAILED' if wrong else 'ok'}: {len(REFERENCE_TRACES) - len(wrong)} of {len(REFERENCE_TRACES)} "
+          f"reference runs ({REFERENCE_TICKS} ticks each) give their trace here")
+    failed += bool(wrong)
+    clean = load_scenario("clean")
+    for what, check in (("one seed, one trace, in this process and another", lambda: check_seed_determinism(
+                            clean, BrainParams(), 1, 400)),
+                        ("a bank of robots steps as each robot alone does (a robot process)", lambda: (
+                            check_bank_equivalence(clean, BrainParams(), 11, 600)))):
+        try:
+            check()
+            print(f"ok: {what}")
+        except AssertionError as exc:
+            print(f"FAILED: {what}: {exc}")
+            failed += 1
+    return 1 if failed else 0

@@ -37,21 +37,34 @@ def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean, tmp_pat
     np.testing.assert_array_equal(np.load(tmp_path / "trace.npy"), dirt_trace(scenario, BrainParams(), 4, 300))
 
 
-PINNED = {  # (scenario, policy, seed) -> trace_sha256 of 3000 ticks, as measured when normal draws became portable
-    ("clean", "evolve", 1): "b13bfa41ef5e3912be30b1e41fa4c785277504ae6b721a628756266f9bcffd90",
-    ("two-zones-adjacent", "evolve", 2): "700874f04629d5350c643e1b34585f305cdf6ae52b9fdcfe88601f045cb286f7",
-    ("clean", "random", 3): "72f78cc76f7eb65e9fc75b8effbb4aabddb9bcc6949d589e079bec14f7c38c46",
-}
-
 
 def test_a_seed_gives_the_same_trace_on_every_machine():
-    """These hashes were measured on one machine; every other must give them too (docs/algorithm.md,
-    "Arithmetic"): a CI on another CPU, C library or numpy build that fails here gives users other runs for
-    the same seed. An intended change of the algorithm changes them, and says so in its commit."""
-    from swarm.conformance import dirt_trace
-    from swarm.stats import trace_sha256
-    from worldsim.scenario import load_scenario
+    """swarm.conformance.REFERENCE_TRACES were measured on one machine; every other must give them too
+    (docs/algorithm.md, "Arithmetic"): a CI on another CPU, C library or numpy build that fails here gives users
+    other runs for the same seed. An intended change of the algorithm changes them, and says so in its commit."""
+    from swarm.conformance import check_reference_traces
 
-    got = {(name, policy, seed): trace_sha256(dirt_trace(load_scenario(name), BrainParams(policy=policy), seed, 3000))
-           for name, policy, seed in PINNED}
-    assert got == PINNED
+    assert check_reference_traces() == {}
+
+
+def test_swarm_check_runs_every_check_and_says_so(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "swarm.cli", "check"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0] == "ok: 3 of 3 reference runs (3000 ticks each) give their trace here" and len(lines) == 3
+    assert all(line.startswith("ok: ") for line in lines)
+
+
+def test_a_wrong_reference_trace_fails_swarm_check(monkeypatch, capsys):
+    from swarm import conformance
+
+    key = next(iter(conformance.REFERENCE_TRACES))
+    monkeypatch.setitem(conformance.REFERENCE_TRACES, key, "0" * 64)
+    monkeypatch.setattr(conformance, "check_seed_determinism", lambda *args: "")  # the other two: not this test's
+    monkeypatch.setattr(conformance, "check_bank_equivalence", lambda *args: 0)
+    assert conformance.run_checks() == 1
+    out = capsys.readouterr().out
+    assert f"FAILED: {key[0]} {key[1]} seed {key[2]}" in out and "FAILED: 2 of 3 reference runs" in out
