@@ -119,6 +119,8 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"exit codes={sorted(set(summary['robot_exit_codes'].values()), key=str)}")
         if summary.get("interrupted"):
             return 130
+        from swarm.run_end import robots_part_status
+
         return robots_part_status(summary["robot_exit_codes"], out)
     if summary.get("interrupted"):  # stopped: the summary is merged, the pictures wait (all gone within 5 s)
         print(summary_line(summary, out))
@@ -133,29 +135,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 0
     print(summary_line(summary, out))
     return 0
-
-
-def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
-    """0 when every robot of a robots part left on the world's end; else one line on why they did not, and 2
-    when each found its world running another run (a user mistake: the parts' run flags differ), else 1."""
-    from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
-
-    failed = {rid: code for rid, code in codes.items() if code != 0}
-    if not failed:
-        return 0
-    shown = ", ".join(f"{rid} (status {code})" for rid, code in list(failed.items())[:5])
-    shown += f" and {len(failed) - 5} more" if len(failed) > 5 else ""
-    kinds = set(failed.values())
-    if kinds == {RUN_MISMATCH}:
-        why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
-               "and brain flags (the world part's run_config.json has them), and the same version of this code")
-    elif kinds == {WORLD_LOST}:
-        why = ("they found no world within --world-timeout: is the world part up, and does -e reach it from this "
-               "host? (with --tls-dir: does this host's certificate name its address?)")
-    else:
-        why = f"see {out / 'logs'}/"
-    print(f"swarm: error: {len(failed)} of {len(codes)} robots of this part failed: {shown}; {why}", file=sys.stderr)
-    return 2 if kinds == {RUN_MISMATCH} else 1
 
 
 def cmd_chaos(args: argparse.Namespace) -> int:

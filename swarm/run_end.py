@@ -106,3 +106,26 @@ def ticks_done(out: Path) -> int:
         return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
     except (OSError, ValueError):
         return 0
+
+
+def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
+    """0 when every robot of a robots part left on the world's end; else one line on why they did not, and 2
+    when each found its world running another run (a user mistake: the parts' run flags differ), else 1."""
+    from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
+
+    failed = {rid: code for rid, code in codes.items() if code != 0}
+    if not failed:
+        return 0
+    shown = ", ".join(f"{rid} (status {code})" for rid, code in list(failed.items())[:5])
+    shown += f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+    kinds = set(failed.values())
+    if kinds == {RUN_MISMATCH}:
+        why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
+               "and brain flags (the world part's run_config.json has them), and the same version of this code")
+    elif kinds == {WORLD_LOST}:
+        why = ("they found no world within --world-timeout: is the world part up, and does -e reach it from this "
+               "host? (with --tls-dir: does this host's certificate name its address?)")
+    else:
+        why = f"see {out / 'logs'}/"
+    print(f"swarm: error: {len(failed)} of {len(codes)} robots of this part failed: {shown}; {why}", file=sys.stderr)
+    return 2 if kinds == {RUN_MISMATCH} else 1

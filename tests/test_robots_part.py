@@ -6,8 +6,8 @@ import subprocess
 
 from procs import running, swarm_cmd
 
-from swarm.cli import robots_part_status
 from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
+from swarm.run_end import robots_part_status
 
 PART_TIMEOUT = 120  # s: the robots find the world's run id within a second or two of their session opening
 
