@@ -1,5 +1,6 @@
 """How a supervised `swarm run` part ends: the world done, the world stuck after its results, or
-every robot gone for good with the world still waiting; and how far it got (`ticks_done`)."""
+every robot gone for good with the world still waiting; how far it got (`ticks_done`); and the
+status of a robots part, from its robots' exit codes (`robots_part_status`)."""
 
 from __future__ import annotations
 
