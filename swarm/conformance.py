@@ -122,12 +122,11 @@ def run_checks() -> int:
           f"reference runs ({REFERENCE_TICKS} ticks each) give their trace here")
     failed += bool(wrong)
     clean = load_scenario("clean")
-    for what, check in (("one seed, one trace, in this process and another", lambda: check_seed_determinism(
-                            clean, BrainParams(), 1, 400)),
-                        ("a bank of robots steps as each robot alone does (a robot process)", lambda: (
-                            check_bank_equivalence(clean, BrainParams(), 11, 600)))):
+    for what, check, seed, steps in (
+            ("one seed, one trace, in this process and another", check_seed_determinism, 1, 400),
+            ("a bank of robots steps as each robot alone does (a robot process)", check_bank_equivalence, 11, 600)):
         try:
-            check()
+            check(clean, BrainParams(), seed, steps)
             print(f"ok: {what}")
         except AssertionError as exc:
             print(f"FAILED: {what}: {exc}")

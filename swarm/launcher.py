@@ -378,11 +378,12 @@ def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) ->
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
     """('host', port) of a tcp/ or tls/ endpoint (`tcp/[::1]:7447#iface=lo` too), else None."""
-    scheme, _, rest = endpoint.partition("/")
-    host, _, port = rest.split("#")[0].split("?")[0].rpartition(":")
+    from swarm.zenoh_transport import endpoint_parts
+
+    scheme, host, port = endpoint_parts(endpoint)
     if scheme not in ("tcp", "tls") or not port.isdigit():
         return None
-    return host.strip("[]"), int(port)
+    return host, int(port)
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:

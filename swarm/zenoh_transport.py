@@ -193,15 +193,22 @@ def check_protocol(endpoint: str) -> None:
                                f"{', '.join(PROTOCOLS)}, as in tcp/192.168.1.10:7447)")
 
 
+def endpoint_parts(endpoint: str) -> tuple[str, str, str]:
+    """(protocol, host, port text) of `proto/host:port[?config][#metadata]`, an IPv6 host without its brackets;
+    host or port '' where the endpoint has none."""
+    protocol, _, rest = endpoint.partition("/")
+    host, _, port = rest.split("#")[0].split("?")[0].rpartition(":")
+    return protocol, host.strip("[]"), port
+
+
 def check_connect(endpoint: str) -> None:
     """A host:port endpoint to dial: a host and a port from 1 to 65535 (Zenoh's config check passes a missing or
     bad port, and the session then dials nothing, for ever). Whether the host is up is not checked: a world
     part may start after its robots."""
-    protocol, _, rest = endpoint.partition("/")
+    protocol, host, port = endpoint_parts(endpoint)
     if protocol not in HOST_PORT:
         return
-    host, colon, port = rest.split("#")[0].split("?")[0].rpartition(":")
-    if not colon or not host.strip("[]") or not port.isdigit() or not 0 < int(port) <= 65535:
+    if not host or not port.isdigit() or not 0 < int(port) <= 65535:
         raise ZenohConfigError(f"cannot connect to {endpoint}: give a host and a port from 1 to 65535, as in "
                                f"{protocol}/192.168.1.10:7447")
 

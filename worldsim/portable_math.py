@@ -55,25 +55,9 @@ C2, C4, C6, C8, C10, C12, C14, C16 = (-_F[2], _F[4], -_F[6], _F[8], -_F[10], _F[
 L3, L5, L7, L9, L11, L13, L15, L17, L19, L21 = (1.0 / k for k in range(3, 22, 2))
 
 
-def _exp_poly(r):
-    """exp(r) for |r| <= ln2/2, on a float or an array (Horner): degree 13, error below 1e-17 relative."""
-    p = F13 * r + F12
-    p = p * r + F11
-    p = p * r + F10
-    p = p * r + F9
-    p = p * r + F8
-    p = p * r + F7
-    p = p * r + F6
-    p = p * r + F5
-    p = p * r + F4
-    p = p * r + F3
-    p = p * r + F2
-    p = p * r + F1
-    return p * r + 1.0
-
-
 def _expm1_poly(x):
-    """exp(x) - 1 for |x| < ln2/2, with no cancellation: the same polynomial less its constant term."""
+    """exp(x) - 1 for |x| <= ln2/2, on a float or an array (Horner), with no cancellation: degree 13, error
+    below 1e-17 relative."""
     p = F13 * x + F12
     p = p * x + F11
     p = p * x + F10
@@ -87,6 +71,11 @@ def _expm1_poly(x):
     p = p * x + F2
     p = p * x + F1
     return p * x
+
+
+def _exp_poly(r):
+    """exp(r) for |r| <= ln2/2: the same polynomial with its constant term, added last (as Horner's last step)."""
+    return _expm1_poly(r) + 1.0
 
 
 def _sin_poly(r):
