@@ -84,3 +84,19 @@ def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_
     math_file.write_text(math_file.read_text().replace("= (-_F[3], _F[5]", "= (-_F[3] * 1.001, _F[5]"))
     edited, edited_through_the_bank = run()
     assert edited != direct and edited_through_the_bank == edited
+
+
+def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_path):
+    """Each edit of the kernels' sources names a new cache folder; the old ones went unremoved for ever."""
+    from worldsim.cachedirs import STALE_AFTER_S, prune_stale
+
+    now = 1_000_000_000.0
+    current, stale, recent = (tmp_path / f"asico-{c * 16}" for c in "abc")
+    other = tmp_path / "not-ours-0123456789abcdef"
+    for folder in (current, stale, recent, other):
+        (folder / "sub").mkdir(parents=True)
+        os.utime(folder, (now - STALE_AFTER_S - 60,) * 2)
+    os.utime(recent, (now - STALE_AFTER_S + 60,) * 2)  # another version, used within the two weeks
+    assert prune_stale(current, now=now) == [stale]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in (current, recent, other))
+    assert current.stat().st_mtime == now  # marked as used, so another version's start keeps it

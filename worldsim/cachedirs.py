@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import stat
 import sys
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -82,7 +85,36 @@ def prepare_numba_cache(package_dir: Path, sources: Sequence[Path] = ()) -> bool
     return _use_cache(folder / tag)
 
 
+STALE_AFTER_S = 14 * 24 * 3600  # a cache folder no process of any version used for two weeks: a version gone
+_TAG = re.compile(r"asico-[0-9a-f]{16}")
+
+
+def prune_stale(folder: Path, now: float | None = None) -> list[Path]:
+    """Mark `folder` as used now and remove its siblings of other versions unused for STALE_AFTER_S: each
+    edit of the kernels' sources leaves a folder of a few MB behind. A sibling still in use by another
+    version (a host not yet upgraded sharing the user's cache) is touched at each of its starts, so it stays."""
+    now = time.time() if now is None else now
+    removed = []
+    try:
+        os.utime(folder, (now, now))
+        siblings = list(folder.parent.iterdir())
+    except OSError:
+        return removed
+    for sibling in siblings:
+        if sibling == folder or not _TAG.fullmatch(sibling.name):
+            continue
+        try:
+            st = os.lstat(sibling)
+            if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_AFTER_S:
+                shutil.rmtree(sibling)
+                removed.append(sibling)
+        except OSError:  # another process pruned it first, or it is not ours to remove
+            continue
+    return removed
+
+
 def _use_cache(folder: Path) -> bool:
+    prune_stale(folder)
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
     config = sys.modules.get("numba.core.config")
     if config is not None:  # numba imported already: it read the environment then
