@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 
 from swarm import wire
 from swarm.brain import Body, Brains
@@ -12,6 +13,7 @@ from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
 from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
 from worldsim.world import World
 
 # The in-memory bus delivers synchronously, so these only have to outlast the scheduling of a loaded
@@ -60,9 +62,8 @@ def sense_frame(t: int, rid: str = "r00") -> bytes:
     return wire.encode_sense(wire.Sense(rid, t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
 
 
-def slow_lone_robot(clean, seconds: float):
+def slow_lone_robot(clean: Scenario, seconds: float) -> tuple[RobotNode, WorldNode, threading.Event]:
     """A lone robot whose every frame stays in hand for `seconds`, and an event set when one is."""
-    import threading
     import time
 
     node, world = lone_robot(clean, world_timeout=60)

@@ -9,11 +9,15 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, TypeVar
 
 from swarm.run_end import ticks_done  # noqa: F401  (re-exported for the tests)
 from swarm.supervisor import kill_run_leftovers
+
+T = TypeVar("T")
 
 
 def swarm_cmd(*args: str) -> list[str]:
@@ -21,7 +25,7 @@ def swarm_cmd(*args: str) -> list[str]:
 
 
 @contextmanager
-def running(*args: str, log: Path):
+def running(*args: str, log: Path) -> Iterator[subprocess.Popen]:
     with open(log, "wb") as fh:
         proc = subprocess.Popen(swarm_cmd(*args), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
     try:
@@ -34,7 +38,7 @@ def running(*args: str, log: Path):
             kill_run_leftovers(Path(args[args.index("--out") + 1]))
 
 
-def wait_for(predicate, timeout: float, what: str, step: float = 0.05):
+def wait_for(predicate: Callable[[], T | None], timeout: float, what: str, step: float = 0.05) -> T:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         value = predicate()
@@ -44,7 +48,7 @@ def wait_for(predicate, timeout: float, what: str, step: float = 0.05):
     raise AssertionError(f"timed out after {timeout}s waiting for {what}")
 
 
-def read_json(path: Path):
+def read_json(path: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
@@ -64,7 +68,7 @@ def pid_alive(pid: int) -> bool:
 
 
 @contextmanager
-def folder_holder(folder: Path, lock_name: str, what: str):
+def folder_holder(folder: Path, lock_name: str, what: str) -> Iterator[subprocess.Popen]:
     """Another process holding `folder`'s lock `lock_name` as `what` (swarm.persist.hold_folder) until the
     block ends: the first writer a second one must be refused by. Yields the holder's Popen."""
     holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from swarm.persist import hold_folder\n"

@@ -5,6 +5,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -66,7 +67,7 @@ def test_the_bare_harness_refuses_the_runtimes_world_without_real_acts():
     assert r.returncode == 2 and "use --work act or save" in r.stderr and "Traceback" not in r.stderr
 
 
-def _tick_budget():
+def _tick_budget() -> ModuleType:
     sys.path.insert(0, str(ROOT / "bench"))
     import tick_budget
 

@@ -9,14 +9,14 @@ from worldsim.scenario import load_scenario
 BODY = Body(width=44.0, height=36.0, omega_max=np.pi / 4, d_max=100.0)
 
 
-def frame(n, reward=0.0, tick=0):
+def frame(n: int, reward: float = 0.0, tick: int = 0) -> dict:
     z = np.zeros(n)
     return dict(tick=tick, x=np.full(n, 10.5), y=np.full(n, 10.5), heading=z, quadrants=np.zeros((n, 4)),
                 dirt_here=z, collision=np.zeros(n, bool), zone=np.zeros(n, dtype=np.int64),
                 reward=np.full(n, reward))
 
 
-def mature_bank(params=None, n=2, reward=10.0):
+def mature_bank(params: BrainParams | None = None, n: int = 2, reward: float = 10.0) -> Brains:
     b = Brains(list(range(n)), params or BrainParams(), BODY, seed=9)
     for t in range(b.params.maturity_age):
         b.advance(**frame(n, reward, t))

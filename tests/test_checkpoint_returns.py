@@ -20,7 +20,7 @@ from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
 from swarm.world_service import WorldConfig, WorldNode
-from worldsim.scenario import load_scenario
+from worldsim.scenario import Scenario, load_scenario
 from worldsim.world import World
 
 ROBOTS, SEED, STEPS = 4, 3, 400
@@ -29,7 +29,7 @@ EVERY = 50  # ticks between world checkpoints; the robots save every 50 too, eac
 
 
 @pytest.fixture
-def run(clean):
+def run(clean: Scenario) -> tuple[Scenario, RunSpec, str]:
     scenario = clean.with_overrides(robots=ROBOTS)
     spec = RunSpec(scenario, BrainParams(), SEED, STEPS)
     return scenario, spec, simulate(scenario, spec.params, SEED, STEPS)["trace_sha256"]

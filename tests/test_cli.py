@@ -15,7 +15,7 @@ SUMMARY_KEYS = {
 }
 
 
-def swarm(*args, timeout=300):
+def swarm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "swarm.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 

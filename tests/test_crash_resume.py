@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import time
+from pathlib import Path
 
 import pytest
 from procs import read_json, running, swarm_cmd, ticks_done, wait_for
@@ -28,7 +29,7 @@ BETWEEN_CHECKPOINTS = 0.3
 
 
 @pytest.fixture(scope="module")
-def sim(tmp_path_factory):
+def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim")
     subprocess.run(swarm_cmd("sim", *ARGS, "--out", str(out)), check=True, capture_output=True, timeout=RUN)
     return out

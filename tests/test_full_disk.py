@@ -5,6 +5,7 @@ distributed run, no process behind."""
 import contextlib
 import os
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,7 @@ pytestmark = pytest.mark.skipif(os.geteuid() != 0, reason="mounting a tmpfs need
 
 
 @contextlib.contextmanager
-def tiny_disk(where: Path, size: str):
+def tiny_disk(where: Path, size: str) -> Iterator[Path]:
     where.mkdir()
     if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)],
                       capture_output=True).returncode != 0:

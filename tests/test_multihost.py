@@ -52,7 +52,8 @@ def sim_trace(tmp_path_factory) -> str:
     return json.loads((out / "summary.json").read_text())["trace_sha256"]
 
 
-def start_parts(net: netns.Network, out: Path, world: list[str], h2: list[str], h3: list[str]):
+def start_parts(net: netns.Network, out: Path, world: list[str], h2: list[str], h3: list[str]
+                ) -> list[subprocess.Popen]:
     """The world's part on h1, then the robots' parts on h2 and h3, one after the other, each once the
     part before it has written its processes file (each part writes its own run_config*.json)."""
     procs = []

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -29,7 +30,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def run_folder(folder, finished_at: int | None = None, exist_ok: bool = False):
+def run_folder(folder: Path, finished_at: int | None = None, exist_ok: bool = False) -> Path:
     """A `swarm run` output folder as watch reads it; with `finished_at`, one whose world reached its end."""
     folder.mkdir(parents=True, exist_ok=exist_ok)
     (folder / "processes.json").write_text(json.dumps({"endpoint": f"tcp/127.0.0.1:{free_port()}",
@@ -40,7 +41,8 @@ def run_folder(folder, finished_at: int | None = None, exist_ok: bool = False):
     return folder
 
 
-def watch(*args, cwd=None, once_wait=None):
+def watch(*args: str, cwd: Path | None = None, once_wait: float | None = None
+          ) -> subprocess.CompletedProcess[str]:
     """`swarm watch ARGS` as a real process; `once_wait` stands in for ONCE_WAIT, to test it in seconds."""
     code = "import sys; import swarm.watch; from swarm.cli import main\n"
     if once_wait is not None:

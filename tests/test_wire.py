@@ -5,6 +5,8 @@ WireErrors, so any other exception would be a bad payload that kills a process.
 """
 
 import math
+from collections.abc import Callable
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -20,7 +22,7 @@ DECODERS = [wire.decode_sense, wire.decode_act, wire.decode_public, wire.decode_
 FAST = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
-def sample_sense():
+def sample_sense() -> wire.Sense:
     return wire.Sense("r03", 12, 1.5, 2.25, -0.5, (1, 0, 2, 0), 33.0, True, 2, 4.5, ["r01", "r07"])
 
 
@@ -45,7 +47,7 @@ def test_floats_travel_bit_for_bit():
     assert wire.decode_act(wire.encode_act(wire.Act("r00", 0, x, 1))).turn == x
 
 
-def _raw(d):
+def _raw(d: Any) -> bytes:
     return msgpack.packb(d, use_bin_type=True)
 
 
@@ -159,13 +161,13 @@ def _same(a, b) -> bool:
     return True
 
 
-def _map(kind, draw):
+def _map(kind: str, draw: Callable) -> dict[str, Any]:
     """A valid message of `kind` as the unpacked msgpack map, ready to be corrupted."""
     encode, _, messages, _ = MESSAGES[kind]
     return msgpack.unpackb(encode(draw(messages)), raw=False)
 
 
-def _refused(kind, d):
+def _refused(kind: str, d: Any) -> None:
     with pytest.raises(wire.WireError):
         MESSAGES[kind][1](_raw(d))
 

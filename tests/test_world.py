@@ -1,13 +1,14 @@
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 
-from worldsim.scenario import Rect, load_scenario
+from worldsim.scenario import Rect, Scenario, load_scenario
 from worldsim.world import World
 
 
-def world_with(poses, scenario=None, **overrides):
+def world_with(poses: list[tuple[float, float, float]], scenario: Scenario | None = None, **overrides: Any) -> World:
     s = scenario or load_scenario("clean")
     s = s.with_overrides(robots=len(poses), **overrides)
     w = World(s, seed=3)

@@ -16,7 +16,7 @@ UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
 TLS_CONFIGS = {"peer-mtls.json5", "peer-mtls-acl.example.json5", "router.json5", "client.json5"}
 
 
-def parse(*argv):
+def parse(*argv: str) -> zenoh.Config:
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p)
     return config_from_args(p.parse_args(list(argv)))
