@@ -155,6 +155,8 @@ def plot_arena(folder: Path, which: str) -> Path:
     active = snap["active"] if "active" in snap else np.ones(len(pos), bool)
     tools = snap["tool"] if "tool" in snap else np.ones(len(pos), dtype=int)
     two_tools = bool(snap["two_task"]) if "two_task" in snap else False
+    if tools.size != len(pos):  # robots' folders not merged in (elsewhere, or not every robot wrote one)
+        tools, two_tools = np.ones(len(pos), dtype=int), False  # tools unknown: one marker, no legend
     for tool, marker, label in ((1, "o", "sweep tool"), (2, "s", "vacuum tool")):
         sel = active & (tools == tool) if two_tools else (active if tool == 1 else np.zeros_like(active))
         if sel.any():

@@ -127,3 +127,17 @@ def test_matplotlib_without_a_writable_home_is_quiet(tmp_path):
                           timeout=120)  # seconds: a first matplotlib import builds its font list
     assert done.returncode == 0 and not done.stderr, done.stderr[-3000:]
     assert done.stdout.strip() == str(tmp_path / "tmp" / f"asico-matplotlib-{os.getuid()}")
+
+
+def test_a_two_zone_arena_without_its_robots_tools_is_drawn(run_dir, capsys):
+    """A distributed world writes its arena pictures' data with no species and no tools (it reads no genome);
+    the merge fills them in only once every robot's folder is there. Robots elsewhere, or a robot of
+    another codebase that writes no folder, left the tools empty, and the report failed to broadcast them."""
+    for which in ("start", "end"):
+        path = run_dir / f"arena_{which}.npz"
+        snap = dict(np.load(path))
+        snap.update(two_task=np.array(True), tool=np.zeros(0, dtype=np.int64), species=np.zeros(0, dtype=np.int64))
+        np.savez_compressed(path, **snap)
+        (run_dir / f"arena_{which}.png").unlink()
+    assert main(["report", str(run_dir)]) == 0, capsys.readouterr().err
+    assert (run_dir / "arena_start.png").exists() and (run_dir / "arena_end.png").exists()
