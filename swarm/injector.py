@@ -155,7 +155,8 @@ class Injector:
                 fake = Fake(k.genome(peer), malformed.public_maker(rng, peer, genes), n)
                 self.fakes[peer] = fake
                 handler = zenoh.handlers.Callback(self._fake_queue(fake), indirect=False)
-                self._queryables.append(self.t.session.declare_queryable(fake.key, handler))
+                # declared complete: Zenoh's default query target would then ask this one alone (robots ask ALL)
+                self._queryables.append(self.t.session.declare_queryable(fake.key, handler, complete=True))
             threading.Thread(target=self._answer_fakes, daemon=True).start()
 
     def _put_stream(self, key: str, maker: malformed.Maker) -> None:

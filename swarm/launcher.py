@@ -41,7 +41,7 @@ from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_L
 
 PARTS = ("all", "world", "robots")
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
-ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for robots elsewhere to write their final state
+ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for the final states of robots elsewhere sharing its folder
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
 # close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
 

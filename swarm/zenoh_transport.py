@@ -338,6 +338,9 @@ class ZenohTransport(Transport):
         # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
         # queryable on a robot's genome key could silently replace the real reply with its own.
         self._every_reply = zenoh.ConsolidationMode.NONE
+        # And every queryable, not the default BEST_MATCHING: that asks only the nearest queryable declared
+        # `complete`, so a second one on a robot's key declared so took every query and hid the real one.
+        self._every_queryable = zenoh.QueryTarget.ALL
         self._publishers: list[Any] = []
 
     def put(self, key: str, payload: bytes) -> None:
@@ -364,7 +367,8 @@ class ZenohTransport(Transport):
 
     def get(self, selector: str, timeout: float) -> list[Reply]:
         out: list[Reply] = []
-        for r in self.session.get(selector, timeout=timeout, consolidation=self._every_reply):
+        for r in self.session.get(selector, timeout=timeout, consolidation=self._every_reply,
+                                  target=self._every_queryable):
             if r.ok is not None:
                 out.append(Reply(str(r.ok.key_expr), ok=r.ok.payload.to_bytes()))
             elif r.err is not None:
@@ -380,7 +384,8 @@ class ZenohTransport(Transport):
                 on_reply(Reply(selector, err=r.err.payload.to_bytes()))
 
         handler = self.zenoh.handlers.Callback(on_zenoh_reply, on_done, indirect=False)
-        self.session.get(selector, handler, timeout=timeout, consolidation=self._every_reply)
+        self.session.get(selector, handler, timeout=timeout, consolidation=self._every_reply,
+                         target=self._every_queryable)
 
     def token(self, key: str) -> Closeable:
         return _Handle(self.session.liveliness().declare_token(key))

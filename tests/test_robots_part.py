@@ -1,21 +1,15 @@
 """How a robots part (`swarm run --only robots`, one host of a swarm over several) ends: status 0 only when its
 robots left on the world's end; a part whose robots all failed says why in one line."""
 
-import socket
 import subprocess
 
-from procs import running, swarm_cmd
+from procs import free_port, running, swarm_cmd
 
 from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
 from swarm.run_end import robots_part_status
 
 PART_TIMEOUT = 120  # s: the robots find the world's run id within a second or two of their session opening
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_robots_that_find_the_world_running_another_run_fail_their_part_with_status_2(tmp_path):

@@ -14,7 +14,6 @@ import json
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -24,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from procs import free_port
 
 from swarm import wire
 
@@ -112,11 +112,6 @@ def spawn() -> Iterator[Callable[..., Node]]:
     for node in nodes:
         node.stop()
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def ready(e: dict[str, Any]) -> bool:

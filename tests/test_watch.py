@@ -4,7 +4,6 @@ what the user gave (a user who passed --run is not told to pass it)."""
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -13,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from procs import folder_holder
+from procs import folder_holder, free_port
 
 from swarm import wire
 from swarm.transport import MemoryBus, MemoryTransport
@@ -22,12 +21,6 @@ from swarm.world_files import DONE
 
 QUICK = 60  # s a watch that should end on its own gets before the test calls it hung
 
-
-def free_port() -> int:
-    """A port nothing listens on (bound, then let go)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_folder(folder: Path, finished_at: int | None = None, exist_ok: bool = False) -> Path:

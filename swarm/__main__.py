@@ -1,0 +1,7 @@
+"""`python -m swarm`, the same as the `swarm` command (where no script is installed on the PATH)."""
+
+import sys
+
+from swarm.cli import main
+
+sys.exit(main())
