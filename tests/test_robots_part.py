@@ -11,7 +11,6 @@ from swarm.run_end import robots_part_status
 PART_TIMEOUT = 120  # s: the robots find the world's run id within a second or two of their session opening
 
 
-
 def test_robots_that_find_the_world_running_another_run_fail_their_part_with_status_2(tmp_path):
     """A flag that differs between the parts (here the seed) is a user mistake: not status 0, as it was."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -113,7 +113,6 @@ def spawn() -> Iterator[Callable[..., Node]]:
         node.stop()
 
 
-
 def ready(e: dict[str, Any]) -> bool:
     return e["ev"] == "ready"
 

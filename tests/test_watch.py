@@ -22,7 +22,6 @@ from swarm.world_files import DONE
 QUICK = 60  # s a watch that should end on its own gets before the test calls it hung
 
 
-
 def run_folder(folder: Path, finished_at: int | None = None, exist_ok: bool = False) -> Path:
     """A `swarm run` output folder as watch reads it; with `finished_at`, one whose world reached its end."""
     folder.mkdir(parents=True, exist_ok=exist_ok)
