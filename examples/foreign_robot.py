@@ -30,6 +30,7 @@ import zenoh
 HISTORY = 4  # ticks of public state a robot keeps
 KEPT = 2  # checkpoint states a robot keeps
 TICK = re.compile(r"-?[0-9]{1,18}")  # the genome selector's tick=<t>, ASCII digits only
+ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk that names a robot; anything else is a bad frame
 COUNTERS = ("frames", "late_frames", "acts", "queries_made", "queries_answered", "queries_failed", "queries_served",
             "queries_missing", "rejected_sense", "rejected_control", "rejected_run", "rejected_genome_query",
             "rejected_public")
@@ -85,11 +86,14 @@ class ForeignRobot:
         self.query_timeout, self.rng = args.query_timeout, random.Random(args.seed)
         self.counters: Counter[str] = Counter(dict.fromkeys(COUNTERS, 0))
         self.inbox: queue.Queue[tuple[str, bytes]] = queue.Queue()  # frames and control, for the main thread
-        self.lock = threading.Lock()  # guards history and counters (queryable thread vs. main thread)
+        self.lock = threading.Lock()  # guards history, kept and counters (queryable thread vs. main thread)
         self.history: OrderedDict[int, bytes] = OrderedDict()  # tick -> its encoded public state
-        self.kept: OrderedDict[int, tuple[Any, float, int]] = OrderedDict()  # checkpoint tick -> state
+        # checkpoint tick -> (random stream, cleaned, age, encoded public state): peers back at that checkpoint
+        # ask for its public state before this robot has seen the replay
+        self.kept: OrderedDict[int, tuple[Any, float, int, bytes]] = OrderedDict()
         self.last_tick: int | None = None
-        self.resync = True  # take the next frame whatever its tick (first frame, or after the world left)
+        self.resync = True  # take the next frame whatever its tick (first frame, or after the world left)...
+        self.world_back = True  # ...once the world's token is back: the dead world's last frame must not use it up
         self.cleaned, self.age, self.tool = 0.0, 0, 0
         self.world_up = threading.Event()
         self.entities: list[Any] = []  # held, so that nothing declared is dropped before the session closes
@@ -106,8 +110,10 @@ class ForeignRobot:
     # -- Zenoh callbacks: short, and never waiting on the network -------------------------------------------
     def on_world_token(self, sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
+            self.world_back = True
             self.world_up.set()
         else:
+            self.world_back = False
             self.world_up.clear()
             self.resync = True
 
@@ -118,7 +124,7 @@ class ForeignRobot:
             return query.reply_err("bad query")
         with self.lock:
             tick = int(raw) if raw is not None else next(reversed(self.history))
-            payload = self.history.get(tick)
+            payload = self.history.get(tick) or (self.kept[tick][3] if tick in self.kept else None)
         if payload is None:
             self.count("queries_missing")
             return query.reply_err(f"no public state for tick {tick}")
@@ -146,7 +152,7 @@ class ForeignRobot:
         self.maturity = int(config["brain"]["maturity_age"])  # steps of life before it has a utility
         self.genome = random_genome(centres, memory_max, np.random.default_rng(self.rng.getrandbits(64)))
         self.store_public(-1)  # the initial state: peers ask for tick=-1 at tick 0
-        self.kept[-1] = (self.rng.getstate(), 0.0, 0)  # for a world that replays from tick 0
+        self.kept[-1] = (self.rng.getstate(), 0.0, 0, self.history[-1])  # for a world that replays from tick 0
         self.entities += [
             s.declare_subscriber(f"{me}/sense", lambda x: self.inbox.put(("sense", x.payload.to_bytes()))),
             s.declare_subscriber(f"{self.prefix}/control", lambda x: self.inbox.put(("ctl", x.payload.to_bytes()))),
@@ -155,7 +161,7 @@ class ForeignRobot:
 
     # -- the tick -------------------------------------------------------------------------------------------
     def store_public(self, tick: int) -> None:
-        utility = self.cleaned / self.age if self.age >= self.maturity else None
+        utility = self.cleaned / max(self.age, 1) if self.age >= self.maturity else None
         payload = pack("public", robot=self.id, tick=tick, genome=array(self.genome), utility=utility,
                        individual=f"r{self.index}.0")  # lineage name: unpadded index, generation 0
         with self.lock:
@@ -182,20 +188,26 @@ class ForeignRobot:
 
     def on_sense(self, raw: bytes) -> None:
         f = unpack(raw, "sense")
+        met = f.get("met")
         if f.get("robot") != self.id or not all(type(f.get(k)) is int for k in ("tick", "zone")) \
-                or not isinstance(f.get("met"), list):
+                or not isinstance(met, list) or not all(isinstance(p, str) and ROBOT_ID.fullmatch(p) for p in met):
             return self.count("rejected_sense")
         tick = f["tick"]
         if not self.resync and self.last_tick is not None and tick <= self.last_tick:
             return self.count("late_frames")
-        if self.resync and self.last_tick is not None and tick != self.last_tick + 1:
-            if tick - 1 in self.kept:  # a restarted world replays from its checkpoint: go back to it
-                state, self.cleaned, self.age = self.kept[tick - 1]
-                self.rng.setstate(state)
-            self.store_public(tick - 1)  # and answer tick-1 from the state resumed
-        self.resync = False
+        if self.resync and self.last_tick is not None and tick != self.last_tick + 1 and tick - 1 in self.kept:
+            # a restarted world replays from its checkpoint: go back to it, and answer tick-1 from it
+            state, self.cleaned, self.age, public = self.kept[tick - 1]
+            self.rng.setstate(state)
+            with self.lock:
+                self.history.clear()
+                keep(self.history, tick - 1, public, HISTORY)
+                for later in [t for t in self.kept if t >= tick]:  # kept in the future the world abandoned
+                    del self.kept[later]
+        if self.world_back:
+            self.resync = False
         self.count("frames")
-        if peers := [p for p in f["met"] if isinstance(p, str) and p != self.id]:
+        if peers := [p for p in met if p != self.id]:
             self.ask_peers(peers, tick)
         reward = f.get("reward")
         self.cleaned += float(reward) if type(reward) in (int, float) else 0.0
@@ -204,7 +216,8 @@ class ForeignRobot:
         self.tool = 2 if f["zone"] == 2 else 1
         turn = self.rng.uniform(-self.omega_max, self.omega_max)
         if f.get("checkpoint") is True:  # kept in memory: nothing else of this robot needs saving
-            keep(self.kept, tick, (self.rng.getstate(), self.cleaned, self.age), KEPT)
+            with self.lock:
+                keep(self.kept, tick, (self.rng.getstate(), self.cleaned, self.age, self.history[tick]), KEPT)
         act = pack("act", robot=self.id, tick=tick, turn=turn, tool=self.tool)
         self.session.put(f"{self.prefix}/robot/{self.id}/act", act)
         self.count("acts")

@@ -164,8 +164,9 @@ def plot_arena(folder: Path, which: str) -> Path:
                        linewidths=0.8, label=label if two_tools else None)
     if two_tools:
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
-    n_species = int(snap["species"].max() + 1) if snap["species"].size else 0
-    ax.set_title(f"step {int(snap['tick'])}: {n_species} species, mean dirt {np.nanmean(dirt):.1f} a cell")
+    known = snap["species"].size == len(pos) and len(pos) > 0
+    species_text = f"{int(snap['species'].max() + 1)} species" if known else "species unknown"
+    ax.set_title(f"step {int(snap['tick'])}: {species_text}, mean dirt {np.nanmean(dirt):.1f} a cell")
     ax.set_xlim(0, w)
     ax.set_ylim(0, h)
     ax.set_aspect("equal")

@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
+from swarm.launcher import free_port  # noqa: F401  (re-exported: below the ephemeral range, as the world's)
 from swarm.run_end import ticks_done  # noqa: F401  (re-exported for the tests)
 from swarm.supervisor import kill_run_leftovers
 
@@ -54,13 +54,6 @@ def read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-
-
-def free_port() -> int:
-    """A port nothing listens on on 127.0.0.1 (bound, then let go)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pid_alive(pid: int) -> bool:

@@ -86,17 +86,52 @@ def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_
     assert edited != direct and edited_through_the_bank == edited
 
 
+
 def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_path):
-    """Each edit of the kernels' sources names a new cache folder; the old ones went unremoved for ever."""
-    from worldsim.cachedirs import STALE_AFTER_S, prune_stale
+    """Each edit of the kernels' sources names a new cache folder; the old ones went unremoved for ever.
+    One that a running process holds stays, however long ago that process started."""
+    from worldsim.cachedirs import IN_USE, STALE_AFTER_S, prune_stale
 
     now = 1_000_000_000.0
-    current, stale, recent = (tmp_path / f"asico-{c * 16}" for c in "abc")
+    current, stale, recent, held = (tmp_path / f"asico-{c * 16}" for c in "abcd")
     other = tmp_path / "not-ours-0123456789abcdef"
-    for folder in (current, stale, recent, other):
+    for folder in (current, stale, recent, held, other):
         (folder / "sub").mkdir(parents=True)
         os.utime(folder, (now - STALE_AFTER_S - 60,) * 2)
-    os.utime(recent, (now - STALE_AFTER_S + 60,) * 2)  # another version, used within the two weeks
-    assert prune_stale(current, now=now) == [stale]
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in (current, recent, other))
-    assert current.stat().st_mtime == now  # marked as used, so another version's start keeps it
+    os.utime(recent, (now - STALE_AFTER_S + 60,) * 2)  # another version, started from within the two weeks
+    hold = ("import fcntl, sys, time\nfh = open(sys.argv[1], 'a')\nfcntl.flock(fh, fcntl.LOCK_SH)\n"
+            "print('held', flush=True)\ntime.sleep(60)")  # s: far longer than the prune takes; killed after it
+    holder = subprocess.Popen([sys.executable, "-c", hold, str(held / IN_USE)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        assert prune_stale(current, now=now) == [stale]
+    finally:
+        holder.kill()
+        holder.wait(10)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in (current, recent, held, other))
+
+
+def test_a_process_using_a_cache_folder_marks_it_started_from_and_holds_it(tmp_path, monkeypatch):
+    """Also a child given the folder by its parent (NUMBA_CACHE_DIR set for the same sources): a world
+    restarted by its supervisor started from it too."""
+    import fcntl
+
+    from worldsim import cachedirs
+
+    source = tmp_path / "k.py"
+    source.write_text("x = 1")
+    folder = tmp_path / f"{cachedirs.TAG_PREFIX}{cachedirs.sources_tag([source])}"
+    folder.mkdir()
+    os.utime(folder, (1.0, 1.0))
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(folder))
+    monkeypatch.setattr(cachedirs, "_held", [])
+    assert cachedirs.prepare_numba_cache(tmp_path, [source])
+    assert folder.stat().st_mtime > 1.0 and len(cachedirs._held) == 1
+    fd = os.open(folder / cachedirs.IN_USE, os.O_RDWR)
+    try:  # flock locks are per open file: another open of it cannot take it whole while this process holds it
+        with pytest.raises(BlockingIOError):
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        os.close(fd)
+        for held in cachedirs._held:
+            os.close(held)

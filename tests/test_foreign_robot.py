@@ -4,13 +4,20 @@ swarm beside robots of this package, and neither side stalls, rejects or misses 
 
 from __future__ import annotations
 
+import argparse
 import ast
+import importlib.util
 import json
 import subprocess
 import sys
 import time
 from pathlib import Path
+from types import ModuleType, SimpleNamespace
+from typing import Any
 
+import msgpack
+import numpy as np
+import zenoh
 from procs import free_port, running
 
 from swarm.run_end import wait_for_robot_reports
@@ -70,3 +77,86 @@ def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_
     begun = time.monotonic()
     wait_for_robot_reports(tmp_path, ["r00", "r01"], timeout=1.0)  # s: short, since it is waited out in full
     assert time.monotonic() - begun >= 1.0
+
+
+def _example() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("foreign_robot", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class _Query:
+    """A genome query as the example's queryable callback sees it (what it reads, and its two answers)."""
+
+    def __init__(self, parameters: str):
+        self.parameters, self.key_expr, self.answers = zenoh.Parameters(parameters), "k", []
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self.answers.append(("ok", msgpack.unpackb(payload)["tick"]))
+
+    def reply_err(self, text: str) -> None:
+        self.answers.append(("err", text))
+
+
+def _robot_at_tick_11(fr: ModuleType, checkpoint: int) -> Any:
+    """The example's robot, on a session of its own that reaches nobody, after frames 0..11."""
+    args = argparse.Namespace(id="r05", swarm="unit", seed=7, query_timeout=0.1, connect=[],
+                              listen=["tcp/127.0.0.1:0"])
+    robot = fr.ForeignRobot(args)
+    robot.omega_max, robot.log_every, robot.maturity, robot.genes = 0.78, 1000, 3, 88
+    robot.genome = fr.random_genome(6, 32, np.random.default_rng(0))
+    robot.store_public(-1)
+    robot.kept[-1] = (robot.rng.getstate(), 0.0, 0, robot.history[-1])
+    for t in range(12):
+        robot.on_sense(_frame(fr, t, checkpoint=t == checkpoint))
+    return robot
+
+
+def _frame(fr: ModuleType, tick: int, checkpoint: bool = False, met: list | None = None) -> bytes:
+    fields = dict(robot="r05", tick=tick, x=1.0, y=1.0, heading=0.0, quadrants=[0] * 4, dirt=0.0, collision=False,
+                  zone=0, reward=1.0, met=met or [])
+    return fr.pack("sense", **fields, **({"checkpoint": True} if checkpoint else {}))
+
+
+def _token(kind: str) -> SimpleNamespace:
+    return SimpleNamespace(kind=getattr(zenoh.SampleKind, kind))
+
+
+def test_the_example_returns_to_its_checkpoint_when_a_restarted_world_replays():
+    """As docs/protocol.md's Restarts and 'Writing a robot' say: the dead world's last frame, handled after its
+    token vanished, does not use up the one frame taken whatever its tick; the replay then takes the robot
+    back to its state kept at the checkpoint, turns included, and peers asking for that tick get it."""
+    fr = _example()
+    robot = _robot_at_tick_11(fr, checkpoint=5)
+    try:
+        asked = _Query("tick=5")  # a native already back at tick 5 asks, before this robot has seen the replay
+        robot.on_genome_query(asked)
+        assert asked.answers == [("ok", 5)]  # from the kept checkpoint: tick 5 is long out of the 4-tick history
+        state_after_5 = robot.kept[5][:3]
+        robot.on_world_token(_token("DELETE"))
+        robot.on_sense(_frame(fr, 12))  # the dead world's last frame, still in the inbox
+        robot.on_world_token(_token("PUT"))  # the restarted world's token, before its first frame
+        robot.on_sense(_frame(fr, 6))  # it replays from its checkpoint of tick 5
+        assert robot.counters["late_frames"] == 0 and robot.last_tick == 6
+        assert robot.age == state_after_5[2] + 1 and robot.cleaned == state_after_5[1] + 1.0
+        assert list(robot.kept) == [-1, 5]
+        robot.on_sense(_frame(fr, 6))  # the free pass is used up: the same tick again is a late frame
+        assert robot.counters["late_frames"] == 1
+    finally:
+        robot.close()
+
+
+def test_the_example_counts_a_frame_with_a_bad_robot_id_in_met_and_carries_on():
+    """A `met` entry that is no robot id would make a bad key expression for the query: a rejected frame,
+    not a crash (docs/protocol.md: a bad payload never stops a process)."""
+    fr = _example()
+    robot = _robot_at_tick_11(fr, checkpoint=5)
+    try:
+        for bad in ("", "a#b", "a$b", "r 1", 7):
+            robot.on_sense(_frame(fr, 12, met=[bad]))
+        assert robot.counters["rejected_sense"] == 5 and robot.last_tick == 11
+        robot.on_sense(_frame(fr, 12))
+        assert robot.last_tick == 12
+    finally:
+        robot.close()

@@ -15,7 +15,7 @@ from swarm.zenoh_transport import ZenohTransport
 
 KEY = "asico/q/robot/r01/genome"
 TIMEOUT = 2.0  # seconds a query waits: loopback replies take milliseconds; generous for a loaded CI machine
-SETTLE = 1.5  # seconds for three peers on loopback to connect and exchange their queryables' routes
+SETTLE = 20.0  # seconds at most for three peers on loopback to connect and learn each other's queryables
 
 
 def peer(listen: int, *connect: int) -> zenoh.Config:
@@ -37,8 +37,10 @@ def test_a_queryable_declared_complete_on_a_peers_key_does_not_hide_the_real_one
     try:
         _held = [real.declare_queryable(KEY, lambda q: q.reply(q.key_expr, b"real")),
                    fake.declare_queryable(KEY, lambda q: q.reply(q.key_expr, b"fake"), complete=True)]
-        time.sleep(SETTLE)
-        assert sorted(r.ok for r in asker.get(KEY + "?tick=3", TIMEOUT)) == [b"fake", b"real"]
+        end, got = time.monotonic() + SETTLE, []
+        while time.monotonic() < end and len(got) < 2:  # until both routes are known (the fake's may come first)
+            got = sorted(r.ok for r in asker.get(KEY + "?tick=3", TIMEOUT))
+        assert got == [b"fake", b"real"]
         replies, done = [], threading.Event()
         asker.query(KEY + "?tick=3", TIMEOUT, lambda r: replies.append(r.ok), done.set)
         assert done.wait(TIMEOUT + 1.0) and sorted(replies) == [b"fake", b"real"]

@@ -5,6 +5,7 @@ point at a private folder in the temp dir before numba reads its settings (at it
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import re
@@ -15,6 +16,12 @@ import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+TAG_PREFIX = "asico-"  # and 16 hex digits of the sources' contents: one cache folder for each version
+_TAG = re.compile(TAG_PREFIX + r"[0-9a-f]{16}")
+IN_USE = ".in-use"  # in each cache folder: every process using the folder holds a shared lock on it
+STALE_AFTER_S = 14 * 24 * 3600  # a cache folder no process has started from for two weeks, and none holds
+_held: list[int] = []  # this process's shared locks, held until it exits
 
 
 def writable(folder: Path) -> bool:
@@ -71,9 +78,10 @@ def prepare_numba_cache(package_dir: Path, sources: Sequence[Path] = ()) -> bool
     compiled function that calls one of another file kept that file's old code: an edit of
     worldsim/portable_math.py left the embedded engine's compiled controller as it was, and the two
     engines then disagreed. A folder per content of the files compiled together avoids that."""
-    tag = f"asico-{sources_tag(sources)}"
+    tag = f"{TAG_PREFIX}{sources_tag(sources)}"
     given = os.environ.get("NUMBA_CACHE_DIR")
     if given and Path(given).name == tag:  # set so by this process's parent: the same sources
+        _hold(Path(given))
         return True
     bases = [Path(given)] if given else [package_dir / "__pycache__", _user_cache("numba")]
     for base in bases:
@@ -85,18 +93,26 @@ def prepare_numba_cache(package_dir: Path, sources: Sequence[Path] = ()) -> bool
     return _use_cache(folder / tag)
 
 
-STALE_AFTER_S = 14 * 24 * 3600  # a cache folder no process of any version used for two weeks: a version gone
-_TAG = re.compile(r"asico-[0-9a-f]{16}")
+def _hold(folder: Path) -> None:
+    """Mark `folder` as started from now, and hold a shared lock on it for the rest of this process: a
+    long-running world or robot keeps its cache from being pruned by a start of another version."""
+    try:
+        now = time.time()
+        os.utime(folder, (now, now))
+        fd = os.open(folder / IN_USE, os.O_RDWR | os.O_CREAT, 0o600)
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        _held.append(fd)
+    except OSError:  # a folder we cannot lock is only never pruned by its siblings' starts, or pruned unheld
+        pass
 
 
 def prune_stale(folder: Path, now: float | None = None) -> list[Path]:
-    """Mark `folder` as used now and remove its siblings of other versions unused for STALE_AFTER_S: each
-    edit of the kernels' sources leaves a folder of a few MB behind. A sibling still in use by another
-    version (a host not yet upgraded sharing the user's cache) is touched at each of its starts, so it stays."""
+    """Remove the siblings of `folder` (other versions' cache folders) that no process has started from for
+    STALE_AFTER_S and none holds: each edit of the kernels' sources leaves a folder of a few MB behind. A
+    sibling in use (a long-running process, or a host not yet upgraded sharing the user's cache) is held."""
     now = time.time() if now is None else now
     removed = []
     try:
-        os.utime(folder, (now, now))
         siblings = list(folder.parent.iterdir())
     except OSError:
         return removed
@@ -105,15 +121,26 @@ def prune_stale(folder: Path, now: float | None = None) -> list[Path]:
             continue
         try:
             st = os.lstat(sibling)
-            if stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_AFTER_S:
-                shutil.rmtree(sibling)
-                removed.append(sibling)
+            if not (stat.S_ISDIR(st.st_mode) and st.st_uid == os.getuid() and now - st.st_mtime > STALE_AFTER_S):
+                continue
+            fd = os.open(sibling / IN_USE, os.O_RDWR | os.O_CREAT, 0o600)
         except OSError:  # another process pruned it first, or it is not ours to remove
             continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # none holds it: nobody can start from it meanwhile...
+            trash = sibling.with_name(f".trash-{sibling.name}-{os.getpid()}")
+            os.rename(sibling, trash)  # ...under its name once it is gone from there
+            shutil.rmtree(trash, ignore_errors=True)
+            removed.append(sibling)
+        except OSError:  # held by a process using it (BlockingIOError), or gone already
+            pass
+        finally:
+            os.close(fd)
     return removed
 
 
 def _use_cache(folder: Path) -> bool:
+    _hold(folder)
     prune_stale(folder)
     os.environ["NUMBA_CACHE_DIR"] = str(folder)
     config = sys.modules.get("numba.core.config")
