@@ -131,7 +131,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if summary.get("robots_reporting", spec.robots) < spec.robots:  # a world part, its robots' folders elsewhere
         print(summary_line({**summary, "species": None}, out))
         print(f"note: {summary.get('robots_reporting')} of {spec.robots} robots' folders are here: copy robots/<id>/ "
-              "from their hosts and `swarm merge` for the species and lineage", file=sys.stderr)
+              "from their hosts and `swarm merge` for the species and lineage (a robot of another kind writes "
+              "none)", file=sys.stderr)
         return 0
     print(summary_line(summary, out))
     return 0

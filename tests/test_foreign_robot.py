@@ -63,6 +63,7 @@ def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path)
     answered_by_r05 = sum(peers.get("r05", 0) for peers in summary["genome_peers_answered"].values())
     assert answered_by_r05 == mine["queries_served"] > 0
     assert summary["robots_reporting"] == ROBOTS - 1  # r05 writes no robot.json: it has no folder here
+    assert "5 of 6 robots' folders are here" in (tmp_path / "world.log").read_text()  # and the world's part says so
 
 
 def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_here(tmp_path):
