@@ -17,20 +17,22 @@ from typing import Any
 
 import msgpack
 import numpy as np
+import pytest
 import zenoh
 from procs import free_port, running
 
 from swarm.run_end import wait_for_robot_reports
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "foreign_robot.py"
-ALLOWED = {"__future__", "argparse", "json", "queue", "random", "re", "sys", "threading", "time", "collections",
-           "typing", "msgpack", "numpy", "zenoh"}
+ALLOWED = {"__future__", "argparse", "collections", "hashlib", "json", "math", "queue", "random", "re", "sys",
+           "threading", "time", "typing", "msgpack", "numpy", "zenoh"}  # the standard library's, and three others
 RUN = 180  # s for 600 lockstep ticks of 6 robot processes: about 15 s here, far more on a loaded 2-core machine
 STEPS, SEED, ROBOTS = 600, 7, 6  # seed 7: the foreign robot r05 meets natives a few times in 600 ticks
 
 
-def test_the_example_imports_nothing_of_this_package():
-    tree = ast.parse(EXAMPLE.read_text())
+@pytest.mark.parametrize("example", ["foreign_robot.py", "foreign_world.py"])
+def test_the_example_imports_nothing_of_this_package(example):
+    tree = ast.parse((EXAMPLE.parent / example).read_text())
     imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     assert imported <= ALLOWED, imported - ALLOWED
