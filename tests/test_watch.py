@@ -138,3 +138,21 @@ def test_the_tool_column_is_shown_only_for_a_two_task_world():
     table = table_header(dirt_sweep=2.0, dirt_vacuum=3.0)
     assert "tool" in table and "vacuum" in table
     watcher.close()
+
+
+@pytest.mark.parametrize(("width", "height", "x", "y", "columns", "rows"),
+                         [(16, 12, 15.5, 11.5, 16, 12), (2, 2, 1.5, 1.5, 2, 2), (0, 0, 0.0, 0.0, 1, 1)])
+def test_the_arena_is_drawn_one_character_a_cell_with_robots_at_its_edge_inside(width, height, x, y, columns, rows):
+    """A 16 x 12 arena was drawn 17 x 13 (a floor division plus one), found by a world of another codebase."""
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    frame = wire.WorldFrame(tick=1, steps=10, total_dirt=0.0, cells=max(width * height, 1), width=width,
+                            height=height, robots=["r00"], pos=np.array([[x, y]]), active=np.array([True]))
+    world.put(wire.Keys("default").observe_world, wire.encode_world(frame))
+    lines = watcher.render().splitlines()
+    top = next(i for i, line in enumerate(lines) if line.startswith("+-"))
+    grid = lines[top + 1:top + 1 + rows]
+    assert lines[top] == "+" + "-" * columns + "+" and lines[top + 1 + rows].startswith("+" + "-" * columns + "+")
+    assert all(len(row) == columns + 2 for row in grid)
+    assert grid[0][columns] != " "  # the robot in the top-right cell is drawn in the last column and top row
+    watcher.close()
