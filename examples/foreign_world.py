@@ -74,7 +74,7 @@ class World:
         self.cfg, self.args, self.run_id = cfg, args, run_id(cfg)
         if self.run_id != cfg.get("run_id"):
             print(f"world: config.json says run_id {cfg.get('run_id')}, its fields hash to {self.run_id}", flush=True)
-        self.steps: int = args.steps or cfg["steps"]
+        self.steps: int = int(cfg["steps"])  # exactly the run's: robots treat a save at steps-1 as the end
         self.w, self.h = int(sc["width"]), int(sc["height"])
         self.speed, self.omega = float(sc["speed"]), float(sc["omega_max"])
         self.radius, self.meet = float(sc["radius"]), float(sc["meet_range"])
@@ -98,6 +98,7 @@ class World:
         self.tick = -1
         self.acts: dict[int, tuple[float, int]] = {}
         self.cond = threading.Condition()
+        self.entities: list[Any] = []  # declared on the session, held until it closes
         self.c = dict.fromkeys(["frames_sent", "acts", "acts_late", "acts_missing", "acts_rejected",
                                 "acts_duplicate", "acts_unknown_robot", "tokens_unknown_robot",
                                 "robots_joined", "robots_left", "ticks_held", "observe_sent",
@@ -140,39 +141,50 @@ class World:
             prop[i] = self.pos[i] + self.speed * np.array([math.cos(self.heading[i]), math.sin(self.heading[i])])
         min_d2 = (2 * self.radius) ** 2
         for i in movers:   # refused: leaving the arena, or within 2 radii of a body's current or proposed spot
-            others = np.concatenate([np.delete(self.pos, i, 0), np.delete(prop, i, 0)])
-            inside = 0 <= prop[i, 0] < self.w and 0 <= prop[i, 1] < self.h
+            live = [j for j in movers if j != i]  # a parked body is no obstacle
+            others = np.concatenate([self.pos[live], prop[live]])
+            r = self.radius  # the body's edge stays inside the arena
+            inside = r <= prop[i, 0] <= self.w - r and r <= prop[i, 1] <= self.h - r
             self.collision[i] = not (inside and np.all(np.sum((others - prop[i]) ** 2, axis=1) >= min_d2))
         old_cells = {i: self.cell(i) for i in movers}
         for i in movers:
             if not self.collision[i]:
                 self.pos[i] = prop[i]
+        self.reward[:] = 0.0
+        for i in movers:  # the dirt of each cell entered, before this move's cleaning
+            self.seen_dirt[i] = self.dirt(self.cell(i), t + 1)
         cleaned: set[int] = set()
-        for i in range(len(self.ids)):
-            self.reward[i] = 0.0
-            if i in self.live:
-                c = self.cell(i)
-                self.seen_dirt[i] = self.dirt(c, t + 1)
-                if c != old_cells[i] and c not in cleaned:   # the lowest index entering a cell cleans it
-                    self.reward[i] = self.seen_dirt[i]
-                    self.last_clean[c] = t + 1
-                    cleaned.add(c)
+        for i in movers:
+            c = self.cell(i)
+            if c != old_cells[i] and c not in cleaned:   # the lowest index entering a cell cleans it
+                self.reward[i] = self.seen_dirt[i]
+                self.last_clean[c] = t + 1
+                cleaned.add(c)
+        self.met = self.meetings(before, self.live)
+
+    def meetings(self, before: np.ndarray | None, live: set[int]) -> list[list[str]]:
+        """Each live robot's `met`: the live robots that came within meeting range on this move (an event),
+        from apart at `before` (None: all apart, as at tick 0)."""
         r2 = self.meet * self.meet
-        d2_now, d2_before = (np.sum((q[:, None, :] - q[None, :, :]) ** 2, axis=2) for q in (self.pos, before))
-        came = (d2_now <= r2) & (d2_before > r2)   # a meeting is an event: came within range on this move
-        self.met = [[self.ids[j] for j in movers if i in self.live and j != i and came[i, j]]
-                    for i in range(len(self.ids))]
+        d2_now = np.sum((self.pos[:, None, :] - self.pos[None, :, :]) ** 2, axis=2)
+        came = d2_now <= r2
+        if before is not None:
+            came &= np.sum((before[:, None, :] - before[None, :, :]) ** 2, axis=2) > r2
+        order = sorted(live)
+        return [[self.ids[j] for j in order if i in live and j != i and came[i, j]] for i in range(len(self.ids))]
 
     # ---- wire -----------------------------------------------------------------------------
     def on_run(self, query: zenoh.Query) -> None:
-        self.c["run_queries"] += 1
+        with self.cond:
+            self.c["run_queries"] += 1
         query.reply(query.key_expr, pack("run", run_id=self.run_id, config=self.config_text))
 
     def on_token(self, sample: zenoh.Sample) -> None:
         rid = str(sample.key_expr).rsplit("/", 1)[-1]
         i = self.index.get(rid)
         if i is None:
-            self.c["tokens_unknown_robot"] += sample.kind == zenoh.SampleKind.PUT   # once, when it appears
+            with self.cond:
+                self.c["tokens_unknown_robot"] += sample.kind == zenoh.SampleKind.PUT   # once, when it appears
             return
         with self.cond:
             if sample.kind == zenoh.SampleKind.PUT and i not in self.live:
@@ -222,9 +234,9 @@ class World:
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("transport/shared_memory/enabled", "false")
         s = zenoh.open(conf)
-        keep = [s.declare_queryable(f"{p}/run", self.on_run),          # before the token
-                s.declare_subscriber(f"{p}/robot/*/act", self.on_act),
-                s.liveliness().declare_subscriber(f"{p}/alive/robot/*", self.on_token, history=True)]
+        self.entities = [s.declare_queryable(f"{p}/run", self.on_run),  # before the token
+                         s.declare_subscriber(f"{p}/robot/*/act", self.on_act),
+                         s.liveliness().declare_subscriber(f"{p}/alive/robot/*", self.on_token, history=True)]
         token = s.liveliness().declare_token(f"{p}/alive/world")
         t_wait = time.monotonic() + a.start_timeout
         with self.cond:
@@ -232,7 +244,9 @@ class World:
                 self.cond.wait(0.1)
         print(f"world: {len(self.live)}/{len(self.ids)} robots, start", flush=True)
         s.put(f"{p}/control", pack("control", cmd="start", tick=0))
-        t0 = time.monotonic()
+        with self.cond:
+            self.met = self.meetings(None, self.live)  # tick 0's: the pairs that start in range
+        t0 = last_checkpoint = time.monotonic()
         ticks, status = 0, 0
         for t in range(self.steps):
             with self.cond:
@@ -247,7 +261,11 @@ class World:
                         break
                 self.tick, self.acts = t, {}
                 waiting = set(self.live)
-            ckpt = a.checkpoint_every > 0 and t > 0 and t % a.checkpoint_every == 0
+            # robots save their state before they act on a marked frame: at most one mark a second, as the
+            # native world does, and none on the last tick
+            ckpt = (a.checkpoint_every > 0 and 0 < t < self.steps - 1 and t % a.checkpoint_every == 0
+                    and time.monotonic() - last_checkpoint >= 1.0)
+            last_checkpoint = time.monotonic() if ckpt else last_checkpoint
             self.c["checkpoints"] += ckpt
             for i in sorted(waiting):
                 s.put(f"{p}/robot/{self.ids[i]}/sense", pack(
@@ -263,6 +281,7 @@ class World:
                 self.c["acts_missing"] += len((self.live & waiting) - set(self.acts))
                 acts = dict(self.acts)
                 self.advance(t, acts)
+                self.tick = t + 1  # closed: an act for t from now on is late, not taken and lost
             ticks = t + 1
             if ticks % a.observe_every == 0 or ticks == self.steps:
                 self.observe(s, p, ticks)
@@ -273,8 +292,7 @@ class World:
             while self.live and time.monotonic() < t_end:
                 self.cond.wait(0.1)
         token.undeclare()
-        del keep
-        s.close()
+        s.close()  # undeclares the entities too (undeclaring a queryable before the close can leave a stale route)
         print(json.dumps({"ticks": ticks, "seconds": round(elapsed, 2),
                           "steps_per_second": round(ticks / max(elapsed, 1e-9), 1),
                           "total_dirt_end": round(self.total_dirt(ticks), 1), **self.c}, indent=1))
@@ -287,7 +305,6 @@ def main() -> int:
     ap.add_argument("--swarm", default="default")
     ap.add_argument("-l", "--listen", action="append", default=[], help="endpoint to listen on")
     ap.add_argument("-e", "--connect", action="append", default=[])
-    ap.add_argument("--steps", type=int, default=0, help="default: the config's steps")
     ap.add_argument("--seed", type=int, default=None, help="world layout seed (default: the config's)")
     ap.add_argument("--deadline", type=float, default=2.0)
     ap.add_argument("--start-timeout", type=float, default=120.0)

@@ -18,20 +18,29 @@ RUN = 240  # s for the whole run: about 8 s here (the robots' start-up, then ~70
 SMALL = "width = 16\nheight = 12\nrobots = 4\nsteps = 2000\n"  # small enough that four robots meet often
 
 
-def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_protocol_doc(tmp_path):
+def plan(tmp_path: Path, seed: int) -> Path:
+    """The run's config.json, as `swarm sim` writes it (the world serves it on `run`)."""
     (tmp_path / "small.toml").write_text(SMALL)
-    flags = ["--scenario", str(tmp_path / "small.toml"), "--robots", str(ROBOTS), "--steps", str(STEPS),
-             "--seed", str(SEED)]
-    subprocess.run(swarm_cmd("sim", *flags, "--out", str(tmp_path / "plan"), "--quiet"), check=True,
-                   capture_output=True, timeout=RUN)  # only for its config.json, which the world serves on `run`
-    config, endpoint = tmp_path / "plan" / "config.json", f"tcp/127.0.0.1:{free_port()}"
-    world = subprocess.Popen([sys.executable, str(EXAMPLE), "--run-config", str(config), "--swarm", "fw", "-l",
-                              endpoint], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                             start_new_session=True)
-    robots = [subprocess.Popen(swarm_cmd("robot", "--id", f"r{i:02d}", "--run-config", str(config), "--swarm",
-                                         "fw", "--state-dir", str(tmp_path / "robots" / f"r{i:02d}"), "-e", endpoint),
-                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
-              for i in range(ROBOTS)]
+    out = tmp_path / f"plan-{seed}"
+    subprocess.run(swarm_cmd("sim", "--scenario", str(tmp_path / "small.toml"), "--robots", str(ROBOTS), "--steps",
+                             str(STEPS), "--seed", str(seed), "--out", str(out), "--quiet"),
+                   check=True, capture_output=True, timeout=RUN)
+    return out / "config.json"
+
+
+def run(tmp_path: Path, world_config: Path, robots_config: Path, *world_flags: str) -> tuple[int, str, list[int]]:
+    """The foreign world and ROBOTS `swarm robot` processes: its status and output, and theirs."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    world = subprocess.Popen([sys.executable, str(EXAMPLE), "--run-config", str(world_config), "--swarm", "fw",
+                              "-l", endpoint, *world_flags], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                             text=True, start_new_session=True)
+    robots = []
+    for i in range(ROBOTS):
+        with open(tmp_path / f"r{i:02d}.log", "wb") as log:  # a file, not a pipe nobody reads until the end
+            robots.append(subprocess.Popen(
+                swarm_cmd("robot", "--id", f"r{i:02d}", "--run-config", str(robots_config), "--swarm", "fw",
+                          "--state-dir", str(tmp_path / "robots" / f"r{i:02d}"), "-e", endpoint),
+                stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
     try:
         out, _ = world.communicate(timeout=RUN)
         codes = [r.wait(RUN) for r in robots]
@@ -40,11 +49,18 @@ def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_p
             if p.poll() is None:
                 p.kill()
                 p.wait(10)
-    assert world.returncode == 0, out[-3000:]
-    assert codes == [0] * ROBOTS, [r.stderr.read()[-2000:] for r in robots]
+    return world.returncode, out, codes
+
+
+def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_protocol_doc(tmp_path):
+    config = plan(tmp_path, SEED)
+    status, out, codes = run(tmp_path, config, config)
+    assert status == 0, out[-3000:]
+    assert codes == [0] * ROBOTS, [(tmp_path / f"r{i:02d}.log").read_text()[-2000:] for i in range(ROBOTS)]
     counters = json.loads(out[out.index("{"):])
     assert counters["ticks"] == STEPS and counters["acts"] == counters["frames_sent"] == ROBOTS * STEPS
     assert counters["acts_missing"] == counters["acts_rejected"] == counters["acts_late"] == 0
+    assert counters["run_queries"] >= ROBOTS  # each robot checked the run (a silent world is taken on trust)
     reports = [json.loads((tmp_path / "robots" / f"r{i:02d}" / "robot.json").read_text()) for i in range(ROBOTS)]
     for report in reports:
         c = report["counters"]
@@ -52,3 +68,14 @@ def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_p
         assert c["queries_failed"] == 0 and report["last_tick"] == STEPS - 1
     made = sum(r["counters"]["queries_made"] for r in reports)
     assert made == sum(r["counters"]["queries_served"] for r in reports) > 0  # they met, robot to robot
+
+
+def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path):
+    """The run check holds against a world of another codebase: its `run` reply names another run (here
+    another seed), and every robot leaves with status 4 instead of acting in it."""
+    # --start-timeout 20 s: the robots come and go within a few; --hold-timeout 1 s: then the world ends
+    status, out, codes = run(tmp_path, plan(tmp_path, SEED + 1), plan(tmp_path, SEED), "--start-timeout", "20",
+                             "--hold-timeout", "1")
+    assert codes == [4] * ROBOTS, [(tmp_path / f"r{i:02d}.log").read_text()[-2000:] for i in range(ROBOTS)]
+    assert all("runs another run" in (tmp_path / f"r{i:02d}.log").read_text() for i in range(ROBOTS))
+    assert status == 1 and json.loads(out[out.index("{"):])["acts"] == 0, out[-3000:]

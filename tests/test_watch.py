@@ -141,7 +141,8 @@ def test_the_tool_column_is_shown_only_for_a_two_task_world():
 
 
 @pytest.mark.parametrize(("width", "height", "x", "y", "columns", "rows"),
-                         [(16, 12, 15.5, 11.5, 16, 12), (2, 2, 1.5, 1.5, 2, 2), (0, 0, 0.0, 0.0, 1, 1)])
+                         [(16, 12, 15.5, 11.5, 16, 12), (2, 2, 1.5, 1.5, 2, 2), (0, 0, 0.0, 0.0, 1, 1),
+                          (90, 12, 89.5, 11.5, 30, 4)])
 def test_the_arena_is_drawn_one_character_a_cell_with_robots_at_its_edge_inside(width, height, x, y, columns, rows):
     """A 16 x 12 arena was drawn 17 x 13 (a floor division plus one), found by a world of another codebase."""
     bus = MemoryBus()
