@@ -8,6 +8,8 @@ import argparse
 import ast
 import importlib.util
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -19,7 +21,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
-from procs import free_port, running
+from procs import free_port, read_json, running, ticks_done, wait_for
 
 from swarm.run_end import wait_for_robot_reports
 
@@ -38,20 +40,37 @@ def test_the_example_imports_nothing_of_this_package(example):
     assert imported <= ALLOWED, imported - ALLOWED
 
 
-def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path):
+def swarm_with_foreign_r05(tmp_path: Path, steps: int, seed: int, kill_world_at: int | None = None
+                           ) -> tuple[Path, dict[str, Any]]:
+    """A world part, a robots part of r00-r04 and the example as r05, over real processes: the run folder
+    and r05's counters. With `kill_world_at`, the world is SIGKILLed between two checkpoints past that tick
+    (its part's supervisor restarts it from its last one)."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
     out, endpoint = tmp_path / "run", f"tcp/127.0.0.1:{free_port()}"
-    common = ["--robots", str(ROBOTS), "--steps", str(STEPS), "--seed", str(SEED), "--swarm", "foreign",
+    common = ["--robots", str(ROBOTS), "--steps", str(steps), "--seed", str(seed), "--swarm", "foreign",
               "--out", str(out), "--quiet"]
     with running("run", "--only", "world", *common, "-l", endpoint, log=tmp_path / "world.log") as world, \
             running("run", "--only", "robots", "--ids", "r00-r04", *common, "-e", endpoint,
-                    log=tmp_path / "robots.log") as natives:
-        foreign = subprocess.run([sys.executable, str(EXAMPLE), "--swarm", "foreign", "--id", "r05", "--seed",
-                                  str(SEED), "-e", endpoint], capture_output=True, text=True, timeout=RUN,
-                                 cwd=tmp_path)
+                    log=tmp_path / "robots.log") as natives, \
+            open(tmp_path / "r05.log", "w") as log:
+        foreign = subprocess.Popen([sys.executable, str(EXAMPLE), "--swarm", "foreign", "--id", "r05", "--seed",
+                                    str(seed), "-e", endpoint], stdout=subprocess.PIPE, stderr=log, text=True,
+                                   cwd=tmp_path)
+        if kill_world_at is not None:
+            pids = wait_for(lambda: read_json(out / "processes-world.json"), RUN, "the world part's processes")["pids"]
+            wait_for(lambda: (out / "world_checkpoint.npz").exists() and ticks_done(out) >= kill_world_at, RUN,
+                     f"{kill_world_at} ticks and a world checkpoint")
+            time.sleep(0.3)  # s: between two checkpoints (one a second at most), so the world has ticks to replay
+            os.kill(pids["world"], signal.SIGKILL)
+        printed, _ = foreign.communicate(timeout=RUN)
         assert world.wait(RUN) == 0, (tmp_path / "world.log").read_text()[-3000:]
         assert natives.wait(RUN) == 0, (tmp_path / "robots.log").read_text()[-3000:]
-    assert foreign.returncode == 0, foreign.stderr[-3000:]
-    mine = json.loads(foreign.stdout.strip().splitlines()[-1])
+    assert foreign.returncode == 0, (tmp_path / "r05.log").read_text()[-3000:]
+    return out, json.loads(printed.strip().splitlines()[-1])
+
+
+def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path):
+    out, mine = swarm_with_foreign_r05(tmp_path, STEPS, SEED)
     assert mine["frames"] == mine["acts"] == STEPS and mine["late_frames"] == 0
     assert not {k: v for k, v in mine.items() if k.startswith("rejected") and v}, mine
     assert 0 < mine["queries_made"] == mine["queries_answered"], mine  # it met natives, and each answered
@@ -66,6 +85,19 @@ def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path)
     assert answered_by_r05 == mine["queries_served"] > 0
     assert summary["robots_reporting"] == ROBOTS - 1  # r05 writes no robot.json: it has no folder here
     assert "5 of 6 robots' folders are here" in (tmp_path / "world.log").read_text()  # and the world's part says so
+
+
+@pytest.mark.slow
+def test_with_the_example_as_one_robot_a_world_killed_mid_run_gives_the_uninterrupted_trace(tmp_path):
+    """The restart rules of docs/protocol.md, followed by a robot of another codebase: with the world
+    SIGKILLed and restarted from its checkpoint, r05 takes the replay and returns to its kept state as the
+    natives return to theirs, and the run ends with the trace of the run that was not killed."""
+    whole, _ = swarm_with_foreign_r05(tmp_path / "whole", 3000, 5)
+    killed, mine = swarm_with_foreign_r05(tmp_path / "killed", 3000, 5, kill_world_at=1200)
+    s_whole, s_killed = (json.loads((folder / "summary.json").read_text()) for folder in (whole, killed))
+    assert s_killed["world_resumes"] == 1 and s_killed["robot_rollbacks"] >= 1, s_killed  # the test tested it
+    assert mine["frames"] > 3000 and mine["late_frames"] == 0  # r05 took the replayed ticks too
+    assert s_killed["trace_sha256"] == s_whole["trace_sha256"]
 
 
 def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_here(tmp_path):
