@@ -346,3 +346,10 @@ def test_resume_refuses_a_run_of_another_version_of_the_code_in_one_line(tmp_pat
     r = swarm("run", *args, "--resume")
     assert r.returncode == 2 and "holds a run of another version of this code (trace version 1" in r.stderr
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_python_dash_m_swarm_is_the_swarm_command():
+    """Where no `swarm` script is on the PATH (a bare checkout, another venv's python), `python -m swarm`
+    failed: the package had no __main__."""
+    r = subprocess.run([sys.executable, "-m", "swarm", "--version"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.startswith("swarm "), r.stdout + r.stderr
