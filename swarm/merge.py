@@ -137,6 +137,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         genome_queries_made={rid: c.get("queries_made", 0) for rid, c in counters.items()},
         genome_queries_served={rid: c.get("queries_served", 0) for rid, c in counters.items()},
         genome_queries_failed=sum(c.get("queries_failed", 0) for c in counters.values()),
+        genome_queries_retried=sum(c.get("queries_retried", 0) for c in counters.values()),
         genome_peers_answered={rid: info.get("peers_answered", {}) for rid, (_, info) in robots.items()},
         robot_rejected=sum(c.get("rejected", 0) for c in counters.values()),
         # returns to a state kept at a world checkpoint, as a restarted world replayed (docs/fault-tolerance.md)

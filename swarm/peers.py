@@ -5,6 +5,7 @@ theirs from its own public history (a mixin of swarm.robot_service.RobotNode).""
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -12,6 +13,8 @@ import numpy as np
 from swarm import wire
 from swarm.meetings import Meeting
 from swarm.transport import Query, Transport
+
+RETRY_PAUSE = 0.05  # s between asks of a peer not yet reachable: Zenoh answers a query with no route at once
 
 
 class PeerExchange:
@@ -35,14 +38,28 @@ class PeerExchange:
         query's end (or the watchdog) carries the frame on, in `_met_all`."""
         meeting = Meeting(frame, frame.met, self._met_all)
         self._meeting = meeting
-        tick = frame.tick - 1
         for peer, replies in zip(meeting.peers, meeting.replies, strict=True):
             self.counters["queries_made"] += 1
-            try:
-                self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, replies.append,
-                             meeting.one_done)
-            except Exception:  # a transport error is a failed query, never a dead robot
+            self._ask(meeting, f"{self.keys.genome(peer)}?tick={frame.tick - 1}", replies)
+
+    def _ask(self, meeting: Meeting, selector: str, replies: list) -> None:
+        """One peer's query. One that ends with no reply at all (no route to that peer yet: a link of the
+        mesh still being made, as right after a start or resume) is asked again every RETRY_PAUSE for as
+        long as the first one could have waited: once failed, the run would no longer be its seed's."""
+
+        def done() -> None:
+            if not replies and not meeting.finished and time.monotonic() - meeting.started < self.cfg.query_timeout:
+                self._count("queries_retried")
+                retry = threading.Timer(RETRY_PAUSE, self._ask, (meeting, selector, replies))
+                retry.daemon = True
+                retry.start()
+            else:
                 meeting.one_done()
+
+        try:
+            self.t.query(selector, self.cfg.query_timeout, replies.append, done)
+        except Exception:  # a transport error is a failed query, never a dead robot
+            meeting.one_done()
 
     def _met_all(self, meeting: Meeting) -> None:
         self._meeting = None

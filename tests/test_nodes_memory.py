@@ -253,3 +253,34 @@ def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_writte
     said = [line for line in capsys.readouterr().err.splitlines() if "could not publish its status" in line]
     assert len(rows) == 2 and node.counters["status_puts_failed"] == 2
     assert len(said) == 1 and "RuntimeError: session closed" in said[0]
+
+
+def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean):
+    """A query with no route to its peer ends at once with no reply (a link of the mesh still being made,
+    as right after a resume): it failed, and the run was no longer its seed's (a CI run, once). The robot
+    asks again until the query timeout would have run out, and judges the peer it met."""
+    node, world = lone_robot(clean, world_timeout=60)
+    keys, genes = wire.Keys("default"), GenomeLayout().size
+    late_peer = MemoryTransport(world.bus)
+    public = wire.encode_public(wire.PublicState("r01", -1, np.full(genes, 0.5), None, "r1.0"))
+    acts = []
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(SETTLE)
+        world.subscribe(keys.act("r00"), lambda key, payload: acts.append(wire.decode_act(payload)))
+        world.put(keys.sense("r00"), wire.encode_sense(wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
+                                                                    False, 0, 0.0, ["r01"])))
+        await asyncio.sleep(0.15)  # s: r01 becomes reachable well within the 0.5 s query timeout
+        late_peer.queryable(keys.genome("r01"), lambda q: (q.reply(keys.genome("r01"), public), q.finish()))
+        for _ in range(200):  # up to 1 s (the query timeout, with room) for the act
+            if acts:
+                break
+            await asyncio.sleep(POLL)
+        node.stop()
+        await task
+
+    asyncio.run(go())
+    assert [a.tick for a in acts] == [0]
+    assert node.counters["queries_retried"] >= 1 and node.counters["queries_failed"] == 0
+    assert node.peers_answered == {"r01": 1}
