@@ -167,15 +167,23 @@ class ForeignRobot:
         with self.lock:
             keep(self.history, tick, payload, HISTORY)
 
+    def query(self, peer: str, tick: int) -> Any:
+        return self.session.get(f"{self.prefix}/robot/{peer}/genome?tick={tick - 1}", target=zenoh.QueryTarget.ALL,
+                                consolidation=zenoh.ConsolidationMode.NONE, timeout=self.query_timeout)
+
     def ask_peers(self, peers: list[str], tick: int) -> None:
-        """Query every peer met for its state at the end of tick-1, all at once, then take the replies."""
+        """Query every peer met for its state at the end of tick-1, all at once, then take the replies; a
+        query with no reply at all found no route to its peer yet, and is asked again within the timeout."""
+        started = time.monotonic()
         pending = []
         for peer in peers:
             self.count("queries_made")
-            pending.append((peer, self.session.get(
-                f"{self.prefix}/robot/{peer}/genome?tick={tick - 1}", target=zenoh.QueryTarget.ALL,
-                consolidation=zenoh.ConsolidationMode.NONE, timeout=self.query_timeout)))
-        for peer, replies in pending:
+            pending.append((peer, self.query(peer, tick)))
+        for peer, handler in pending:
+            replies = list(handler)
+            while not replies and time.monotonic() - started < self.query_timeout:
+                time.sleep(0.05)  # s: a link of the mesh still being made, as right after a start
+                replies = list(self.query(peer, tick))
             good = False
             for reply in (r for r in replies if r.ok is not None):  # an error reply is skipped, not rejected
                 msg = unpack(reply.ok.payload.to_bytes(), "public")
