@@ -142,7 +142,8 @@ def plot_arena(folder: Path, which: str) -> Path:
     plt = _plt()
     snap = load_arena(folder / f"arena_{which}.npz")
     dirt, pos, species = snap["dirt"], snap["pos"], snap["species"]
-    if species.size != len(pos):  # robots' folders not merged in (yet): species unknown, one colour
+    species_known = species.size == len(pos) and len(pos) > 0
+    if not species_known:  # robots' folders not merged in (yet): species unknown, one colour
         species = np.zeros(len(pos), dtype=np.int64)
     d_max = float(snap["d_max"])
     h, w = dirt.shape
@@ -164,8 +165,7 @@ def plot_arena(folder: Path, which: str) -> Path:
                        linewidths=0.8, label=label if two_tools else None)
     if two_tools:
         ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.01), ncol=2, frameon=False)
-    known = snap["species"].size == len(pos) and len(pos) > 0
-    species_text = f"{int(snap['species'].max() + 1)} species" if known else "species unknown"
+    species_text = f"{int(species.max() + 1)} species" if species_known else "species unknown"
     ax.set_title(f"step {int(snap['tick'])}: {species_text}, mean dirt {np.nanmean(dirt):.1f} a cell")
     ax.set_xlim(0, w)
     ax.set_ylim(0, h)

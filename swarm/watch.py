@@ -174,7 +174,7 @@ class Watcher:
             lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
         # any arena a frame may claim (its sizes are only bounded by the wire) fits the terminal
         scale = max(1, int(np.ceil(world.width / width)), int(np.ceil(world.height / MAX_ROWS)))
-        w, h = (max(1, -(-max(0, side) // scale)) for side in (world.width, world.height))  # ceil: 16 cells, 16 columns
+        w, h = (max(1, int(np.ceil(max(0, side) / scale))) for side in (world.width, world.height))  # a column a cell
         grid = [[" "] * w for _ in range(h)]
         for rid, (x, y), live in zip(world.robots, world.pos.tolist(), world.active.tolist(), strict=True):
             cx, cy = min(max(int(x // scale), 0), w - 1), min(max(int(y // scale), 0), h - 1)

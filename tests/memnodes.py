@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 
 from swarm import wire
 from swarm.brain import Body, Brains
@@ -64,8 +65,6 @@ def sense_frame(t: int, rid: str = "r00") -> bytes:
 
 def slow_lone_robot(clean: Scenario, seconds: float) -> tuple[RobotNode, WorldNode, threading.Event]:
     """A lone robot whose every frame stays in hand for `seconds`, and an event set when one is."""
-    import time
-
     node, world = lone_robot(clean, world_timeout=60)
     real_step, in_hand = node.step, threading.Event()
 

@@ -3,6 +3,7 @@ $HOME, a private temp folder holds the cache, and a planted one is not trusted."
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import subprocess
@@ -13,7 +14,8 @@ from pathlib import Path
 import pytest
 
 import worldsim
-from worldsim.cachedirs import private_temp_dir
+from worldsim import cachedirs
+from worldsim.cachedirs import IN_USE, STALE_AFTER_S, private_temp_dir, prune_stale
 
 # Every sweep worker (and `swarm sim`, `swarm world`) loads the world's numba kernels, cached on disk.
 
@@ -90,8 +92,6 @@ def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_
 def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_path):
     """Each edit of the kernels' sources names a new cache folder; the old ones went unremoved for ever.
     One that a running process holds stays, however long ago that process started."""
-    from worldsim.cachedirs import IN_USE, STALE_AFTER_S, prune_stale
-
     now = 1_000_000_000.0
     current, stale, recent, held = (tmp_path / f"asico-{c * 16}" for c in "abcd")
     other = tmp_path / "not-ours-0123456789abcdef"
@@ -114,10 +114,6 @@ def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_pa
 def test_a_process_using_a_cache_folder_marks_it_started_from_and_holds_it(tmp_path, monkeypatch):
     """Also a child given the folder by its parent (NUMBA_CACHE_DIR set for the same sources): a world
     restarted by its supervisor started from it too."""
-    import fcntl
-
-    from worldsim import cachedirs
-
     source = tmp_path / "k.py"
     source.write_text("x = 1")
     folder = tmp_path / f"{cachedirs.TAG_PREFIX}{cachedirs.sources_tag([source])}"
