@@ -19,6 +19,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,14 @@ class Body:
     def of(cls, scenario: Scenario) -> Body:
         return cls(width=float(scenario.width), height=float(scenario.height), omega_max=scenario.omega_max,
                    d_max=scenario.d_max)
+
+
+def births_of(state: dict[str, np.ndarray], meta: dict[str, Any]) -> list[list[Any]]:
+    """A saved bank's births (tick, robot, generation, parent_a, parent_b); `meta` is its state's
+    decoded "meta", where a save of an earlier version kept them."""
+    if "births" not in state:
+        return meta["births"]
+    return json.loads(np.asarray(state["births"], dtype=np.uint8).tobytes())
 
 
 @dataclass
@@ -209,9 +218,12 @@ class Brains:
         out = {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
         meta = {"indices": self.indices, "embryo_parents": self.embryo_parents, "deaths": self.deaths,
                 "embryo_updates": self.embryo_updates, "judgements": self.judgements,
-                "random_pos": self._random_pos, "rngs": [r.bit_generator.state for r in self.rngs],
-                "births": [[b.tick, b.robot, b.generation, *b.parents] for b in self.births]}
+                "random_pos": self._random_pos, "rngs": [r.bit_generator.state for r in self.rngs]}
         out["meta"] = np.array(json.dumps(meta))
+        # the lineage grows with the run: as UTF-8 bytes it is a quarter of its size as a numpy string,
+        # which takes 4 bytes a character (in meta, 39 KB of a 45 KB save at 150,000 ticks)
+        births = json.dumps([[b.tick, b.robot, b.generation, *b.parents] for b in self.births])
+        out["births"] = np.frombuffer(births.encode(), dtype=np.uint8)
         return out
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
@@ -230,7 +242,7 @@ class Brains:
         parents = [tuple(p) for p in meta["embryo_parents"]]
         counts = meta["deaths"], meta["embryo_updates"], meta["judgements"]
         random_pos = meta["random_pos"]
-        births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in meta["births"]]
+        births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in births_of(state, meta)]
         for rng, st in zip(self.rngs, meta["rngs"], strict=True):
             type(rng.bit_generator)().state = st  # a bad stream state raises here, on a throw-away generator
         for name, value in arrays.items():

@@ -38,6 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from swarm.brain import births_of
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
 from swarm.persist import StateError, hold_folder, read_json
@@ -253,7 +254,7 @@ class ChaosRun:
             return None
         meta = json.loads(str(state["meta"]))
         return {"genome_sha256": genome_sha(state["genome"][0]), "generation": int(state["generation"][0]),
-                "births": len(meta["births"])}
+                "births": len(births_of(state, meta))}
 
     def _stop_all(self, proc: subprocess.Popen) -> dict[str, float | None]:
         """SIGTERM every robot, then the world; seconds each took to exit (None: still there after 10 s)."""

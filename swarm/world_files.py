@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
 
+from swarm.journal import WORLD_JOURNAL
 from swarm.persist import StateError, load_npz, save_npz_atomic
 
 log = logging.getLogger("swarm.world")
@@ -19,6 +21,7 @@ WORLD_WRITER = "swarm sim or world"  # how a second writer's refusal names that 
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
 
 
+MISSING_KEPT = 100  # ticks with missing acts a world keeps, with their counts, for the summary and checkpoint
 UNRESUMABLE = 5  # exit status of a world whose checkpoint cannot be read: no restart can help (supervisor, unit)
 
 
@@ -36,8 +39,14 @@ def check_checkpoint(out: Path) -> None:
     path = out / CHECKPOINT
     if path.exists():
         try:
-            json.loads(str(load_npz(path)["node.meta"]))
-        except (StateError, KeyError, ValueError, TypeError) as exc:
+            state = load_npz(path)
+            json.loads(str(state["node.meta"]))
+            if "rec.journal" in state:  # the trace and rows it counts must all be there
+                journal, length = out / WORLD_JOURNAL, int(state["rec.journal"][0])
+                size = journal.stat().st_size if journal.exists() else None
+                if size is None or size < length:
+                    raise StateError(f"{journal} holds {size or 0} bytes, the checkpoint counts {length}")
+        except (StateError, KeyError, ValueError, TypeError, IndexError) as exc:
             raise Unresumable(path, exc) from None
 
 
@@ -49,12 +58,14 @@ class WorldFiles:
         return self.cfg.out / CHECKPOINT if self.cfg.out is not None else None
 
     def _checkpoint(self) -> None:
+        began = time.perf_counter()
         node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
-                "missing_ticks": self.missing_ticks[:100], "resumes": self.resumes, "run": self.cfg.run_id}
+                "missing_ticks": self.missing_ticks[:MISSING_KEPT], "resumes": self.resumes, "run": self.cfg.run_id}
         state = {**self.world.state(), **self.recorder.state(), "node.turn": self.turn, "node.tool": self.tool,
                  "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
         save_npz_atomic(self.checkpoint_path, state)
         self.checkpoints += 1
+        self.checkpoint_max_seconds = max(self.checkpoint_max_seconds, time.perf_counter() - began)
 
     def _resume(self) -> int:
         """Load the last checkpoint, if any; returns the index of the first tick still to run."""

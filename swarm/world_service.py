@@ -18,6 +18,7 @@ import json
 import logging
 import threading
 import time
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from swarm import wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
-from swarm.world_files import DONE, MEMBERSHIP, WorldFiles
+from swarm.world_files import DONE, MEMBERSHIP, MISSING_KEPT, WorldFiles
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
@@ -74,14 +75,17 @@ class WorldNode(WorldFiles):
                          "ticks_held": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
-        self.tick_wait: list[float] = []
-        self.lateness: list[float] = []
-        self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), for diagnosis
+        # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
+        # a day's real-time run at 20 Hz made 55 MB)
+        self.tick_wait = array("d")
+        self.lateness = array("d")
+        self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), the first MISSING_KEPT, for diagnosis
         self.stopping = asyncio.Event()
         self._run_reply = wire.encode_run(wire.RunInfo(cfg.run_id, json.dumps(cfg.config)))  # the same every time
         self.resumes = 0  # how many times this run's world was restarted from a checkpoint
         self._leaves: dict[int, int] = {}  # leave events per robot, which the membership check must not undo
         self.checkpoints = 0
+        self.checkpoint_max_seconds = 0.0  # the longest one: it holds up the tick it follows
         self._last_checkpoint = -float("inf")
         self.genomes = genomes  # for the recorder's shape only: the world never sees a genome
         self.empty_robots = RobotsView(genome=np.zeros((0, genomes.layout.size)), utility=np.zeros(0),
@@ -333,9 +337,13 @@ class WorldNode(WorldFiles):
                     with self._acts:
                         self._waiting_tick = -1
                         self.counters["acts_missing"] += len(self.pending)
-                        self.missing_ticks.append((self.world.tick, len(self.pending)))
+                        self._note_missing(self.world.tick, len(self.pending))
             self.tick_wait.append(time.perf_counter() - began)
             self._advance(index, checkpoint)
+
+    def _note_missing(self, tick: int, missed: int) -> None:
+        if len(self.missing_ticks) < MISSING_KEPT:
+            self.missing_ticks.append((tick, missed))
 
     async def _wait_for_any_robot(self) -> None:
         log.warning("tick %d: no robot is here; the world holds its clock until one comes (SIGTERM or Ctrl-C "
@@ -362,7 +370,7 @@ class WorldNode(WorldFiles):
                 missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
             if missed:
                 self.counters["acts_missing"] += missed
-                self.missing_ticks.append((tick, missed))
+                self._note_missing(tick, missed)
             self._advance(index, checkpoint)
 
     def _publish_observation(self) -> None:
@@ -389,9 +397,10 @@ class WorldNode(WorldFiles):
                                  "world_counters": dict(self.counters), "world_received": dict(self.received_by_kind),
                                  "world_rejected": dict(self.rejects), "ticks_run": ticks,
                                  "steps_per_second": ticks / elapsed if elapsed > 0 else None,
-                                 "missing_ticks": self.missing_ticks[:100], "world_resumes": self.resumes,
+                                 "missing_ticks": self.missing_ticks[:MISSING_KEPT], "world_resumes": self.resumes,
                                  "final_tick": self.world.tick,
-                                 "world_checkpoints": self.checkpoints}
+                                 "world_checkpoints": self.checkpoints,
+                                 "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3}
         if self.tick_wait:
             waits = np.array(self.tick_wait)
             extra.update(tick_wait_p50_ms=float(np.percentile(waits, 50) * 1e3),

@@ -158,6 +158,32 @@ def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, pol
     assert lineage(a) == lineage(b)
 
 
+def test_a_save_keeps_its_lineage_as_bytes_and_a_save_of_the_version_before_still_loads():
+    """The lineage grows with the run: saved as UTF-8 bytes, not in the JSON string of "meta" (a
+    numpy string of 4 bytes a character), and an earlier version's save, with it in "meta", loads."""
+    import json
+
+    sc = load_scenario("clean")
+    a = Brains([4], BrainParams(max_age=60), Body.of(sc), seed=3)
+    rng = np.random.default_rng(5)
+    for t in range(600):
+        a.advance(tick=t, x=rng.uniform(1, 40, 1), y=rng.uniform(1, 30, 1), heading=rng.uniform(-3, 3, 1),
+                  quadrants=rng.integers(0, 3, (1, 4)), dirt_here=rng.uniform(0, 90, 1), collision=rng.random(1) < 0.2,
+                  zone=np.zeros(1, dtype=np.int64), reward=rng.uniform(0, 5, 1))
+    assert len(a.births) >= 5
+    state = a.state()
+    births = [[b.tick, b.robot, b.generation, *b.parents] for b in a.births]
+    assert state["births"].dtype == np.uint8 and state["births"].nbytes == len(json.dumps(births))
+    assert "births" not in json.loads(str(state["meta"]))
+
+    before = {k: v for k, v in state.items() if k != "births"}
+    before["meta"] = np.array(json.dumps({**json.loads(str(state["meta"])), "births": births}))
+    for saved in (state, before):
+        b = Brains([4], BrainParams(max_age=60), Body.of(sc), seed=99)
+        b.load_state(saved)
+        assert b.births == a.births
+
+
 def test_loading_another_robots_state_is_refused():
     sc = load_scenario("clean")
     a = Brains([1], BrainParams(), Body.of(sc), seed=1)

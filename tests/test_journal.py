@@ -1,0 +1,139 @@
+"""swarm.journal and the world checkpoint's use of it: a checkpoint holds the journal's length, not
+the whole trace and rows, so its size does not grow with the run, and a resume cuts off records no
+checkpoint counts."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarm.genome import GenomeLayout, Genomes
+from swarm.journal import WORLD_JOURNAL, Journal
+from swarm.persist import StateError
+from swarm.recorder import Recorder, RobotsView
+from worldsim.scenario import Scenario
+from worldsim.world import World
+
+NO_ROBOTS = RobotsView(genome=np.zeros((0, GenomeLayout().size)), utility=np.zeros(0), energy=np.zeros(0),
+                       tool=np.zeros(0, dtype=np.int64), deaths=0, embryo_updates=0)
+
+
+def test_records_come_back_in_order_and_what_no_checkpoint_counts_is_cut_off(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "j.bin")
+    journal.append(b"one")
+    mark = journal.append(b"two")
+    journal.append(b"three, for a checkpoint that was never written")
+    journal.close()
+
+    again = Journal(tmp_path / "j.bin")
+    assert again.read(mark) == [b"one", b"two"]
+    again.append(b"four")  # goes where "three" was
+    assert Journal(tmp_path / "j.bin").read(again.length) == [b"one", b"two", b"four"]
+    assert (tmp_path / "j.bin").stat().st_size == again.length
+
+
+def test_a_short_or_damaged_journal_is_refused(tmp_path: Path) -> None:
+    journal = Journal(tmp_path / "j.bin")
+    mark = journal.append(b"a record")
+    journal.close()
+    with pytest.raises(StateError, match="its checkpoint counts"):
+        Journal(tmp_path / "j.bin").read(mark + 1)
+    with pytest.raises(StateError, match="inside a record's header"):
+        Journal(tmp_path / "j.bin").read(3)
+    raw = bytearray((tmp_path / "j.bin").read_bytes())
+    raw[-1] ^= 0xFF
+    (tmp_path / "j.bin").write_bytes(bytes(raw))
+    with pytest.raises(StateError, match="damaged record at byte 0"):
+        Journal(tmp_path / "j.bin").read(mark)
+    with pytest.raises(StateError, match="missing"):
+        Journal(tmp_path / "none.bin").read(mark)
+
+
+def record(rec: Recorder, world: World, ticks: int) -> None:
+    for _ in range(ticks):
+        i = world.tick
+        world.step(np.zeros(world.n), np.ones(world.n, dtype=np.int64))
+        rec.record_tick(i)
+        if rec.wants_interval(i):
+            rec.record_interval(i, NO_ROBOTS)
+
+
+def same_rows(a: list[dict], b: list[dict]) -> bool:
+    """Equal, NaN for NaN (a row of a run with no robot reporting is mostly NaN)."""
+    return json.dumps(a) == json.dumps(b)
+
+
+def state_bytes(state: dict[str, np.ndarray]) -> int:
+    return sum(np.asarray(v).nbytes for v in state.values())
+
+
+def test_a_checkpoint_does_not_grow_with_the_run_and_restores_the_same_trace_and_rows(clean: Scenario,
+                                                                                     tmp_path: Path) -> None:
+    scenario, genomes = clean.with_overrides(robots=2), Genomes(GenomeLayout())
+    world = World(scenario, 1)
+    rec = Recorder(tmp_path, world, 5000, 10, {}, genomes)
+    rec.begin(NO_ROBOTS)
+    record(rec, world, 200)
+    early = state_bytes(rec.state())
+    record(rec, world, 2000)
+    state = rec.state()
+    assert state_bytes(state) == early  # the old checkpoint held 2200 ticks of trace and 220 rows more
+
+    again = World(scenario, 1)
+    again.load_state(world.state())
+    restored = Recorder(tmp_path, again, 5000, 10, {}, genomes)
+    restored.restore(state)
+    assert np.array_equal(restored.trace, rec.trace) and same_rows(restored.rows, rec.rows) and len(rec.rows) == 220
+
+    # carry on from there: the next checkpoint appends only what is new, and reads back whole
+    record(restored, again, 100)
+    later = restored.state()
+    third = Recorder(tmp_path, World(scenario, 1), 5000, 10, {}, genomes)
+    third.restore(later)
+    assert np.array_equal(third.trace[:2300], restored.trace[:2300]) and same_rows(third.rows, restored.rows)
+
+
+def test_a_resume_after_a_checkpoint_that_was_never_written_takes_the_one_before(clean: Scenario,
+                                                                                tmp_path: Path) -> None:
+    """Journal appended, then the world died before its checkpoint file was replaced."""
+    scenario, genomes = clean.with_overrides(robots=2), Genomes(GenomeLayout())
+    world = World(scenario, 1)
+    rec = Recorder(tmp_path, world, 1000, 10, {}, genomes)
+    record(rec, world, 300)
+    on_disk = rec.state()
+    record(rec, world, 300)
+    rec.state()  # its checkpoint file never written
+    restored = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    restored.restore(on_disk)
+    assert np.array_equal(restored.trace[:300], rec.trace[:300]) and not restored.trace[300:].any()
+    assert len(restored.rows) == 30
+    assert (tmp_path / WORLD_JOURNAL).stat().st_size > int(on_disk["rec.journal"][0])  # cut at the next append
+
+
+def test_a_checkpoint_of_the_version_before_the_journal_still_resumes(clean: Scenario, tmp_path: Path) -> None:
+    scenario, genomes = clean.with_overrides(robots=2), Genomes(GenomeLayout())
+    world = World(scenario, 1)
+    memory_only = Recorder(None, world, 1000, 10, {}, genomes)  # writes the old, whole form
+    record(memory_only, world, 250)
+    state = memory_only.state()
+    assert "rec.trace" in state and "rec.journal" not in state
+    restored = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    restored.restore(state)
+    assert np.array_equal(restored.trace, memory_only.trace) and same_rows(restored.rows, memory_only.rows)
+
+
+def test_resume_refuses_a_checkpoint_whose_journal_is_short_before_it_starts(clean: Scenario,
+                                                                            tmp_path: Path) -> None:
+    from swarm.persist import save_npz_atomic
+    from swarm.world_files import CHECKPOINT, Unresumable, check_checkpoint
+
+    world = World(clean.with_overrides(robots=2), 1)
+    rec = Recorder(tmp_path, world, 1000, 10, {}, Genomes(GenomeLayout()))
+    record(rec, world, 100)
+    save_npz_atomic(tmp_path / CHECKPOINT, {**rec.state(), "node.meta": np.array("{}")})
+    check_checkpoint(tmp_path)  # whole: nothing to say
+    journal = tmp_path / WORLD_JOURNAL
+    journal.write_bytes(journal.read_bytes()[:-1])
+    with pytest.raises(Unresumable, match=r"world_checkpoint.npz is damaged \(.*world_journal.bin holds \d+ bytes"):
+        check_checkpoint(tmp_path)
