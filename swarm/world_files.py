@@ -51,11 +51,21 @@ def check_checkpoint(out: Path) -> None:
 
 
 class WorldFiles:
-    """The WorldNode's checkpoints (a mixin: it reads the node's config, world, recorder and counters)."""
+    """The WorldNode's checkpoints and membership log (a mixin: it reads the node's config, world, recorder
+    and counters)."""
 
     @property
     def checkpoint_path(self) -> Path | None:
         return self.cfg.out / CHECKPOINT if self.cfg.out is not None else None
+
+    def _log_membership(self, i: int, joined: bool) -> None:
+        """One line per join or leave in out/membership.jsonl (appended, so it outlives a world restart)."""
+        if self.cfg.out is None:
+            return
+        line = json.dumps({"t": time.time(), "tick": self.world.tick, "robot": self.ids[i], "joined": joined})
+        self.cfg.out.mkdir(parents=True, exist_ok=True)  # robots may join before the recorder makes it
+        with open(self.cfg.out / MEMBERSHIP, "a") as fh:
+            fh.write(line + "\n")
 
     def _checkpoint(self) -> None:
         began = time.perf_counter()

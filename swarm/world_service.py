@@ -29,7 +29,7 @@ from swarm import wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
-from swarm.world_files import DONE, MEMBERSHIP, MISSING_KEPT, WorldFiles
+from swarm.world_files import DONE, MISSING_KEPT, WorldFiles
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
@@ -129,15 +129,6 @@ class WorldNode(WorldFiles):
                 self.world.set_active(i, False)
                 self._settle(i)
                 self._log_membership(i, False)
-
-    def _log_membership(self, i: int, joined: bool) -> None:
-        """One line per join or leave in out/membership.jsonl (appended, so it outlives a world restart)."""
-        if self.cfg.out is None:
-            return
-        line = json.dumps({"t": time.time(), "tick": self.world.tick, "robot": self.ids[i], "joined": joined})
-        self.cfg.out.mkdir(parents=True, exist_ok=True)  # robots may join before the recorder makes it
-        with open(self.cfg.out / MEMBERSHIP, "a") as fh:
-            fh.write(line + "\n")
 
     def _on_act(self, key: str, payload: bytes) -> None:
         self.received_by_kind["act"] += 1
@@ -401,15 +392,9 @@ class WorldNode(WorldFiles):
                                  "final_tick": self.world.tick,
                                  "world_checkpoints": self.checkpoints,
                                  "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3}
-        if self.tick_wait:
-            waits = np.array(self.tick_wait)
-            extra.update(tick_wait_p50_ms=float(np.percentile(waits, 50) * 1e3),
-                         tick_wait_p99_ms=float(np.percentile(waits, 99) * 1e3),
-                         tick_wait_max_ms=float(waits.max() * 1e3))
+        extra.update(_milliseconds("tick_wait", self.tick_wait))
         if self.lateness:
-            late = np.array(self.lateness)
-            extra.update(tick_hz=self.cfg.tick_hz, lateness_p50_ms=float(np.percentile(late, 50) * 1e3),
-                         lateness_p99_ms=float(np.percentile(late, 99) * 1e3), lateness_max_ms=float(late.max() * 1e3),
+            extra.update(_milliseconds("lateness", self.lateness), tick_hz=self.cfg.tick_hz,
                          # acts_missing counts from the run's start (a resumed world carries it on): so does the tick
                          missing_fraction=self.counters["acts_missing"] / max(1, self.world.tick * self.n))
         summary = self.recorder.finish(self.empty_robots, extra)
@@ -417,3 +402,11 @@ class WorldNode(WorldFiles):
             write_json_atomic(self.cfg.out / DONE, {"run": self.cfg.run_id, "final_tick": self.world.tick})
         return summary
 
+
+def _milliseconds(name: str, seconds: array) -> dict[str, float]:
+    """p50, p99 and max of a per-tick timing, in ms (none when no tick ran)."""
+    if not seconds:
+        return {}
+    values = np.frombuffer(seconds, dtype=np.float64) * 1e3
+    return {f"{name}_p50_ms": float(np.percentile(values, 50)), f"{name}_p99_ms": float(np.percentile(values, 99)),
+            f"{name}_max_ms": float(values.max())}
