@@ -120,3 +120,17 @@ def test_the_save_cost_bench_prints_both_ways(tmp_path):
     assert [row["way"] for row in rows] == ["StateSlots (the robot's)", "npz, rename, fsyncs"]
     assert all(row["cpu_us"] > 0 and row["wall_us"] > 0 for row in rows) and len(r.stdout.splitlines()) == 3
     assert list(tmp_path.iterdir()) == [tmp_path / "save.json"]  # its files went with their temporary folder
+
+
+def test_the_checkpoint_cost_bench_shows_a_journaled_checkpoint_does_not_grow_with_the_run(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "checkpoint_cost.py"), "--ticks", "1000,50000",
+                        "--checkpoints", "3", "--dir", str(tmp_path), "--json", str(tmp_path / "ck.json")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    rows = {(row["ticks"], row["way"]): row for row in json.loads((tmp_path / "ck.json").read_text())}
+    assert rows[(50000, "journaled")]["bytes"] == rows[(1000, "journaled")]["bytes"]  # the same 100 ticks each
+    assert rows[(50000, "whole")]["bytes"] > rows[(1000, "whole")]["bytes"] + 50000 * 8 * 0.9  # the trace, rewritten
+    assert len(r.stdout.splitlines()) == 5 and list(tmp_path.iterdir()) == [tmp_path / "ck.json"]
+    bad = subprocess.run([sys.executable, str(ROOT / "bench" / "checkpoint_cost.py"), "--ticks", "10,x"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--ticks must be" in bad.stderr and "Traceback" not in bad.stderr
