@@ -45,7 +45,7 @@ def cost(ticks: int, checkpoints: int, folder: Path, journaled: bool) -> dict[st
     row = recorder.record_interval(0, robots)
     recorder.rows = [{**row, "tick": t} for t in range(EVERY, ticks + 1, EVERY)]
     world.tick = ticks
-    recorder.state()  # the journal takes up the made-up past at once (a real run appended it as it went)
+    recorder.checkpoint_state()  # the journal takes up the made-up past at once (a real run appended it as it went)
     journal = folder / "world_journal.bin"
     wall = cpu = written = 0.0
     for _ in range(checkpoints):
@@ -53,7 +53,7 @@ def cost(ticks: int, checkpoints: int, folder: Path, journaled: bool) -> dict[st
         recorder.rows.append({**row, "tick": world.tick})
         before = journal.stat().st_size if journal.exists() else 0
         w, c = time.perf_counter(), time.process_time()
-        save_npz_atomic(folder / CHECKPOINT, {**world.state(), **recorder.state()})
+        save_npz_atomic(folder / CHECKPOINT, {**world.state(), **recorder.checkpoint_state()})
         wall, cpu = wall + time.perf_counter() - w, cpu + time.process_time() - c
         after = journal.stat().st_size if journal.exists() else 0
         written += (folder / CHECKPOINT).stat().st_size + after - before

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
+from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import BRAIN_FILES, CHECKPOINT_FILES, ROBOT_LOCK
@@ -222,13 +223,13 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
         _check_resumable(run_config, spec)
         if part.runs_world:
             try:
-                check_checkpoint(out)
+                check_checkpoint(out, spec.run_id)
             except Unresumable as exc:  # the world's own status for it, as `swarm world --resume` exits with
                 raise LaunchError(str(exc), status=UNRESUMABLE) from None
     else:
         if part.runs_world:
             clear_results(out)
-            for stale in (CHECKPOINT, MEMBERSHIP, DONE):
+            for stale in (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
             for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, "brain.npz", "status.jsonl", "robot.json"):  # .npz: older

@@ -97,7 +97,7 @@ def world_main(args: argparse.Namespace) -> int:
     with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
         try:
             if args.resume:
-                check_checkpoint(out)
+                check_checkpoint(out, spec.run_id)
             summary = asyncio.run(_serve(factory, args))
         except Unresumable as exc:  # its own status: a supervisor or unit must not restart it in a loop
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)

@@ -12,12 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from swarm.genome import Genomes
-from swarm.journal import WORLD_JOURNAL, Journal
-from swarm.persist import StateError, write_atomic
+from swarm.journal import MARK_KEYS, WORLD_JOURNAL, Journal, append_world_record, read_world_records
+from swarm.persist import write_atomic
 from swarm.species import species_labels, species_sizes
 from swarm.stats import (
     METRIC_COLUMNS,
@@ -168,10 +167,11 @@ class Recorder:
     def begin(self, robots: RobotsView) -> None:
         self.start_snapshot = self.snapshot(robots)
 
-    def state(self) -> dict[str, np.ndarray]:
-        """What a restarted world needs to carry on recording (for a world checkpoint). With an output
-        folder, the trace and rows recorded since the last call go into the journal, and the state
-        holds only the journal's length: a checkpoint costs the same however long the run has been."""
+    def checkpoint_state(self) -> dict[str, np.ndarray]:
+        """What a restarted world needs to carry on recording, for a world checkpoint. With an output
+        folder, the trace ticks and rows recorded since the last call are first appended to the journal
+        (durably), and the state holds only the journal's counts: a checkpoint costs the same however
+        long the run has been."""
         meta: dict[str, Any] = {"last": [self._last_deaths, self._last_updates]}
         out: dict[str, np.ndarray] = {}
         tick = int(self.world.tick)
@@ -179,11 +179,11 @@ class Recorder:
             out["rec.trace"] = self.trace[:tick].copy()  # the ticks recorded so far
             meta["rows"] = self.rows
         else:
-            body = msgpack.packb({"trace": self.trace[self._journaled_ticks : tick].tobytes(),
-                                  "rows": self.rows[self._journaled_rows :]}, default=_json_default, use_bin_type=True)
-            length = self._journal.append(body)
+            length = append_world_record(self._journal, self.trace[self._journaled_ticks : tick],
+                                         self.rows[self._journaled_rows :], _json_default)
             self._journaled_ticks, self._journaled_rows = tick, len(self.rows)
-            out["rec.journal"] = np.array([length, tick, len(self.rows)], dtype=np.int64)
+            out.update(zip(MARK_KEYS, (np.array(n, dtype=np.int64) for n in (length, tick, len(self.rows))),
+                           strict=True))
         out["rec.meta"] = np.array(json.dumps(meta, default=_json_default))
         for k, v in (self.start_snapshot or {}).items():
             out[f"rec.start.{k}"] = np.asarray(v)
@@ -193,38 +193,24 @@ class Recorder:
         """Carry on from a checkpoint: the trace and rows so far, metrics.csv rewritten up to there."""
         meta = json.loads(str(state["rec.meta"]))
         last_deaths, last_updates = meta["last"]
-        if "rec.journal" in state:
-            done, rows = self._read_journal(state["rec.journal"])
-        else:  # a checkpoint of a version before the journal, or of a world with no output folder
+        journaled = MARK_KEYS[0] in state
+        if journaled:
+            if self._journal is None:
+                raise ValueError("a checkpoint whose trace is in a journal, for a world with no output folder")
+            done, rows = read_world_records(self._journal, state)
+        else:  # a checkpoint of the version before the journal, or of a world with no output folder
             done, rows = np.asarray(state["rec.trace"]), list(meta["rows"])
         if done.size > self.trace.size:  # all of it read before any is kept
             raise ValueError(f"a checkpoint of {done.size} ticks for a run of {self.trace.size}")
         self.trace[: done.size] = done
         self.rows, self._last_deaths, self._last_updates = rows, last_deaths, last_updates
-        self._journaled_ticks, self._journaled_rows = done.size, len(rows)
+        # what the journal holds: none of an older checkpoint's, so the next append writes it all once
+        self._journaled_ticks, self._journaled_rows = (done.size, len(rows)) if journaled else (0, 0)
         self.start_snapshot = {k.removeprefix("rec.start."): v for k, v in state.items() if k.startswith("rec.start.")}
         if self._csv is not None:
             for row in self.rows:
                 self._csv.writerow(format_row(row))
             self._csv_file.flush()
-
-    def _read_journal(self, mark: np.ndarray) -> tuple[np.ndarray, list[dict[str, Any]]]:
-        length, ticks, count = (int(x) for x in np.asarray(mark))
-        if self._journal is None:
-            raise ValueError("a checkpoint whose trace is in a journal, for a world with no output folder")
-        parts, rows = [], []
-        for body in self._journal.read(length):
-            try:
-                record = msgpack.unpackb(body, raw=False)
-                parts.append(np.frombuffer(record["trace"], dtype=np.float64))
-                rows += record["rows"]
-            except Exception as exc:  # noqa: BLE001 - a record that passed its CRC but does not decode
-                raise StateError(f"{self._journal.path} has a record that does not decode: {exc!r}") from None
-        done = np.concatenate(parts) if parts else np.zeros(0)
-        if done.size != ticks or len(rows) != count:
-            raise StateError(f"{self._journal.path} holds {done.size} ticks and {len(rows)} rows, its checkpoint "
-                             f"{ticks} and {count}")
-        return done, rows
 
     def record_tick(self, index: int) -> None:
         """Call after the world stepped to tick index + 1."""

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from swarm.journal import WORLD_JOURNAL
-from swarm.persist import StateError, load_npz, save_npz_atomic
+from swarm.journal import MARK_KEYS, WORLD_JOURNAL, Journal, JournalDamaged, read_world_records
+from swarm.persist import StateError, fsync_folder, load_npz, save_npz_atomic
 
 log = logging.getLogger("swarm.world")
 CHECKPOINT = "world_checkpoint.npz"
@@ -19,34 +19,38 @@ MEMBERSHIP = "membership.jsonl"  # every join and leave, appended (it outlives a
 WORLD_LOCK = ".world.lock"  # held by the one process writing a run's results here: a world, or swarm sim
 WORLD_WRITER = "swarm sim or world"  # how a second writer's refusal names that process
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
-
-
 MISSING_KEPT = 100  # ticks with missing acts a world keeps, with their counts, for the summary and checkpoint
 UNRESUMABLE = 5  # exit status of a world whose checkpoint cannot be read: no restart can help (supervisor, unit)
 
 
+START_OVER = "start the run over (swarm run without --resume, or an empty --out)"
+
+
 class Unresumable(StateError):
-    """A damaged checkpoint: not a crash's doing (it is replaced atomically), so the run cannot be carried on."""
+    """A damaged checkpoint, or journal: not a crash's doing (the checkpoint is replaced atomically, after
+    the journal records it counts are on disk), so the run cannot be carried on."""
 
     def __init__(self, path: Path, why: object) -> None:
-        super().__init__(f"cannot resume: {path} is damaged ({str(why).removeprefix(f'{path} ')}); start the "
-                         "run over (swarm run without --resume, or an empty --out)")
+        if isinstance(why, JournalDamaged):  # its words start with the journal's path
+            super().__init__(f"cannot resume: {why}; {START_OVER}")
+        else:
+            super().__init__(f"cannot resume: {path} is damaged ({str(why).removeprefix(f'{path} ')}); {START_OVER}")
 
 
-def check_checkpoint(out: Path) -> None:
-    """Unresumable when `out` holds a checkpoint that cannot be read: said before a session opens, the
-    robots are waited for, or the recorder clears the results the run has."""
+def check_checkpoint(out: Path, run_id: str | None = None) -> None:
+    """Unresumable when `out` holds a checkpoint of this run (`run_id`; None: of any run) that cannot
+    be read, with the journal records it counts: said before a session opens, the robots are waited
+    for, or the recorder clears the results the run has. Reads all the resume will read."""
     path = out / CHECKPOINT
     if path.exists():
         try:
             state = load_npz(path)
-            json.loads(str(state["node.meta"]))
-            if "rec.journal" in state:  # the trace and rows it counts must all be there
-                journal, length = out / WORLD_JOURNAL, int(state["rec.journal"][0])
-                size = journal.stat().st_size if journal.exists() else None
-                if size is None or size < length:
-                    raise StateError(f"{journal} holds {size or 0} bytes, the checkpoint counts {length}")
-        except (StateError, KeyError, ValueError, TypeError, IndexError) as exc:
+            node = json.loads(str(state["node.meta"]))
+            if run_id is not None and node.get("run", run_id) != run_id:
+                return  # another run's: not resumed, so not in the way
+            if MARK_KEYS[0] in state:
+                read_world_records(Journal(out / WORLD_JOURNAL), state)
+        except (StateError, KeyError, ValueError, TypeError, AttributeError) as exc:
             raise Unresumable(path, exc) from None
 
 
@@ -71,8 +75,8 @@ class WorldFiles:
         began = time.perf_counter()
         node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
                 "missing_ticks": self.missing_ticks[:MISSING_KEPT], "resumes": self.resumes, "run": self.cfg.run_id}
-        state = {**self.world.state(), **self.recorder.state(), "node.turn": self.turn, "node.tool": self.tool,
-                 "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
+        state = {**self.world.state(), **self.recorder.checkpoint_state(), "node.turn": self.turn,
+                 "node.tool": self.tool, "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
         save_npz_atomic(self.checkpoint_path, state)
         self.checkpoints += 1
         self.checkpoint_max_seconds = max(self.checkpoint_max_seconds, time.perf_counter() - began)
@@ -81,7 +85,7 @@ class WorldFiles:
         """Load the last checkpoint, if any; returns the index of the first tick still to run."""
         path = self.checkpoint_path
         if path is None or not path.exists():
-            return 0
+            return self._start_over()
         fresh = self.world.state()  # all or nothing: a resume that fails leaves the world at tick 0
         try:
             state = load_npz(path)
@@ -89,7 +93,7 @@ class WorldFiles:
             if node.get("run", self.cfg.run_id) != self.cfg.run_id:
                 log.warning("%s is the checkpoint of another run (run id %s, this one %s: another seed, steps, "
                             "scenario or brain): starting over", path, node["run"], self.cfg.run_id)
-                return 0
+                return self._start_over()
             self.world.load_state(state)
             self.recorder.restore(state)
         except (StateError, KeyError, ValueError, TypeError) as exc:
@@ -106,6 +110,18 @@ class WorldFiles:
         self._sync_active()
         log.info("resumed from %s at tick %d", path, self.world.tick)
         return self.world.tick
+
+    def _start_over(self) -> int:
+        """A run that does not carry on from the checkpoint here drops it, and then its journal, before it
+        writes its own: a crash in between must not leave a checkpoint that counts records no longer
+        there. Returns the first tick to run, 0."""
+        out = self.cfg.out
+        if out is not None:
+            if (out / CHECKPOINT).exists():
+                (out / CHECKPOINT).unlink()
+                fsync_folder(out)
+            (out / WORLD_JOURNAL).unlink(missing_ok=True)
+        return 0
 
     def _done_already(self) -> bool:
         """With --resume, whether this run (its run id) already reached its last tick here: a unit restarted

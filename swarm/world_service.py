@@ -201,7 +201,7 @@ class WorldNode(WorldFiles):
                                      self.genomes)
             self.recorder.begin(self.empty_robots)
             with self._acts:
-                first = self._resume() if self.cfg.resume else 0
+                first = self._resume() if self.cfg.resume else self._start_over()
             t.put(k.control, wire.encode_control(wire.Control("start", self.world.tick)))
             started = time.perf_counter()
             if self.cfg.tick_hz:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from swarm.genome import GenomeLayout, Genomes
-from swarm.journal import WORLD_JOURNAL, Journal
+from swarm.journal import MARK_KEYS, WORLD_JOURNAL, Journal
 from swarm.persist import StateError
 from swarm.recorder import Recorder, RobotsView
 from worldsim.scenario import Scenario
@@ -75,9 +75,9 @@ def test_a_checkpoint_does_not_grow_with_the_run_and_restores_the_same_trace_and
     rec = Recorder(tmp_path, world, 5000, 10, {}, genomes)
     rec.begin(NO_ROBOTS)
     record(rec, world, 200)
-    early = state_bytes(rec.state())
+    early = state_bytes(rec.checkpoint_state())
     record(rec, world, 2000)
-    state = rec.state()
+    state = rec.checkpoint_state()
     assert state_bytes(state) == early  # the old checkpoint held 2200 ticks of trace and 220 rows more
 
     again = World(scenario, 1)
@@ -88,7 +88,7 @@ def test_a_checkpoint_does_not_grow_with_the_run_and_restores_the_same_trace_and
 
     # carry on from there: the next checkpoint appends only what is new, and reads back whole
     record(restored, again, 100)
-    later = restored.state()
+    later = restored.checkpoint_state()
     third = Recorder(tmp_path, World(scenario, 1), 5000, 10, {}, genomes)
     third.restore(later)
     assert np.array_equal(third.trace[:2300], restored.trace[:2300]) and same_rows(third.rows, restored.rows)
@@ -96,44 +96,108 @@ def test_a_checkpoint_does_not_grow_with_the_run_and_restores_the_same_trace_and
 
 def test_a_resume_after_a_checkpoint_that_was_never_written_takes_the_one_before(clean: Scenario,
                                                                                 tmp_path: Path) -> None:
-    """Journal appended, then the world died before its checkpoint file was replaced."""
+    """Journal appended, then the world died before its checkpoint file was replaced: the resumed world
+    carries on from the checkpoint on disk, and its next append goes over the orphaned record."""
     scenario, genomes = clean.with_overrides(robots=2), Genomes(GenomeLayout())
     world = World(scenario, 1)
     rec = Recorder(tmp_path, world, 1000, 10, {}, genomes)
     record(rec, world, 300)
-    on_disk = rec.state()
+    on_disk = rec.checkpoint_state()
     record(rec, world, 300)
-    rec.state()  # its checkpoint file never written
-    restored = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    rec.checkpoint_state()  # its checkpoint file never written
+    mark = int(on_disk[MARK_KEYS[0]])
+    assert (tmp_path / WORLD_JOURNAL).stat().st_size > mark
+
+    again = World(scenario, 1)
+    again.load_state(world_at(scenario, 300))
+    restored = Recorder(tmp_path, again, 1000, 10, {}, genomes)
     restored.restore(on_disk)
     assert np.array_equal(restored.trace[:300], rec.trace[:300]) and not restored.trace[300:].any()
     assert len(restored.rows) == 30
-    assert (tmp_path / WORLD_JOURNAL).stat().st_size > int(on_disk["rec.journal"][0])  # cut at the next append
+    record(restored, again, 100)
+    later = restored.checkpoint_state()
+    assert (tmp_path / WORLD_JOURNAL).stat().st_size == int(later[MARK_KEYS[0]])  # the orphan is gone
+    third = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    third.restore(later)
+    assert np.array_equal(third.trace[:400], rec.trace[:400]) and len(third.rows) == 40  # a world is deterministic
 
 
-def test_a_checkpoint_of_the_version_before_the_journal_still_resumes(clean: Scenario, tmp_path: Path) -> None:
+def world_at(scenario: Scenario, ticks: int) -> dict[str, np.ndarray]:
+    world = World(scenario, 1)
+    for _ in range(ticks):
+        world.step(np.zeros(world.n), np.ones(world.n, dtype=np.int64))
+    return world.state()
+
+
+def test_a_checkpoint_of_the_version_before_the_journal_resumes_and_so_do_the_ones_after(clean: Scenario,
+                                                                                       tmp_path: Path) -> None:
+    """The first checkpoint after such a resume journals the whole run so far, not only what came since."""
     scenario, genomes = clean.with_overrides(robots=2), Genomes(GenomeLayout())
     world = World(scenario, 1)
     memory_only = Recorder(None, world, 1000, 10, {}, genomes)  # writes the old, whole form
     record(memory_only, world, 250)
-    state = memory_only.state()
-    assert "rec.trace" in state and "rec.journal" not in state
-    restored = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    state = memory_only.checkpoint_state()
+    assert "rec.trace" in state and MARK_KEYS[0] not in state
+    again = World(scenario, 1)
+    again.load_state(world.state())
+    restored = Recorder(tmp_path, again, 1000, 10, {}, genomes)
     restored.restore(state)
     assert np.array_equal(restored.trace, memory_only.trace) and same_rows(restored.rows, memory_only.rows)
 
+    record(restored, again, 100)
+    record(memory_only, world, 100)
+    third = Recorder(tmp_path, World(scenario, 1), 1000, 10, {}, genomes)
+    third.restore(restored.checkpoint_state())
+    assert np.array_equal(third.trace, memory_only.trace) and same_rows(third.rows, memory_only.rows)
 
-def test_resume_refuses_a_checkpoint_whose_journal_is_short_before_it_starts(clean: Scenario,
-                                                                            tmp_path: Path) -> None:
+
+def checkpointed_folder(clean: Scenario, folder: Path, run: str) -> None:
     from swarm.persist import save_npz_atomic
-    from swarm.world_files import CHECKPOINT, Unresumable, check_checkpoint
+    from swarm.world_files import CHECKPOINT
 
     world = World(clean.with_overrides(robots=2), 1)
-    rec = Recorder(tmp_path, world, 1000, 10, {}, Genomes(GenomeLayout()))
+    rec = Recorder(folder, world, 1000, 10, {}, Genomes(GenomeLayout()))
     record(rec, world, 100)
-    save_npz_atomic(tmp_path / CHECKPOINT, {**rec.state(), "node.meta": np.array("{}")})
-    check_checkpoint(tmp_path)  # whole: nothing to say
+    save_npz_atomic(folder / CHECKPOINT, {**rec.checkpoint_state(), "node.meta": np.array(json.dumps({"run": run}))})
+
+
+@pytest.mark.parametrize("damage, said", [
+    (lambda raw: raw[:-1], r"world_journal.bin holds \d+ bytes, its checkpoint counts \d+"),
+    (lambda raw: raw[:-1] + bytes([raw[-1] ^ 0xFF]), r"world_journal.bin has a damaged record at byte 0"),
+    (lambda raw: None, r"world_journal.bin is missing \(its checkpoint counts \d+ bytes of it\)"),
+])
+def test_resume_refuses_a_checkpoint_whose_journal_is_short_damaged_or_gone_before_it_starts(
+        clean: Scenario, tmp_path: Path, damage, said: str) -> None:
+    """Said by check_checkpoint, which swarm run --resume and swarm world --resume call before anything
+    starts or any result is cleared; in one line naming the journal."""
+    from swarm.world_files import Unresumable, check_checkpoint
+
+    checkpointed_folder(clean, tmp_path, "run-a")
+    check_checkpoint(tmp_path, "run-a")  # whole: nothing to say
     journal = tmp_path / WORLD_JOURNAL
-    journal.write_bytes(journal.read_bytes()[:-1])
-    with pytest.raises(Unresumable, match=r"world_checkpoint.npz is damaged \(.*world_journal.bin holds \d+ bytes"):
-        check_checkpoint(tmp_path)
+    damaged = damage(journal.read_bytes())
+    journal.unlink()
+    if damaged is not None:
+        journal.write_bytes(damaged)
+    with pytest.raises(Unresumable, match=rf"^cannot resume: {tmp_path}/{said}; start the run over") as caught:
+        check_checkpoint(tmp_path, "run-a")
+    assert "\n" not in str(caught.value)
+    check_checkpoint(tmp_path, "run-b")  # another run's checkpoint is not resumed: not in that run's way
+
+
+def test_a_world_that_starts_over_drops_the_checkpoint_before_its_journal(clean: Scenario, tmp_path: Path) -> None:
+    """Without --resume, or over another run's checkpoint: a crash at the new run's first checkpoint
+    must not leave the old checkpoint counting journal records that are gone."""
+    from swarm.transport import MemoryBus, MemoryTransport
+    from swarm.world_files import CHECKPOINT, check_checkpoint
+    from swarm.world_service import WorldConfig, WorldNode
+
+    for resume in (False, True):
+        checkpointed_folder(clean, tmp_path, "run-a")
+        cfg = WorldConfig(steps=1000, out=tmp_path, resume=resume, run_id="run-b")
+        node = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=2), 1), cfg,
+                         Genomes(GenomeLayout()))
+        node.recorder = Recorder(tmp_path, node.world, 1000, 10, {}, Genomes(GenomeLayout()))
+        assert (node._resume() if resume else node._start_over()) == 0
+        assert not (tmp_path / CHECKPOINT).exists() and not (tmp_path / WORLD_JOURNAL).exists()
+        check_checkpoint(tmp_path, "run-a")  # nothing left to refuse
