@@ -50,6 +50,12 @@ def _workers(pid: int) -> list[int]:
     return found
 
 
+def _sigint_as_in_a_terminal() -> None:
+    """In the sweep's child before exec: a test suite started in the background of a script inherits
+    SIGINT ignored (bash ignores it for background commands), and so would the sweep, as Unix wants."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _sweep_signalled(tmp_path: Path, send) -> tuple[int, str, list[int]]:
     """Start a sweep, signal it with `send(pid)` once a worker is at work on a seed; its exit status, its
     output and whatever of its session is still there GONE_TIMEOUT seconds later."""
@@ -57,7 +63,7 @@ def _sweep_signalled(tmp_path: Path, send) -> tuple[int, str, list[int]]:
     log = tmp_path / "sweep.log"
     with open(log, "wb") as fh:
         proc = subprocess.Popen(swarm_cmd("sweep", *SWEEP_FLAGS, "--out", str(out)), stdout=fh,
-                                stderr=subprocess.STDOUT, start_new_session=True)
+                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_sigint_as_in_a_terminal)
     try:
         wait_for(lambda: _workers(proc.pid) and any(out.glob("seed-*")), START_TIMEOUT, "a worker at work")
         assert proc.poll() is None, "the sweep finished before the signal: give it more seeds"
