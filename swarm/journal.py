@@ -117,7 +117,8 @@ def read_world_records(journal: Journal, mark: dict[str, np.ndarray]) -> tuple[n
             parts.append(np.frombuffer(record["trace"], dtype=np.float64))
             rows += record["rows"]
         except Exception as exc:  # noqa: BLE001 - a record that passed its CRC but is not of this format
-            raise JournalDamaged(f"{journal.path} has a record that does not decode (record {at + 1}: {exc})") from None
+            why = str(exc) or type(exc).__name__  # some of msgpack's errors have no text
+            raise JournalDamaged(f"{journal.path} has a record that does not decode (record {at + 1}: {why})") from None
     trace = np.concatenate(parts) if parts else np.zeros(0)
     if trace.size != ticks or len(rows) != count:
         raise JournalDamaged(f"{journal.path} holds {trace.size} ticks and {len(rows)} rows, its checkpoint counts "

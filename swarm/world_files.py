@@ -42,6 +42,8 @@ def check_checkpoint(out: Path, run_id: str | None = None) -> None:
     be read, with the journal records it counts: said before a session opens, the robots are waited
     for, or the recorder clears the results the run has. Reads all the resume will read."""
     path = out / CHECKPOINT
+    if run_id is not None and finished_already(out, run_id):
+        return  # the world will say so and stop: it reads no checkpoint (nor a journal deleted since)
     if path.exists():
         try:
             state = load_npz(path)
@@ -52,6 +54,14 @@ def check_checkpoint(out: Path, run_id: str | None = None) -> None:
                 read_world_records(Journal(out / WORLD_JOURNAL), state)
         except (StateError, KeyError, ValueError, TypeError, AttributeError) as exc:
             raise Unresumable(path, exc) from None
+
+
+def finished_already(out: Path, run_id: str) -> bool:
+    """Whether run `run_id` reached its last tick in `out` (its world_done.json)."""
+    try:
+        return json.loads((out / DONE).read_text()).get("run") == run_id
+    except (OSError, ValueError, AttributeError):
+        return False
 
 
 class WorldFiles:
@@ -96,7 +106,7 @@ class WorldFiles:
                 return self._start_over()
             self.world.load_state(state)
             self.recorder.restore(state)
-        except (StateError, KeyError, ValueError, TypeError) as exc:
+        except (StateError, KeyError, ValueError, TypeError, AttributeError) as exc:
             # not a crash's doing (the checkpoint is replaced atomically), and a world started over beside
             # robots resuming their evolved brains would be neither this run nor a new one
             self.world.load_state(fresh)

@@ -185,19 +185,70 @@ def test_resume_refuses_a_checkpoint_whose_journal_is_short_damaged_or_gone_befo
     check_checkpoint(tmp_path, "run-b")  # another run's checkpoint is not resumed: not in that run's way
 
 
-def test_a_world_that_starts_over_drops_the_checkpoint_before_its_journal(clean: Scenario, tmp_path: Path) -> None:
-    """Without --resume, or over another run's checkpoint: a crash at the new run's first checkpoint
-    must not leave the old checkpoint counting journal records that are gone."""
+def test_a_world_that_starts_over_drops_the_checkpoint_before_its_journal(clean: Scenario, tmp_path: Path,
+                                                                          monkeypatch) -> None:
+    """Without --resume, or over another run's checkpoint, or with a journal and no checkpoint: a crash at
+    the new run's first checkpoint must not leave the old checkpoint counting journal records that are gone."""
+    import swarm.world_files
     from swarm.transport import MemoryBus, MemoryTransport
-    from swarm.world_files import CHECKPOINT, check_checkpoint
+    from swarm.world_files import CHECKPOINT
     from swarm.world_service import WorldConfig, WorldNode
 
-    for resume in (False, True):
+    synced_with_journal = []  # at each folder sync: was the journal still there (it must go last)?
+    monkeypatch.setattr(swarm.world_files, "fsync_folder",
+                        lambda folder: synced_with_journal.append((folder / WORLD_JOURNAL).exists()))
+    for resume, checkpoint in ((False, True), (True, True), (True, False)):
         checkpointed_folder(clean, tmp_path, "run-a")
+        if not checkpoint:
+            (tmp_path / CHECKPOINT).unlink()
+        synced_with_journal.clear()
         cfg = WorldConfig(steps=1000, out=tmp_path, resume=resume, run_id="run-b")
         node = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=2), 1), cfg,
                          Genomes(GenomeLayout()))
         node.recorder = Recorder(tmp_path, node.world, 1000, 10, {}, Genomes(GenomeLayout()))
         assert (node._resume() if resume else node._start_over()) == 0
         assert not (tmp_path / CHECKPOINT).exists() and not (tmp_path / WORLD_JOURNAL).exists()
-        check_checkpoint(tmp_path, "run-a")  # nothing left to refuse
+        assert synced_with_journal == ([True] if checkpoint else [])
+
+
+def test_a_world_run_without_resume_drops_a_stale_checkpoint_and_journal(clean: Scenario, tmp_path: Path) -> None:
+    """The world's run itself: 60 ticks write no checkpoint of their own (one a second at most), so
+    whatever checkpoint is left afterwards would be the stale one."""
+    import asyncio
+
+    from memnodes import run_on_bus
+
+    from swarm.params import BrainParams
+    from swarm.world_files import CHECKPOINT
+
+    (tmp_path / "world").mkdir()
+    checkpointed_folder(clean, tmp_path / "world", "run-a")
+    summary, _, _ = asyncio.run(run_on_bus(clean.with_overrides(robots=2), BrainParams(), 3, 60, tmp_path))
+    assert summary["steps_run"] == 60 and summary["world_checkpoints"] == 0
+    assert not (tmp_path / "world" / CHECKPOINT).exists() and not (tmp_path / "world" / WORLD_JOURNAL).exists()
+
+
+def test_a_finished_run_whose_journal_was_deleted_is_not_called_unresumable(clean: Scenario, tmp_path: Path) -> None:
+    """The journal grows by megabytes a day: deleting it once a run is over must not turn the finished
+    run's `--resume` (a reboot under systemd) into advice to start over, which would clear its results."""
+    from swarm.world_files import DONE, Unresumable, check_checkpoint
+
+    checkpointed_folder(clean, tmp_path, "run-a")
+    (tmp_path / WORLD_JOURNAL).unlink()
+    with pytest.raises(Unresumable):
+        check_checkpoint(tmp_path, "run-a")
+    (tmp_path / DONE).write_text(json.dumps({"run": "run-a", "final_tick": 1000}))
+    check_checkpoint(tmp_path, "run-a")  # finished: the world says so and stops
+    (tmp_path / DONE).write_text(json.dumps({"run": "run-b", "final_tick": 1000}))
+    with pytest.raises(Unresumable):
+        check_checkpoint(tmp_path, "run-a")
+
+
+def test_a_record_that_does_not_decode_is_named_in_words(tmp_path: Path) -> None:
+    from swarm.journal import read_world_records
+
+    journal = Journal(tmp_path / WORLD_JOURNAL)
+    length = journal.append(b"\xc1" * 100)  # a valid checksum over a body that is not msgpack
+    mark = dict(zip(MARK_KEYS, (np.array(length), np.array(0), np.array(0)), strict=True))
+    with pytest.raises(StateError, match=r"has a record that does not decode \(record 1: \w+"):
+        read_world_records(Journal(tmp_path / WORLD_JOURNAL), mark)
