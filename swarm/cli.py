@@ -106,7 +106,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
         summary = run_swarm(spec, out, swarm=args.swarm, world_flags=flags, robot_ids=ids, only=args.only, net=net,
-                            policy=policy, progress=bar, resume=args.resume)
+                            policy=policy, progress=bar, resume=args.resume,
+                            robot_flags=["--persist-every", str(args.persist_every)])
     except LaunchError as exc:
         bar.close()
         print(f"swarm: error: {exc}", file=sys.stderr)

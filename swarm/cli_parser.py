@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import __version__
-from swarm.argtypes import non_negative_float, positive_float, positive_int, seed, swarm_name
+from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, seed, swarm_name
 from swarm.runargs import add_run_arguments
 from worldsim.scenario import list_scenarios
 
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="carry on the interrupted run in --out, started with the "
                    "same flags: the world from its checkpoint, each robot from its saved brain")
     p.add_argument("--restart-window", type=positive_float, default=60.0, help="seconds (default: 60)")
+    p.add_argument("--persist-every", type=non_negative_int, default=50,
+                   help="each robot's ticks between saves of its whole brain state (and at every birth; 0: none), "
+                   "as swarm robot's; a larger one writes less to a robot's flash storage (default: 50)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:<a free port>"])
     p = sub.add_parser("chaos", help="run a swarm under a seeded fault schedule and check nothing is lost",
                        description="swarm chaos [flags] -- [swarm run flags]: kills, pauses and restarts processes "

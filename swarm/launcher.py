@@ -179,7 +179,7 @@ def _python_cli(*args: str) -> list[str]:
 def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: list[str] | None = None,
               progress: Callable[[int, int], None] | None = None, robot_ids: list[str] | None = None,
               only: str = "all", net: Network | None = None, policy: RestartPolicy | None = None,
-              resume: bool = False) -> dict[str, Any]:
+              resume: bool = False, robot_flags: list[str] | None = None) -> dict[str, Any]:
     """Run a swarm, or one part of it; returns the merged summary (the robots' part: its own report).
     With `resume`, carry on the run this folder holds: nothing is cleared, and every process starts
     with --resume (the world from its checkpoint, each robot from its saved brain)."""
@@ -203,7 +203,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         for rid in part.ids:
             (out / "robots" / rid).mkdir(parents=True, exist_ok=True)
             locks[rid] = held.enter_context(hold_folder(out / "robots" / rid, ROBOT_LOCK, what))
-        return _run_part(spec, out, swarm, world_flags, progress, part, all_ids, net, policy, resume, locks)
+        return _run_part(spec, out, swarm, (world_flags or [], robot_flags or []), progress, part, all_ids, net, policy,
+                         resume, locks)
 
 
 def _handing_over(fd: int | None) -> dict[str, Any]:
@@ -213,7 +214,7 @@ def _handing_over(fd: int | None) -> dict[str, Any]:
     return {"env": {**os.environ, HELD_LOCK_ENV: str(fd)}, "pass_fds": (fd,)}
 
 
-def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | None,
+def _run_part(spec: RunSpec, out: Path, swarm: str, flags: tuple[list[str], list[str]],
               progress: Callable[[int, int], None] | None, part: Part, all_ids: list[str], net: Network,
               policy: RestartPolicy, resume: bool, locks: dict[str, int | None]) -> dict[str, Any]:
     only = part.only
@@ -263,11 +264,12 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str] | Non
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(), *net.identity("world"), *(world_flags or []))
+                               "--quiet", *net.world_flags(), *net.identity("world"), *flags[0])
             world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid))
+                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid),
+                               *flags[1])
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()

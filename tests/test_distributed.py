@@ -319,3 +319,14 @@ def test_a_robot_process_never_loads_numba(tmp_path):
         mapped = maps.read_text()
         assert proc.poll() is None, (tmp_path / "robot.log").read_text()
     assert "numpy" in mapped and "numba" not in mapped and "llvmlite" not in mapped
+
+
+def test_swarm_run_hands_persist_every_to_its_robots(tmp_path):
+    """--persist-every 10 over 300 ticks: 30 saves a robot at least; at the default 50 it makes 6, and
+    a few more at births, the world's checkpoints and the way out."""
+    out = tmp_path / "run"
+    r = subprocess.run(swarm_cmd("run", "--robots", "2", "--steps", "300", "--persist-every", "10", "--quiet",
+                                 "--out", str(out)), capture_output=True, text=True, timeout=SIM)
+    assert r.returncode == 0, r.stderr
+    saves = {rid: read_json(out / "robots" / rid / "robot.json")["saves"] for rid in ("r00", "r01")}
+    assert all(n >= 30 for n in saves.values()), saves
