@@ -203,8 +203,8 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         for rid in part.ids:
             (out / "robots" / rid).mkdir(parents=True, exist_ok=True)
             locks[rid] = held.enter_context(hold_folder(out / "robots" / rid, ROBOT_LOCK, what))
-        return _run_part(spec, out, swarm, (world_flags or [], robot_flags or []), progress, part, all_ids, net, policy,
-                         resume, locks)
+        return _run_part(spec, out, swarm, world_flags or [], robot_flags or [], progress, part, all_ids, net,
+                         policy, resume, locks)
 
 
 def _handing_over(fd: int | None) -> dict[str, Any]:
@@ -214,7 +214,7 @@ def _handing_over(fd: int | None) -> dict[str, Any]:
     return {"env": {**os.environ, HELD_LOCK_ENV: str(fd)}, "pass_fds": (fd,)}
 
 
-def _run_part(spec: RunSpec, out: Path, swarm: str, flags: tuple[list[str], list[str]],
+def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robot_flags: list[str],
               progress: Callable[[int, int], None] | None, part: Part, all_ids: list[str], net: Network,
               policy: RestartPolicy, resume: bool, locks: dict[str, int | None]) -> dict[str, Any]:
     only = part.only
@@ -264,12 +264,12 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, flags: tuple[list[str], list
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(), *net.identity("world"), *flags[0])
+                               "--quiet", *net.world_flags(), *net.identity("world"), *world_flags)
             world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
         for rid in part.ids:
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid),
-                               *flags[1])
+                               *robot_flags)
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()

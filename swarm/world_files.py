@@ -56,12 +56,19 @@ def check_checkpoint(out: Path, run_id: str | None = None) -> None:
             raise Unresumable(path, exc) from None
 
 
-def finished_already(out: Path, run_id: str) -> bool:
-    """Whether run `run_id` reached its last tick in `out` (its world_done.json)."""
+def _done_mark(out: Path) -> dict | None:
+    """The end mark a run that reached its last tick left in `out` (world_done.json), if readable."""
     try:
-        return json.loads((out / DONE).read_text()).get("run") == run_id
-    except (OSError, ValueError, AttributeError):
-        return False
+        info = json.loads((out / DONE).read_text())
+    except (OSError, ValueError):
+        return None
+    return info if isinstance(info, dict) else None
+
+
+def finished_already(out: Path, run_id: str) -> bool:
+    """Whether run `run_id` reached its last tick in `out`."""
+    info = _done_mark(out)
+    return info is not None and info.get("run") == run_id
 
 
 class WorldFiles:
@@ -84,7 +91,7 @@ class WorldFiles:
     def _checkpoint(self) -> None:
         began = time.perf_counter()
         node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
-                "missing_ticks": self.missing_ticks[:MISSING_KEPT], "resumes": self.resumes, "run": self.cfg.run_id}
+                "missing_ticks": self.missing_ticks, "resumes": self.resumes, "run": self.cfg.run_id}
         state = {**self.world.state(), **self.recorder.checkpoint_state(), "node.turn": self.turn,
                  "node.tool": self.tool, "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
         save_npz_atomic(self.checkpoint_path, state)
@@ -142,9 +149,8 @@ class WorldFiles:
         if not self.cfg.resume:
             done.unlink(missing_ok=True)
             return False
-        try:
-            info = json.loads(done.read_text())
-        except (OSError, ValueError):
+        info = _done_mark(self.cfg.out)
+        if info is None:
             return False
         if info.get("run") != self.cfg.run_id:
             done.unlink(missing_ok=True)  # another run's end: a watch must not take this run for finished

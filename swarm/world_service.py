@@ -388,7 +388,7 @@ class WorldNode(WorldFiles):
                                  "world_counters": dict(self.counters), "world_received": dict(self.received_by_kind),
                                  "world_rejected": dict(self.rejects), "ticks_run": ticks,
                                  "steps_per_second": ticks / elapsed if elapsed > 0 else None,
-                                 "missing_ticks": self.missing_ticks[:MISSING_KEPT], "world_resumes": self.resumes,
+                                 "missing_ticks": self.missing_ticks, "world_resumes": self.resumes,
                                  "final_tick": self.world.tick,
                                  "world_checkpoints": self.checkpoints,
                                  "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3}
