@@ -18,15 +18,29 @@ class Meeting:
     def __init__(self, frame: Any, peers: list[str], on_done: Callable[[Meeting], None]):
         self.frame, self.peers = frame, list(peers)
         self.replies: list[list[Any]] = [[] for _ in self.peers]  # filled on transport threads
+        self.answers: list[Any] = [None] * len(self.peers)  # each peer's checked state, once it came
         self.started = time.monotonic()
         self.finished = False
+        self._ended = [False] * len(self.peers)
         self._left = len(self.peers)
         self._lock = threading.Lock()
         self._on_done = on_done
 
-    def one_done(self) -> None:
-        """One query ended (answered, failed or timed out); the last one carries the frame on."""
+    def answer(self, i: int, state: Any) -> bool:
+        """Peer i's state came (checked by the caller): kept if it is the first and the meeting is on."""
         with self._lock:
+            if self.finished or self._ended[i] or self.answers[i] is not None:
+                return False
+            self.answers[i] = state
+            return True
+
+    def end(self, i: int) -> None:
+        """Query i ended (answered, failed or timed out; only its first end counts); the last one
+        carries the frame on."""
+        with self._lock:
+            if self._ended[i]:
+                return
+            self._ended[i] = True
             self._left -= 1
             if self._left > 0 or self.finished:
                 return

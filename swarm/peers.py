@@ -12,7 +12,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.meetings import Meeting
-from swarm.transport import Query, Transport
+from swarm.transport import Query, Reply, Transport
 
 RETRY_PAUSE = 0.05  # s between asks of a peer not yet reachable: Zenoh answers a query with no route at once
 
@@ -38,59 +38,62 @@ class PeerExchange:
         query's end (or the watchdog) carries the frame on, in `_met_all`."""
         meeting = Meeting(frame, frame.met, self._met_all)
         self._meeting = meeting
-        for peer, replies in zip(meeting.peers, meeting.replies, strict=True):
+        for i in range(len(meeting.peers)):
             self.counters["queries_made"] += 1
-            self._ask(meeting, f"{self.keys.genome(peer)}?tick={frame.tick - 1}", replies)
+            self._ask(meeting, i)
 
-    def _ask(self, meeting: Meeting, selector: str, replies: list) -> None:
-        """One peer's query. One that ends with no reply at all (no route to that peer yet: a link of the
-        mesh still being made, as right after a start or resume) is asked again every RETRY_PAUSE for as
-        long as the first one could have waited: once failed, the run would no longer be its seed's."""
+    def _ask(self, meeting: Meeting, i: int) -> None:
+        """Peer i's query. It ends with the first reply that is the state asked for: Zenoh's own end of a
+        query can come long after, at its timeout, when the query also went out on a link of the mesh
+        being made or dropped (a 100-robot mesh: 0.5 s on most ticks). One that ends with no reply at
+        all (no route to that peer yet, as right after a start or resume) is asked again every
+        RETRY_PAUSE for as long as the first one could have waited: once failed, the run would no
+        longer be its seed's."""
+        peer, replies, tick = meeting.peers[i], meeting.replies[i], meeting.frame.tick - 1
+
+        def on_reply(reply: Reply) -> None:
+            replies.append(reply)
+            state = self._checked(reply, peer, tick)
+            if state is not None and meeting.answer(i, state):
+                meeting.end(i)
 
         def done() -> None:
             if not replies and not meeting.finished and time.monotonic() - meeting.started < self.cfg.query_timeout:
                 self._count("queries_retried")
-                retry = threading.Timer(RETRY_PAUSE, self._ask, (meeting, selector, replies))
+                retry = threading.Timer(RETRY_PAUSE, self._ask, (meeting, i))
                 retry.daemon = True
                 retry.start()
             else:
-                meeting.one_done()
+                meeting.end(i)
 
         try:
-            self.t.query(selector, self.cfg.query_timeout, replies.append, done)
+            self.t.query(f"{self.keys.genome(peer)}?tick={tick}", self.cfg.query_timeout, on_reply, done)
         except Exception:  # a transport error is a failed query, never a dead robot
-            meeting.one_done()
+            meeting.end(i)
+
+    def _checked(self, reply: Reply, peer: str, tick: int) -> wire.PublicState | None:
+        """The reply's state if it is `peer`'s at `tick`; any other payload is counted as rejected
+        (an error reply, such as Zenoh's timeout, is neither)."""
+        if reply.ok is None:
+            return None
+        try:
+            state = wire.decode_public(reply.ok, self.genes)
+        except wire.WireError:
+            self._reject("public")
+            return None
+        if state.robot != peer or state.tick != tick:  # not the state asked for
+            self._reject("public")
+            return None
+        return state
 
     def _met_all(self, meeting: Meeting) -> None:
         self._meeting = None
-        tick = meeting.frame.tick - 1
-        try:
-            states = [self._answer(peer, tick, replies) for peer, replies in
-                      zip(meeting.peers, meeting.replies, strict=True)]
-        except BaseException as exc:
-            self._fail(exc)
-            return
-        self._act(meeting.frame, states)
-
-    def _answer(self, peer: str, tick: int, replies: list) -> wire.PublicState | None:
-        found = None
-        for r in list(replies):  # every reply is checked, so each bad one is counted
-            if r.ok is None:
-                continue
-            try:
-                state = wire.decode_public(r.ok, self.genes)
-            except wire.WireError:
-                self._reject("public")
-                continue
-            if state.robot != peer or state.tick != tick:  # not the state asked for
-                self._reject("public")
-            elif found is None:
-                found = state
-        if found is None:
-            self._count("queries_failed")
-        else:
-            self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
-        return found
+        for peer, state in zip(meeting.peers, meeting.answers, strict=True):
+            if state is None:
+                self._count("queries_failed")
+            else:
+                self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
+        self._act(meeting.frame, meeting.answers)
 
     def _serve_query(self, q: Query) -> None:
         """A peer's genome query, answered on the receive thread it came in on: on the asker's

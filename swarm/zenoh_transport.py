@@ -37,6 +37,12 @@ RX_WORKERS = 16
 # 1 s first retry it was back 1.0 s later in some runs and in 0.01 s in others. From 200 ms it was
 # back within 0.02 s in 4 of 4 runs of tests/test_chaos.py's schedule.
 CONNECT_RETRY = "{period_init_ms: 200, period_max_ms: 4000, period_increase_factor: 2}"
+# One side of each pair of peers dials the other (the one with the greater Zenoh id), not both at once:
+# with Zenoh's default ("always"), the two links of a pair that dialled each other raced, and in a mesh of
+# 100 robots about 2% of genome queries then went out on the link that lost and had no answer until
+# their timeout, persistently for 46 pairs of one run (0.5 s stalls, 2 steps/s; 15 steps/s with this).
+# Every host must reach every other, as docs/deploy.md asks of a peer mesh already.
+GOSSIP_AUTOCONNECT_STRATEGY = '{peer: {to_router: "always", to_peer: "greater-zid"}}'
 DEFAULT_RUNTIME = f"(app: (worker_threads: 1), rx: (worker_threads: {RX_WORKERS}), tx: (handover: app), " \
                   "net: (handover: app), acc: (handover: app))"
 
@@ -99,6 +105,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
         if not args.config:  # first retry of a lost link after 200 ms, not Zenoh's 1 s (a config file decides its own)
             conf.insert_json5("connect/retry", CONNECT_RETRY)
+            conf.insert_json5("scouting/gossip/autoconnect_strategy", GOSSIP_AUTOCONNECT_STRATEGY)
         if not args.config:
             # No shared memory: a process that receives over SHM keeps each local sender's segment (about
             # 20 MB) mapped for the rest of its life (eclipse-zenoh 1.10, zenoh#2787), and observer frames of

@@ -1,6 +1,8 @@
 """World and robot node logic over the in-memory transport: no network, no processes."""
 
 import asyncio
+import threading
+import time
 
 import numpy as np
 from memnodes import DEADLINE, POLL, SETTLE, START, lone_robot, run_on_bus
@@ -11,7 +13,7 @@ from swarm.engine import simulate
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.transport import MemoryBus, MemoryTransport, key_matches
+from swarm.transport import MemoryBus, MemoryTransport, Reply, key_matches
 from swarm.world_service import WorldConfig, WorldNode
 from worldsim.world import World
 
@@ -120,16 +122,31 @@ def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced():
 
     carried: list = []
     m = Meeting("frame", ["r01", "r02"], carried.append)
-    m.one_done()
+    m.end(0)
+    m.end(0)  # a query's second end (its answer, then Zenoh's end) is not another query's
     assert carried == [] and not m.overdue(10.0)  # one of two queries still out
-    m.one_done()
+    m.end(1)
     assert carried == [m] and m.finished
     assert not m.force() and carried == [m]  # already carried on: the watchdog does nothing
     stuck = Meeting("frame", ["r01"], carried.append)
     assert stuck.overdue(-1.0)  # past any deadline, and not finished
     assert stuck.force() and carried == [m, stuck]
-    stuck.one_done()  # the query's end, after all: not carried on twice
+    stuck.end(0)  # the query's end, after all: not carried on twice
     assert carried == [m, stuck]
+
+
+def test_a_meeting_keeps_each_peers_first_answer_and_none_once_it_carried_on():
+    from swarm.meetings import Meeting
+
+    m = Meeting("frame", ["r01", "r02"], lambda _: None)
+    assert m.answer(0, "first") and not m.answer(0, "second")
+    m.end(1)  # r02's query ended with nothing
+    assert not m.answer(1, "too late for its query")
+    m.end(0)
+    assert m.finished and m.answers == ["first", None]
+    forced = Meeting("frame", ["r01"], lambda _: None)
+    forced.force()
+    assert not forced.answer(0, "after the watchdog") and forced.answers == [None]
 
 
 def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(clean):
@@ -284,3 +301,46 @@ def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean)
     assert [a.tick for a in acts] == [0]
     assert node.counters["queries_retried"] >= 1 and node.counters["queries_failed"] == 0
     assert node.peers_answered == {"r01": 1}
+
+
+def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
+    """In a 100-robot mesh a query that also went out on a link being made or dropped has its answer at
+    once, but Zenoh ends it only at its timeout (0.5 s on most ticks). The robot carries its frame on with
+    the answer; the query's late end neither fails it nor carries the frame on again."""
+    node, world = lone_robot(clean, world_timeout=60)
+    keys, genes = wire.Keys("default"), GenomeLayout().size
+    public = wire.encode_public(wire.PublicState("r01", -1, np.full(genes, 0.5), None, "r1.0"))
+    bad = wire.encode_public(wire.PublicState("r01", 7, np.full(genes, 0.5), None, "r1.0"))  # another tick
+    acts, late_ends = [], []
+
+    def query(selector, timeout, on_reply, on_done):
+        assert selector == keys.genome("r01") + "?tick=-1"
+        on_reply(Reply(keys.genome("r01"), ok=bad))
+        on_reply(Reply(keys.genome("r01"), ok=public))
+        end = threading.Timer(1.0, lambda: (late_ends.append(True), on_done()))  # s: twice the query timeout
+        end.daemon = True
+        end.start()
+
+    node.t.query = query
+
+    async def go():
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(SETTLE)
+        world.subscribe(keys.act("r00"), lambda key, payload: acts.append(wire.decode_act(payload)))
+        started = time.monotonic()
+        world.put(keys.sense("r00"), wire.encode_sense(wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
+                                                                    False, 0, 0.0, ["r01"])))
+        while not acts and time.monotonic() - started < 2.0:
+            await asyncio.sleep(POLL)
+        took = time.monotonic() - started
+        while not late_ends:
+            await asyncio.sleep(POLL)
+        await asyncio.sleep(SETTLE)
+        node.stop()
+        await task
+        return took
+
+    took = asyncio.run(go())
+    assert [a.tick for a in acts] == [0] and took < 0.5  # before the query's end (1 s), before its timeout
+    assert node.counters["queries_failed"] == 0 and node.peers_answered == {"r01": 1}
+    assert node.rejects["public"] == 1  # the state of another tick

@@ -31,6 +31,16 @@ def test_standard_flags_become_a_config():
     assert conf.get_json("transport/link/tx/lease") == "2000"
 
 
+def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config():
+    """Not both at once (Zenoh's default): the raced links cost a 100-robot mesh 2% of its genome queries."""
+    greater = {"to_router": "always", "to_peer": "greater-zid"}
+    assert json.loads(parse().get_json("scouting/gossip/autoconnect_strategy"))["peer"] == greater
+    for path in CONFIGS:
+        if json.loads(zenoh.Config.from_file(str(path)).get_json("mode")) == "peer":
+            strategy = json.loads(parse("-c", str(path)).get_json("scouting/gossip/autoconnect_strategy"))
+            assert strategy["peer"] == greater, path.name
+
+
 def test_deploy_ships_every_config_the_docs_name():
     names = {p.name for p in CONFIGS}
     assert {"peer-loopback.json5", "peer-userpass.json5"} | TLS_CONFIGS <= names
