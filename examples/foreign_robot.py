@@ -99,7 +99,9 @@ class ForeignRobot:
         self.entities: list[Any] = []  # held, so that nothing declared is dropped before the session closes
         conf = zenoh.Config()
         for key, value in [("mode", "peer"), ("connect/endpoints", args.connect), ("listen/endpoints", args.listen),
-                           ("scouting/multicast/enabled", False), ("transport/shared_memory/enabled", False)]:
+                           ("scouting/multicast/enabled", False), ("transport/shared_memory/enabled", False),
+                           ("scouting/gossip/autoconnect_strategy", {"peer": {"to_router": "always",
+                                                                              "to_peer": "greater-zid"}})]:
             conf.insert_json5(key, json.dumps(value))
         self.session = zenoh.open(conf)
 

@@ -233,6 +233,8 @@ class World:
         conf.insert_json5("connect/endpoints", json.dumps(a.connect or []))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("transport/shared_memory/enabled", "false")
+        conf.insert_json5("scouting/gossip/autoconnect_strategy",  # one of two peers dials the other
+                          '{peer: {to_router: "always", to_peer: "greater-zid"}}')
         s = zenoh.open(conf)
         self.entities = [s.declare_queryable(f"{p}/run", self.on_run),  # before the token
                          s.declare_subscriber(f"{p}/robot/*/act", self.on_act),
