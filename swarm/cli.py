@@ -83,7 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
     if spec.robots >= 50 and not args.router and args.only == "all" and not args.connect:
         print(f"note: {spec.robots} robot processes in a peer mesh need {spec.robots * (spec.robots + 1) // 2} links; "
-              "--router is much faster for large swarms", file=sys.stderr)
+              "--router is faster and lighter for large swarms", file=sys.stderr)
     if args.only == "robots" and not args.connect and not args.config and not args.cfg:
         raise UsageError("--only robots: give the world part's endpoint with -e ENDPOINT (its "
                          "processes-world.json has it)")

@@ -45,7 +45,8 @@ class PeerExchange:
     def _ask(self, meeting: Meeting, i: int) -> None:
         """Peer i's query. It ends with the first reply that is the state asked for: Zenoh's own end of a
         query can come long after, at its timeout, when the query also went out on a link of the mesh
-        being made or dropped (a 100-robot mesh: 0.5 s on most ticks). One that ends with no reply at
+        being made or dropped (a 100-robot mesh whose peers dialled each other at once: 0.5 s on most
+        ticks). One that ends with no reply at
         all (no route to that peer yet, as right after a start or resume) is asked again every
         RETRY_PAUSE for as long as the first one could have waited: once failed, the run would no
         longer be its seed's."""
