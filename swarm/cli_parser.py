@@ -112,7 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"stop after this long (with --once: give up, default {ONCE_WAIT:.0f})")
     p.add_argument("--once", action="store_true", help="print one view as soon as the world is seen, then exit "
                    "(status 1 if it is not seen within --seconds)")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, dials_every_peer=True)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
     add_run_arguments(p, out_default="runs/sweep-<scenario>-<policy>-affinity-<on|off>", with_seed=False)
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")

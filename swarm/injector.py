@@ -320,7 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--robots", type=non_negative_int, default=0, help="wait until this many robots are alive")
     p.add_argument("--discover-timeout", type=positive_float, default=60.0, help="seconds to wait for the targets")
     p.add_argument("--max-seconds", type=positive_float, default=3600.0, help="stop after this long, sent or not")
-    add_zenoh_arguments(p)
+    add_zenoh_arguments(p, dials_every_peer=True)
     return p
 
 

@@ -1,7 +1,7 @@
 """A frame's genome queries to the peers it met, in flight with no thread waiting on them.
 
 The frame's work is split in two: asking (on the thread the frame came in on), and the rest (judge,
-step, act) on whichever transport thread delivers the last query's end. No thread blocks and no
+step, act) on whichever transport thread delivers the last query's answer or end. No thread blocks and no
 thread is woken only to carry on; on a loaded 2-core machine each such hop on a tick's critical
 path cost a wait in the run queue. A watchdog can force a meeting whose ends never came.
 """

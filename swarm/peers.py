@@ -35,7 +35,7 @@ class PeerExchange:
 
     def _ask_all(self, frame: wire.Sense) -> None:
         """Ask every peer met for its public state as of the tick before, all at once; the last
-        query's end (or the watchdog) carries the frame on, in `_met_all`."""
+        query's answer or end (or the watchdog) carries the frame on, in `_met_all`."""
         meeting = Meeting(frame, frame.met, self._met_all)
         self._meeting = meeting
         for i in range(len(meeting.peers)):
@@ -50,6 +50,8 @@ class PeerExchange:
         all (no route to that peer yet, as right after a start or resume) is asked again every
         RETRY_PAUSE for as long as the first one could have waited: once failed, the run would no
         longer be its seed's."""
+        if meeting.finished:  # a retry due after the watchdog carried the frame on
+            return
         peer, replies, tick = meeting.peers[i], meeting.replies[i], meeting.frame.tick - 1
 
         def on_reply(reply: Reply) -> None:

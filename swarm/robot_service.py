@@ -6,7 +6,7 @@ robot to robot), judge them in the order given, step the brain, store the public
 
 A frame is handled right on the receive thread it came in on when no frame is in hand; one that
 finds another in hand waits in a ThreadInbox for the frame thread, in order. A frame with meetings
-sends its queries and returns; the last query's end carries it on (swarm.meetings), on whichever
+sends its queries and returns; the last query's answer or end carries it on (swarm.meetings), on whichever
 thread delivers it. No frame goes through the event loop and no thread blocks on a peer: each hop
 to another thread is a wake-up on the tick's critical path. Peers' genome queries are answered on
 the receive thread they come in on (swarm.peers); the loop keeps control and the world's liveliness. What

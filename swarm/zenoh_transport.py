@@ -42,7 +42,8 @@ CONNECT_RETRY = "{period_init_ms: 200, period_max_ms: 4000, period_increase_fact
 # 100 robots about 2% of genome queries then went out on the link that lost and had no answer until
 # their timeout, persistently for 46 pairs of one run (0.5 s stalls, 2 steps/s; 15 steps/s with this).
 # Every host must reach every other, as docs/deploy.md asks of a peer mesh already.
-GOSSIP_AUTOCONNECT_STRATEGY = '{peer: {to_router: "always", to_peer: "greater-zid"}}'
+AUTOCONNECT_STRATEGY = '{peer: {to_router: "always", to_peer: "greater-zid"}}'
+DIAL_EVERY_PEER = '{peer: {to_router: "always", to_peer: "always"}}'  # Zenoh's default (see add_zenoh_arguments)
 DEFAULT_RUNTIME = f"(app: (worker_threads: 1), rx: (worker_threads: {RX_WORKERS}), tx: (handover: app), " \
                   "net: (handover: app), acc: (handover: app))"
 
@@ -57,7 +58,10 @@ def tune_runtime() -> None:
 
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | None = None,
-                        mode_default: str = "peer") -> None:
+                        mode_default: str = "peer", dials_every_peer: bool = False) -> None:
+    """`dials_every_peer`: a process that only watches or probes the swarm (swarm watch, the injector) dials
+    every peer it learns of, not only those of a smaller Zenoh id: it listens on loopback by default, so
+    robots on other hosts could never dial it back."""
     g = p.add_argument_group("zenoh")
     g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
                    help=f"zenoh mode (default {mode_default})")
@@ -71,7 +75,8 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | 
     g.add_argument("--multicast-scouting", action="store_true", help="turn multicast scouting on (off by default)")
     g.add_argument("--lease-ms", type=positive_int, default=None,
                    help="link lease in ms (how fast a silent peer is dropped)")
-    p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"], mode_default=mode_default)
+    p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"], mode_default=mode_default,
+                   _dials_every_peer=dials_every_peer)
 
 
 def child_zenoh_flags(args: argparse.Namespace) -> list[str]:
@@ -105,7 +110,9 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
             conf.insert_json5("scouting/multicast/enabled", "true" if args.multicast_scouting else "false")
         if not args.config:  # first retry of a lost link after 200 ms, not Zenoh's 1 s (a config file decides its own)
             conf.insert_json5("connect/retry", CONNECT_RETRY)
-            conf.insert_json5("scouting/gossip/autoconnect_strategy", GOSSIP_AUTOCONNECT_STRATEGY)
+            strategy = DIAL_EVERY_PEER if getattr(args, "_dials_every_peer", False) else AUTOCONNECT_STRATEGY
+            conf.insert_json5("scouting/gossip/autoconnect_strategy", strategy)
+            conf.insert_json5("scouting/multicast/autoconnect_strategy", strategy)  # --multicast-scouting races alike
         if not args.config:
             # No shared memory: a process that receives over SHM keeps each local sender's segment (about
             # 20 MB) mapped for the rest of its life (eclipse-zenoh 1.10, zenoh#2787), and observer frames of

@@ -317,6 +317,7 @@ def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
         assert selector == keys.genome("r01") + "?tick=-1"
         on_reply(Reply(keys.genome("r01"), ok=bad))
         on_reply(Reply(keys.genome("r01"), ok=public))
+        on_reply(Reply(keys.genome("r01"), ok=bad))  # after the answer: still counted
         end = threading.Timer(1.0, lambda: (late_ends.append(True), on_done()))  # s: twice the query timeout
         end.daemon = True
         end.start()
@@ -343,4 +344,4 @@ def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
     took = asyncio.run(go())
     assert [a.tick for a in acts] == [0] and took < 0.5  # before the query's end (1 s), before its timeout
     assert node.counters["queries_failed"] == 0 and node.peers_answered == {"r01": 1}
-    assert node.rejects["public"] == 1  # the state of another tick
+    assert node.rejects["public"] == 2  # the state of another tick, before and after the answer

@@ -35,10 +35,26 @@ def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config(
     """Not both at once (Zenoh's default): the raced links cost a 100-robot mesh 2% of its genome queries."""
     greater = {"to_router": "always", "to_peer": "greater-zid"}
     assert json.loads(parse().get_json("scouting/gossip/autoconnect_strategy"))["peer"] == greater
+    multicast = parse("--multicast-scouting").get_json("scouting/multicast/autoconnect_strategy")
+    assert json.loads(multicast)["peer"] == greater
     for path in CONFIGS:
         if json.loads(zenoh.Config.from_file(str(path)).get_json("mode")) == "peer":
             strategy = json.loads(parse("-c", str(path)).get_json("scouting/gossip/autoconnect_strategy"))
             assert strategy["peer"] == greater, path.name
+
+
+@pytest.mark.parametrize("command", ["watch", "inject"])
+def test_a_process_that_only_watches_dials_every_peer(command):
+    """swarm watch listens on loopback by default: from another host, robots of a greater Zenoh id could
+    never dial it back, and their status would never reach it."""
+    if command == "watch":
+        args = build_parser().parse_args(["watch"])
+    else:
+        from swarm.injector import build_parser as injector_parser
+
+        args = injector_parser().parse_args(["--target", "r00"])
+    strategy = json.loads(config_from_args(args).get_json("scouting/gossip/autoconnect_strategy"))
+    assert strategy["peer"] == {"to_router": "always", "to_peer": "always"}
 
 
 def test_deploy_ships_every_config_the_docs_name():
