@@ -212,22 +212,26 @@ class Brains:
     STATE_ARRAYS = ("genome", "embryo", "pre_utility", "energy", "age", "lifespan", "cleaned", "generation", "hist",
                     "hist_len", "_random_buf")
 
-    def state(self) -> dict[str, np.ndarray]:
+    def state(self, lineage: bool = True) -> dict[str, np.ndarray]:
         """Everything the bank's future depends on, as arrays (random streams and lineage included):
-        a bank rebuilt with `load_state` from it continues bit for bit like this one."""
+        a bank rebuilt with `load_state` from it continues bit for bit like this one. Without
+        `lineage`, the births are left out: a robot keeps them in its swarm.births_log."""
         out = {name: getattr(self, name).copy() for name in self.STATE_ARRAYS}
         meta = {"indices": self.indices, "embryo_parents": self.embryo_parents, "deaths": self.deaths,
                 "embryo_updates": self.embryo_updates, "judgements": self.judgements,
                 "random_pos": self._random_pos, "rngs": [r.bit_generator.state for r in self.rngs]}
         out["meta"] = np.array(json.dumps(meta))
+        if not lineage:
+            return out
         # the lineage grows with the run: as UTF-8 bytes it is a quarter of its size as a numpy string,
         # which takes 4 bytes a character (in meta, 39 KB of a 45 KB save at 150,000 ticks)
         births = json.dumps([[b.tick, b.robot, b.generation, *b.parents] for b in self.births])
         out["births"] = np.frombuffer(births.encode(), dtype=np.uint8)
         return out
 
-    def load_state(self, state: dict[str, np.ndarray]) -> None:
-        """All or nothing: a state that does not fit this bank raises before any field of it changes."""
+    def load_state(self, state: dict[str, np.ndarray], births: list[Birth] | None = None) -> None:
+        """All or nothing: a state that does not fit this bank raises before any field of it changes.
+        `births`: the lineage of a state saved without it (else the state's own)."""
         meta = json.loads(str(state["meta"]))
         if meta["indices"] != self.indices:
             raise ValueError(f"state of robots {meta['indices']} loaded into a bank of {self.indices}")
@@ -242,7 +246,8 @@ class Brains:
         parents = [tuple(p) for p in meta["embryo_parents"]]
         counts = meta["deaths"], meta["embryo_updates"], meta["judgements"]
         random_pos = meta["random_pos"]
-        births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in births_of(state, meta)]
+        if births is None:
+            births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in births_of(state, meta)]
         for rng, st in zip(self.rngs, meta["rngs"], strict=True):
             type(rng.bit_generator)().state = st  # a bad stream state raises here, on a throw-away generator
         for name, value in arrays.items():

@@ -38,7 +38,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from swarm.brain import births_of
+from swarm.births_log import births_count
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.params import ParamsError
 from swarm.persist import StateError, hold_folder, read_json
@@ -252,9 +252,8 @@ class ChaosRun:
             state = brain_slots(self.out / "robots" / target).load()
         except StateError:
             return None
-        meta = json.loads(str(state["meta"]))
         return {"genome_sha256": genome_sha(state["genome"][0]), "generation": int(state["generation"][0]),
-                "births": len(births_of(state, meta))}
+                "births": births_count(state)}
 
     def _stop_all(self, proc: subprocess.Popen) -> dict[str, float | None]:
         """SIGTERM every robot, then the world; seconds each took to exit (None: still there after 10 s)."""

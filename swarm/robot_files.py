@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm import wire
+from swarm.births_log import LINEAGE_KEY, BirthsLog
 from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
@@ -38,6 +39,7 @@ class RobotFiles:
     and transport)."""
 
     slots: StateSlots | None  # the saved brain (None: no state folder), set by the node
+    births_log: BirthsLog | None  # its lineage, which its saves name (None with the slots)
     checkpoint_slots: StateSlots | None  # its states at the world's last two checkpoints, likewise
     # tick -> public state after it, for the ticks of those two states: what peers of a world's replay ask for
     at_checkpoints: dict[int, tuple[np.ndarray, float | None, str]]
@@ -50,8 +52,24 @@ class RobotFiles:
             node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
                     "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
                     "resumes": self.resumes, "rollbacks": self.rollbacks, "run": self.cfg.run_id, "life": self.life}
-        self.slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
+        self.slots.save({**self._brain_state(), "node": np.array(json.dumps(node))})
         self.saves += 1
+
+    def _brain_state(self) -> dict[str, np.ndarray]:
+        """The brain's state as a save keeps it: its births appended to the log first, and named."""
+        assert self.births_log is not None  # there with the slots
+        state = self.brains.state(lineage=False)
+        state[LINEAGE_KEY] = self.births_log.mark(self.brains.births)
+        return state
+
+    def _load_brain(self, state: dict[str, np.ndarray]) -> None:
+        """All or nothing, as Brains.load_state: the brain and the log's chain both, or neither (StateError
+        when the log lacks a birth the save names, ValueError when the state does not fit)."""
+        assert self.births_log is not None
+        found = self.births_log.read(state)
+        births, mark = found if found is not None else (None, None)
+        self.brains.load_state(state, births=births)
+        self.births_log.take_up(mark)
 
     def save_checkpoint(self, tick: int) -> None:
         """The whole state after acting on `tick`, which the world checkpoints on (Sense.checkpoint).
@@ -62,7 +80,7 @@ class RobotFiles:
         genome, utility, name = self.brains.public(0)
         node = {"robot": self.rid, "last_tick": tick, "run": self.cfg.run_id, "life": self.life, "utility": utility,
                 "name": name}
-        self.checkpoint_slots.save({**self.brains.state(), "node": np.array(json.dumps(node))})
+        self.checkpoint_slots.save({**self._brain_state(), "node": np.array(json.dumps(node))})
         self.at_checkpoints[tick] = (genome, utility, name)
         for old in sorted(self.at_checkpoints)[:-KEPT_CHECKPOINTS]:
             del self.at_checkpoints[old]
@@ -102,8 +120,8 @@ class RobotFiles:
         if state is None:
             return False
         try:
-            self.brains.load_state(state)  # all or nothing: one that does not fit leaves the brain as it was
-        except (KeyError, ValueError, TypeError) as exc:
+            self._load_brain(state)  # all or nothing: one that does not fit leaves the brain as it was
+        except (KeyError, ValueError, TypeError, StateError) as exc:
             print(f"{self.rid}: its state kept at tick {tick} does not load ({exc}); carrying on from its own",
                   file=sys.stderr, flush=True)
             return False
@@ -156,8 +174,12 @@ class RobotFiles:
                   file=sys.stderr, flush=True)
             return
         try:
-            self.brains.load_state(state)  # all or nothing: a state that does not fit leaves the brain as it was
-        except (StateError, ValueError) as exc:  # saved by another version of the code: a restart cannot help
+            self._load_brain(state)  # all or nothing: a state that does not fit leaves the brain as it was
+        except StateError as exc:  # its lineage: only the disk or a hand damages the log
+            print(f"{self.rid}: its saved brain in {slots.folder} cannot be taken up ({exc}); starting afresh",
+                  file=sys.stderr, flush=True)
+            return
+        except ValueError as exc:  # saved by another version of the code: a restart cannot help
             print(f"{self.rid}: its saved brain in {slots.folder} does not fit this robot's ({exc}); saved by "
                   "another version of this code? starting afresh", file=sys.stderr, flush=True)
             return

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from swarm import wire
+from swarm.births_log import BirthsLog
 from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
@@ -81,6 +82,7 @@ class RobotNode(PeerExchange, RobotFiles):
         self.saves = 0
         self.slots = brain_slots(config.state_dir) if config.state_dir is not None else None
         self.checkpoint_slots = checkpoint_slots(config.state_dir) if config.state_dir is not None else None
+        self.births_log = BirthsLog(config.state_dir) if config.state_dir is not None else None
         self.at_checkpoints = {}
         self.rollbacks = 0  # returns to a state kept at a world checkpoint, as a restarted world replayed
         self.life = os.urandom(8).hex()  # this robot's life in this run: carried on by a resume (RobotFiles)
@@ -150,7 +152,7 @@ class RobotNode(PeerExchange, RobotFiles):
             try:
                 self.persist()
             finally:
-                for slots in (self.slots, self.checkpoint_slots):
+                for slots in (self.slots, self.checkpoint_slots, self.births_log):
                     if slots is not None:
                         slots.close()
             self.publish_status(final=True)

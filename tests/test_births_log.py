@@ -1,0 +1,117 @@
+"""A robot's lineage in swarm.births_log: appended once, named by its saves, never rewritten."""
+
+import json
+
+import numpy as np
+import pytest
+from memnodes import lone_robot
+
+from swarm.births_log import BIRTHS_LOG, LINEAGE_KEY, BirthsLog, births_count
+from swarm.brain import Birth
+from swarm.persist import StateError
+from swarm.robot_files import brain_slots
+
+
+def births(n: int, start: int = 0, parent: str = "r0.0") -> list[Birth]:
+    return [Birth(10 * i, 0, i + 1, (parent, f"r{i % 3}.{i}")) for i in range(start, start + n)]
+
+
+def saved(mark: np.ndarray) -> dict[str, np.ndarray]:
+    return {LINEAGE_KEY: mark}
+
+
+def test_each_save_finds_its_own_births_and_a_save_stays_the_same_size(tmp_path):
+    log = BirthsLog(tmp_path)
+    lineage = births(3)
+    first = log.mark(lineage)
+    lineage += births(200, start=3)
+    second = log.mark(lineage)
+    assert log.mark(lineage) == second  # nothing new: nothing appended
+    again = BirthsLog(tmp_path)  # another process
+    assert again.read(saved(first))[0] == lineage[:3]
+    assert again.read(saved(second))[0] == lineage
+    assert len(str(first)) == len(str(second)) - 2  # "count": 3 against 203, and nothing else grows
+    assert births_count(saved(second)) == 203
+
+
+def test_a_return_to_an_older_save_chains_from_it_and_the_newer_one_still_reads(tmp_path):
+    """A world replaying from its checkpoint sends the robot back to an older state, whose future differs."""
+    log = BirthsLog(tmp_path)
+    common = births(5)
+    old = log.mark(common)
+    abandoned = log.mark(common + births(4, start=5, parent="r9.9"))
+    found = log.read(saved(old))
+    assert found is not None and found[0] == common
+    log.take_up(found[1])
+    replayed = common + births(6, start=5, parent="r7.7")
+    new = log.mark(replayed)
+    reader = BirthsLog(tmp_path)
+    assert reader.read(saved(new))[0] == replayed
+    assert reader.read(saved(abandoned))[0] == common + births(4, start=5, parent="r9.9")  # overwritten: never
+
+
+def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path):
+    log = BirthsLog(tmp_path)
+    mark = log.mark(births(4))
+    log.close()
+    with open(tmp_path / BIRTHS_LOG, "ab") as fh:
+        fh.write(b'{"i": 4, "h": "0123')  # the append that a save never named
+    resumed = BirthsLog(tmp_path)
+    found = resumed.read(saved(mark))
+    assert found is not None
+    resumed.take_up(found[1])
+    longer = resumed.mark(births(7))
+    assert BirthsLog(tmp_path).read(saved(longer))[0] == births(7)
+    assert (tmp_path / BIRTHS_LOG).read_bytes().count(b"\n") == 7
+
+
+def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path):
+    log = BirthsLog(tmp_path)
+    mark = log.mark(births(3))
+    lines = (tmp_path / BIRTHS_LOG).read_text().splitlines(keepends=True)
+    record = json.loads(lines[1])
+    record["b"][0] += 1  # a birth changed on disk: it no longer hashes to what it says
+    (tmp_path / BIRTHS_LOG).write_text(lines[0] + json.dumps(record) + "\n" + lines[2])
+    with pytest.raises(StateError, match="lacks birth 2 of the 3"):
+        BirthsLog(tmp_path).read(saved(mark))
+    (tmp_path / BIRTHS_LOG).unlink()
+    with pytest.raises(StateError, match=BIRTHS_LOG):
+        BirthsLog(tmp_path).read(saved(mark))
+
+
+def test_a_robots_saves_name_their_births_and_resume_them(clean, tmp_path):
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    node.slots, node.births_log = brain_slots(tmp_path), BirthsLog(tmp_path)
+    node.brains.births = births(2)
+    node.persist()
+    size = (tmp_path / "brain-a.state").stat().st_size
+    node.brains.births = births(500)
+    node.persist()
+    node.persist()
+    # the lineage grew by 498 births, the save by the digits of its count (in the state before: 18 KB)
+    assert (tmp_path / "brain-a.state").stat().st_size - size < 64
+    state = brain_slots(tmp_path).load()
+    assert "births" not in state and births_count(state) == 500
+    again, _ = lone_robot(clean, world_timeout=60)
+    again.cfg.state_dir, again.cfg.resume = tmp_path, True
+    again.slots, again.births_log = brain_slots(tmp_path), BirthsLog(tmp_path)
+    again._resume()
+    assert again.brains.births == births(500) and again.resumes == 1
+
+
+def test_a_save_of_the_version_before_resumes_and_its_lineage_goes_into_the_log(clean, tmp_path):
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.brains.births = births(3)
+    node.last_tick = 40
+    old = {**node.brains.state(), "node": np.array(json.dumps({"robot": "r00", "last_tick": 40, "counters": {},
+                                                                "peers_answered": {}, "rejected": {}, "resumes": 0}))}
+    brain_slots(tmp_path).save(old)  # births inside the state, no mark: as saved before the log
+    again, _ = lone_robot(clean, world_timeout=60)
+    again.cfg.state_dir, again.cfg.resume = tmp_path, True
+    again.slots, again.births_log = brain_slots(tmp_path), BirthsLog(tmp_path)
+    again._resume()
+    assert again.brains.births == births(3)
+    again.persist()
+    state = brain_slots(tmp_path).load()
+    assert BirthsLog(tmp_path).read(state)[0] == births(3)
