@@ -1,17 +1,19 @@
-"""A robot's lineage beside its saves: a chain of records, appended once and never rewritten.
+"""A robot's lineage beside its saves: a chain of lines, appended once and never rewritten.
 
 A robot's brain state (swarm.brain.Brains.state) holds every birth of its run, and a robot saves it
 every 50 ticks, at every birth and at every world checkpoint: after a day at 20 Hz each save would
 be about 110 KB, some 65 KB/s to a robot's flash, and more every day. Here each birth is a line
-appended once, and a save keeps only its chain's head (how many births, and the hash of the last),
-the same few bytes however long the run.
+appended once, and a save keeps only its chain's head (how many births, the hash of the last and
+where that line is), the same few bytes however long the run.
 
-Each line holds its index, its hash and its predecessor's hash, so a save's lineage is found by
-walking back from its head, and a line that does not hash to what it says is not taken. Nothing is
-overwritten: a robot that returns to an older state (its world replays from a checkpoint) chains its
-next births from that state's head, and every save, older or newer, still finds its own. A line cut
-short by a crash is the file's last and no save names it (a save comes after the append's
-fdatasync); it is cut off before the next append.
+A line holds its index, its hash, its predecessor's hash and byte offset, and the birth; the hash
+covers all but itself and the offset. A save's lineage is the chain walked back from its head, and a
+line that does not hash to what it says is not taken. Nothing is overwritten: a robot that returns
+to an older state (its world replays from a checkpoint) chains its next births from that state's
+head, and every save, older or newer, still finds its own. A line cut short by a crash is the file's
+last and no save names it (a save comes after the append's fdatasync): it is cut off before the next
+append. The chain this process writes on is also kept in memory (8 bytes a birth), so a return to a
+checkpoint state reads nothing from disk.
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ import errno
 import hashlib
 import json
 import os
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -29,96 +31,153 @@ from swarm.brain import Birth, births_of
 from swarm.persist import StateError, fsync_folder
 
 BIRTHS_LOG = "births.log"  # in a robot's state folder
-LINEAGE_KEY = "lineage"  # a save's mark of its births in the log: {"count": n, "head": hash of the last}
+LINEAGE_KEY = "lineage"  # a save's mark of its births in the log: {"count", "head", "at"}
+MAX_LINE = 4096  # bytes: a line is about 110 (a peer's name up to 128 characters, escaped); a longer one is damage
 
 
-def _hash(previous: str, birth: list[Any]) -> str:
-    return hashlib.blake2b(f"{previous}{json.dumps(birth)}".encode(), digest_size=8).hexdigest()
+def _digest(i: int, previous: str, birth: tuple) -> bytes:
+    text = "\t".join(str(v) for v in (i, previous, *birth))
+    return hashlib.blake2b(text.encode(), digest_size=8).digest()
+
+
+def _fields(b: Birth) -> tuple:
+    return b.tick, b.robot, b.generation, b.parents[0], b.parents[1]
+
+
+@dataclass
+class Chain:
+    """A lineage in the log: `count` births, the last one's hash and byte offset, every hash in order."""
+
+    count: int = 0
+    head: str = ""  # hex ("": no birth)
+    at: int = -1  # the head line's offset in the log
+    digests: bytearray = field(default_factory=bytearray)  # 8 bytes a birth
+
+    def mark(self) -> np.ndarray:
+        return np.array(json.dumps({"count": self.count, "head": self.head, "at": self.at}))
 
 
 class BirthsLog:
-    """`births.log` of a robot's state folder, and the chain this process writes on (count and head)."""
+    """`births.log` of a robot's state folder, and the chain this process writes on."""
 
     def __init__(self, folder: Path):
         self.path = Path(folder) / BIRTHS_LOG
-        self.count, self.head = 0, ""  # births already in the log, and the last one's hash ("": none)
+        self.chain = Chain()
         self._fd: int | None = None
         self._size = 0
 
     def mark(self, births: list[Birth]) -> np.ndarray:
         """Append the births beyond those already chained, durable once this returns; what a save keeps."""
-        if len(births) > self.count:
-            lines, head = [], self.head
-            for i, b in enumerate(births[self.count:], start=self.count):
-                birth = [b.tick, b.robot, b.generation, *b.parents]
-                h = _hash(head, birth)
-                lines.append(json.dumps({"i": i, "h": h, "p": head, "b": birth}) + "\n")
-                head = h
+        self._ensure_open()
+        c = self.chain
+        if len(births) > c.count:
+            lines, new = [], Chain(c.count, c.head, c.at, bytearray(c.digests))
+            offset = self._size
+            for i, b in enumerate(births[c.count:], start=c.count):
+                birth = _fields(b)
+                digest = _digest(i, new.head, birth)
+                names = (json.dumps(birth[3]), json.dumps(birth[4]))  # a peer's name may hold a tab: escaped
+                line = "\t".join(str(v) for v in (i, digest.hex(), new.head, new.at, *birth[:3], *names)) + "\n"
+                lines.append(line)
+                new.count, new.head, new.at = i + 1, digest.hex(), offset
+                new.digests += digest
+                offset += len(line.encode())
             self._append("".join(lines).encode())
-            self.count, self.head = len(births), head
-        return np.array(json.dumps({"count": self.count, "head": self.head}))
+            self.chain = new
+        return self.chain.mark()
 
-    def read(self, state: dict[str, np.ndarray]) -> tuple[list[Birth], dict[str, Any]] | None:
-        """The births a save names and its mark, for `take_up` once the save has loaded; None for a save
-        of an earlier version, which holds its births itself. StateError when the log lacks one."""
+    def read(self, state: dict[str, np.ndarray], births_now: list[Birth]) -> tuple[list[Birth], Chain] | None:
+        """The births a save names and their chain, for `take_up` once the save has loaded; None for a save
+        of an earlier version, which holds its births itself. From memory when the save is on this
+        process's chain (`births_now`: the brain's births), else from the log. StateError when the log
+        lacks one of them. Changes nothing."""
         if LINEAGE_KEY not in state:
             return None
         try:
             mark = json.loads(str(state[LINEAGE_KEY]))
-            count, head = int(mark["count"]), str(mark["head"])
+            count, head, at = int(mark["count"]), str(mark["head"]), int(mark["at"])
         except (KeyError, ValueError, TypeError):
             raise StateError(f"its save's lineage mark {str(state[LINEAGE_KEY])[:80]!r} is not one") from None
-        records = self._records()
-        chain, h = [], head
-        while len(chain) < count:
-            record = records.get(h)
-            if record is None or record["i"] != count - 1 - len(chain):
-                raise StateError(f"{self.path} lacks birth {count - len(chain)} of the {count} its save names")
-            chain.append(record["b"])
-            h = record["p"]
-        if h != "":
-            raise StateError(f"{self.path}: the chain of the {count} births its save names does not start at the first")
-        births = [Birth(int(b[0]), int(b[1]), int(b[2]), (str(b[3]), str(b[4]))) for b in reversed(chain)]
-        return births, {"count": count, "head": head}
+        c = self.chain
+        if count == 0:
+            return [], Chain()
+        if count <= c.count and c.digests[8 * (count - 1):8 * count].hex() == head:
+            return births_now[:count], Chain(count, head, at, c.digests[:8 * count])
+        return self._walk(count, head, at)
 
-    def take_up(self, mark: dict[str, Any] | None) -> None:
+    def take_up(self, chain: Chain | None) -> None:
         """Chain the next births after a loaded save's (None: a save of an earlier version, whose births
         go into the log whole at the next save)."""
-        self.count, self.head = (mark["count"], mark["head"]) if mark is not None else (0, "")
+        self.chain = chain if chain is not None else Chain()
 
     def close(self) -> None:
         if self._fd is not None:
             fd, self._fd = self._fd, None
             os.close(fd)
 
-    def _records(self) -> dict[str, dict[str, Any]]:
-        """hash -> record, of every whole line that hashes to what it says."""
+    def _walk(self, count: int, head: str, at: int) -> tuple[list[Birth], Chain]:
         try:
             raw = self.path.read_bytes()
         except FileNotFoundError:
-            return {}
+            raise StateError(f"{self.path} is missing (its save names {count} births in it)") from None
         except OSError as exc:
             raise StateError(f"{self.path} cannot be read ({exc.strerror or exc})") from None
-        records = {}
-        for line in raw.split(b"\n")[:-1]:  # the last piece is empty, or a line cut short
+        found: list[tuple] = []
+        digests: list[bytes] = []
+        expect, head_at = head, at
+        while len(found) < count:
+            i = count - 1 - len(found)
+            birth, previous, previous_at, digest = self._line(raw, at, i, expect)
+            found.append(birth)
+            digests.append(digest)
+            expect, at = previous, previous_at
+        if expect != "":
+            raise StateError(f"{self.path}: the chain of the {count} births its save names does not start at the first")
+        births = [Birth(t, r, g, (a, b)) for t, r, g, a, b in reversed(found)]
+        return births, Chain(count, head, head_at, bytearray(b"".join(reversed(digests))))
+
+    def _line(self, raw: bytes, at: int, i: int, expect: str) -> tuple[tuple, str, int, bytes]:
+        """Line `i` of a chain, at byte `at`, that must hash to `expect`: (birth, predecessor, its offset, digest)."""
+        lacks = StateError(f"{self.path} lacks birth {i + 1} of the chain its save names")
+        end = raw.find(b"\n", at, at + MAX_LINE) if 0 <= at < len(raw) else -1
+        if end < 0:
+            raise lacks
+        parts = raw[at:end].decode(errors="replace").split("\t")
+        try:
+            if len(parts) != 9:
+                raise ValueError
+            index, digest, previous, previous_at = int(parts[0]), bytes.fromhex(parts[1]), parts[2], int(parts[3])
+            names = json.loads(parts[7]), json.loads(parts[8])
+            if not all(isinstance(n, str) for n in names):
+                raise ValueError
+            birth = (int(parts[4]), int(parts[5]), int(parts[6]), *names)
+        except (ValueError, RecursionError):
+            raise lacks from None
+        if index != i or parts[1] != expect or _digest(i, previous, birth) != digest:
+            raise lacks
+        return birth, previous, previous_at, digest
+
+    def _ensure_open(self) -> None:
+        """The log open for appending; a log deleted under the running robot (its folder removed) is made
+        again, with this robot's whole lineage: the saves made from now on name only what is in it."""
+        if self._fd is not None:
             try:
-                record = json.loads(line)
-                if isinstance(record, dict) and _hash(record["p"], record["b"]) == record["h"] \
-                        and isinstance(record["i"], int) and len(record["b"]) == 5:
-                    records[record["h"]] = record
-            except (ValueError, KeyError, TypeError):
-                continue  # damaged: a save whose chain needs it says so
-        return records
+                if os.fstat(self._fd).st_nlink > 0:
+                    return
+            except OSError:
+                pass
+            self.close()
+            self.chain = Chain()  # the next mark appends every birth again; their hashes are the same
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        created = not self.path.exists()
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self._size = _whole_lines(self._fd)
+        os.ftruncate(self._fd, self._size)  # a line cut short by a crash goes
+        if created:
+            fsync_folder(self.path.parent)
 
     def _append(self, data: bytes) -> None:
-        if self._fd is None:
-            created = not self.path.exists()
-            self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-            raw = os.pread(self._fd, os.fstat(self._fd).st_size, 0)
-            self._size = raw.rfind(b"\n") + 1  # a line cut short by a crash goes
-            os.ftruncate(self._fd, self._size)
-            if created:
-                fsync_folder(self.path.parent)
+        assert self._fd is not None
         view, written = memoryview(data), 0
         try:
             while written < len(data):  # a full disk writes part of it and says how much
@@ -131,6 +190,18 @@ class BirthsLog:
             os.ftruncate(self._fd, self._size)  # no part of a failed append stays to mix with the next
             raise
         self._size += len(data)
+
+
+def _whole_lines(fd: int) -> int:
+    """The length of the file's whole lines: up to its last newline, read from the end."""
+    end = os.fstat(fd).st_size
+    while end > 0:
+        start = max(0, end - 65536)
+        at = os.pread(fd, end - start, start).rfind(b"\n")
+        if at >= 0:
+            return start + at + 1
+        end = start
+    return 0
 
 
 def births_count(state: dict[str, np.ndarray]) -> int:

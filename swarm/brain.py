@@ -61,6 +61,8 @@ def births_of(state: dict[str, np.ndarray], meta: dict[str, Any]) -> list[list[A
     """A saved bank's births (tick, robot, generation, parent_a, parent_b); `meta` is its state's
     decoded "meta", where a save of an earlier version kept them."""
     if "births" not in state:
+        if "births" not in meta:  # a robot's save names its births in its births.log instead
+            raise ValueError("this state holds no births (a robot's save: its births are in its births.log)")
         return meta["births"]
     return json.loads(np.asarray(state["births"], dtype=np.uint8).tobytes())
 

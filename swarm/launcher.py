@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
+from swarm.births_log import BIRTHS_LOG
 from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
@@ -233,7 +234,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             for stale in (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
-            for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, "brain.npz", "status.jsonl", "robot.json"):  # .npz: older
+            # brain.npz: of an older version
+            for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, BIRTHS_LOG, "brain.npz", "status.jsonl", "robot.json"):
                 (out / "robots" / rid / stale).unlink(missing_ok=True)
     if part.runs_world:
         _drop_other_runs_robots(out, all_ids)

@@ -66,10 +66,10 @@ class RobotFiles:
         """All or nothing, as Brains.load_state: the brain and the log's chain both, or neither (StateError
         when the log lacks a birth the save names, ValueError when the state does not fit)."""
         assert self.births_log is not None
-        found = self.births_log.read(state)
-        births, mark = found if found is not None else (None, None)
-        self.brains.load_state(state, births=births)
-        self.births_log.take_up(mark)
+        found = self.births_log.read(state, self.brains.births)
+        births, chain = found if found is not None else (None, None)
+        self.brains.load_state(state, births=None if births is None else list(births))
+        self.births_log.take_up(chain)
 
     def save_checkpoint(self, tick: int) -> None:
         """The whole state after acting on `tick`, which the world checkpoints on (Sense.checkpoint).

@@ -27,27 +27,28 @@ def test_each_save_finds_its_own_births_and_a_save_stays_the_same_size(tmp_path)
     lineage += births(200, start=3)
     second = log.mark(lineage)
     assert log.mark(lineage) == second  # nothing new: nothing appended
-    again = BirthsLog(tmp_path)  # another process
-    assert again.read(saved(first))[0] == lineage[:3]
-    assert again.read(saved(second))[0] == lineage
-    assert len(str(first)) == len(str(second)) - 2  # "count": 3 against 203, and nothing else grows
+    again = BirthsLog(tmp_path)  # another process: from the log
+    assert again.read(saved(first), [])[0] == lineage[:3]
+    assert again.read(saved(second), [])[0] == lineage
+    assert log.read(saved(first), lineage)[0] == lineage[:3]  # this one's chain: from memory
     assert births_count(saved(second)) == 203
 
 
 def test_a_return_to_an_older_save_chains_from_it_and_the_newer_one_still_reads(tmp_path):
     """A world replaying from its checkpoint sends the robot back to an older state, whose future differs."""
     log = BirthsLog(tmp_path)
-    common = births(5)
+    common, other = births(5), births(4, start=5, parent="r9.9")
     old = log.mark(common)
-    abandoned = log.mark(common + births(4, start=5, parent="r9.9"))
-    found = log.read(saved(old))
+    abandoned = log.mark(common + other)
+    found = log.read(saved(old), common + other)
     assert found is not None and found[0] == common
     log.take_up(found[1])
     replayed = common + births(6, start=5, parent="r7.7")
     new = log.mark(replayed)
     reader = BirthsLog(tmp_path)
-    assert reader.read(saved(new))[0] == replayed
-    assert reader.read(saved(abandoned))[0] == common + births(4, start=5, parent="r9.9")  # overwritten: never
+    assert reader.read(saved(new), [])[0] == replayed
+    assert reader.read(saved(abandoned), [])[0] == common + other  # overwritten: never
+    assert log.read(saved(abandoned), replayed)[0] == common + other  # not on this chain: from the log
 
 
 def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path):
@@ -55,28 +56,53 @@ def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path)
     mark = log.mark(births(4))
     log.close()
     with open(tmp_path / BIRTHS_LOG, "ab") as fh:
-        fh.write(b'{"i": 4, "h": "0123')  # the append that a save never named
+        fh.write(b"4\t0123")  # the append that a save never named
     resumed = BirthsLog(tmp_path)
-    found = resumed.read(saved(mark))
+    found = resumed.read(saved(mark), [])
     assert found is not None
     resumed.take_up(found[1])
     longer = resumed.mark(births(7))
-    assert BirthsLog(tmp_path).read(saved(longer))[0] == births(7)
-    assert (tmp_path / BIRTHS_LOG).read_bytes().count(b"\n") == 7
+    assert BirthsLog(tmp_path).read(saved(longer), [])[0] == births(7)
+    assert (tmp_path / BIRTHS_LOG).read_bytes().count(b"\n") == 7 and (tmp_path / BIRTHS_LOG).read_bytes()[-1:] == b"\n"
 
 
-def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path):
+@pytest.mark.parametrize("damage", ["changed", "nested", "long", "binary"])
+def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path, damage):
     log = BirthsLog(tmp_path)
     mark = log.mark(births(3))
     lines = (tmp_path / BIRTHS_LOG).read_text().splitlines(keepends=True)
-    record = json.loads(lines[1])
-    record["b"][0] += 1  # a birth changed on disk: it no longer hashes to what it says
-    (tmp_path / BIRTHS_LOG).write_text(lines[0] + json.dumps(record) + "\n" + lines[2])
-    with pytest.raises(StateError, match="lacks birth 2 of the 3"):
-        BirthsLog(tmp_path).read(saved(mark))
+    parts = lines[1].split("\t")
+    bad = {"changed": "\t".join([*parts[:4], str(int(parts[4]) + 1), *parts[5:]]),  # no longer its hash
+           "nested": "\t".join([*parts[:7], "[" * 100_000, parts[8]]),
+           "long": "\t".join([*parts[:7], '"' + "x" * 10_000 + '"', parts[8]]),
+           "binary": "\x00\xff\t" * 20 + "\n"}[damage]
+    (tmp_path / BIRTHS_LOG).write_text(lines[0] + bad + lines[2])
+    with pytest.raises(StateError, match=f"{BIRTHS_LOG} lacks birth"):
+        BirthsLog(tmp_path).read(saved(mark), [])
+
+
+def test_a_missing_log_is_a_state_error_naming_it(tmp_path):
+    mark = BirthsLog(tmp_path).mark(births(2))
     (tmp_path / BIRTHS_LOG).unlink()
-    with pytest.raises(StateError, match=BIRTHS_LOG):
-        BirthsLog(tmp_path).read(saved(mark))
+    with pytest.raises(StateError, match=f"{BIRTHS_LOG} is missing"):
+        BirthsLog(tmp_path).read(saved(mark), [])
+
+
+def test_a_peers_name_with_a_tab_or_newline_stays_on_its_line(tmp_path):
+    odd = [Birth(5, 0, 1, ("r0.0", "x\ty\nz"))]
+    mark = BirthsLog(tmp_path).mark(odd)
+    assert BirthsLog(tmp_path).read(saved(mark), [])[0] == odd
+
+
+def test_a_log_deleted_under_the_robot_is_made_again_with_the_whole_lineage(tmp_path):
+    folder = tmp_path / "r00"
+    log = BirthsLog(folder)
+    log.mark(births(3))
+    for path in folder.iterdir():  # rm -rf of the state folder while the robot runs
+        path.unlink()
+    folder.rmdir()
+    mark = log.mark(births(5))
+    assert BirthsLog(folder).read(saved(mark), [])[0] == births(5)
 
 
 def test_a_robots_saves_name_their_births_and_resume_them(clean, tmp_path):
@@ -114,4 +140,47 @@ def test_a_save_of_the_version_before_resumes_and_its_lineage_goes_into_the_log(
     assert again.brains.births == births(3)
     again.persist()
     state = brain_slots(tmp_path).load()
-    assert BirthsLog(tmp_path).read(state)[0] == births(3)
+    assert BirthsLog(tmp_path).read(state, [])[0] == births(3)
+
+
+def robot_in(clean, folder, resume: bool = False):
+    from swarm.robot_files import checkpoint_slots
+
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir, node.cfg.resume = folder, resume
+    node.slots, node.checkpoint_slots = brain_slots(folder), checkpoint_slots(folder)
+    node.births_log = BirthsLog(folder)
+    return node
+
+
+def test_a_robot_sent_back_to_a_checkpoint_chains_its_replay_from_there(clean, tmp_path):
+    node = robot_in(clean, tmp_path)
+    node.brains.births, node.last_tick = births(5), 99
+    node.save_checkpoint(99)
+    node.brains.births = births(5) + births(4, start=5, parent="r9.9")  # the future the world abandons
+    node.persist()
+    assert node.return_to_checkpoint(99) and node.brains.births == births(5)
+    replayed = births(5) + births(2, start=5, parent="r7.7")
+    node.brains.births = list(replayed)
+    node.persist()
+    again = robot_in(clean, tmp_path, resume=True)
+    again.life = node.life
+    again._resume()
+    assert again.brains.births == replayed
+
+
+def test_a_save_that_does_not_load_leaves_the_chain_as_it_was(clean, tmp_path):
+    node = robot_in(clean, tmp_path)
+    node.brains.births = births(3)
+    early = {**node._brain_state(), "genome": np.zeros((1, 3))}  # an earlier save that does not fit the bank
+    node.brains.births = births(6)
+    node.persist()
+    before = (node.births_log.chain.count, node.births_log.chain.head)
+    with pytest.raises(ValueError):
+        node._load_brain(early)
+    assert (node.births_log.chain.count, node.births_log.chain.head) == before
+    node.brains.births = births(8)
+    node.persist()
+    again = robot_in(clean, tmp_path, resume=True)
+    again._resume()
+    assert again.brains.births == births(8)
