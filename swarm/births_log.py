@@ -12,8 +12,8 @@ line that does not hash to what it says is not taken. Nothing is overwritten: a 
 to an older state (its world replays from a checkpoint) chains its next births from that state's
 head, and every save, older or newer, still finds its own. A line cut short by a crash is the file's
 last and no save names it (a save comes after the append's fdatasync): it is cut off before the next
-append. The chain this process writes on is also kept in memory (8 bytes a birth), so a return to a
-checkpoint state reads nothing from disk.
+append. The chain this process writes on is also kept in memory (16 bytes a birth: hashes and
+offsets), so a return to a checkpoint state reads nothing from disk.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import errno
 import hashlib
 import json
 import os
+from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,16 +33,18 @@ from swarm.persist import StateError, fsync_folder
 
 BIRTHS_LOG = "births.log"  # in a robot's state folder
 LINEAGE_KEY = "lineage"  # a save's mark of its births in the log: {"count", "head", "at"}
-MAX_LINE = 4096  # bytes: a line is about 110 (a peer's name up to 128 characters, escaped); a longer one is damage
+MAX_LINE = 4096  # bytes: a line is about 80 (a peer's name up to 128 characters, escaped); a longer one is damage
+CHECK_EVERY = 8  # marks with nothing to append between checks that the log is still there (an fstat after an
+# fdatasync costs ~30 µs; every append checks)
 
 
-def _digest(i: int, previous: str, birth: tuple) -> bytes:
-    text = "\t".join(str(v) for v in (i, previous, *birth))
-    return hashlib.blake2b(text.encode(), digest_size=8).digest()
+def _digest(i: int, previous: str, texts: list[str]) -> bytes:
+    """Over the line's fields as written (the names JSON-escaped), so two lines never share a text."""
+    return hashlib.blake2b("\t".join([str(i), previous, *texts]).encode(), digest_size=8).digest()
 
 
-def _fields(b: Birth) -> tuple:
-    return b.tick, b.robot, b.generation, b.parents[0], b.parents[1]
+def _texts(b: Birth) -> list[str]:
+    return [str(b.tick), str(b.robot), str(b.generation), json.dumps(b.parents[0]), json.dumps(b.parents[1])]
 
 
 @dataclass
@@ -52,6 +55,7 @@ class Chain:
     head: str = ""  # hex ("": no birth)
     at: int = -1  # the head line's offset in the log
     digests: bytearray = field(default_factory=bytearray)  # 8 bytes a birth
+    ats: array = field(default_factory=lambda: array("q"))  # each line's offset in the log, 8 bytes a birth
 
     def mark(self) -> np.ndarray:
         return np.array(json.dumps({"count": self.count, "head": self.head, "at": self.at}))
@@ -65,22 +69,27 @@ class BirthsLog:
         self.chain = Chain()
         self._fd: int | None = None
         self._size = 0
+        self._unchecked = 0
 
     def mark(self, births: list[Birth]) -> np.ndarray:
         """Append the births beyond those already chained, durable once this returns; what a save keeps."""
-        self._ensure_open()
+        appending = len(births) > self.chain.count
+        self._unchecked += 1
+        if appending or self._fd is None or self._unchecked >= CHECK_EVERY:
+            self._ensure_open()
+            self._unchecked = 0
         c = self.chain
         if len(births) > c.count:
-            lines, new = [], Chain(c.count, c.head, c.at, bytearray(c.digests))
+            lines, new = [], Chain(c.count, c.head, c.at, bytearray(c.digests), array("q", c.ats))
             offset = self._size
             for i, b in enumerate(births[c.count:], start=c.count):
-                birth = _fields(b)
-                digest = _digest(i, new.head, birth)
-                names = (json.dumps(birth[3]), json.dumps(birth[4]))  # a peer's name may hold a tab: escaped
-                line = "\t".join(str(v) for v in (i, digest.hex(), new.head, new.at, *birth[:3], *names)) + "\n"
+                texts = _texts(b)  # a peer's name may hold a tab: JSON-escaped
+                digest = _digest(i, new.head, texts)
+                line = "\t".join([str(i), digest.hex(), new.head, str(new.at), *texts]) + "\n"
                 lines.append(line)
                 new.count, new.head, new.at = i + 1, digest.hex(), offset
                 new.digests += digest
+                new.ats.append(offset)
                 offset += len(line.encode())
             self._append("".join(lines).encode())
             self.chain = new
@@ -96,13 +105,16 @@ class BirthsLog:
         try:
             mark = json.loads(str(state[LINEAGE_KEY]))
             count, head, at = int(mark["count"]), str(mark["head"]), int(mark["at"])
-        except (KeyError, ValueError, TypeError):
+            if count < 0 or at < -1 or (count > 0 and len(head) != 16):
+                raise ValueError
+        except (KeyError, ValueError, TypeError, OverflowError, RecursionError):
             raise StateError(f"its save's lineage mark {str(state[LINEAGE_KEY])[:80]!r} is not one") from None
         c = self.chain
         if count == 0:
             return [], Chain()
         if count <= c.count and c.digests[8 * (count - 1):8 * count].hex() == head:
-            return births_now[:count], Chain(count, head, at, c.digests[:8 * count])
+            # this process's chain: its offsets too, not the mark's (a log written again has others)
+            return births_now[:count], Chain(count, head, c.ats[count - 1], c.digests[:8 * count], c.ats[:count])
         return self._walk(count, head, at)
 
     def take_up(self, chain: Chain | None) -> None:
@@ -124,17 +136,20 @@ class BirthsLog:
             raise StateError(f"{self.path} cannot be read ({exc.strerror or exc})") from None
         found: list[tuple] = []
         digests: list[bytes] = []
+        ats = array("q")
         expect, head_at = head, at
         while len(found) < count:
             i = count - 1 - len(found)
             birth, previous, previous_at, digest = self._line(raw, at, i, expect)
             found.append(birth)
             digests.append(digest)
+            ats.append(at)
             expect, at = previous, previous_at
         if expect != "":
             raise StateError(f"{self.path}: the chain of the {count} births its save names does not start at the first")
         births = [Birth(t, r, g, (a, b)) for t, r, g, a, b in reversed(found)]
-        return births, Chain(count, head, head_at, bytearray(b"".join(reversed(digests))))
+        ats.reverse()
+        return births, Chain(count, head, head_at, bytearray(b"".join(reversed(digests))), ats)
 
     def _line(self, raw: bytes, at: int, i: int, expect: str) -> tuple[tuple, str, int, bytes]:
         """Line `i` of a chain, at byte `at`, that must hash to `expect`: (birth, predecessor, its offset, digest)."""
@@ -151,15 +166,16 @@ class BirthsLog:
             if not all(isinstance(n, str) for n in names):
                 raise ValueError
             birth = (int(parts[4]), int(parts[5]), int(parts[6]), *names)
-        except (ValueError, RecursionError):
+            if index != i or parts[1] != expect or _digest(i, previous, parts[4:]) != digest:
+                raise ValueError
+        except (ValueError, RecursionError, OverflowError):  # UnicodeError is a ValueError
             raise lacks from None
-        if index != i or parts[1] != expect or _digest(i, previous, birth) != digest:
-            raise lacks
         return birth, previous, previous_at, digest
 
     def _ensure_open(self) -> None:
-        """The log open for appending; a log deleted under the running robot (its folder removed) is made
-        again, with this robot's whole lineage: the saves made from now on name only what is in it."""
+        """The log open for appending, and holding the head of the chain this process writes on; a log
+        deleted (its folder removed) or cut under the robot is written again with its whole lineage at
+        this mark, so the saves made from now on name only what is in it."""
         if self._fd is not None:
             try:
                 if os.fstat(self._fd).st_nlink > 0:
@@ -167,7 +183,6 @@ class BirthsLog:
             except OSError:
                 pass
             self.close()
-            self.chain = Chain()  # the next mark appends every birth again; their hashes are the same
         self.path.parent.mkdir(parents=True, exist_ok=True)
         created = not self.path.exists()
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -175,6 +190,12 @@ class BirthsLog:
         os.ftruncate(self._fd, self._size)  # a line cut short by a crash goes
         if created:
             fsync_folder(self.path.parent)
+        c = self.chain
+        if c.count:
+            try:
+                self._line(os.pread(self._fd, MAX_LINE, c.at), 0, c.count - 1, c.head)
+            except (StateError, OSError):
+                self.chain = Chain()  # every birth goes in again: their hashes are the same, their offsets new
 
     def _append(self, data: bytes) -> None:
         assert self._fd is not None

@@ -184,3 +184,46 @@ def test_a_save_that_does_not_load_leaves_the_chain_as_it_was(clean, tmp_path):
     again = robot_in(clean, tmp_path, resume=True)
     again._resume()
     assert again.brains.births == births(8)
+
+
+def test_a_log_deleted_after_a_return_is_written_again_with_its_own_offsets(tmp_path):
+    """The memory path must give this file's offsets, not the mark's: after the log is written again
+    they differ when the old one held an abandoned future before the head."""
+    log = BirthsLog(tmp_path)
+    log.mark(births(3))
+    early = log.mark(births(3))
+    log.mark(births(3) + births(2, start=3, parent="r9.9"))  # abandoned
+    found = log.read(saved(early), births(3) + births(2, start=3, parent="r9.9"))
+    log.take_up(found[1])
+    checkpoint = log.mark(births(5))
+    (tmp_path / BIRTHS_LOG).unlink()  # only the log (a cleanup of *.log), the saves stay
+    log.mark(births(6))
+    back = log.read(saved(checkpoint), births(6))
+    log.take_up(back[1])
+    replayed = births(5) + births(2, start=5, parent="r7.7")
+    new = log.mark(replayed)
+    assert BirthsLog(tmp_path).read(saved(new), [])[0] == replayed
+
+
+def test_a_log_deleted_before_a_resumed_robots_first_save_is_written_again_whole(tmp_path):
+    mark = BirthsLog(tmp_path).mark(births(4))
+    resumed = BirthsLog(tmp_path)
+    resumed.take_up(resumed.read(saved(mark), [])[1])
+    (tmp_path / BIRTHS_LOG).unlink()
+    new = resumed.mark(births(6))
+    assert BirthsLog(tmp_path).read(saved(new), [])[0] == births(6)
+
+
+@pytest.mark.parametrize("mark", ['{"count": Infinity, "head": "", "at": -1}', "[" * 100_000,
+                                  '{"count": -2, "head": "", "at": -1}', '{"count": 2, "head": "x", "at": 0}', "7"])
+def test_a_mark_that_is_not_one_is_a_state_error(tmp_path, mark):
+    with pytest.raises(StateError, match="lineage mark"):
+        BirthsLog(tmp_path).read({LINEAGE_KEY: np.array(mark)}, [])
+
+
+def test_a_line_with_a_lone_surrogate_is_a_state_error(tmp_path):
+    mark = BirthsLog(tmp_path).mark(births(1))
+    parts = (tmp_path / BIRTHS_LOG).read_text().rstrip("\n").split("\t")
+    (tmp_path / BIRTHS_LOG).write_text("\t".join([*parts[:7], '"\\ud800"', parts[8]]) + "\n")
+    with pytest.raises(StateError, match="lacks birth 1"):
+        BirthsLog(tmp_path).read(saved(mark), [])
