@@ -53,9 +53,13 @@ class Chain:
 
     count: int = 0
     head: str = ""  # hex ("": no birth)
-    at: int = -1  # the head line's offset in the log
     digests: bytearray = field(default_factory=bytearray)  # 8 bytes a birth
     ats: array = field(default_factory=lambda: array("q"))  # each line's offset in the log, 8 bytes a birth
+
+    @property
+    def at(self) -> int:
+        """The head line's offset in the log (-1: no birth)."""
+        return self.ats[-1] if self.ats else -1
 
     def mark(self) -> np.ndarray:
         return np.array(json.dumps({"count": self.count, "head": self.head, "at": self.at}))
@@ -80,14 +84,14 @@ class BirthsLog:
             self._unchecked = 0
         c = self.chain
         if len(births) > c.count:
-            lines, new = [], Chain(c.count, c.head, c.at, bytearray(c.digests), array("q", c.ats))
+            lines, new = [], Chain(c.count, c.head, bytearray(c.digests), array("q", c.ats))
             offset = self._size
             for i, b in enumerate(births[c.count:], start=c.count):
                 texts = _texts(b)  # a peer's name may hold a tab: JSON-escaped
                 digest = _digest(i, new.head, texts)
                 line = "\t".join([str(i), digest.hex(), new.head, str(new.at), *texts]) + "\n"
                 lines.append(line)
-                new.count, new.head, new.at = i + 1, digest.hex(), offset
+                new.count, new.head = i + 1, digest.hex()
                 new.digests += digest
                 new.ats.append(offset)
                 offset += len(line.encode())
@@ -114,7 +118,7 @@ class BirthsLog:
             return [], Chain()
         if count <= c.count and c.digests[8 * (count - 1):8 * count].hex() == head:
             # this process's chain: its offsets too, not the mark's (a log written again has others)
-            return births_now[:count], Chain(count, head, c.ats[count - 1], c.digests[:8 * count], c.ats[:count])
+            return births_now[:count], Chain(count, head, c.digests[:8 * count], c.ats[:count])
         return self._walk(count, head, at)
 
     def take_up(self, chain: Chain | None) -> None:
@@ -137,7 +141,7 @@ class BirthsLog:
         found: list[tuple] = []
         digests: list[bytes] = []
         ats = array("q")
-        expect, head_at = head, at
+        expect = head
         while len(found) < count:
             i = count - 1 - len(found)
             birth, previous, previous_at, digest = self._line(raw, at, i, expect)
@@ -149,7 +153,7 @@ class BirthsLog:
             raise StateError(f"{self.path}: the chain of the {count} births its save names does not start at the first")
         births = [Birth(t, r, g, (a, b)) for t, r, g, a, b in reversed(found)]
         ats.reverse()
-        return births, Chain(count, head, head_at, bytearray(b"".join(reversed(digests))), ats)
+        return births, Chain(count, head, bytearray(b"".join(reversed(digests))), ats)
 
     def _line(self, raw: bytes, at: int, i: int, expect: str) -> tuple[tuple, str, int, bytes]:
         """Line `i` of a chain, at byte `at`, that must hash to `expect`: (birth, predecessor, its offset, digest)."""

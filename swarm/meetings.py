@@ -17,12 +17,11 @@ from typing import Any
 class Meeting:
     def __init__(self, frame: Any, peers: list[str], on_done: Callable[[Meeting], None]):
         self.frame, self.peers = frame, list(peers)
-        self.replies: list[list[Any]] = [[] for _ in self.peers]  # filled on transport threads
+        self.heard = [False] * len(self.peers)  # any reply at all to query i (set on transport threads)
         self.answers: list[Any] = [None] * len(self.peers)  # each peer's checked state, once it came
         self.started = time.monotonic()
         self.finished = False
         self._ended = [False] * len(self.peers)
-        self._left = len(self.peers)
         self._lock = threading.Lock()
         self._on_done = on_done
 
@@ -41,8 +40,7 @@ class Meeting:
             if self._ended[i]:
                 return
             self._ended[i] = True
-            self._left -= 1
-            if self._left > 0 or self.finished:
+            if not all(self._ended) or self.finished:
                 return
             self.finished = True
         self._on_done(self)

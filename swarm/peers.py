@@ -46,22 +46,22 @@ class PeerExchange:
         """Peer i's query. It ends with the first reply that is the state asked for: Zenoh's own end of a
         query can come long after, at its timeout, when the query also went out on a link of the mesh
         being made or dropped (a 100-robot mesh whose peers dialled each other at once: 0.5 s on most
-        ticks). One that ends with no reply at
-        all (no route to that peer yet, as right after a start or resume) is asked again every
-        RETRY_PAUSE for as long as the first one could have waited: once failed, the run would no
-        longer be its seed's."""
+        ticks). One that ends with no reply at all (no route to that peer yet, as right after a start or
+        resume) is asked again every RETRY_PAUSE for as long as the first one could have waited: once
+        failed, the run would no longer be its seed's."""
         if meeting.finished:  # a retry due after the watchdog carried the frame on
             return
-        peer, replies, tick = meeting.peers[i], meeting.replies[i], meeting.frame.tick - 1
+        peer, tick = meeting.peers[i], meeting.frame.tick - 1
 
         def on_reply(reply: Reply) -> None:
-            replies.append(reply)
+            meeting.heard[i] = True
             state = self._checked(reply, peer, tick)
             if state is not None and meeting.answer(i, state):
                 meeting.end(i)
 
         def done() -> None:
-            if not replies and not meeting.finished and time.monotonic() - meeting.started < self.cfg.query_timeout:
+            within = time.monotonic() - meeting.started < self.cfg.query_timeout
+            if not meeting.heard[i] and not meeting.finished and within:
                 self._count("queries_retried")
                 retry = threading.Timer(RETRY_PAUSE, self._ask, (meeting, i))
                 retry.daemon = True

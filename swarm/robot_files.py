@@ -68,7 +68,7 @@ class RobotFiles:
         assert self.births_log is not None
         found = self.births_log.read(state, self.brains.births)
         births, chain = found if found is not None else (None, None)
-        self.brains.load_state(state, births=None if births is None else list(births))
+        self.brains.load_state(state, births=births)
         self.births_log.take_up(chain)
 
     def save_checkpoint(self, tick: int) -> None:
