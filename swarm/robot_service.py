@@ -20,6 +20,7 @@ import copy
 import os
 import sys
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -104,6 +105,13 @@ class RobotNode(PeerExchange, RobotFiles):
         # frame thread takes from the inbox only while holding it
         self._turn = threading.Lock()
         self._meeting: Meeting | None = None  # the frame in hand waiting for its peers, for the watchdog
+        # set while frames may be taken: cleared while the world's run is being checked, so a robot of
+        # another run never acts on a frame that came before the check's answer. Frames wait in the inbox
+        # meanwhile, for the frame thread: a receive thread must not block, the answer comes on one
+        self._run_known = threading.Event()
+        if not config.run_id:
+            self._run_known.set()
+        self._run_checks = 0  # run checks sent: only the latest one's end lets frames through
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -176,6 +184,7 @@ class RobotNode(PeerExchange, RobotFiles):
     def stop(self) -> None:
         """Stop after the frame in hand (from the loop, or a signal handler on it)."""
         self.stopping.set()
+        self._run_known.set()  # a frame thread held by a run check sees the stop
         self.frames.push_threadsafe(None)
 
     def _world_seen(self, alive: bool) -> None:
@@ -186,17 +195,29 @@ class RobotNode(PeerExchange, RobotFiles):
         if not alive:
             self._accept_any_tick = True
         elif self.cfg.run_id:
-            self.t.query(self.keys.run, self.cfg.query_timeout * 4, self._check_run, lambda: None)
+            self._run_checks += 1
+            check = self._run_checks
+            self._run_known.clear()  # frames from now on wait for the answer (one taken already was the old world's)
 
-    def _check_run(self, reply: Reply) -> None:
+            def checked() -> None:
+                if check == self._run_checks:  # an older check's end must not let frames by a newer one
+                    self._run_known.set()
+
+            self.t.query(self.keys.run, self.cfg.query_timeout * 4, lambda reply: self._check_run(reply, checked),
+                         checked)
+
+    def _check_run(self, reply: Reply, checked: Callable[[], None] = lambda: None) -> None:
         """The world's run against ours: with another seed, steps, scenario or brain this robot's acts
-        would be nonsense in that world, so it stops (a world that does not answer is taken on trust)."""
+        would be nonsense in that world, so it stops (a world that does not answer is taken on trust).
+        `checked` lets the held frames through, at the first answer that names our run."""
         try:
             theirs = wire.decode_run(reply.ok).run_id if reply.ok is not None else None
         except wire.WireError:
             self._reject("run")
             return
-        if theirs and theirs != self.cfg.run_id and self.other_run is None:
+        if theirs == self.cfg.run_id:
+            checked()
+        elif theirs and self.other_run is None:
             self.other_run = theirs
             print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
                   "another seed, steps, scenario, brain or code version); stopping", file=sys.stderr, flush=True)
@@ -228,6 +249,7 @@ class RobotNode(PeerExchange, RobotFiles):
         """Queued frames in order until stopped (a None in the inbox)."""
         while True:
             self.frames.wait()
+            self._run_known.wait()
             self._turn.acquire()
             item = self.frames.pop()
             if item is None or self.stopping.is_set():  # stopping: frames queued before it are dropped
@@ -241,7 +263,7 @@ class RobotNode(PeerExchange, RobotFiles):
         frames queued then could push the stop marker out of the bounded inbox)."""
         if self.stopping.is_set():
             return
-        if self._turn.acquire(blocking=False):
+        if self._run_known.is_set() and self._turn.acquire(blocking=False):
             if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
                 self._take(raw)
                 return

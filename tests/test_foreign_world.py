@@ -72,8 +72,8 @@ def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_p
 
 def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path):
     """The run check holds against a world of another codebase: its `run` reply names another run (here
-    another seed), and every robot leaves with status 4 instead of going on in it. A robot may act on a
-    frame that came before its check's answer (docs/protocol.md): in one CI run of seven, 3 acts."""
+    another seed), and every robot leaves with status 4 instead of going on in it, without one act: a frame
+    that comes before the check's answer waits for it (before, 3 acts in one CI run of seven)."""
     # --start-timeout 20 s: the robots come and go within a few; --hold-timeout 1 s: then the world ends
     status, out, codes = run(tmp_path, plan(tmp_path, SEED + 1), plan(tmp_path, SEED), "--start-timeout", "20",
                              "--hold-timeout", "1")
@@ -82,3 +82,4 @@ def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path):
     counters = json.loads(out[out.index("{"):])
     # the world ends for want of robots within a few ticks (2 in the CI run with 3 acts)
     assert status == 1 and counters["robots_left"] == ROBOTS and counters["ticks"] <= 3, out[-3000:]
+    assert counters["acts"] == 0, out[-3000:]

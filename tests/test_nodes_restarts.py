@@ -89,7 +89,7 @@ def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tm
 
     asyncio.run(both())
     assert robot.other_run == "run-a"
-    assert robot.counters["frames"] <= 2  # it stopped at once: at most the frames already on their way
+    assert robot.counters["frames"] == 0  # frames wait for the check's answer, which stopped it
 
 
 def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(clean, tmp_path):

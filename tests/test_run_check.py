@@ -1,0 +1,109 @@
+"""A robot's check of the world's run, over the in-memory transport: no frame is acted on before the
+world's answer says it runs this robot's run."""
+
+import threading
+
+from memnodes import sense_frame
+
+from swarm import wire
+from swarm.brain import Body, Brains
+from swarm.params import BrainParams
+from swarm.robot_service import RobotConfig, RobotNode
+from swarm.transport import MemoryBus, MemoryTransport, Query
+
+WAIT = 5.0  # seconds a thread gets to do what it is waiting for: far above what it takes, so no flake
+QUIET = 0.3  # seconds in which a held frame must not be acted on: many times a frame's handling here
+
+
+class HeldWorld:
+    """A world's `run` queryable that answers each check only when the test lets it: the n-th check
+    when the n-th event of `release` is set."""
+
+    def __init__(self, bus: MemoryBus, run_id: str):
+        self.run_id, self.answer, self.served = run_id, [], 0
+        self.transport = MemoryTransport(bus)
+        self.transport.queryable(wire.Keys("default").run, self._serve)
+
+    def release(self) -> threading.Event:
+        event = threading.Event()
+        self.answer.append(event)
+        return event
+
+    def _serve(self, q: Query) -> None:
+        let_go = self.answer[self.served]  # the n-th check waits for the n-th release
+        self.served += 1
+        threading.Thread(target=self._answer_when, args=(q, let_go), daemon=True).start()
+
+    def _answer_when(self, q: Query, let_go: threading.Event) -> None:
+        let_go.wait()
+        q.reply(q.key, wire.encode_run(wire.RunInfo(self.run_id, "{}")))
+        q.finish()
+
+
+def robot(clean, bus: MemoryBus) -> tuple[RobotNode, list[bytes], threading.Thread]:
+    """A robot of run "run-b" with its frame thread going, its acts caught in a list."""
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", run_id="run-b"))
+    acts: list[bytes] = []
+    node._put_act = acts.append
+    thread = threading.Thread(target=node._frames_loop, daemon=True)
+    thread.start()
+    return node, acts, thread
+
+
+def test_a_robot_of_another_run_never_acts_on_a_frame_that_came_before_the_checks_answer(clean):
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-a")
+    let_go = world.release()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))  # on a receive thread, before the world answered
+    thread.join(QUIET)
+    assert acts == [] and node.counters["frames"] == 0 and len(node.frames.items) == 1  # held
+    let_go.set()
+    thread.join(WAIT)
+    assert not thread.is_alive() and node.other_run == "run-a" and node.stopping.is_set()
+    assert acts == [] and node.counters["frames"] == 0  # the held frame was dropped with the stop
+
+
+def test_a_robot_of_the_worlds_run_acts_on_the_held_frame_once_the_answer_came(clean):
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-b")
+    let_go = world.release()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))
+    thread.join(QUIET)
+    assert acts == []
+    let_go.set()
+    for _ in range(int(WAIT / 0.01)):
+        if acts:
+            break
+        thread.join(0.01)
+    node.stop()
+    thread.join(WAIT)
+    assert [wire.decode_act(a).tick for a in acts] == [0] and node.other_run is None
+
+
+def test_only_the_latest_checks_answer_lets_frames_through(clean):
+    """A world that vanished and came back is checked again: the first check's answer (the world before)
+    must not let through frames that the second has yet to clear."""
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-b")
+    first, second = world.release(), world.release()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._world_seen(False)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))
+    first.set()
+    thread.join(QUIET)
+    assert acts == [] and not node._run_known.is_set()
+    second.set()
+    for _ in range(int(WAIT / 0.01)):
+        if acts:
+            break
+        thread.join(0.01)
+    node.stop()
+    thread.join(WAIT)
+    assert [wire.decode_act(a).tick for a in acts] == [0]
