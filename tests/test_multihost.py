@@ -38,6 +38,8 @@ PARTITION_SECONDS = 15.0  # the chaos issue's 15 s: 7 leases, so every link to h
 NOTICE_SLACK = 1.5  # seconds past the lease for the world to notice a lost robot (measured: 2.02-2.03 s in all)
 REJOIN_LIMIT = 5.0  # seconds after the heal for every robot to be back (the chaos issue's aim; measured 0.2 s
 # with a pool of receive workers; Zenoh retries its connect endpoint with a backoff of up to 4 s)
+RELINK_LIMIT = 20.0  # seconds after the heal for the robots of h2 and h3 to link pair by pair again: a robot
+# learns of the others by gossip once it is back with the world, within REJOIN_LIMIT; then a handshake a pair
 
 
 def swarm(*args: str) -> list[str]:
@@ -211,6 +213,7 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
         h3=["--only", "robots", "--ids", "r10-r19", *REALTIME, *lease, "-e", net["h1"].endpoint(7447),
             "--robot-listen", net["h3"].endpoint(0)])
     wait_for(lambda: ticks_done(out) >= 100, RUN_TIMEOUT, "100 real-time ticks")
+    linked = len(peers_on(net, "h2", "h3"))  # robot to robot across the two hosts: one link a pair
     cut = time.time()
     method = net.partition("h3")
     time.sleep(PARTITION_SECONDS)
@@ -218,6 +221,10 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
     net.heal("h3")
     back = wait_for(lambda: everyone_back_at(membership(out), healed, H2_IDS + H3_IDS), REJOIN_LIMIT + 30,
                     "every robot back in the world", step=0.2)
+    # and every pair of robots across the cut linked again: each pair has one dialler (the greater Zenoh id,
+    # swarm.zenoh_transport.AUTOCONNECT_STRATEGY), which dials when gossip tells it of the other
+    relinked = wait_for(lambda: len(peers_on(net, "h2", "h3")) >= linked and time.time(), RELINK_LIMIT,
+                        f"the {linked} robot links between h2 and h3 back", step=0.5)
     s = finish(procs, out)
     rows = membership(out)
     first_leave = {r["robot"]: r["t"] - cut for r in reversed(rows) if not r["joined"] and cut <= r["t"] <= back}
@@ -230,11 +237,13 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
                f"{len(h3_left)} of h3's 10 robots during the partition, after {[round(x, 2) for x in h3_left]} s, "
                f"{len(h3_late)} only after the heal, at {[round(x, 2) for x in h3_late]} s; h2 robots it dropped "
                f"(and took back): {collateral}; every robot back {back - healed:.2f} s after the heal, after "
-               f"{flaps} joins and leaves; world counters {s['world_counters']}; acts missing "
+               f"{flaps} joins and leaves; h2-h3 robot links {linked} before, all back {relinked - healed:.1f} s "
+               f"after the heal; world counters {s['world_counters']}; acts missing "
                f"{s['missing_fraction']:.1%}")
     print("\nmultihost:", figures)
     assert h3_left and h3_left[0] <= LEASE_MS / 1000 + NOTICE_SLACK, figures
     assert back - healed <= REJOIN_LIMIT, figures
+    assert linked == len(H2_IDS) * len(H3_IDS), figures
     assert s["ticks_run"] == 1000 and s["robots_reporting"] == 20, figures
     assert all(code == 0 for code in read_json(out / "robots-r10-r19.json")["robot_exit_codes"].values()), figures
     # every robot of h3 noticed at the lease, and the others kept working: no robot of h2 dropped. Before the
