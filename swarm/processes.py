@@ -83,7 +83,7 @@ def world_main(args: argparse.Namespace) -> int:
     from swarm.genome import GenomeLayout, Genomes
 
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
-    out = prepare_out(args.out or default_out(spec.scenario.name, spec.params, spec.seed, "-distributed"))
+    out = prepare_out(args.out or default_out(spec.scenario, spec.params, spec.seed, spec.steps, "-distributed"))
     config = spec.to_config("distributed", swarm=args.swarm, mode="realtime" if args.tick_hz else "lockstep",
                             tick_hz=args.tick_hz, deadline=args.deadline)
     cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,

@@ -4,6 +4,7 @@ turning them into a scenario, brain parameters, steps and an output folder, with
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import sys
@@ -12,7 +13,7 @@ from typing import Any
 
 from swarm.argtypes import positive_int, seed
 from swarm.params import BrainParams, ParamsError
-from worldsim.scenario import Scenario, list_scenarios, load_scenario
+from worldsim.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
 
 
 class UsageError(Exception):
@@ -30,7 +31,12 @@ def _param(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
-def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "runs/<scenario>-<policy>-s<seed>",
+OUT_DEFAULT = "runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed>"
+OUT_PARTS = ("; -r and -n when the robots and steps are not the scenario's, -x when anything else differs "
+             "from it (a --param, --affinity, a scenario file), so one run never clears another's results")
+
+
+def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = OUT_DEFAULT,
                       with_seed: bool = True, log_every_help: str = "ticks per row of metrics.csv",
                       quiet_help: str = "no progress bar, only the summary line") -> None:
     """Flags shared by `swarm sim`, `run`, `sweep`, `world` and `robot` (no --out where it would do nothing;
@@ -42,7 +48,8 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "run
     if with_seed:
         p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     if out_default is not None:
-        p.add_argument("--out", type=Path, help=f"output folder (default: {out_default})")
+        parts = OUT_PARTS if "-x<hash>" in out_default else ""
+        p.add_argument("--out", type=Path, help=f"output folder (default: {out_default}{parts})")
     p.add_argument("--policy", choices=["evolve", "random"],
                    help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline); default: evolve")
     p.add_argument("--affinity", choices=["on", "off"],
@@ -54,15 +61,41 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = "run
     p.add_argument("--quiet", action="store_true", help=quiet_help)
 
 
-def default_out(scenario: str, params: BrainParams, seed_value: int, suffix: str = "") -> Path:
-    return Path("runs") / f"{scenario}-{params.policy}-s{seed_value}{suffix}"
+def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str = "") -> Path:
+    """`runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed><suffix>`: the robots and steps
+    when they are not the scenario's own, and a hash of the scenario and brain when anything else
+    differs (a --param, --affinity, a scenario file), so a run never clears another run's results."""
+    parts = [scenario.name, params.policy]
+    try:
+        base: Scenario | None = load_scenario(scenario.name)
+    except ScenarioError:  # a scenario file's name: nothing to compare with
+        base = None
+    if base is None or scenario.robots != base.robots:
+        parts.append(f"r{scenario.robots}")
+    if base is None or steps != base.steps:
+        parts.append(f"n{steps}")
+    if base is None or scenario != fit_zone_switch(base.with_overrides(robots=scenario.robots), steps) \
+            or params != base_params(base).with_overrides(policy=params.policy):
+        both = json.dumps({"scenario": scenario.to_dict(), "brain": params.to_dict()}, sort_keys=True)
+        parts.append("x" + hashlib.sha256(both.encode()).hexdigest()[:6])
+    return Path("runs") / f"{'-'.join(parts)}-s{seed_value}{suffix}"
+
+
+def base_params(scenario: Scenario) -> BrainParams:
+    """The brain a scenario asks for, before any flag."""
+    return BrainParams.from_dict(scenario.brain) if scenario.brain else BrainParams()
+
+
+def fit_zone_switch(scenario: Scenario, steps: int) -> Scenario:
+    """The zones switch at half the run when the scenario's switch would come after its end."""
+    return scenario.with_overrides(zone_switch_at=steps // 2) if scenario.zone_switch_at >= steps else scenario
 
 
 def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, BrainParams, int, Path]:
     """Scenario, brain parameters, steps and output folder from the flags, with clear errors."""
     scenario = load_scenario(args.scenario)
     scenario = scenario.with_overrides(robots=args.robots)
-    base = BrainParams.from_dict(scenario.brain) if scenario.brain else BrainParams()
+    base = base_params(scenario)
     overrides = dict(args.param)
     affinity = None if args.affinity is None else args.affinity == "on"
     for key, value in (("policy", args.policy), ("affinity", affinity)):
@@ -77,9 +110,9 @@ def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, B
         raise ParamsError(f"bad --param: {exc}") from None
     steps = args.steps or scenario.steps
     if scenario.zone_switch_at >= steps:
-        scenario = scenario.with_overrides(zone_switch_at=steps // 2)
         print(f"note: the zones switch at step {steps // 2}, half of --steps", file=sys.stderr)
-    out = getattr(args, "out", None) or default_out(scenario.name, params, getattr(args, "seed", 1), suffix)
+    scenario = fit_zone_switch(scenario, steps)
+    out = getattr(args, "out", None) or default_out(scenario, params, getattr(args, "seed", 1), steps, suffix)
     return scenario, params, steps, out
 
 

@@ -1,0 +1,64 @@
+"""The default output folder: one run never clears another run's results, and the same run (a resume,
+the parts of one split run, a world given the run's config file) always finds the same folder."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swarm.cli_parser import build_parser
+from swarm.runargs import default_out, resolve_run
+from swarm.runconfig import RunSpec, load_run_config
+
+
+def folder(*flags: str) -> Path:
+    return resolve_run(build_parser().parse_args(["sim", *flags]))[3]
+
+
+def test_the_scenarios_own_run_keeps_the_short_name():
+    assert folder() == Path("runs/clean-evolve-s1")
+    assert folder("--seed", "3", "--affinity", "off") == Path("runs/clean-evolve-s3")  # clean's affinity is off
+    assert folder("--robots", "20", "--steps", "8000") == Path("runs/clean-evolve-s1")  # clean's own numbers
+
+
+@pytest.mark.parametrize("flags", [
+    ("--robots", "6"), ("--steps", "50"), ("--param", "max_age=800"), ("--affinity", "on"), ("--policy", "random"),
+    ("--scenario", "two-zones-separate"), ("--robots", "6", "--param", "max_age=800"),
+])
+def test_each_flag_that_changes_the_run_changes_the_folder(flags):
+    others = {folder(*f) for f in [(), ("--robots", "6"), ("--steps", "50"), ("--param", "max_age=800"),
+                                   ("--affinity", "on"), ("--policy", "random"),
+                                   ("--scenario", "two-zones-separate"), ("--robots", "6", "--param", "max_age=800")]
+              if f != flags}
+    assert folder(*flags) not in others and folder(*flags) == folder(*flags)
+
+
+def test_a_run_config_file_names_the_folder_its_flags_name(tmp_path):
+    for flags in [(), ("--robots", "6", "--steps", "50"), ("--param", "max_age=800"),
+                  ("--scenario", "two-zones-separate", "--steps", "100")]:
+        args = build_parser().parse_args(["run", *flags])
+        scenario, params, steps, out = resolve_run(args, suffix="-distributed")
+        path = tmp_path / "config.json"
+        path.write_text(json.dumps(RunSpec(scenario, params, args.seed, steps).to_config("distributed")))
+        spec = load_run_config(path)
+        assert default_out(spec.scenario, spec.params, spec.seed, spec.steps, "-distributed") == out
+
+
+def test_a_scenario_file_is_told_from_the_shipped_one_of_its_name_by_what_it_holds(tmp_path):
+    shipped = (Path(__file__).parents[1] / "worldsim" / "scenarios" / "clean.toml").read_text()
+    path = tmp_path / "clean.toml"  # named like the shipped one
+    path.write_text(shipped.replace("robots = 20", "robots = 21"))
+    assert folder("--scenario", str(path)) == folder("--robots", "21")  # the same run: the same folder
+    path.write_text(shipped.replace("width = 44", "width = 40"))  # another arena
+    assert folder("--scenario", str(path)).name.startswith("clean-evolve-x")
+
+
+def test_two_sims_that_differ_keep_both_results(tmp_path):
+    for robots in ("3", "4"):
+        r = subprocess.run([sys.executable, "-m", "swarm.cli", "sim", "--robots", robots, "--steps", "20", "--quiet"],
+                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    kept = {p.name: json.loads((p / "config.json").read_text())["robots"] for p in (tmp_path / "runs").iterdir()}
+    assert kept == {"clean-evolve-r3-n20-s1": 3, "clean-evolve-r4-n20-s1": 4}
