@@ -33,6 +33,7 @@ from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
+from swarm.run_gate import RunGate
 from swarm.transport import Inbox, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -105,13 +106,7 @@ class RobotNode(PeerExchange, RobotFiles):
         # frame thread takes from the inbox only while holding it
         self._turn = threading.Lock()
         self._meeting: Meeting | None = None  # the frame in hand waiting for its peers, for the watchdog
-        # set while frames may be taken: cleared while the world's run is being checked, so a robot of
-        # another run never acts on a frame that came before the check's answer. Frames wait in the inbox
-        # meanwhile, for the frame thread: a receive thread must not block, the answer comes on one
-        self._run_known = threading.Event()
-        if not config.run_id:
-            self._run_known.set()
-        self._run_checks = 0  # run checks sent: only the latest one's end lets frames through
+        self.run_gate = RunGate(open_=not config.run_id)  # frames wait while the world's run is checked
 
     # ----------------------------------------------------------------- lifecycle
     async def run(self) -> None:
@@ -129,7 +124,7 @@ class RobotNode(PeerExchange, RobotFiles):
             t.subscribe(k.sense(self.rid), self._on_sense),
             t.subscribe(k.control, lambda key, payload: self.controls.push_threadsafe(payload)),
             t.queryable(k.genome(self.rid), self._serve_query),
-            t.liveliness(k.alive_world, lambda key, alive: loop.call_soon_threadsafe(self._world_seen, alive)),
+            t.liveliness(k.alive_world, lambda key, alive: self._on_world_token(alive, loop.call_soon_threadsafe)),
         ]
         self._remember(self.last_tick)  # the state "at the end of tick -1" (or the resumed tick), for peers
         self._warm_up()
@@ -184,39 +179,49 @@ class RobotNode(PeerExchange, RobotFiles):
     def stop(self) -> None:
         """Stop after the frame in hand (from the loop, or a signal handler on it)."""
         self.stopping.set()
-        self._run_known.set()  # a frame thread held by a run check sees the stop
+        self.run_gate.stop()  # a frame thread held by a run check sees the stop
         self.frames.push_threadsafe(None)
 
-    def _world_seen(self, alive: bool) -> None:
+    def _on_world_token(self, alive: bool, hop: Callable[..., Any]) -> None:
+        """On the receive thread that brings the world's token: frames wait from here on (the world's
+        first frame comes right behind its token), and the loop asks the world's run."""
+        check = self.run_gate.hold() if alive and self.cfg.run_id else None
+        hop(self._world_seen, alive, check)
+
+    def _world_seen(self, alive: bool, check: int | None = None) -> None:
+        """On the loop: the world came (with the run check holding the gate, or one to begin) or went."""
         if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
             return
         self.world_alive = alive
         self._world_back = alive
         if not alive:
             self._accept_any_tick = True
-        elif self.cfg.run_id:
-            self._run_checks += 1
-            check = self._run_checks
-            self._run_known.clear()  # frames from now on wait for the answer (one taken already was the old world's)
+            return
+        if not self.cfg.run_id:
+            return
+        check = check if check is not None else self.run_gate.hold()
+        if check is None:  # stopped meanwhile
+            return
+        try:
+            self.t.query(self.keys.run, self.cfg.query_timeout * 4, lambda reply: self._check_run(reply, check),
+                         lambda: self.run_gate.let_by(check))
+        except Exception as exc:  # a session closing under us: nothing to check against, as before the gate
+            self.run_gate.let_by(check)
+            print(f"{self.rid}: could not ask the world's run ({type(exc).__name__}: {exc}); taking it on trust",
+                  file=sys.stderr, flush=True)
 
-            def checked() -> None:
-                if check == self._run_checks:  # an older check's end must not let frames by a newer one
-                    self._run_known.set()
-
-            self.t.query(self.keys.run, self.cfg.query_timeout * 4, lambda reply: self._check_run(reply, checked),
-                         checked)
-
-    def _check_run(self, reply: Reply, checked: Callable[[], None] = lambda: None) -> None:
+    def _check_run(self, reply: Reply, check: int | None = None) -> None:
         """The world's run against ours: with another seed, steps, scenario or brain this robot's acts
         would be nonsense in that world, so it stops (a world that does not answer is taken on trust).
-        `checked` lets the held frames through, at the first answer that names our run."""
+        The first answer that names our run lets the frames of check `check` through."""
         try:
             theirs = wire.decode_run(reply.ok).run_id if reply.ok is not None else None
         except wire.WireError:
             self._reject("run")
             return
         if theirs == self.cfg.run_id:
-            checked()
+            if check is not None:
+                self.run_gate.let_by(check)
         elif theirs and self.other_run is None:
             self.other_run = theirs
             print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
@@ -249,7 +254,7 @@ class RobotNode(PeerExchange, RobotFiles):
         """Queued frames in order until stopped (a None in the inbox)."""
         while True:
             self.frames.wait()
-            self._run_known.wait()
+            self.run_gate.wait()
             self._turn.acquire()
             item = self.frames.pop()
             if item is None or self.stopping.is_set():  # stopping: frames queued before it are dropped
@@ -263,7 +268,7 @@ class RobotNode(PeerExchange, RobotFiles):
         frames queued then could push the stop marker out of the bounded inbox)."""
         if self.stopping.is_set():
             return
-        if self._run_known.is_set() and self._turn.acquire(blocking=False):
+        if self.run_gate.is_open() and self._turn.acquire(blocking=False):
             if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
                 self._take(raw)
                 return
@@ -299,6 +304,10 @@ class RobotNode(PeerExchange, RobotFiles):
             meeting = self._meeting
             if meeting is not None and meeting.overdue(self.cfg.query_timeout + 1.0):
                 meeting.force()  # a query whose end never came: carry on with what did (counted as failed)
+            check = self.run_gate.overdue(self.cfg.query_timeout * 4 + 1.0)
+            if check is not None:  # a run check whose end never came: taken on trust, as a silent world is
+                print(f"{self.rid}: the world's run check had no end; taking it on trust", file=sys.stderr, flush=True)
+                self.run_gate.let_by(check)
             now = asyncio.get_running_loop().time()
             if self.counters["frames"] != last_frames or self.world_alive:
                 last_frames, quiet_since = self.counters["frames"], now

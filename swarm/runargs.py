@@ -32,8 +32,9 @@ def _param(text: str) -> tuple[str, Any]:
 
 
 OUT_DEFAULT = "runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed>"
-OUT_PARTS = ("; -r and -n when the robots and steps are not the scenario's, -x when anything else differs "
-             "from it (a --param, --affinity, a scenario file), so one run never clears another's results")
+OUT_PARTS = ("; -r and -n when the robots and steps are not the scenario's, -x when anything else in the "
+             "scenario or brain differs from it (a --param, --affinity, a scenario file), so runs that compute "
+             "different things do not share a folder")
 
 
 def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = OUT_DEFAULT,
@@ -61,10 +62,22 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = OUT_
     p.add_argument("--quiet", action="store_true", help=quiet_help)
 
 
-def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str = "") -> Path:
+def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str = "",
+                resume: bool = False) -> Path:
     """`runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed><suffix>`: the robots and steps
     when they are not the scenario's own, and a hash of the scenario and brain when anything else
-    differs (a --param, --affinity, a scenario file), so a run never clears another run's results."""
+    differs (a --param, --affinity, a scenario file), so a run never clears another run's results.
+    A resume finds a run started before folders were so named (the launcher then checks its run id)."""
+    out = _described(scenario, params, seed_value, steps, suffix)
+    legacy = Path("runs") / f"{scenario.name}-{params.policy}-s{seed_value}{suffix}"
+    if resume and not out.exists() and legacy != out and legacy.is_dir():
+        print(f"note: --resume: carrying on in {legacy}, named before default folders named the robots, steps "
+              "and brain", file=sys.stderr)
+        return legacy
+    return out
+
+
+def _described(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str) -> Path:
     parts = [scenario.name, params.policy]
     try:
         base: Scenario | None = load_scenario(scenario.name)
@@ -74,11 +87,24 @@ def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps:
         parts.append(f"r{scenario.robots}")
     if base is None or steps != base.steps:
         parts.append(f"n{steps}")
-    if base is None or scenario != fit_zone_switch(base.with_overrides(robots=scenario.robots), steps) \
-            or params != base_params(base).with_overrides(policy=params.policy):
+    if base is None or not _same_run(scenario, params, steps, base):
         both = json.dumps({"scenario": scenario.to_dict(), "brain": params.to_dict()}, sort_keys=True)
         parts.append("x" + hashlib.sha256(both.encode()).hexdigest()[:6])
     return Path("runs") / f"{'-'.join(parts)}-s{seed_value}{suffix}"
+
+
+def _same_run(scenario: Scenario, params: BrainParams, steps: int, base: Scenario) -> bool:
+    """Whether the run is `base` with only its robots, steps and policy changed."""
+    try:  # a file named like a shipped scenario may hold more robots than the shipped arena has room for
+        as_base = fit_zone_switch(base.with_overrides(robots=scenario.robots), steps)
+        return scenario == as_base and params == base_params(base).with_overrides(policy=params.policy)
+    except (ScenarioError, ParamsError):
+        return False
+
+
+def distributed_suffix(tick_hz: float | None) -> str:
+    """The default folder's end for `swarm run` and `swarm world`: a real-time run is another run."""
+    return "-distributed" + (f"-hz{tick_hz:g}" if tick_hz else "")
 
 
 def base_params(scenario: Scenario) -> BrainParams:
@@ -112,7 +138,8 @@ def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, B
     if scenario.zone_switch_at >= steps:
         print(f"note: the zones switch at step {steps // 2}, half of --steps", file=sys.stderr)
     scenario = fit_zone_switch(scenario, steps)
-    out = getattr(args, "out", None) or default_out(scenario, params, getattr(args, "seed", 1), steps, suffix)
+    out = getattr(args, "out", None) or default_out(scenario, params, getattr(args, "seed", 1), steps, suffix,
+                                                    resume=hasattr(args, "out") and getattr(args, "resume", False))
     return scenario, params, steps, out
 
 

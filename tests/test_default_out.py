@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli_parser import build_parser
-from swarm.runargs import default_out, resolve_run
+from swarm.runargs import default_out, distributed_suffix, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 
 
@@ -62,3 +62,35 @@ def test_two_sims_that_differ_keep_both_results(tmp_path):
         assert r.returncode == 0, r.stderr
     kept = {p.name: json.loads((p / "config.json").read_text())["robots"] for p in (tmp_path / "runs").iterdir()}
     assert kept == {"clean-evolve-r3-n20-s1": 3, "clean-evolve-r4-n20-s1": 4}
+
+
+def test_a_scenario_file_with_more_robots_than_the_shipped_arena_holds_is_just_another_run(tmp_path):
+    shipped = (Path(__file__).parents[1] / "worldsim" / "scenarios" / "clean.toml").read_text()
+    path = tmp_path / "clean.toml"  # the shipped name, an arena of 100 x 100 for 1000 robots
+    path.write_text(shipped.replace("width = 44", "width = 100").replace("height = 36", "height = 100")
+                    .replace("robots = 20", "robots = 1000"))
+    assert folder("--scenario", str(path)).name.startswith("clean-evolve-r1000-x")  # not "do not fit" (rc 2)
+
+
+def test_a_real_time_run_is_not_the_lockstep_run():
+    def run_folder(*flags: str) -> Path:
+        args = build_parser().parse_args(["run", *flags])
+        return resolve_run(args, suffix=distributed_suffix(args.tick_hz))[3]
+
+    assert run_folder() == Path("runs/clean-evolve-s1-distributed")
+    assert run_folder("--tick-hz", "20") == Path("runs/clean-evolve-s1-distributed-hz20")
+    assert run_folder("--tick-hz", "12.5") == Path("runs/clean-evolve-s1-distributed-hz12.5")
+
+
+def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    args = build_parser().parse_args(["run", "--robots", "6", "--resume"])
+    assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")
+    (tmp_path / "runs" / "clean-evolve-s1-distributed").mkdir(parents=True)  # the name before
+    assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-s1-distributed")
+    assert "carrying on in runs/clean-evolve-s1-distributed" in capsys.readouterr().err
+    (tmp_path / "runs" / "clean-evolve-r6-s1-distributed").mkdir()  # once the new one is there, it wins
+    assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")
+    (tmp_path / "runs" / "clean-evolve-r6-s1-distributed").rmdir()
+    fresh = build_parser().parse_args(["run", "--robots", "6"])  # and only a resume looks for the old name
+    assert resolve_run(fresh, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")

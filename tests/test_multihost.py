@@ -10,6 +10,7 @@ Run with `pytest -s tests/test_multihost.py` to see the figures.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -38,8 +39,9 @@ PARTITION_SECONDS = 15.0  # the chaos issue's 15 s: 7 leases, so every link to h
 NOTICE_SLACK = 1.5  # seconds past the lease for the world to notice a lost robot (measured: 2.02-2.03 s in all)
 REJOIN_LIMIT = 5.0  # seconds after the heal for every robot to be back (the chaos issue's aim; measured 0.2 s
 # with a pool of receive workers; Zenoh retries its connect endpoint with a backoff of up to 4 s)
-RELINK_LIMIT = 20.0  # seconds after the heal for the robots of h2 and h3 to link pair by pair again: a robot
-# learns of the others by gossip once it is back with the world, within REJOIN_LIMIT; then a handshake a pair
+RELINK_LIMIT = 20.0  # seconds for the robots of h2 and h3 to link pair by pair, at the start and after the heal:
+# a robot learns of the others by gossip once it is with the world (within REJOIN_LIMIT after a heal), then it
+# takes a handshake a pair (measured: 1.2-4.0 s after the heal)
 
 
 def swarm(*args: str) -> list[str]:
@@ -92,6 +94,22 @@ def peers_on(net: netns.Network, host: str, other: str) -> list[tuple[str, str]]
     """Established TCP connections inside `host` whose far end is on `other`."""
     addr = net[other].addr + ":"
     return [(local, peer) for local, peer in net.tcp_established(host) if peer.startswith(addr)]
+
+
+def robot_pairs(net: netns.Network) -> set[tuple[int, int]]:
+    """Distinct pairs of processes, one on h2 and one on h3, that an established TCP connection links:
+    `ss -p` on each side names the process of its end, so a pair with two links counts once."""
+    def ends(host: str, other: str) -> dict[tuple[str, str], int]:
+        out = net.run(host, ["ss", "-tnpH", "state", "established"], timeout=10).stdout
+        found = {}
+        for line in out.splitlines():
+            cols, pid = line.split(), re.search(r"pid=(\d+)", line)
+            if len(cols) >= 5 and pid and cols[3].startswith(net[other].addr + ":"):
+                found[(cols[2], cols[3])] = int(pid.group(1))
+        return found
+
+    h2, h3 = ends("h2", "h3"), ends("h3", "h2")
+    return {(pid, h3[(peer, local)]) for (local, peer), pid in h2.items() if (peer, local) in h3}
 
 
 def watch_connections(net: netns.Network, world) -> dict[str, int]:
@@ -213,18 +231,20 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
         h3=["--only", "robots", "--ids", "r10-r19", *REALTIME, *lease, "-e", net["h1"].endpoint(7447),
             "--robot-listen", net["h3"].endpoint(0)])
     wait_for(lambda: ticks_done(out) >= 100, RUN_TIMEOUT, "100 real-time ticks")
-    linked = len(peers_on(net, "h2", "h3"))  # robot to robot across the two hosts: one link a pair
+    pairs, tick_100 = len(H2_IDS) * len(H3_IDS), time.time()  # every robot of h2 links to every robot of h3
+    linked = wait_for(lambda: len(robot_pairs(net)) >= pairs and time.time(), RELINK_LIMIT, "the mesh", step=0.5)
     cut = time.time()
     method = net.partition("h3")
     time.sleep(PARTITION_SECONDS)
+    pairs_cut = len(robot_pairs(net))  # the links across the cut, dropped at their lease
     healed = time.time()
     net.heal("h3")
     back = wait_for(lambda: everyone_back_at(membership(out), healed, H2_IDS + H3_IDS), REJOIN_LIMIT + 30,
                     "every robot back in the world", step=0.2)
     # and every pair of robots across the cut linked again: each pair has one dialler (the greater Zenoh id,
     # swarm.zenoh_transport.AUTOCONNECT_STRATEGY), which dials when gossip tells it of the other
-    relinked = wait_for(lambda: len(peers_on(net, "h2", "h3")) >= linked and time.time(), RELINK_LIMIT,
-                        f"the {linked} robot links between h2 and h3 back", step=0.5)
+    relinked = wait_for(lambda: len(robot_pairs(net)) >= pairs and time.time(), RELINK_LIMIT,
+                        f"the {pairs} robot pairs of h2 and h3 linked again", step=0.5)
     s = finish(procs, out)
     rows = membership(out)
     first_leave = {r["robot"]: r["t"] - cut for r in reversed(rows) if not r["joined"] and cut <= r["t"] <= back}
@@ -237,13 +257,14 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
                f"{len(h3_left)} of h3's 10 robots during the partition, after {[round(x, 2) for x in h3_left]} s, "
                f"{len(h3_late)} only after the heal, at {[round(x, 2) for x in h3_late]} s; h2 robots it dropped "
                f"(and took back): {collateral}; every robot back {back - healed:.2f} s after the heal, after "
-               f"{flaps} joins and leaves; h2-h3 robot links {linked} before, all back {relinked - healed:.1f} s "
-               f"after the heal; world counters {s['world_counters']}; acts missing "
+               f"{flaps} joins and leaves; all {pairs} robot pairs of h2 and h3 linked {linked - tick_100:.1f} s "
+               f"after tick 100, {pairs_cut} at the partition's end, all again {relinked - healed:.1f} s after the "
+               f"heal; world counters {s['world_counters']}; acts missing "
                f"{s['missing_fraction']:.1%}")
     print("\nmultihost:", figures)
     assert h3_left and h3_left[0] <= LEASE_MS / 1000 + NOTICE_SLACK, figures
     assert back - healed <= REJOIN_LIMIT, figures
-    assert linked == len(H2_IDS) * len(H3_IDS), figures
+    assert pairs_cut < pairs, figures  # the cut did cut them: their coming back is news
     assert s["ticks_run"] == 1000 and s["robots_reporting"] == 20, figures
     assert all(code == 0 for code in read_json(out / "robots-r10-r19.json")["robot_exit_codes"].values()), figures
     # every robot of h3 noticed at the lease, and the others kept working: no robot of h2 dropped. Before the

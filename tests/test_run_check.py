@@ -9,6 +9,7 @@ from swarm import wire
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
+from swarm.run_gate import RunGate
 from swarm.transport import MemoryBus, MemoryTransport, Query
 
 WAIT = 5.0  # seconds a thread gets to do what it is waiting for: far above what it takes, so no flake
@@ -98,7 +99,7 @@ def test_only_the_latest_checks_answer_lets_frames_through(clean):
     node._on_sense("sense", sense_frame(0))
     first.set()
     thread.join(QUIET)
-    assert acts == [] and not node._run_known.is_set()
+    assert acts == [] and not node.run_gate.is_open()
     second.set()
     for _ in range(int(WAIT / 0.01)):
         if acts:
@@ -107,3 +108,59 @@ def test_only_the_latest_checks_answer_lets_frames_through(clean):
     node.stop()
     thread.join(WAIT)
     assert [wire.decode_act(a).tick for a in acts] == [0]
+
+
+def test_the_token_closes_the_gate_on_its_receive_thread_before_the_loop_asks(clean):
+    """A world of our run went; a world of another run came, and its first frame, right behind its token
+    on the same receive thread, came before the loop got to ask its run."""
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-b")  # the first world: our run
+    world.release().set()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node.run_gate.wait()
+    node._world_seen(False)
+    world.run_id, answer = "run-a", world.release()  # the next world runs another run
+    hops = []
+    node._on_world_token(True, lambda fn, *args: hops.append((fn, args)))  # on the receive thread
+    node._on_sense("sense", sense_frame(5))  # its first frame, before the loop ran the hop
+    fn, args = hops.pop()
+    fn(*args)  # the loop's turn: it asks the run
+    answer.set()
+    thread.join(WAIT)
+    assert not thread.is_alive() and node.other_run == "run-a"
+    assert acts == []
+
+
+def test_a_run_check_that_cannot_be_asked_is_taken_on_trust(clean, capsys):
+    class Closing(MemoryTransport):
+        def query(self, *args, **kwargs) -> None:
+            raise RuntimeError("session closing")
+
+    node = RobotNode(Closing(MemoryBus()), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", run_id="run-b"))
+    node._world_seen(True)
+    assert node.run_gate.is_open() and "taking it on trust" in capsys.readouterr().err
+
+
+def test_the_gate_opens_only_for_the_latest_check_and_stays_open_once_stopped():
+    gate = RunGate(open_=False)
+    first, second = gate.hold(), gate.hold()
+    gate.let_by(first)
+    assert not gate.is_open()
+    gate.let_by(second)
+    assert gate.is_open()
+    gate.hold()
+    gate.stop()
+    assert gate.is_open() and gate.hold() is None and gate.is_open()  # a check begun after a stop holds nothing
+
+
+def test_a_check_without_an_end_is_overdue_after_its_time():
+    gate = RunGate(open_=True)
+    assert gate.overdue(0.0) is None  # open: nothing to wait for
+    check = gate.hold()
+    assert gate.overdue(60.0) is None
+    threading.Event().wait(0.02)  # 20 ms: well past the 0.01 s asked below
+    assert gate.overdue(0.01) == check
+    gate.let_by(check)
+    assert gate.overdue(0.0) is None

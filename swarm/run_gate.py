@@ -1,0 +1,62 @@
+"""The gate a robot's frames pass while it checks the world's run.
+
+A robot asks the world's `run` each time the world's token appears; until the answer (or the query's
+end) its frames wait, so a robot of another run never acts on a frame that came before the answer.
+The gate closes on the receive thread that brings the token, before the hop to the event loop that
+sends the query: the world's first frame comes right behind its token, on the same link. Frames
+wait in the robot's inbox for its frame thread, which blocks here; a receive thread never does, as
+the answer comes on one.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+
+class RunGate:
+    """Open, or closed for the latest of a numbered series of checks: only that check's end opens it,
+    and once stopped it stays open (a frame thread waiting here must see the stop)."""
+
+    def __init__(self, open_: bool):
+        self._open = threading.Event()
+        if open_:
+            self._open.set()
+        self._lock = threading.Lock()  # a check's number, the gate and the stop change together
+        self._check = 0
+        self._since = 0.0  # when the latest check closed the gate (time.monotonic)
+        self._stopped = False
+
+    def hold(self) -> int | None:
+        """Close the gate for a new check; its number, or None once stopped."""
+        with self._lock:
+            if self._stopped:
+                return None
+            self._check += 1
+            self._since = time.monotonic()
+            self._open.clear()
+            return self._check
+
+    def let_by(self, check: int) -> None:
+        """Check `check` ended: open the gate unless a newer check holds it."""
+        with self._lock:
+            if check == self._check:
+                self._open.set()
+
+    def stop(self) -> None:
+        with self._lock:
+            self._stopped = True
+            self._open.set()
+
+    def overdue(self, seconds: float) -> int | None:
+        """The check that has held the gate for over `seconds`, if one has."""
+        with self._lock:
+            if not self._open.is_set() and time.monotonic() - self._since > seconds:
+                return self._check
+            return None
+
+    def is_open(self) -> bool:
+        return self._open.is_set()
+
+    def wait(self) -> None:
+        self._open.wait()
