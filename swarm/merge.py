@@ -31,14 +31,22 @@ from swarm.stats import METRIC_COLUMNS
 
 
 def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
+    """A robot folder's status rows by tick, each with its genome, and its robot.json."""
     rows: dict[int, dict[str, Any]] = {}
     path = folder / "status.jsonl"
+    genome, generation = None, None  # of the last row that held one: a row holds it only when it changed
     if path.exists():
         for line in path.read_text().splitlines():
             try:
                 row = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut short by a crash
+            if "genome" in row:
+                genome, generation = row["genome"], row.get("generation")
+            elif genome is None or row.get("generation") != generation:
+                continue  # the row that held its genome is lost: this one says nothing either
+            else:
+                row["genome"] = genome
             rows[int(row["tick"])] = row
     info: dict[str, Any] = {}
     if (folder / "robot.json").exists():

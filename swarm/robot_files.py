@@ -215,10 +215,17 @@ class RobotFiles:
             return
         self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
         row = {"tick": s.tick, "utility": s.utility, "energy": s.energy, "generation": s.generation,
-               "tool": s.tool, "deaths": s.deaths, "embryo_updates": s.embryo_updates,
-               "genome": s.genome.tolist(), "final": s.final, "resumed": resumed}
+               "tool": s.tool, "deaths": s.deaths, "embryo_updates": s.embryo_updates, "final": s.final,
+               "resumed": resumed}
+        # the genome (nine tenths of a row) only where it is not the row before's: a process's first row,
+        # a birth, a return to a checkpoint state; readers carry it on (swarm.merge.read_robot)
+        changed = self._status_genome is None or not np.array_equal(self._status_genome, s.genome)
+        if changed:
+            row["genome"] = s.genome.tolist()
         with open(self.cfg.state_dir / "status.jsonl", "a") as fh:
             fh.write(json.dumps(row) + "\n")
+        if changed:  # once written: a row that failed to go out must not hide the next row's genome
+            self._status_genome = s.genome
 
     def save_summary(self) -> None:
         if self.cfg.state_dir is None:

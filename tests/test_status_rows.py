@@ -1,0 +1,65 @@
+"""A robot's status.jsonl holds its genome only where it changed, and the merge gives every row its
+genome back: the rows of a day at 20 Hz went from 34 MB to a fraction of that, with nothing lost."""
+
+import json
+
+import numpy as np
+from memnodes import lone_robot
+
+from swarm.merge import read_robot
+
+
+def rows_of(folder) -> list[dict]:
+    return [json.loads(line) for line in (folder / "status.jsonl").read_text().splitlines()]
+
+
+def test_the_genome_is_written_where_it_changed_and_read_back_on_every_row(clean, tmp_path):
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    first = node.brains.genome[0].copy()
+    for tick in range(3):
+        node.last_tick = tick
+        node._append_status(node.status())
+    node.brains.genome[0] += 0.5  # a birth, or a return to a checkpoint state
+    node.brains.generation[0] += 1
+    for tick in range(3, 5):
+        node.last_tick = tick
+        node._append_status(node.status())
+    written = rows_of(tmp_path)
+    assert ["genome" in r for r in written] == [True, False, False, True, False]
+    rows, _ = read_robot(tmp_path)
+    assert sorted(rows) == [1, 2, 3, 4, 5]
+    for tick in (1, 2, 3):
+        np.testing.assert_array_equal(rows[tick]["genome"], first)
+    for tick in (4, 5):
+        np.testing.assert_array_equal(rows[tick]["genome"], first + 0.5)
+
+
+def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_read(clean, tmp_path):
+    for _ in range(2):  # two lives of the robot, as after a restart
+        node, _ = lone_robot(clean, world_timeout=60)
+        node.cfg.state_dir = tmp_path
+        node._append_status(node.status(), resumed=True)
+    assert all("genome" in r for r in rows_of(tmp_path))
+    old = {"tick": 7, "utility": None, "energy": 1.0, "generation": 0, "tool": 0, "deaths": 0, "embryo_updates": 0,
+           "genome": [0.25] * 3, "final": False, "resumed": False}
+    (tmp_path / "status.jsonl").write_text(json.dumps(old) + "\n")
+    rows, _ = read_robot(tmp_path)
+    assert rows[7]["genome"] == [0.25] * 3
+
+
+def test_rows_whose_genome_row_is_lost_say_nothing(clean, tmp_path):
+    """A row cut out by hand (or lost) that held a new genome: the rows after it, of that generation, are
+    not given the genome before it."""
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    node._append_status(node.status())
+    node.brains.genome[0] += 0.5
+    node.brains.generation[0] += 1
+    for tick in (10, 11):
+        node.last_tick = tick
+        node._append_status(node.status())
+    lines = (tmp_path / "status.jsonl").read_text().splitlines()
+    (tmp_path / "status.jsonl").write_text(lines[0] + "\n" + lines[2] + "\n")  # the birth's row is gone
+    rows, _ = read_robot(tmp_path)
+    assert sorted(rows) == [0]
