@@ -15,7 +15,7 @@ from swarm.argtypes import non_negative_float
 from swarm.cli_parser import build_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
-from swarm.runargs import UsageError, distributed_suffix, prepare_out, resolve_run
+from swarm.runargs import UsageError, prepare_out, resolve_run
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
@@ -70,7 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.supervisor import RestartPolicy
     from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags
 
-    scenario, params, steps, out = resolve_run(args, suffix=distributed_suffix(args.tick_hz))
+    scenario, params, steps, out = resolve_run(args, suffix="-distributed")
     spec = RunSpec(scenario, params, args.seed, steps, args.log_every)
     ids = None
     if args.ids:

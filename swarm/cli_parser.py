@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     from swarm.zenoh_transport import add_zenoh_arguments
 
     p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
-    add_run_arguments(p, out_default=OUT_DEFAULT + "-distributed[-hz<N>]",
+    add_run_arguments(p, out_default=OUT_DEFAULT + "-distributed",
                       log_every_help="ticks per row of metrics.csv and of each robot's status.jsonl")
     p.add_argument("--swarm", type=swarm_name, default="default", help="swarm name: the key prefix asico/<swarm>/")
     add_pace_arguments(p)
@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--status-every", type=non_negative_float, default=0.0,
                    help="print the routers and peers linked to it every N seconds (Zenoh lists no clients; 0: never)")
     p = sub.add_parser("world", help="the world simulator process")
-    add_run_arguments(p, out_default=OUT_DEFAULT + "-distributed[-hz<N>]",
+    add_run_arguments(p, out_default=OUT_DEFAULT + "-distributed",
                       quiet_help="no effect: the world draws no progress bar (swarm run passes --quiet to it)")
     add_process_arguments(p)
     add_world_arguments(p)

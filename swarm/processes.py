@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 from swarm.argtypes import non_negative_int, positive_float, positive_int, swarm_name
 from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
-from swarm.runargs import UsageError, default_out, distributed_suffix, prepare_out, resolve_run
+from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
 from swarm.zenoh_transport import tune_runtime
@@ -45,7 +45,7 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         if given:  # else quietly overridden: a world told --robots 7 would wait for the config's 5
             raise UsageError(f"--run-config {args.run_config} gives the run: leave out {', '.join(given)}")
         return load_run_config(args.run_config)
-    scenario, params, steps, _ = resolve_run(args)
+    scenario, params, steps, _ = resolve_run(args, find_out=False)
     return RunSpec(scenario, params, args.seed, steps, args.log_every)
 
 
@@ -84,7 +84,7 @@ def world_main(args: argparse.Namespace) -> int:
 
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
     out = prepare_out(args.out or default_out(spec.scenario, spec.params, spec.seed, spec.steps,
-                                              distributed_suffix(args.tick_hz), resume=args.resume))
+                                              "-distributed", resume=args.resume))
     config = spec.to_config("distributed", swarm=args.swarm, mode="realtime" if args.tick_hz else "lockstep",
                             tick_hz=args.tick_hz, deadline=args.deadline)
     cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,

@@ -9,6 +9,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -218,14 +219,19 @@ class RobotFiles:
                "tool": s.tool, "deaths": s.deaths, "embryo_updates": s.embryo_updates, "final": s.final,
                "resumed": resumed}
         # the genome (nine tenths of a row) only where it is not the row before's: a process's first row,
-        # a birth, a return to a checkpoint state; readers carry it on (swarm.merge.read_robot)
-        changed = self._status_genome is None or not np.array_equal(self._status_genome, s.genome)
+        # a birth (even one whose genome came out the same: readers match rows to it by generation), a return
+        # to a checkpoint state; readers carry it on (swarm.merge.read_robot)
+        first, last = self._status_genome is None, self._status_genome
+        changed = first or last[1] != s.generation or not np.array_equal(last[0], s.genome)
         if changed:
             row["genome"] = s.genome.tolist()
-        with open(self.cfg.state_dir / "status.jsonl", "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        path = self.cfg.state_dir / "status.jsonl"
+        with open(path, "a+b") as fh:
+            if first and fh.tell() and not _ends_a_line(fh):  # a row cut short by a crash: keep ours whole
+                fh.write(b"\n")
+            fh.write(json.dumps(row).encode() + b"\n")
         if changed:  # once written: a row that failed to go out must not hide the next row's genome
-            self._status_genome = s.genome
+            self._status_genome = (s.genome, s.generation)
 
     def save_summary(self) -> None:
         if self.cfg.state_dir is None:
@@ -239,3 +245,9 @@ class RobotFiles:
                "resumes": self.resumes, "rollbacks": self.rollbacks, "saves": self.saves, "run": self.cfg.run_id}
         text = json.dumps(out, indent=1).encode()
         write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))
+
+
+def _ends_a_line(fh: BinaryIO) -> bool:
+    """Whether the file open in `fh` (at its end) ends with a newline."""
+    fh.seek(-1, os.SEEK_END)
+    return fh.read(1) == b"\n"

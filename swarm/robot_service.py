@@ -67,7 +67,8 @@ class RobotNode(PeerExchange, RobotFiles):
         self.genes = brains.genomes.layout.size
         self.history: dict[int, tuple[np.ndarray, float | None, str]] = {}
         self._genome_copy = brains.genome[0].copy()
-        self._status_genome: np.ndarray | None = None  # the genome of the last status.jsonl row that holds one
+        # the genome and generation of the last status.jsonl row that holds its genome
+        self._status_genome: tuple[np.ndarray, int] | None = None
         self._generation = -1
         self.last_tick = -1
         self.counters = {"frames": 0, "late_frames": 0, "queries_made": 0, "queries_served": 0,

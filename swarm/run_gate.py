@@ -25,6 +25,7 @@ class RunGate:
         self._lock = threading.Lock()  # a check's number, the gate and the stop change together
         self._check = 0
         self._since = 0.0  # when the latest check closed the gate (time.monotonic)
+        self._pending = False  # a check holds the gate (closed from the start, it waits for the world's first)
         self._stopped = False
 
     def hold(self) -> int | None:
@@ -33,7 +34,7 @@ class RunGate:
             if self._stopped:
                 return None
             self._check += 1
-            self._since = time.monotonic()
+            self._since, self._pending = time.monotonic(), True
             self._open.clear()
             return self._check
 
@@ -42,6 +43,7 @@ class RunGate:
         with self._lock:
             if check == self._check:
                 self._open.set()
+                self._pending = False
 
     def stop(self) -> None:
         with self._lock:
@@ -49,9 +51,10 @@ class RunGate:
             self._open.set()
 
     def overdue(self, seconds: float) -> int | None:
-        """The check that has held the gate for over `seconds`, if one has."""
+        """The check that has held the gate for over `seconds`, if one has (not a gate closed until the world's
+        first token: frames before it are held however long that takes)."""
         with self._lock:
-            if not self._open.is_set() and time.monotonic() - self._since > seconds:
+            if self._pending and not self._open.is_set() and time.monotonic() - self._since > seconds:
                 return self._check
             return None
 

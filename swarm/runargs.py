@@ -102,11 +102,6 @@ def _same_run(scenario: Scenario, params: BrainParams, steps: int, base: Scenari
         return False
 
 
-def distributed_suffix(tick_hz: float | None) -> str:
-    """The default folder's end for `swarm run` and `swarm world`: a real-time run is another run."""
-    return "-distributed" + (f"-hz{tick_hz:g}" if tick_hz else "")
-
-
 def base_params(scenario: Scenario) -> BrainParams:
     """The brain a scenario asks for, before any flag."""
     return BrainParams.from_dict(scenario.brain) if scenario.brain else BrainParams()
@@ -117,7 +112,8 @@ def fit_zone_switch(scenario: Scenario, steps: int) -> Scenario:
     return scenario.with_overrides(zone_switch_at=steps // 2) if scenario.zone_switch_at >= steps else scenario
 
 
-def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, BrainParams, int, Path]:
+def resolve_run(args: argparse.Namespace, suffix: str = "", find_out: bool = True
+                ) -> tuple[Scenario, BrainParams, int, Path | None]:
     """Scenario, brain parameters, steps and output folder from the flags, with clear errors."""
     scenario = load_scenario(args.scenario)
     scenario = scenario.with_overrides(robots=args.robots)
@@ -138,8 +134,10 @@ def resolve_run(args: argparse.Namespace, suffix: str = "") -> tuple[Scenario, B
     if scenario.zone_switch_at >= steps:
         print(f"note: the zones switch at step {steps // 2}, half of --steps", file=sys.stderr)
     scenario = fit_zone_switch(scenario, steps)
-    out = getattr(args, "out", None) or default_out(scenario, params, getattr(args, "seed", 1), steps, suffix,
-                                                    resume=hasattr(args, "out") and getattr(args, "resume", False))
+    out = getattr(args, "out", None)
+    if out is None and find_out:  # not for a caller that names the folder itself (a --resume looks for it)
+        out = default_out(scenario, params, getattr(args, "seed", 1), steps, suffix,
+                          resume=hasattr(args, "out") and getattr(args, "resume", False))
     return scenario, params, steps, out
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli_parser import build_parser
-from swarm.runargs import default_out, distributed_suffix, resolve_run
+from swarm.runargs import default_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 
 
@@ -72,14 +72,22 @@ def test_a_scenario_file_with_more_robots_than_the_shipped_arena_holds_is_just_a
     assert folder("--scenario", str(path)).name.startswith("clean-evolve-r1000-x")  # not "do not fit" (rc 2)
 
 
-def test_a_real_time_run_is_not_the_lockstep_run():
+def test_the_parts_of_a_real_time_run_find_one_folder_though_only_the_worlds_is_given_the_pace():
     def run_folder(*flags: str) -> Path:
-        args = build_parser().parse_args(["run", *flags])
-        return resolve_run(args, suffix=distributed_suffix(args.tick_hz))[3]
+        return resolve_run(build_parser().parse_args(["run", *flags]), suffix="-distributed")[3]
 
-    assert run_folder() == Path("runs/clean-evolve-s1-distributed")
-    assert run_folder("--tick-hz", "20") == Path("runs/clean-evolve-s1-distributed-hz20")
-    assert run_folder("--tick-hz", "12.5") == Path("runs/clean-evolve-s1-distributed-hz12.5")
+    world = run_folder("--only", "world", "--robots", "3", "--tick-hz", "50")
+    assert world == run_folder("--only", "robots", "--robots", "3") == Path("runs/clean-evolve-r3-s1-distributed")
+
+
+def test_a_world_given_its_run_by_flags_looks_for_no_folder_of_swarm_sim(tmp_path, monkeypatch, capsys):
+    from swarm.processes import spec_from_args
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "runs" / "clean-evolve-s1").mkdir(parents=True)  # a sim's folder, under the shorter name
+    args = build_parser().parse_args(["world", "--robots", "3", "--resume"])
+    spec_from_args(args)
+    assert capsys.readouterr().err == ""  # no "carrying on in runs/clean-evolve-s1": a sim is not resumed
 
 
 def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path, monkeypatch, capsys):

@@ -158,6 +158,7 @@ def test_the_gate_opens_only_for_the_latest_check_and_stays_open_once_stopped():
 def test_a_check_without_an_end_is_overdue_after_its_time():
     gate = RunGate(open_=True)
     assert gate.overdue(0.0) is None  # open: nothing to wait for
+    assert RunGate(open_=False).overdue(0.0) is None  # closed until the world's first token: no check to end
     check = gate.hold()
     assert gate.overdue(60.0) is None
     threading.Event().wait(0.02)  # 20 ms: well past the 0.01 s asked below

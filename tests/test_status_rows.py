@@ -63,3 +63,33 @@ def test_rows_whose_genome_row_is_lost_say_nothing(clean, tmp_path):
     (tmp_path / "status.jsonl").write_text(lines[0] + "\n" + lines[2] + "\n")  # the birth's row is gone
     rows, _ = read_robot(tmp_path)
     assert sorted(rows) == [0]
+
+
+def test_a_birth_that_left_the_genome_as_it_was_writes_it_again(clean, tmp_path):
+    """A birth whose embryo equals the genome (no mutation hit, no peer won): the generation moves on with
+    the same genome. Its rows must still be read (they were dropped: 17 of 31 metrics rows differed)."""
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    node._append_status(node.status())
+    node.brains.generation[0] += 1  # the same genome, another generation
+    for tick in (5, 6):
+        node.last_tick = tick
+        node._append_status(node.status())
+    assert ["genome" in r for r in rows_of(tmp_path)] == [True, True, False]
+    rows, _ = read_robot(tmp_path)
+    assert sorted(rows) == [0, 6, 7]
+
+
+def test_a_row_cut_short_by_a_crash_does_not_swallow_the_next_lifes_first_row(clean, tmp_path):
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    node._append_status(node.status())
+    with open(tmp_path / "status.jsonl", "a") as fh:
+        fh.write('{"tick": 5, "utility": 0.')  # the process died mid-row
+    again, _ = lone_robot(clean, world_timeout=60)  # its next life, with its genome in its first row
+    again.cfg.state_dir, again.last_tick = tmp_path, 9
+    again._append_status(again.status(), resumed=True)
+    again.last_tick = 10
+    again._append_status(again.status())
+    rows, _ = read_robot(tmp_path)
+    assert sorted(rows) == [0, 10, 11]
