@@ -33,7 +33,7 @@ from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
-from swarm.run_gate import RunGate
+from swarm.run_gate import RunGate, worlds_log_every
 from swarm.transport import Inbox, Reply, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -217,11 +217,17 @@ class RobotNode(PeerExchange, RobotFiles):
         would be nonsense in that world, so it stops (a world that does not answer is taken on trust).
         The first answer that names our run lets the frames of check `check` through."""
         try:
-            theirs = wire.decode_run(reply.ok).run_id if reply.ok is not None else None
+            run = wire.decode_run(reply.ok) if reply.ok is not None else None
         except wire.WireError:
             self._reject("run")
             return
+        theirs = run.run_id if run is not None else None
         if theirs == self.cfg.run_id:
+            every = worlds_log_every(run.config)  # no part of the run id, but our rows must fall on the world's
+            if every is not None and every != self.cfg.log_every:
+                print(f"{self.rid}: the world logs every {every} ticks, not {self.cfg.log_every}: so does this "
+                      "robot", file=sys.stderr, flush=True)
+                self.cfg.log_every = every
             if check is not None:
                 self.run_gate.let_by(check)
         elif theirs and self.other_run is None:

@@ -5,11 +5,12 @@ end) its frames wait, so a robot of another run never acts on a frame that came 
 The gate closes on the receive thread that brings the token, before the hop to the event loop that
 sends the query: the world's first frame comes right behind its token, on the same link. Frames
 wait in the robot's inbox for its frame thread, which blocks here; a receive thread never does, as
-the answer comes on one.
+the answer comes on one. The answer also gives the world's status interval, which a robot takes.
 """
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -63,3 +64,14 @@ class RunGate:
 
     def wait(self) -> None:
         self._open.wait()
+
+
+def worlds_log_every(config: str) -> int | None:
+    """The status interval in the config of a world's `run` answer, if it gives a good one. A split run's
+    parts may be given different `--log-every`s, which the run id leaves out: a robot takes the world's,
+    so that its status rows fall on the world's metrics rows."""
+    try:
+        every = json.loads(config).get("log_every")
+    except (ValueError, AttributeError):
+        return None
+    return every if isinstance(every, int) and not isinstance(every, bool) and every > 0 else None

@@ -9,7 +9,7 @@ from swarm import wire
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.run_gate import RunGate
+from swarm.run_gate import RunGate, worlds_log_every
 from swarm.transport import MemoryBus, MemoryTransport, Query
 
 WAIT = 5.0  # seconds a thread gets to do what it is waiting for: far above what it takes, so no flake
@@ -20,8 +20,8 @@ class HeldWorld:
     """A world's `run` queryable that answers each check only when the test lets it: the n-th check
     when the n-th event of `release` is set."""
 
-    def __init__(self, bus: MemoryBus, run_id: str):
-        self.run_id, self.answer, self.served = run_id, [], 0
+    def __init__(self, bus: MemoryBus, run_id: str, config: str = "{}"):
+        self.run_id, self.config, self.answer, self.served = run_id, config, [], 0
         self.transport = MemoryTransport(bus)
         self.transport.queryable(wire.Keys("default").run, self._serve)
 
@@ -37,7 +37,7 @@ class HeldWorld:
 
     def _answer_when(self, q: Query, let_go: threading.Event) -> None:
         let_go.wait()
-        q.reply(q.key, wire.encode_run(wire.RunInfo(self.run_id, "{}")))
+        q.reply(q.key, wire.encode_run(wire.RunInfo(self.run_id, self.config)))
         q.finish()
 
 
@@ -165,3 +165,24 @@ def test_a_check_without_an_end_is_overdue_after_its_time():
     assert gate.overdue(0.01) == check
     gate.let_by(check)
     assert gate.overdue(0.0) is None
+
+
+def test_a_robot_takes_the_worlds_status_interval_from_its_answer(clean, capsys):
+    """--log-every is no part of the run id: a robots part given another one than the world's wrote rows
+    that missed the world's metrics rows (their robot columns were nan). The robot takes the world's."""
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-b", config='{"log_every": 300, "seed": 1}')
+    world.release().set()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node.run_gate.wait()
+    node.stop()
+    thread.join(WAIT)
+    assert node.cfg.log_every == 300 and "logs every 300 ticks, not 100" in capsys.readouterr().err
+
+
+def test_only_a_good_status_interval_is_taken():
+    assert worlds_log_every('{"log_every": 50}') == 50
+    for config in ('{}', '{"log_every": 0}', '{"log_every": -5}', '{"log_every": true}', '{"log_every": 2.5}',
+                   '{"log_every": "100"}', '[1, 2]', 'not json', '"text"'):
+        assert worlds_log_every(config) is None, config
