@@ -277,7 +277,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         seeds = parse_seeds(args.seeds)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    scenario, params, steps, _ = resolve_run(args)
+    scenario, params, steps, _ = resolve_run(args, find_out=False)
     out = prepare_out(args.out or Path("runs") / f"sweep-{scenario.name}-{params.policy}-affinity-"
                       f"{'on' if params.affinity else 'off'}")
     jobs = args.jobs or max(1, min(len(seeds), os.cpu_count() or 1))

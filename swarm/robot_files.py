@@ -221,13 +221,13 @@ class RobotFiles:
         # the genome (nine tenths of a row) only where it is not the row before's: a process's first row,
         # a birth (even one whose genome came out the same: readers match rows to it by generation), a return
         # to a checkpoint state; readers carry it on (swarm.merge.read_robot)
-        first, last = self._status_genome is None, self._status_genome
-        changed = first or last[1] != s.generation or not np.array_equal(last[0], s.genome)
+        last = self._status_genome
+        changed = last is None or last[1] != s.generation or not np.array_equal(last[0], s.genome)
         if changed:
             row["genome"] = s.genome.tolist()
         path = self.cfg.state_dir / "status.jsonl"
         with open(path, "a+b") as fh:
-            if first and fh.tell() and not _ends_a_line(fh):  # a row cut short by a crash: keep ours whole
+            if last is None and fh.tell() and not _ends_a_line(fh):  # a row cut short by a crash: keep ours whole
                 fh.write(b"\n")
             fh.write(json.dumps(row).encode() + b"\n")
         if changed:  # once written: a row that failed to go out must not hide the next row's genome

@@ -212,7 +212,7 @@ class RobotNode(PeerExchange, RobotFiles):
             print(f"{self.rid}: could not ask the world's run ({type(exc).__name__}: {exc}); taking it on trust",
                   file=sys.stderr, flush=True)
 
-    def _check_run(self, reply: Reply, check: int | None = None) -> None:
+    def _check_run(self, reply: Reply, check: int) -> None:
         """The world's run against ours: with another seed, steps, scenario or brain this robot's acts
         would be nonsense in that world, so it stops (a world that does not answer is taken on trust).
         The first answer that names our run lets the frames of check `check` through."""
@@ -228,8 +228,7 @@ class RobotNode(PeerExchange, RobotFiles):
                 print(f"{self.rid}: the world logs every {every} ticks, not {self.cfg.log_every}: so does this "
                       "robot", file=sys.stderr, flush=True)
                 self.cfg.log_every = every
-            if check is not None:
-                self.run_gate.let_by(check)
+            self.run_gate.let_by(check)
         elif theirs and self.other_run is None:
             self.other_run = theirs
             print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "

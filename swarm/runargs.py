@@ -135,9 +135,9 @@ def resolve_run(args: argparse.Namespace, suffix: str = "", find_out: bool = Tru
         print(f"note: the zones switch at step {steps // 2}, half of --steps", file=sys.stderr)
     scenario = fit_zone_switch(scenario, steps)
     out = getattr(args, "out", None)
-    if out is None and find_out:  # not for a caller that names the folder itself (a --resume looks for it)
+    if out is None and find_out:  # not for a command with no --out, or one that names its folder itself
         out = default_out(scenario, params, getattr(args, "seed", 1), steps, suffix,
-                          resume=hasattr(args, "out") and getattr(args, "resume", False))
+                          resume=getattr(args, "resume", False))
     return scenario, params, steps, out
 
 

@@ -52,6 +52,16 @@ def robot(clean, bus: MemoryBus) -> tuple[RobotNode, list[bytes], threading.Thre
     return node, acts, thread
 
 
+def stop_once_acted(node: RobotNode, acts: list[bytes], thread: threading.Thread) -> None:
+    """Wait up to WAIT for the robot's first act, then stop it and its frame thread."""
+    for _ in range(int(WAIT / 0.01)):
+        if acts:
+            break
+        thread.join(0.01)
+    node.stop()
+    thread.join(WAIT)
+
+
 def test_a_robot_of_another_run_never_acts_on_a_frame_that_came_before_the_checks_answer(clean):
     bus = MemoryBus()
     world = HeldWorld(bus, "run-a")
@@ -77,12 +87,7 @@ def test_a_robot_of_the_worlds_run_acts_on_the_held_frame_once_the_answer_came(c
     thread.join(QUIET)
     assert acts == []
     let_go.set()
-    for _ in range(int(WAIT / 0.01)):
-        if acts:
-            break
-        thread.join(0.01)
-    node.stop()
-    thread.join(WAIT)
+    stop_once_acted(node, acts, thread)
     assert [wire.decode_act(a).tick for a in acts] == [0] and node.other_run is None
 
 
@@ -101,12 +106,7 @@ def test_only_the_latest_checks_answer_lets_frames_through(clean):
     thread.join(QUIET)
     assert acts == [] and not node.run_gate.is_open()
     second.set()
-    for _ in range(int(WAIT / 0.01)):
-        if acts:
-            break
-        thread.join(0.01)
-    node.stop()
-    thread.join(WAIT)
+    stop_once_acted(node, acts, thread)
     assert [wire.decode_act(a).tick for a in acts] == [0]
 
 
