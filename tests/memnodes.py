@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from pathlib import Path
+from typing import Any
 
 from swarm import wire
 from swarm.brain import Body, Brains
@@ -25,7 +27,8 @@ DEADLINE = 0.5  # s a lockstep tick waits for its acts: in-memory robots answer 
 START = 5  # s the world waits for its robots at start: they are there at once
 
 
-async def run_on_bus(scenario, params, seed, steps, tmp_path, kill=None):
+async def run_on_bus(scenario: Scenario, params: BrainParams, seed: int, steps: int, tmp_path: Path,
+                     kill: tuple[int, int] | None = None) -> tuple[dict[str, Any], WorldNode, list[RobotNode]]:
     bus = MemoryBus()
     spec = RunSpec(scenario, params, seed, steps)
     genomes = Genomes(GenomeLayout())
@@ -51,7 +54,7 @@ async def run_on_bus(scenario, params, seed, steps, tmp_path, kill=None):
     return summary, world, robots
 
 
-def lone_robot(clean, world_timeout: float) -> tuple[RobotNode, MemoryTransport]:
+def lone_robot(clean: Scenario, world_timeout: float) -> tuple[RobotNode, MemoryTransport]:
     """Robot r00 on a bus of its own, and another transport on that bus to feed it."""
     bus = MemoryBus()
     node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
@@ -68,7 +71,7 @@ def slow_lone_robot(clean: Scenario, seconds: float) -> tuple[RobotNode, WorldNo
     node, world = lone_robot(clean, world_timeout=60)
     real_step, in_hand = node.step, threading.Event()
 
-    def slow_step(f):
+    def slow_step(f: wire.Sense) -> tuple[float, int]:
         in_hand.set()
         time.sleep(seconds)
         return real_step(f)

@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def test_embedded_bench_prints_steps_per_second():
+def test_embedded_bench_prints_steps_per_second() -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_embedded.py"), "--robots", "20,100",
                         "--steps", "200"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -21,7 +21,7 @@ def test_embedded_bench_prints_steps_per_second():
 
 
 
-def test_swarm_bench_runs_a_swarm_bigger_than_the_scenarios_arena_in_a_bigger_one():
+def test_swarm_bench_runs_a_swarm_bigger_than_the_scenarios_arena_in_a_bigger_one() -> None:
     """The README's `swarm bench --robots 20,100,1000`: 1000 robots do not fit clean's 1584 cells, and were
     refused before the table, though the bench runs each size in an arena scaled to the scenario's density."""
     r = subprocess.run([sys.executable, "-m", "swarm.cli", "bench", "--robots", "20,1000", "--steps", "20"],
@@ -32,7 +32,7 @@ def test_swarm_bench_runs_a_swarm_bigger_than_the_scenarios_arena_in_a_bigger_on
 
 
 @pytest.mark.slow
-def test_distributed_bench_prints_both_harnesses(tmp_path):
+def test_distributed_bench_prints_both_harnesses(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",
                         "--ticks", "200", "--topologies", "mesh,router", "--repeat", "2", "--json", "rows.json"],
                        capture_output=True, text=True, timeout=600, cwd=tmp_path)
@@ -49,7 +49,7 @@ def test_distributed_bench_prints_both_harnesses(tmp_path):
 
 
 @pytest.mark.slow
-def test_the_ladder_prints_every_rung_from_bare_harness_to_full_runtime(tmp_path):
+def test_the_ladder_prints_every_rung_from_bare_harness_to_full_runtime(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_ladder.py"), "--robots", "3", "--ticks", "100",
                         "--repeat", "1", "--json", "ladder.json"], capture_output=True, text=True, timeout=600,
                        cwd=tmp_path)
@@ -61,7 +61,7 @@ def test_the_ladder_prints_every_rung_from_bare_harness_to_full_runtime(tmp_path
     assert len(r.stdout.splitlines()) == 1 + len(rungs)
 
 
-def test_the_bare_harness_refuses_the_runtimes_world_without_real_acts():
+def test_the_bare_harness_refuses_the_runtimes_world_without_real_acts() -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bare_harness.py"), "--work", "brain", "--real-world"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "use --work act or save" in r.stderr and "Traceback" not in r.stderr
@@ -74,7 +74,7 @@ def _tick_budget() -> ModuleType:
     return tick_budget
 
 
-def test_the_tick_budget_divides_each_threads_cpu_by_the_ticks_and_a_robots_by_the_robots():
+def test_the_tick_budget_divides_each_threads_cpu_by_the_ticks_and_a_robots_by_the_robots() -> None:
     tb = _tick_budget()
     before = {(1, 1): ("world", "zenoh rx", 0, 0), (2, 2): ("robot", "zenoh rx", 0, 10),
               (3, 3): ("robot", "zenoh rx", 1000, 0)}
@@ -90,7 +90,7 @@ def test_the_tick_budget_divides_each_threads_cpu_by_the_ticks_and_a_robots_by_t
 
 
 @pytest.mark.slow
-def test_the_tick_budget_reads_both_runs_threads(tmp_path):
+def test_the_tick_budget_reads_both_runs_threads(tmp_path: Path) -> None:
     # 5000 ticks: at 3 robots the bare harness here runs ~2000 ticks/s, so it outlasts the 0.5 s
     # warm-up and the 1 s window with room to spare; a slower machine only makes the runs longer
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_budget.py"), "--robots", "3", "--ticks", "5000",
@@ -106,13 +106,13 @@ def test_the_tick_budget_reads_both_runs_threads(tmp_path):
     assert full["rows"]["robot: zenoh rx"]["cpu_us"] > bare["rows"]["robot: zenoh rx"]["cpu_us"]
 
 
-def test_the_tick_budget_says_so_when_a_run_is_too_short_for_its_window(tmp_path):
+def test_the_tick_budget_says_so_when_a_run_is_too_short_for_its_window(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "tick_budget.py"), "--robots", "2", "--ticks", "20",
                         "--warmup", "5"], capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode != 0 and "give it more --ticks" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_the_save_cost_bench_prints_both_ways(tmp_path):
+def test_the_save_cost_bench_prints_both_ways(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "save_cost.py"), "--saves", "5", "--dir", str(tmp_path),
                         "--json", str(tmp_path / "save.json")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
@@ -122,7 +122,7 @@ def test_the_save_cost_bench_prints_both_ways(tmp_path):
     assert list(tmp_path.iterdir()) == [tmp_path / "save.json"]  # its files went with their temporary folder
 
 
-def test_the_checkpoint_cost_bench_shows_a_journaled_checkpoint_does_not_grow_with_the_run(tmp_path):
+def test_the_checkpoint_cost_bench_shows_a_journaled_checkpoint_does_not_grow_with_the_run(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "checkpoint_cost.py"), "--ticks", "1000,50000",
                         "--checkpoints", "3", "--dir", str(tmp_path), "--json", str(tmp_path / "ck.json")],
                        capture_output=True, text=True, timeout=120)

@@ -1,6 +1,7 @@
 """A robot's lineage in swarm.births_log: appended once, named by its saves, never rewritten."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,6 +11,8 @@ from swarm.births_log import BIRTHS_LOG, LINEAGE_KEY, BirthsLog, births_count
 from swarm.brain import Birth
 from swarm.persist import StateError
 from swarm.robot_files import brain_slots
+from swarm.robot_service import RobotNode
+from worldsim.scenario import Scenario
 
 
 def births(n: int, start: int = 0, parent: str = "r0.0") -> list[Birth]:
@@ -20,7 +23,7 @@ def saved(mark: np.ndarray) -> dict[str, np.ndarray]:
     return {LINEAGE_KEY: mark}
 
 
-def test_each_save_finds_its_own_births_and_a_save_stays_the_same_size(tmp_path):
+def test_each_save_finds_its_own_births_and_a_save_stays_the_same_size(tmp_path: Path) -> None:
     log = BirthsLog(tmp_path)
     lineage = births(3)
     first = log.mark(lineage)
@@ -34,7 +37,7 @@ def test_each_save_finds_its_own_births_and_a_save_stays_the_same_size(tmp_path)
     assert births_count(saved(second)) == 203
 
 
-def test_a_return_to_an_older_save_chains_from_it_and_the_newer_one_still_reads(tmp_path):
+def test_a_return_to_an_older_save_chains_from_it_and_the_newer_one_still_reads(tmp_path: Path) -> None:
     """A world replaying from its checkpoint sends the robot back to an older state, whose future differs."""
     log = BirthsLog(tmp_path)
     common, other = births(5), births(4, start=5, parent="r9.9")
@@ -51,7 +54,7 @@ def test_a_return_to_an_older_save_chains_from_it_and_the_newer_one_still_reads(
     assert log.read(saved(abandoned), replayed)[0] == common + other  # not on this chain: from the log
 
 
-def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path):
+def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path: Path) -> None:
     log = BirthsLog(tmp_path)
     mark = log.mark(births(4))
     log.close()
@@ -67,7 +70,7 @@ def test_a_line_cut_short_by_a_crash_goes_and_the_next_births_chain_on(tmp_path)
 
 
 @pytest.mark.parametrize("damage", ["changed", "nested", "long", "binary"])
-def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path, damage):
+def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path: Path, damage: str) -> None:
     log = BirthsLog(tmp_path)
     mark = log.mark(births(3))
     lines = (tmp_path / BIRTHS_LOG).read_text().splitlines(keepends=True)
@@ -81,20 +84,20 @@ def test_a_log_that_lacks_a_named_birth_is_a_state_error_naming_it(tmp_path, dam
         BirthsLog(tmp_path).read(saved(mark), [])
 
 
-def test_a_missing_log_is_a_state_error_naming_it(tmp_path):
+def test_a_missing_log_is_a_state_error_naming_it(tmp_path: Path) -> None:
     mark = BirthsLog(tmp_path).mark(births(2))
     (tmp_path / BIRTHS_LOG).unlink()
     with pytest.raises(StateError, match=f"{BIRTHS_LOG} is missing"):
         BirthsLog(tmp_path).read(saved(mark), [])
 
 
-def test_a_peers_name_with_a_tab_or_newline_stays_on_its_line(tmp_path):
+def test_a_peers_name_with_a_tab_or_newline_stays_on_its_line(tmp_path: Path) -> None:
     odd = [Birth(5, 0, 1, ("r0.0", "x\ty\nz"))]
     mark = BirthsLog(tmp_path).mark(odd)
     assert BirthsLog(tmp_path).read(saved(mark), [])[0] == odd
 
 
-def test_a_log_deleted_under_the_robot_is_made_again_with_the_whole_lineage(tmp_path):
+def test_a_log_deleted_under_the_robot_is_made_again_with_the_whole_lineage(tmp_path: Path) -> None:
     folder = tmp_path / "r00"
     log = BirthsLog(folder)
     log.mark(births(3))
@@ -105,7 +108,7 @@ def test_a_log_deleted_under_the_robot_is_made_again_with_the_whole_lineage(tmp_
     assert BirthsLog(folder).read(saved(mark), [])[0] == births(5)
 
 
-def test_a_robots_saves_name_their_births_and_resume_them(clean, tmp_path):
+def test_a_robots_saves_name_their_births_and_resume_them(clean: Scenario, tmp_path: Path) -> None:
     node, _ = lone_robot(clean, world_timeout=60)
     node.cfg.state_dir = tmp_path
     node.slots, node.births_log = brain_slots(tmp_path), BirthsLog(tmp_path)
@@ -126,7 +129,8 @@ def test_a_robots_saves_name_their_births_and_resume_them(clean, tmp_path):
     assert again.brains.births == births(500) and again.resumes == 1
 
 
-def test_a_save_of_the_version_before_resumes_and_its_lineage_goes_into_the_log(clean, tmp_path):
+def test_a_save_of_the_version_before_resumes_and_its_lineage_goes_into_the_log(clean: Scenario,
+                                                                                tmp_path: Path) -> None:
     node, _ = lone_robot(clean, world_timeout=60)
     node.brains.births = births(3)
     node.last_tick = 40
@@ -143,7 +147,7 @@ def test_a_save_of_the_version_before_resumes_and_its_lineage_goes_into_the_log(
     assert BirthsLog(tmp_path).read(state, [])[0] == births(3)
 
 
-def robot_in(clean, folder, resume: bool = False):
+def robot_in(clean: Scenario, folder: Path, resume: bool = False) -> RobotNode:
     from swarm.robot_files import checkpoint_slots
 
     node, _ = lone_robot(clean, world_timeout=60)
@@ -153,7 +157,7 @@ def robot_in(clean, folder, resume: bool = False):
     return node
 
 
-def test_a_robot_sent_back_to_a_checkpoint_chains_its_replay_from_there(clean, tmp_path):
+def test_a_robot_sent_back_to_a_checkpoint_chains_its_replay_from_there(clean: Scenario, tmp_path: Path) -> None:
     node = robot_in(clean, tmp_path)
     node.brains.births, node.last_tick = births(5), 99
     node.save_checkpoint(99)
@@ -169,7 +173,7 @@ def test_a_robot_sent_back_to_a_checkpoint_chains_its_replay_from_there(clean, t
     assert again.brains.births == replayed
 
 
-def test_a_save_that_does_not_load_leaves_the_chain_as_it_was(clean, tmp_path):
+def test_a_save_that_does_not_load_leaves_the_chain_as_it_was(clean: Scenario, tmp_path: Path) -> None:
     node = robot_in(clean, tmp_path)
     node.brains.births = births(3)
     early = {**node._brain_state(), "genome": np.zeros((1, 3))}  # an earlier save that does not fit the bank
@@ -186,7 +190,7 @@ def test_a_save_that_does_not_load_leaves_the_chain_as_it_was(clean, tmp_path):
     assert again.brains.births == births(8)
 
 
-def test_a_log_deleted_after_a_return_is_written_again_with_its_own_offsets(tmp_path):
+def test_a_log_deleted_after_a_return_is_written_again_with_its_own_offsets(tmp_path: Path) -> None:
     """The memory path must give this file's offsets, not the mark's: after the log is written again
     they differ when the old one held an abandoned future before the head."""
     log = BirthsLog(tmp_path)
@@ -205,7 +209,7 @@ def test_a_log_deleted_after_a_return_is_written_again_with_its_own_offsets(tmp_
     assert BirthsLog(tmp_path).read(saved(new), [])[0] == replayed
 
 
-def test_a_log_deleted_before_a_resumed_robots_first_save_is_written_again_whole(tmp_path):
+def test_a_log_deleted_before_a_resumed_robots_first_save_is_written_again_whole(tmp_path: Path) -> None:
     mark = BirthsLog(tmp_path).mark(births(4))
     resumed = BirthsLog(tmp_path)
     resumed.take_up(resumed.read(saved(mark), [])[1])
@@ -216,12 +220,12 @@ def test_a_log_deleted_before_a_resumed_robots_first_save_is_written_again_whole
 
 @pytest.mark.parametrize("mark", ['{"count": Infinity, "head": "", "at": -1}', "[" * 100_000,
                                   '{"count": -2, "head": "", "at": -1}', '{"count": 2, "head": "x", "at": 0}', "7"])
-def test_a_mark_that_is_not_one_is_a_state_error(tmp_path, mark):
+def test_a_mark_that_is_not_one_is_a_state_error(tmp_path: Path, mark: str) -> None:
     with pytest.raises(StateError, match="lineage mark"):
         BirthsLog(tmp_path).read({LINEAGE_KEY: np.array(mark)}, [])
 
 
-def test_a_line_with_a_lone_surrogate_is_a_state_error(tmp_path):
+def test_a_line_with_a_lone_surrogate_is_a_state_error(tmp_path: Path) -> None:
     mark = BirthsLog(tmp_path).mark(births(1))
     parts = (tmp_path / BIRTHS_LOG).read_text().rstrip("\n").split("\t")
     (tmp_path / BIRTHS_LOG).write_text("\t".join([*parts[:7], '"\\ud800"', parts[8]]) + "\n")

@@ -1,3 +1,6 @@
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -24,7 +27,7 @@ def mature_bank(params: BrainParams | None = None, n: int = 2, reward: float = 1
     return b
 
 
-def test_the_embryo_is_replaced_only_by_a_better_candidate():
+def test_the_embryo_is_replaced_only_by_a_better_candidate() -> None:
     b = mature_bank(BrainParams(affinity=False))
     embryo = b.embryo[0].copy()
     b.pre_utility[0] = 50.0
@@ -37,7 +40,7 @@ def test_the_embryo_is_replaced_only_by_a_better_candidate():
     assert b.embryo_parents[0] == (b.individual_name(0), name)
 
 
-def test_affinity_scales_the_candidate_by_similarity_to_the_power_k():
+def test_affinity_scales_the_candidate_by_similarity_to_the_power_k() -> None:
     b = mature_bank(BrainParams(affinity=True))
     b.affinity_k[0] = 3.0
     peer = b.genomes.random(np.random.default_rng(0))
@@ -46,7 +49,7 @@ def test_affinity_scales_the_candidate_by_similarity_to_the_power_k():
     assert b.pre_utility[0] == pytest.approx(10.0 * a**3)
 
 
-def test_immature_robots_are_never_judged_and_judge_only_when_allowed():
+def test_immature_robots_are_never_judged_and_judge_only_when_allowed() -> None:
     strict = Brains([0, 1], BrainParams(immature_judges=False), BODY, seed=9)
     strict.advance(**frame(2, 10.0))
     assert strict.public_utility(0) is None
@@ -55,14 +58,14 @@ def test_immature_robots_are_never_judged_and_judge_only_when_allowed():
     assert not m.judge(0, m.genome[1], None, "r1.0")  # an immature peer is never taken
 
 
-def test_an_immature_robot_judges_with_its_own_utility_counted_as_zero():
+def test_an_immature_robot_judges_with_its_own_utility_counted_as_zero() -> None:
     b = Brains([0, 1], BrainParams(affinity=False), BODY, seed=9)
     b.advance(**frame(2, 10.0))
     assert b.judge(0, b.genome[1], 100.0, "r1.0")
     assert b.pre_utility[0] == pytest.approx(50.0)  # (0 + 100) / 2
 
 
-def test_the_body_changes_only_at_death_and_gets_a_mutated_embryo():
+def test_the_body_changes_only_at_death_and_gets_a_mutated_embryo() -> None:
     p = BrainParams(affinity=False, energy_initial=300.0, energy_cost=3.0)
     b = mature_bank(p, reward=3.0)  # gains exactly its cost: it lives on
     b.judge(0, b.genome[1], 1000.0, "r1.0")
@@ -80,7 +83,7 @@ def test_the_body_changes_only_at_death_and_gets_a_mutated_embryo():
     assert b.deaths == 1
 
 
-def test_death_at_the_end_of_the_lifespan():
+def test_death_at_the_end_of_the_lifespan() -> None:
     b = Brains([0], BrainParams(), BODY, seed=1)
     life = int(b.lifespan[0])
     for t in range(life - 1):
@@ -90,7 +93,7 @@ def test_death_at_the_end_of_the_lifespan():
     assert b.deaths == 1
 
 
-def test_each_robot_has_its_own_stream_from_seed_and_index():
+def test_each_robot_has_its_own_stream_from_seed_and_index() -> None:
     a = Brains([0, 1, 2], BrainParams(), BODY, seed=4)
     b = Brains([2], BrainParams(), BODY, seed=4)
     c = Brains([2], BrainParams(), BODY, seed=5)
@@ -99,7 +102,7 @@ def test_each_robot_has_its_own_stream_from_seed_and_index():
     assert not np.array_equal(a.genome[0], a.genome[1])
 
 
-def test_turns_stay_within_omega_max_and_tools_are_valid():
+def test_turns_stay_within_omega_max_and_tools_are_valid() -> None:
     b = Brains(list(range(20)), BrainParams(), BODY, seed=2)
     turn, tool = b.advance(**frame(20, 1.0))
     assert np.all(np.abs(turn) <= BODY.omega_max)
@@ -108,7 +111,7 @@ def test_turns_stay_within_omega_max_and_tools_are_valid():
 
 @pytest.mark.parametrize("scenario,policy", [("clean", "evolve"), ("clean", "random"),
                                              ("two-zones-adjacent", "evolve")])
-def test_a_bank_of_robots_equals_each_robot_alone(scenario, policy):
+def test_a_bank_of_robots_equals_each_robot_alone(scenario: str, policy: str) -> None:
     """The embedded engine's batch and the distributed runtime's one-robot scalar path agree bit for bit
     (over 1500 ticks: past the first deaths and births, so new genomes are decoded and compared too)."""
     sc = load_scenario(scenario)
@@ -118,7 +121,7 @@ def test_a_bank_of_robots_equals_each_robot_alone(scenario, policy):
 
 
 @pytest.mark.parametrize("policy", ["evolve", "random"])
-def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, policy):
+def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path: Path, policy: str) -> None:
     """Persistence (a restarted robot resumes): save mid-run through a real file, load into a fresh bank
     built with another seed, and both banks give identical turns, genomes and lineage from then on."""
     from swarm.persist import StateSlots
@@ -127,7 +130,7 @@ def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, pol
     params = BrainParams(policy=policy)
     rng = np.random.default_rng(5)
 
-    def frames(t):
+    def frames(t: int) -> dict[str, Any]:
         return dict(tick=t, x=rng.uniform(1, 40, 1), y=rng.uniform(1, 30, 1), heading=rng.uniform(-3, 3, 1),
                     quadrants=rng.integers(0, 3, (1, 4)), dirt_here=rng.uniform(0, 90, 1),
                     collision=rng.random(1) < 0.2, zone=np.zeros(1, dtype=np.int64), reward=rng.uniform(0, 5, 1))
@@ -152,13 +155,13 @@ def test_a_bank_rebuilt_from_its_saved_state_continues_bit_for_bit(tmp_path, pol
         tb, _ = b.advance(**f)
         assert ta[0] == tb[0], f"tick {t}"
     assert np.array_equal(a.genome, b.genome) and np.array_equal(a.embryo, b.embryo)
-    def lineage(bank):
+    def lineage(bank: Brains) -> list[tuple[int, int, tuple[str, str]]]:
         return [(x.tick, x.generation, x.parents) for x in bank.births]
 
     assert lineage(a) == lineage(b)
 
 
-def test_a_save_keeps_its_lineage_as_bytes_and_a_save_of_the_version_before_still_loads():
+def test_a_save_keeps_its_lineage_as_bytes_and_a_save_of_the_version_before_still_loads() -> None:
     """The lineage grows with the run: saved as UTF-8 bytes, not in the JSON string of "meta" (a
     numpy string of 4 bytes a character), and an earlier version's save, with it in "meta", loads."""
     import json
@@ -184,7 +187,7 @@ def test_a_save_keeps_its_lineage_as_bytes_and_a_save_of_the_version_before_stil
         assert b.births == a.births
 
 
-def test_loading_another_robots_state_is_refused():
+def test_loading_another_robots_state_is_refused() -> None:
     sc = load_scenario("clean")
     a = Brains([1], BrainParams(), Body.of(sc), seed=1)
     with pytest.raises(ValueError, match="robots"):
@@ -192,7 +195,7 @@ def test_loading_another_robots_state_is_refused():
 
 
 @pytest.mark.parametrize("n", [1, 7, 20])
-def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n):
+def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n: int) -> None:
     """rbf_turn_one (a robot process) and rbf_turn (the embedded engine's batch) over wide random
     controllers and inputs, every row, for batches of several sizes: not one bit may differ."""
     from swarm.controller import rbf_turn, rbf_turn_one
@@ -212,7 +215,7 @@ def test_the_one_robot_controller_on_floats_equals_the_batch_bit_for_bit(n):
             assert one == batch[i], (i, one, batch[i])
 
 
-def test_a_candidate_that_only_ties_the_pre_utility_does_not_replace_the_embryo():
+def test_a_candidate_that_only_ties_the_pre_utility_does_not_replace_the_embryo() -> None:
     """The paper: the embryo is replaced when the parents' mean is higher than its pre-utility, not equal."""
     b = mature_bank(BrainParams(affinity=False))
     own = b.public_utility(0)
@@ -222,7 +225,7 @@ def test_a_candidate_that_only_ties_the_pre_utility_does_not_replace_the_embryo(
     assert np.array_equal(b.embryo[0], embryo)
 
 
-def test_the_crossover_favours_the_better_parent():
+def test_the_crossover_favours_the_better_parent() -> None:
     """Bipolar crossover takes each gene near the better parent with probability crossover_bias."""
     p = BrainParams(affinity=False, crossover_bias=1.0, crossover_spread=0.0)  # always the better pole, exactly
     b = mature_bank(p)
@@ -236,7 +239,7 @@ def test_the_crossover_favours_the_better_parent():
     np.testing.assert_array_equal(b.embryo[0], b.genome[0])
 
 
-def test_a_birth_resets_the_embryos_pre_utility_and_parents():
+def test_a_birth_resets_the_embryos_pre_utility_and_parents() -> None:
     """After a death the new embryo is the new body's own mutation: pre-utility 0 (the first good mating
     of the new life replaces it) and both parents the new individual."""
     p = BrainParams(affinity=False)

@@ -19,7 +19,7 @@ from worldsim.cachedirs import IN_USE, STALE_AFTER_S, private_temp_dir, prune_st
 
 # Every sweep worker (and `swarm sim`, `swarm world`) loads the world's numba kernels, cached on disk.
 
-def test_the_kernels_load_with_no_writable_cache_folder(tmp_path):
+def test_the_kernels_load_with_no_writable_cache_folder(tmp_path: Path) -> None:
     """Another user of a root-owned install, with no $HOME: numba's in-tree __pycache__ and its user cache are
     both unwritable (made regular files here, which even root cannot write into); without NUMBA_CACHE_DIR
     set for it, @njit(cache=True) failed with "no locator available"."""
@@ -40,7 +40,8 @@ def test_the_kernels_load_with_no_writable_cache_folder(tmp_path):
 
 
 @pytest.mark.parametrize("taken", ["open to all", "a symlink"])
-def test_a_temp_cache_folder_someone_else_could_write_is_not_used(tmp_path, monkeypatch, taken):
+def test_a_temp_cache_folder_someone_else_could_write_is_not_used(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                  taken: str) -> None:
     """numba unpickles its cache: a planted <tmp>/asico-numba-<uid> must not be trusted."""
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     planted = tmp_path / f"asico-numba-{os.getuid()}"
@@ -60,7 +61,7 @@ def test_a_temp_cache_folder_someone_else_could_write_is_not_used(tmp_path, monk
     assert private_temp_dir("numba") == planted  # free again: the lasting name is used
 
 
-def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_path):
+def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_path: Path) -> None:
     """numba tells a stale cache by its function's own file only: the bank's compiled loop (swarm/bank_kernels.py)
     kept the old worldsim/portable_math.py it was compiled with, and the embedded engine then disagreed with a
     robot process's plain Python. The cache folder is named for the sources compiled together."""
@@ -89,7 +90,7 @@ def test_an_edit_of_the_portable_math_reaches_the_cached_code_that_calls_it(tmp_
 
 
 
-def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_path):
+def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_path: Path) -> None:
     """Each edit of the kernels' sources names a new cache folder; the old ones went unremoved for ever.
     One that a running process holds stays, however long ago that process started."""
     now = 1_000_000_000.0
@@ -111,7 +112,8 @@ def test_cache_folders_of_other_versions_unused_for_two_weeks_are_removed(tmp_pa
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in (current, recent, held, other))
 
 
-def test_a_process_using_a_cache_folder_marks_it_started_from_and_holds_it(tmp_path, monkeypatch):
+def test_a_process_using_a_cache_folder_marks_it_started_from_and_holds_it(tmp_path: Path,
+                                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """Also a child given the folder by its parent (NUMBA_CACHE_DIR set for the same sources): a world
     restarted by its supervisor started from it too."""
     source = tmp_path / "k.py"

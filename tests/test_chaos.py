@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from procs import folder_holder
@@ -12,7 +13,7 @@ from swarm.chaos import ChaosRun, Fault, make_schedule
 ROBOTS = [f"r{i:02d}" for i in range(6)]
 
 
-def test_the_schedule_is_a_function_of_its_seed():
+def test_the_schedule_is_a_function_of_its_seed() -> None:
     kw = dict(duration=120, robots=ROBOTS, kill_every=10, pause_every=40, kill_world_at=(60,), hosts=("h2", "h3"),
               partition_every=50)
     a, b, c = make_schedule(7, **kw), make_schedule(7, **kw), make_schedule(8, **kw)
@@ -24,7 +25,7 @@ def test_the_schedule_is_a_function_of_its_seed():
 
 
 @pytest.mark.slow
-def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
+def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path: Path) -> None:
     """50 s: a robot SIGKILLed every 8 s, one paused for 6 s, the world SIGKILLed once; then SIGTERM."""
     lease_ms = 2000  # low, so a paused robot is noticed within the test (the default is 10 s)
     deadline = 1.0  # seconds the lockstep world waits for a tick's actions
@@ -51,12 +52,12 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path):
     assert report["final_tick"] > report["ticks_run"] > 0  # the restarted world carried on from its checkpoint
 
 
-def _chaos(out, *run_args: str) -> subprocess.CompletedProcess:
+def _chaos(out: Path, *run_args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "swarm.cli", "chaos", "--duration", "5", "--out", str(out), "--",
                            *run_args], capture_output=True, text=True, timeout=120)
 
 
-def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal_is_one_line(tmp_path):
+def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal_is_one_line(tmp_path: Path) -> None:
     """An earlier run's processes.json lists pids that others may hold by now (here a live `sleep`):
     the harness must not take them for its swarm's. Its swarm refused (no -e for --only robots) is
     that swarm's own line, not a traceback."""
@@ -76,7 +77,7 @@ def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal
         bystander.wait(30)
 
 
-def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_signals_anything(tmp_path):
+def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_signals_anything(tmp_path: Path) -> None:
     out = tmp_path / "busy"
     out.mkdir()
     with folder_holder(out, ".run-all.lock", "swarm run") as holder:

@@ -5,6 +5,7 @@ a world kill the schedule could never reach is refused."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -31,12 +32,12 @@ def _facts(**changes: Any) -> dict[str, Any]:
     return facts
 
 
-def test_a_run_that_did_everything_passes_every_check():
+def test_a_run_that_did_everything_passes_every_check() -> None:
     ok, skipped = verdicts(_facts(), DEADLINE, BACK_WITHIN)
     assert not skipped and all(ok.values()) and len(ok) == 10
 
 
-def test_checks_with_nothing_to_check_are_skipped_not_passed():
+def test_checks_with_nothing_to_check_are_skipped_not_passed() -> None:
     ok, skipped = verdicts(_facts(kills=0, kills_with_saved_state=0, back_seconds=[], genomes_checked=0,
                                   births_checked=0, faults_scheduled=0, faults_applied=0, pauses=[]),
                            DEADLINE, BACK_WITHIN)
@@ -46,13 +47,13 @@ def test_checks_with_nothing_to_check_are_skipped_not_passed():
     assert not set(skipped) & set(ok)
 
 
-def test_kills_before_any_save_leave_no_genome_to_check():
+def test_kills_before_any_save_leave_no_genome_to_check() -> None:
     ok, skipped = verdicts(_facts(kills_with_saved_state=0, genomes_checked=0), DEADLINE, BACK_WITHIN)
     assert skipped == {"no_genome_lost": "no killed robot had saved its brain yet"}
     assert ok["killed_robots_back"]
 
 
-def test_failures_still_fail():
+def test_failures_still_fail() -> None:
     ok, _ = verdicts(_facts(back_seconds=[1.0, None], missing_at_end=["r01"], tick_wait_max_ms=5000.0,
                             genomes_lost=[{"robot": "r01"}]), DEADLINE, BACK_WITHIN)
     assert [name for name, passed in ok.items() if not passed] == [
@@ -77,18 +78,18 @@ def test_failures_still_fail():
     ("exits_within_2s", {"exit_seconds": {"r00": 0.3, "world": 2.5}}),
     ("exits_within_2s", {"exit_seconds": {"r00": None}}),
 ])
-def test_each_check_fails_on_its_own_bad_fact(check, bad):
+def test_each_check_fails_on_its_own_bad_fact(check: str, bad: dict[str, Any]) -> None:
     ok, skipped = verdicts(_facts(**bad), DEADLINE, BACK_WITHIN)
     assert check not in skipped and [name for name, passed in ok.items() if not passed] == [check]
 
 
-def test_a_pause_shorter_than_the_lease_is_no_failure():
+def test_a_pause_shorter_than_the_lease_is_no_failure() -> None:
     ok, _ = verdicts(_facts(pauses=[{"robot": "r02", "absent_after": None, "back_after_continue": None,
                                      "paused_seconds": 1.5, "lease_seconds": 2.0}]), DEADLINE, BACK_WITHIN)
     assert ok["paused_robots_back"]
 
 
-def test_a_run_that_ended_before_the_schedule_says_so():
+def test_a_run_that_ended_before_the_schedule_says_so() -> None:
     early = {"after_seconds": 1.07, "status": 0, "duration": 6.0}
     report = _facts(ended_early=early, final_tick=300, faults_applied=0, kills=0, kills_with_saved_state=0,
                     back_seconds=[], genomes_checked=0)
@@ -106,24 +107,24 @@ def _joined(t: float, tick: int, robot: str, joined: bool = True) -> dict[str, A
     return {"t": t, "tick": tick, "robot": robot, "joined": joined}
 
 
-def test_robots_leaving_at_the_final_tick_are_not_missing():
+def test_robots_leaving_at_the_final_tick_are_not_missing() -> None:
     members = [_joined(1.0, 0, r) for r in ROBOTS] + [_joined(2.0 + i, 300, r, False) for i, r in enumerate(ROBOTS)]
     assert end_membership(members, 10.0, 300, ended_by_itself=True) == dict.fromkeys(ROBOTS, True)
     # the same file without the run's own end (the harness stopped it): those leaves count
     assert not any(end_membership(members, 10.0, 300, ended_by_itself=False).values())
 
 
-def test_a_robot_lost_before_the_end_is_missing_even_when_the_run_finished():
+def test_a_robot_lost_before_the_end_is_missing_even_when_the_run_finished() -> None:
     members = [_joined(1.0, 0, r) for r in ROBOTS] + [_joined(1.5, 120, "r01", False), _joined(3.0, 300, "r00", False)]
     assert end_membership(members, 10.0, 300, ended_by_itself=True) == {"r00": True, "r01": False, "r02": True}
 
 
-def test_only_what_came_before_the_harness_stopped_the_robots_counts():
+def test_only_what_came_before_the_harness_stopped_the_robots_counts() -> None:
     members = [_joined(1.0, 0, r) for r in ROBOTS] + [_joined(9.0, 800, r, False) for r in ROBOTS]
     assert all(end_membership(members, 8.5, 1000, ended_by_itself=False).values())
 
 
-def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path):
+def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path: Path) -> None:
     """The audit's case: `--duration 6 --kill-every 2 -- --robots 3 --steps 300` ended before any fault."""
     (tmp_path / "summary.json").write_text(json.dumps({"final_tick": 300, "ticks_run": 300, "tick_wait_max_ms": 40.0,
                                                        "restarts": 0, "dead": []}))
@@ -142,16 +143,16 @@ def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path):
 
 
 @pytest.mark.parametrize("at", [6.0, 9.5])
-def test_a_world_kill_at_or_after_the_duration_is_refused(at):
+def test_a_world_kill_at_or_after_the_duration_is_refused(at: float) -> None:
     with pytest.raises(ScheduleError, match="would never happen"):
         make_schedule(1, 6.0, ROBOTS, kill_world_at=(2.0, at))
 
 
-def test_a_world_kill_within_the_duration_is_scheduled():
+def test_a_world_kill_within_the_duration_is_scheduled() -> None:
     assert make_schedule(1, 6.0, ROBOTS, kill_world_at=(5.9,)) == [Fault(5.9, "kill-world", "world")]
 
 
-def test_the_cli_refuses_a_late_world_kill_in_one_line(tmp_path, capsys):
+def test_the_cli_refuses_a_late_world_kill_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     status = main(["chaos", "--duration", "6", "--kill-world-at", "7", "--out", str(tmp_path / "c"), "--",
                    "--robots", "3", "--steps", "300"])
     err = capsys.readouterr().err
@@ -160,12 +161,12 @@ def test_the_cli_refuses_a_late_world_kill_in_one_line(tmp_path, capsys):
     assert not (tmp_path / "c").exists()  # refused before anything started
 
 
-def test_mostly_on_time_is_skipped_in_real_time_where_ticks_run_on_the_clock():
+def test_mostly_on_time_is_skipped_in_real_time_where_ticks_run_on_the_clock() -> None:
     ok, skipped = verdicts(_facts(mode="realtime", tick_wait_p50_ms=None), DEADLINE, BACK_WITHIN)
     assert "mostly_on_time" in skipped and "mostly_on_time" not in ok
 
 
-def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(tmp_path):
+def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(tmp_path: Path) -> None:
     """Seen in a soak: r05 paused at 42 s, killed at 50 s (its restarted process rejoined 0.8 s later),
     and SIGCONT at 57 s reached no process. Measured from the SIGCONT, "back" waited for the next join
     (the world's restart at 65 s) and failed paused_robots_back."""
@@ -183,13 +184,13 @@ def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(
     assert ok["paused_robots_back"]
 
 
-def test_a_run_ended_by_the_harnesss_own_stop_is_completed():
+def test_a_run_ended_by_the_harnesss_own_stop_is_completed() -> None:
     """The harness SIGTERMs the robots and then the world: `swarm run` reports a world stopped from
     outside (130), and that is the end the harness asked for."""
     ok, _ = verdicts(_facts(swarm_status=130), DEADLINE, BACK_WITHIN)
     assert ok["completed"]
 
 
-def test_a_fault_whose_target_was_between_exit_and_restart_is_the_schedules_coincidence():
+def test_a_fault_whose_target_was_between_exit_and_restart_is_the_schedules_coincidence() -> None:
     ok, _ = verdicts(_facts(faults_applied=1, faults_on_no_process=1), DEADLINE, BACK_WITHIN)
     assert ok["schedule_carried_out"]

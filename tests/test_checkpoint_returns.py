@@ -5,6 +5,9 @@ the in-memory transport: a world that crashes alone, and a whole swarm that lose
 import asyncio
 import json
 import shutil
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -35,14 +38,14 @@ def run(clean: Scenario) -> tuple[Scenario, RunSpec, str]:
     return scenario, spec, simulate(scenario, spec.params, SEED, STEPS)["trace_sha256"]
 
 
-def world_node(bus: MemoryBus, scenario, spec: RunSpec, out, resume: bool) -> WorldNode:
+def world_node(bus: MemoryBus, scenario: Scenario, spec: RunSpec, out: Path, resume: bool) -> WorldNode:
     # checkpoint_min_seconds 0: a fast in-memory run would otherwise write one a second, maybe none
     cfg = WorldConfig(steps=STEPS, deadline=1.0, start_timeout=START, out=out, config=spec.to_config("memory"),
                       resume=resume, run_id=spec.run_id, checkpoint_every=EVERY, checkpoint_min_seconds=0)
     return WorldNode(MemoryTransport(bus), World(scenario, SEED), cfg, Genomes(GenomeLayout()))
 
 
-def robot_nodes(bus: MemoryBus, scenario, spec: RunSpec, folder, resume: bool) -> list[RobotNode]:
+def robot_nodes(bus: MemoryBus, scenario: Scenario, spec: RunSpec, folder: Path, resume: bool) -> list[RobotNode]:
     # world_timeout 5 s: the robots outlast the world's restart and leave soon after the run's end
     return [RobotNode(MemoryTransport(bus), Brains([i], spec.params, Body.of(scenario), SEED),
                       RobotConfig(rid=wire.robot_id(i, ROBOTS), state_dir=folder / wire.robot_id(i, ROBOTS),
@@ -50,7 +53,7 @@ def robot_nodes(bus: MemoryBus, scenario, spec: RunSpec, folder, resume: bool) -
             for i in range(ROBOTS)]
 
 
-def at_tick(world: WorldNode, tick: int, then) -> None:
+def at_tick(world: WorldNode, tick: int, then: Callable[[], None]) -> None:
     """Call `then()` once the world has advanced to `tick`: the in-memory swarm runs hundreds of ticks
     between two looks of a polling test, so the moment is taken from inside."""
     advance = world._advance
@@ -77,12 +80,13 @@ async def crash_at(world: WorldNode, tick: int) -> None:
         await world.run()
 
 
-def test_a_world_that_crashed_alone_and_replays_from_its_checkpoint_gives_the_uninterrupted_trace(run, tmp_path):
+def test_a_world_that_crashed_alone_and_replays_from_its_checkpoint_gives_the_uninterrupted_trace(
+        run: tuple[Scenario, RunSpec, str], tmp_path: Path) -> None:
     scenario, spec, uninterrupted = run
     bus = MemoryBus()
     robots = robot_nodes(bus, scenario, spec, tmp_path, resume=False)
 
-    async def go():
+    async def go() -> tuple[dict[str, Any], WorldNode]:
         robot_tasks = [asyncio.create_task(r.run()) for r in robots]
         first = world_node(bus, scenario, spec, tmp_path / "world", resume=False)
         await crash_at(first, CRASH_AT)
@@ -98,20 +102,21 @@ def test_a_world_that_crashed_alone_and_replays_from_its_checkpoint_gives_the_un
     assert summary["trace_sha256"] == uninterrupted
 
 
-def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run, tmp_path):
+def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run: tuple[Scenario, RunSpec, str],
+                                                                        tmp_path: Path) -> None:
     """The disk as it was at one instant mid-run (a power loss: nobody saved on the way out), then every
     part with --resume: the world goes back to its checkpoint, each robot from its own last save (most
     of them past it, some behind) to its state at that checkpoint."""
     scenario, spec, uninterrupted = run
     live, frozen = tmp_path / "live", tmp_path / "frozen"
 
-    async def first_life():
+    async def first_life() -> None:
         bus = MemoryBus()
         world, robots = world_node(bus, scenario, spec, live / "world", False), robot_nodes(bus, scenario, spec,
                                                                                           live, False)
         tasks = [asyncio.create_task(r.run()) for r in robots]
 
-        def power_loss():
+        def power_loss() -> None:
             shutil.copytree(live, frozen)  # the in-memory bus runs every node on this thread: nothing writes meanwhile
             for task in tasks:
                 task.cancel()
@@ -122,7 +127,7 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run, tmp
             await world.run()
         await asyncio.gather(*tasks, return_exceptions=True)
 
-    async def second_life():
+    async def second_life() -> tuple[dict[str, Any], WorldNode, list[RobotNode]]:
         bus = MemoryBus()
         world, robots = world_node(bus, scenario, spec, frozen / "world", True), robot_nodes(bus, scenario, spec,
                                                                                            frozen, True)
@@ -138,7 +143,7 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run, tmp
     assert summary["trace_sha256"] == uninterrupted
 
 
-def lone(folder, bus: MemoryBus | None = None, resume: bool = False, steps: int | None = None) -> RobotNode:
+def lone(folder: Path, bus: MemoryBus | None = None, resume: bool = False, steps: int | None = None) -> RobotNode:
     """Robot r00 of a 4-robot swarm on its own, saving into `folder`."""
     scenario = load_scenario("clean").with_overrides(robots=ROBOTS)
     return RobotNode(MemoryTransport(bus or MemoryBus()), Brains([0], BrainParams(), Body.of(scenario), SEED),
@@ -155,11 +160,11 @@ def live_to(node: RobotNode, ticks: tuple[int, ...], checkpoints: tuple[int, ...
             node.save_checkpoint(tick)
 
 
-def kept_on_disk(folder) -> list[int]:
+def kept_on_disk(folder: Path) -> list[int]:
     return [json.loads(str(s["node"]))["last_tick"] for s in checkpoint_slots(folder).records()]
 
 
-def test_a_robot_keeps_its_states_at_the_last_two_checkpoints(tmp_path):
+def test_a_robot_keeps_its_states_at_the_last_two_checkpoints(tmp_path: Path) -> None:
     """The world's newest checkpoint on disk is one of the last two it announced (it may die writing
     the last): a robot keeps both, and returns to one of them only."""
     node = lone(tmp_path)
@@ -173,7 +178,7 @@ def test_a_robot_keeps_its_states_at_the_last_two_checkpoints(tmp_path):
     assert json.loads(str(brain_slots(tmp_path).load()["node"]))["last_tick"] == 199
 
 
-def test_a_checkpoint_the_world_never_wrote_does_not_push_out_the_one_it_did(tmp_path):
+def test_a_checkpoint_the_world_never_wrote_does_not_push_out_the_one_it_did(tmp_path: Path) -> None:
     """Announced 299 and died before writing it: the robots return to 199. When the replay announces
     299 again and the world dies once more before writing it, 199 must still be there to return to."""
     node = lone(tmp_path)
@@ -184,7 +189,7 @@ def test_a_checkpoint_the_world_never_wrote_does_not_push_out_the_one_it_did(tmp
     assert node.return_to_checkpoint(199) and node.rollbacks == 2
 
 
-def test_a_fresh_attempt_never_takes_up_an_earlier_attempts_states(tmp_path):
+def test_a_fresh_attempt_never_takes_up_an_earlier_attempts_states(tmp_path: Path) -> None:
     """An earlier attempt at the same run (same seed and flags, another fate) left its states in the
     folder: the new attempt, restarted and resumed, neither serves them to peers nor returns to them."""
     earlier = lone(tmp_path)
@@ -199,7 +204,7 @@ def test_a_fresh_attempt_never_takes_up_an_earlier_attempts_states(tmp_path):
     assert not resumed.return_to_checkpoint(199) and resumed.return_to_checkpoint(99)
 
 
-def test_a_resumed_robot_serves_its_kept_states_to_peers_that_returned_first(tmp_path):
+def test_a_resumed_robot_serves_its_kept_states_to_peers_that_returned_first(tmp_path: Path) -> None:
     """During the world's replay from tick 200, a peer that returned first asks for this robot's state
     of tick 199 before this robot has had its own frame of tick 200."""
     node = lone(tmp_path)
@@ -215,7 +220,7 @@ def test_a_resumed_robot_serves_its_kept_states_to_peers_that_returned_first(tmp
     assert state.tick == 199 and np.array_equal(state.genome, node.at_checkpoints[199][0])
 
 
-def test_the_vanished_worlds_last_frame_does_not_use_up_the_replays_free_pass(tmp_path):
+def test_the_vanished_worlds_last_frame_does_not_use_up_the_replays_free_pass(tmp_path: Path) -> None:
     """The dead world's last frame, queued behind the one in hand, is taken after the news of its end:
     the restarted world's first frame (a tick already run) must still be taken, and returned to."""
     node = lone(tmp_path)
@@ -229,7 +234,7 @@ def test_the_vanished_worlds_last_frame_does_not_use_up_the_replays_free_pass(tm
     assert node._admit(sense_frame(150)) is None and node.counters["late_frames"] == 1  # that pass was the one
 
 
-def test_the_world_puts_its_end_only_once_its_results_are_written(clean, tmp_path):
+def test_the_world_puts_its_end_only_once_its_results_are_written(clean: Scenario, tmp_path: Path) -> None:
     """A world that dies between its end and its results would be resumed, and replay its last
     ticks to robots that had all left, finished: so the end mark is on disk first."""
     from swarm.world_files import DONE
@@ -244,7 +249,7 @@ def test_the_world_puts_its_end_only_once_its_results_are_written(clean, tmp_pat
     watcher.subscribe(world.keys.control, lambda key, raw: seen.append(
         (wire.decode_control(raw).cmd, (tmp_path / "world" / DONE).exists())))
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(robot.run())
         await asyncio.wait_for(world.run(), 30)
         await asyncio.gather(task, return_exceptions=True)
@@ -253,7 +258,7 @@ def test_the_world_puts_its_end_only_once_its_results_are_written(clean, tmp_pat
     assert ("end", True) in seen and ("end", False) not in seen
 
 
-def test_only_the_save_on_the_worlds_end_says_the_run_is_over(tmp_path):
+def test_only_the_save_on_the_worlds_end_says_the_run_is_over(tmp_path: Path) -> None:
     """r00 saves every 50 ticks, the run's last (99) among them; a resumed robot whose save is of the last
     tick leaves at once, finished. Made before the world's results, such a save would leave a world
     resumed after a power loss with no robot to replay its last ticks to."""

@@ -19,7 +19,7 @@ def swarm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "swarm.cli", *args], capture_output=True, text=True, timeout=timeout)
 
 
-def test_sim_writes_the_whole_output_folder(tmp_path):
+def test_sim_writes_the_whole_output_folder(tmp_path: Path) -> None:
     out = tmp_path / "run"
     r = swarm("sim", "--steps", "300", "--seed", "5", "--out", str(out), "--quiet")
     assert r.returncode == 0, r.stderr
@@ -36,7 +36,7 @@ def test_sim_writes_the_whole_output_folder(tmp_path):
     assert r.stdout.count("\n") <= 3  # --quiet: a summary line, no progress bar
 
 
-def test_same_seed_gives_the_same_hash_through_the_cli(tmp_path):
+def test_same_seed_gives_the_same_hash_through_the_cli(tmp_path: Path) -> None:
     hashes = []
     for name in ["a", "b"]:
         r = swarm("sim", "--steps", "200", "--seed", "8", "--out", str(tmp_path / name), "--quiet",
@@ -46,7 +46,7 @@ def test_same_seed_gives_the_same_hash_through_the_cli(tmp_path):
     assert hashes[0] == hashes[1]
 
 
-def test_report_redraws_the_plots(tmp_path):
+def test_report_redraws_the_plots(tmp_path: Path) -> None:
     out = tmp_path / "run"
     assert swarm("sim", "--steps", "100", "--out", str(out), "--quiet").returncode == 0
     (out / "dirt.png").unlink()
@@ -108,7 +108,7 @@ def test_report_redraws_the_plots(tmp_path):
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
     (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
 ])
-def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_path):
+def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], message: str, tmp_path: Path) -> None:
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
     (tmp_path / "bad_key.toml").write_text("wdth = 40\n")
     (tmp_path / "a_file").write_text("")
@@ -124,7 +124,7 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args, message, tmp_pa
     assert "Traceback" not in r.stderr
 
 
-def test_a_router_on_a_port_in_use_says_so_in_one_line():
+def test_a_router_on_a_port_in_use_says_so_in_one_line() -> None:
     with socket.socket() as held:
         held.bind(("127.0.0.1", 0))
         held.listen()
@@ -133,7 +133,7 @@ def test_a_router_on_a_port_in_use_says_so_in_one_line():
     assert r.returncode == 2 and "Address already in use" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_param_sets_policy_and_affinity_when_their_flags_are_not_given(tmp_path):
+def test_param_sets_policy_and_affinity_when_their_flags_are_not_given(tmp_path: Path) -> None:
     # two-zones-adjacent runs with affinity by default, so affinity=false must be what turns it off
     r = swarm("sim", "--scenario", "two-zones-adjacent", "--steps", "50", "--robots", "3", "--param", "policy=random",
               "--param", "affinity=false", "--out", str(tmp_path / "run"), "--quiet")
@@ -142,9 +142,9 @@ def test_param_sets_policy_and_affinity_when_their_flags_are_not_given(tmp_path)
     assert brain["policy"] == "random" and brain["affinity"] is False
 
 
-def test_each_scenario_has_the_papers_affinity_by_default_and_the_flag_overrides_it(tmp_path):
+def test_each_scenario_has_the_papers_affinity_by_default_and_the_flag_overrides_it(tmp_path: Path) -> None:
     """clean and two-zones-separate ran without affinity in the paper; the adjacent zones with it."""
-    def affinity(*args):
+    def affinity(*args: str) -> bool:
         out = tmp_path / str(len(list(tmp_path.iterdir())))
         r = swarm("sim", *args, "--steps", "20", "--robots", "3", "--out", str(out), "--quiet")
         assert r.returncode == 0, r.stderr
@@ -159,13 +159,13 @@ def test_each_scenario_has_the_papers_affinity_by_default_and_the_flag_overrides
     assert "clean " in listing and "affinity=false" in listing.split("clean ", 1)[1].splitlines()[0]
 
 
-def test_the_injector_refuses_a_rate_of_zero_with_one_line():
+def test_the_injector_refuses_a_rate_of_zero_with_one_line() -> None:
     r = subprocess.run([sys.executable, "-m", "swarm.injector", "--target", "world", "--rate", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--rate: 0 must be above 0" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_watch_finds_the_run_whose_processes_file_changed_last(tmp_path):
+def test_watch_finds_the_run_whose_processes_file_changed_last(tmp_path: Path) -> None:
     from swarm.watch import latest_run, run_endpoint
 
     assert latest_run(tmp_path / "runs") is None
@@ -180,7 +180,7 @@ def test_watch_finds_the_run_whose_processes_file_changed_last(tmp_path):
     assert run_endpoint(tmp_path / "runs" / "old") is None
 
 
-def test_a_run_into_a_used_folder_drops_robots_an_earlier_larger_run_left(tmp_path):
+def test_a_run_into_a_used_folder_drops_robots_an_earlier_larger_run_left(tmp_path: Path) -> None:
     from swarm.launcher import _drop_other_runs_robots
 
     for rid in ("r00", "r01", "r02", "r03"):
@@ -194,13 +194,13 @@ def test_a_run_into_a_used_folder_drops_robots_an_earlier_larger_run_left(tmp_pa
     assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["r00.log", "r01.log", "world.log"]
 
 
-def test_merge_refuses_a_swarm_sim_folder_with_one_line(tmp_path):
+def test_merge_refuses_a_swarm_sim_folder_with_one_line(tmp_path: Path) -> None:
     assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 2 and "holds a swarm sim run" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_path):
+def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_path: Path) -> None:
     assert swarm("sim", "--steps", "20", "--robots", "3", "--out", str(tmp_path), "--quiet").returncode == 0
     config = json.loads((tmp_path / "config.json").read_text())
     (tmp_path / "config.json").write_text(json.dumps({**config, "engine": "distributed"}))  # as a world's
@@ -214,7 +214,7 @@ def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_pa
     assert r.returncode == 2 and "metrics.csv is missing" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path):
+def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path: Path) -> None:
     """`version` stays 0.1.0 across commits: from a checkout, config.json also says which commit ran."""
     import shutil
 
@@ -228,7 +228,7 @@ def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path):
     assert commit in (head, head + "+dirty")
 
 
-def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_brain(tmp_path):
+def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_brain(tmp_path: Path) -> None:
     """A robot killed before it wrote robot.json has only its saved brain: that carries the run id too."""
     from swarm.brain import Body, Brains
     from swarm.params import BrainParams
@@ -261,7 +261,8 @@ RUN_5 = ["run", "--robots", "5", "--steps", "10", "--out", "{out}"]
     (".run-all.lock", "swarm run", [RUN_5]),
     (".sweep.lock", "swarm sweep", [["sweep", "--seeds", "1-2", "--robots", "5", "--steps", "10", "--out", "{out}"]]),
 ])
-def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who, commands, tmp_path):
+def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock: str, who: str, commands: list[list[str]],
+                                                                       tmp_path: Path) -> None:
     """Two robot processes with one state folder, or a run started into a folder a run (or a sim) is
     writing, would overwrite each other's saves and results: the second is refused, naming the pid,
     before it clears or writes anything."""
@@ -279,7 +280,7 @@ def test_a_second_writer_into_a_folder_in_use_is_refused_with_one_line(lock, who
         assert all((held / name).read_text() == "{}" for name in ("summary.json", "status.jsonl"))
 
 
-def test_flags_are_taken_only_in_full(tmp_path):
+def test_flags_are_taken_only_in_full(tmp_path: Path) -> None:
     """With abbreviations, `sweep --seeds 1-2 --seed 3` ran seed 3 only (--seed taken for --seeds) and
     `--rob 5` was --robots 5: every parser of swarm refuses a flag it does not have in full."""
     import argparse
@@ -296,7 +297,7 @@ def test_flags_are_taken_only_in_full(tmp_path):
         assert not (tmp_path / args[0]).exists()
 
 
-def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch):
+def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch: pytest.MonkeyPatch) -> None:
     import argparse
 
     from swarm.cli import COMMANDS, build_parser
@@ -322,7 +323,7 @@ def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch):
     assert "no effect" in help_of("robot", "--quiet")
 
 
-def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none():
+def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none() -> None:
     from swarm.cli import summary_line
 
     line = summary_line({"scenario": "clean", "seed": 1, "steady_dirt_per_cell": 81.26, "revisit_interval": None,
@@ -331,7 +332,7 @@ def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none():
                                     "species=3 steps_per_second=550.4")
 
 
-def test_resume_refuses_a_run_of_another_version_of_the_code_in_one_line(tmp_path):
+def test_resume_refuses_a_run_of_another_version_of_the_code_in_one_line(tmp_path: Path) -> None:
     """A run saved before a change that moved every trace (its config has no trace_version, or another): its
     states would not carry the same run on, whatever the flags say."""
     args = ["--robots", "2", "--steps", "40", "--out", str(tmp_path / "run"), "--quiet"]
@@ -348,7 +349,7 @@ def test_resume_refuses_a_run_of_another_version_of_the_code_in_one_line(tmp_pat
     assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
-def test_python_dash_m_swarm_is_the_swarm_command():
+def test_python_dash_m_swarm_is_the_swarm_command() -> None:
     """Where no `swarm` script is on the PATH (a bare checkout, another venv's python), `python -m swarm`
     failed: the package had no __main__."""
     r = subprocess.run([sys.executable, "-m", "swarm", "--version"], capture_output=True, text=True, timeout=60)

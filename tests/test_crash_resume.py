@@ -35,16 +35,16 @@ def sim(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def checkpointed(out) -> bool:
+def checkpointed(out: Path) -> bool:
     return (out / "world_checkpoint.npz").exists() and ticks_done(out) >= KILL_AFTER
 
 
-def wait_for_mid_run(out) -> None:
+def wait_for_mid_run(out: Path) -> None:
     wait_for(lambda: checkpointed(out), TICKING, f"{KILL_AFTER} ticks and a world checkpoint")
     time.sleep(BETWEEN_CHECKPOINTS)
 
 
-def assert_uninterrupted(out, sim) -> None:
+def assert_uninterrupted(out: Path, sim: Path) -> None:
     s_run, s_sim = (json.loads((folder / "summary.json").read_text()) for folder in (out, sim))
     assert s_run["steps_run"] == 3000 and not s_run["interrupted"] and s_run["world_resumes"] == 1
     rollbacks = {f.name: json.loads((f / "robot.json").read_text())["rollbacks"] for f in (out / "robots").iterdir()}
@@ -54,7 +54,8 @@ def assert_uninterrupted(out, sim) -> None:
         assert (out / name).read_text() == (sim / name).read_text(), name
 
 
-def test_a_world_killed_mid_run_is_restarted_and_the_run_gives_the_uninterrupted_trace(tmp_path, sim):
+def test_a_world_killed_mid_run_is_restarted_and_the_run_gives_the_uninterrupted_trace(tmp_path: Path,
+                                                                                       sim: Path) -> None:
     out = tmp_path / "run"
     with running("run", *ARGS, "--out", str(out), log=tmp_path / "run.log") as proc:
         pids = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")["pids"]
@@ -64,7 +65,7 @@ def test_a_world_killed_mid_run_is_restarted_and_the_run_gives_the_uninterrupted
     assert_uninterrupted(out, sim)
 
 
-def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(tmp_path, sim):
+def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(tmp_path: Path, sim: Path) -> None:
     out = tmp_path / "run"
     with running("run", *ARGS, "--out", str(out), log=tmp_path / "first.log") as proc:
         pids = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")["pids"]
@@ -86,7 +87,8 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(tmp_path
     (signal.SIGTERM, 130, "every robot of this run left, each with status 0: stopped from outside this run"),
     (signal.SIGKILL, 1, "every robot of this run is gone for good, 2 of them failed: r00 (status -9), r01 (status -9)"),
 ])
-def test_a_run_whose_robots_are_all_gone_for_good_ends_instead_of_holding_its_clock(tmp_path, sig, status, says):
+def test_a_run_whose_robots_are_all_gone_for_good_ends_instead_of_holding_its_clock(tmp_path: Path, sig: signal.Signals,
+                                                                                    status: int, says: str) -> None:
     """No restart is coming (SIGTERM is a clean exit; --restart never): the world would hold its clock
     for a robot to come back, forever. The run ends in one line: interrupted, or failed."""
     out = tmp_path / "run"

@@ -17,7 +17,7 @@ def folder(*flags: str) -> Path:
     return resolve_run(build_parser().parse_args(["sim", *flags]))[3]
 
 
-def test_the_scenarios_own_run_keeps_the_short_name():
+def test_the_scenarios_own_run_keeps_the_short_name() -> None:
     assert folder() == Path("runs/clean-evolve-s1")
     assert folder("--seed", "3", "--affinity", "off") == Path("runs/clean-evolve-s3")  # clean's affinity is off
     assert folder("--robots", "20", "--steps", "8000") == Path("runs/clean-evolve-s1")  # clean's own numbers
@@ -27,7 +27,7 @@ def test_the_scenarios_own_run_keeps_the_short_name():
     ("--robots", "6"), ("--steps", "50"), ("--param", "max_age=800"), ("--affinity", "on"), ("--policy", "random"),
     ("--scenario", "two-zones-separate"), ("--robots", "6", "--param", "max_age=800"),
 ])
-def test_each_flag_that_changes_the_run_changes_the_folder(flags):
+def test_each_flag_that_changes_the_run_changes_the_folder(flags: tuple[str, ...]) -> None:
     others = {folder(*f) for f in [(), ("--robots", "6"), ("--steps", "50"), ("--param", "max_age=800"),
                                    ("--affinity", "on"), ("--policy", "random"),
                                    ("--scenario", "two-zones-separate"), ("--robots", "6", "--param", "max_age=800")]
@@ -35,7 +35,7 @@ def test_each_flag_that_changes_the_run_changes_the_folder(flags):
     assert folder(*flags) not in others and folder(*flags) == folder(*flags)
 
 
-def test_a_run_config_file_names_the_folder_its_flags_name(tmp_path):
+def test_a_run_config_file_names_the_folder_its_flags_name(tmp_path: Path) -> None:
     for flags in [(), ("--robots", "6", "--steps", "50"), ("--param", "max_age=800"),
                   ("--scenario", "two-zones-separate", "--steps", "100")]:
         args = build_parser().parse_args(["run", *flags])
@@ -46,7 +46,7 @@ def test_a_run_config_file_names_the_folder_its_flags_name(tmp_path):
         assert default_out(spec.scenario, spec.params, spec.seed, spec.steps, "-distributed") == out
 
 
-def test_a_scenario_file_is_told_from_the_shipped_one_of_its_name_by_what_it_holds(tmp_path):
+def test_a_scenario_file_is_told_from_the_shipped_one_of_its_name_by_what_it_holds(tmp_path: Path) -> None:
     shipped = (Path(__file__).parents[1] / "worldsim" / "scenarios" / "clean.toml").read_text()
     path = tmp_path / "clean.toml"  # named like the shipped one
     path.write_text(shipped.replace("robots = 20", "robots = 21"))
@@ -55,7 +55,7 @@ def test_a_scenario_file_is_told_from_the_shipped_one_of_its_name_by_what_it_hol
     assert folder("--scenario", str(path)).name.startswith("clean-evolve-x")
 
 
-def test_two_sims_that_differ_keep_both_results(tmp_path):
+def test_two_sims_that_differ_keep_both_results(tmp_path: Path) -> None:
     for robots in ("3", "4"):
         r = subprocess.run([sys.executable, "-m", "swarm.cli", "sim", "--robots", robots, "--steps", "20", "--quiet"],
                            cwd=tmp_path, capture_output=True, text=True, timeout=120)
@@ -64,7 +64,7 @@ def test_two_sims_that_differ_keep_both_results(tmp_path):
     assert kept == {"clean-evolve-r3-n20-s1": 3, "clean-evolve-r4-n20-s1": 4}
 
 
-def test_a_scenario_file_with_more_robots_than_the_shipped_arena_holds_is_just_another_run(tmp_path):
+def test_a_scenario_file_with_more_robots_than_the_shipped_arena_holds_is_just_another_run(tmp_path: Path) -> None:
     shipped = (Path(__file__).parents[1] / "worldsim" / "scenarios" / "clean.toml").read_text()
     path = tmp_path / "clean.toml"  # the shipped name, an arena of 100 x 100 for 1000 robots
     path.write_text(shipped.replace("width = 44", "width = 100").replace("height = 36", "height = 100")
@@ -72,7 +72,7 @@ def test_a_scenario_file_with_more_robots_than_the_shipped_arena_holds_is_just_a
     assert folder("--scenario", str(path)).name.startswith("clean-evolve-r1000-x")  # not "do not fit" (rc 2)
 
 
-def test_the_parts_of_a_real_time_run_find_one_folder_though_only_the_worlds_is_given_the_pace():
+def test_the_parts_of_a_real_time_run_find_one_folder_though_only_the_worlds_is_given_the_pace() -> None:
     def run_folder(*flags: str) -> Path:
         return resolve_run(build_parser().parse_args(["run", *flags]), suffix="-distributed")[3]
 
@@ -80,7 +80,8 @@ def test_the_parts_of_a_real_time_run_find_one_folder_though_only_the_worlds_is_
     assert world == run_folder("--only", "robots", "--robots", "3") == Path("runs/clean-evolve-r3-s1-distributed")
 
 
-def test_a_world_given_its_run_by_flags_looks_for_no_folder_of_swarm_sim(tmp_path, monkeypatch, capsys):
+def test_a_world_given_its_run_by_flags_looks_for_no_folder_of_swarm_sim(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     from swarm.processes import spec_from_args
 
     monkeypatch.chdir(tmp_path)
@@ -90,7 +91,8 @@ def test_a_world_given_its_run_by_flags_looks_for_no_folder_of_swarm_sim(tmp_pat
     assert capsys.readouterr().err == ""  # no "carrying on in runs/clean-evolve-s1": a sim is not resumed
 
 
-def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path, monkeypatch, capsys):
+def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.chdir(tmp_path)
     args = build_parser().parse_args(["run", "--robots", "6", "--resume"])
     assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")

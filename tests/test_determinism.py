@@ -1,22 +1,25 @@
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from swarm.conformance import check_seed_determinism
 from swarm.params import BrainParams
+from worldsim.scenario import Scenario
 
 
-def test_same_seed_same_trace_another_seed_another(clean):
+def test_same_seed_same_trace_another_seed_another(clean: Scenario) -> None:
     a = check_seed_determinism(clean, BrainParams(), seed=1, steps=400)
     b = check_seed_determinism(clean, BrainParams(), seed=2, steps=400)
     assert a != b
 
 
-def test_random_policy_is_deterministic_too(clean):
+def test_random_policy_is_deterministic_too(clean: Scenario) -> None:
     check_seed_determinism(clean, BrainParams(policy="random"), seed=3, steps=400)
 
 
-def test_the_check_compares_with_a_run_in_another_process(clean, monkeypatch):
+def test_the_check_compares_with_a_run_in_another_process(clean: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
     """The second run is a fresh interpreter's: a parent whose runs agree only with each other fails."""
-    import pytest
 
     from swarm import conformance
 
@@ -25,7 +28,7 @@ def test_the_check_compares_with_a_run_in_another_process(clean, monkeypatch):
         check_seed_determinism(clean, BrainParams(), seed=1, steps=50)
 
 
-def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean, tmp_path):
+def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean: Scenario, tmp_path: Path) -> None:
     """Every equivalence test compares two recorder outputs; this one ties the recorder to the world."""
     import numpy as np
 
@@ -38,7 +41,7 @@ def test_the_recorded_trace_is_the_worlds_total_dirt_tick_by_tick(clean, tmp_pat
 
 
 
-def test_a_seed_gives_the_same_trace_on_every_machine():
+def test_a_seed_gives_the_same_trace_on_every_machine() -> None:
     """swarm.conformance.REFERENCE_TRACES were measured on one machine; every other must give them too
     (docs/algorithm.md, "Arithmetic"): a CI on another CPU, C library or numpy build that fails here gives users
     other runs for the same seed. An intended change of the algorithm changes them, and says so in its commit."""
@@ -47,7 +50,7 @@ def test_a_seed_gives_the_same_trace_on_every_machine():
     assert check_reference_traces() == {}
 
 
-def test_swarm_check_runs_every_check_and_says_so(tmp_path):
+def test_swarm_check_runs_every_check_and_says_so(tmp_path: Path) -> None:
     import subprocess
     import sys
 
@@ -58,7 +61,8 @@ def test_swarm_check_runs_every_check_and_says_so(tmp_path):
     assert all(line.startswith("ok: ") for line in lines)
 
 
-def test_a_wrong_reference_trace_fails_swarm_check(monkeypatch, capsys):
+def test_a_wrong_reference_trace_fails_swarm_check(monkeypatch: pytest.MonkeyPatch,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
     from swarm import conformance
 
     key = next(iter(conformance.REFERENCE_TRACES))

@@ -25,7 +25,7 @@ SIM = 300  # s for an embedded run or a small distributed one (~5-20 s idle)
 SHORT = 60  # s for a short client process: `swarm watch --once`, the independent client, swarm merge
 
 
-def test_run_equals_sim_over_21_processes(tmp_path):
+def test_run_equals_sim_over_21_processes(tmp_path: Path) -> None:
     args = ["--scenario", "clean", "--robots", "20", "--steps", "2000", "--seed", "7", "--quiet"]
     sim = subprocess.run(swarm_cmd("sim", *args, "--out", str(tmp_path / "sim")), capture_output=True, timeout=SIM)
     assert sim.returncode == 0, sim.stderr
@@ -49,7 +49,7 @@ def test_run_equals_sim_over_21_processes(tmp_path):
     assert not any(pid_alive(p) for p in pids.values())
 
 
-def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path):
+def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path: Path) -> None:
     out = tmp_path / "run"
     deadline = 1.0  # seconds; the world waits this long at most for a missing action
     with running("run", "--robots", "8", "--steps", "1500", "--seed", "3", "--deadline", str(deadline),
@@ -65,7 +65,7 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path):
     assert s["robot_exit_codes"]["r05"] == -signal.SIGKILL
 
 
-def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
+def test_sigterm_stops_every_process_within_5_seconds(tmp_path: Path) -> None:
     out = tmp_path / "run"
     with running("run", "--robots", "6", "--steps", "100000", "--out", str(out), "--quiet",
                  log=tmp_path / "run.log") as proc:
@@ -86,7 +86,7 @@ def test_sigterm_stops_every_process_within_5_seconds(tmp_path):
     assert np.load(out / "trace.npy").size == s["final_tick"]
 
 
-def test_a_world_stopped_from_outside_ends_the_run_as_interrupted_not_finished(tmp_path):
+def test_a_world_stopped_from_outside_ends_the_run_as_interrupted_not_finished(tmp_path: Path) -> None:
     """An admin's `kill` or a service stop of the world alone: it checkpoints and leaves cleanly, but the
     run is not done, and must not be reported (exit 0, plots, `interrupted: false`) as if it were."""
     out = tmp_path / "run"
@@ -102,7 +102,7 @@ def test_a_world_stopped_from_outside_ends_the_run_as_interrupted_not_finished(t
     assert s["interrupted"] is True and 100 <= s["final_tick"] < 100000 and not (out / "dirt.png").exists()
 
 
-def test_resume_refuses_a_damaged_world_checkpoint_in_one_line_before_it_starts_a_process(tmp_path):
+def test_resume_refuses_a_damaged_world_checkpoint_in_one_line_before_it_starts_a_process(tmp_path: Path) -> None:
     """Not a world that starts over at tick 0 beside robots resuming their evolved brains."""
     args = ["--robots", "2", "--steps", "100", "--out", str(tmp_path / "run")]
     subprocess.run(swarm_cmd("run", *args, "--quiet"), check=True, capture_output=True, timeout=SIM)
@@ -152,7 +152,7 @@ CLIENT = textwrap.dedent('''
 ''')
 
 
-def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
+def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path: Path) -> None:
     out = tmp_path / "run"
     (tmp_path / "client.py").write_text(CLIENT)
     with running("run", "--robots", "5", "--steps", "100000", "--out", str(out), "--quiet",
@@ -171,7 +171,7 @@ def test_an_independent_client_reads_the_observer_stream_and_a_genome(tmp_path):
     assert got["dtype"] == "<f8" and got["bytes"] == 8 * got["shape"][0]
 
 
-def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_path):
+def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_path: Path) -> None:
     out = tmp_path / "rt"
     r = subprocess.run(swarm_cmd("run", "--robots", "5", "--steps", "100", "--tick-hz", "20", "--out", str(out),
                                  "--quiet"), capture_output=True, text=True, timeout=SIM)
@@ -183,7 +183,7 @@ def test_real_time_mode_ticks_at_the_requested_rate_and_reports_lateness(tmp_pat
     assert s["world_counters"]["acts"] + s["world_counters"]["acts_missing"] >= 5 * 100 * 0.9
 
 
-def test_run_through_a_local_router_equals_sim(tmp_path):
+def test_run_through_a_local_router_equals_sim(tmp_path: Path) -> None:
     """--router: the world and every robot are clients of one Zenoh router (no peer mesh), same result.
 
     Two zones with affinity on (the scenario's default): the zone input and the affinity factor go
@@ -235,7 +235,7 @@ def test_run_through_a_local_router_equals_sim(tmp_path):
     assert merged["robots_reporting"] == 5 and merged["robots_of_another_run"] == ["r03"]
 
 
-def test_a_live_watch_ends_when_its_run_stops_before_its_end(tmp_path):
+def test_a_live_watch_ends_when_its_run_stops_before_its_end(tmp_path: Path) -> None:
     """A stopped run writes no world_done.json: the watch must see that no process holds the folder any
     more, say where the run stopped, and exit, not redraw a stale view for ever."""
     out = tmp_path / "run"
@@ -259,7 +259,7 @@ def test_a_live_watch_ends_when_its_run_stops_before_its_end(tmp_path):
                     "flags carries it on"), said
 
 
-def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):
+def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path: Path) -> None:
     """`swarm watch --run DIR` on a --tls-dir run: it presents the CA folder's `watch` identity over TLS."""
     ca, out = tmp_path / "tls", tmp_path / "run"
     deploy = Path(__file__).resolve().parent.parent / "deploy"
@@ -275,7 +275,7 @@ def test_watch_run_follows_a_swarm_over_mutual_tls(tmp_path):
     assert "robots 3/3 live" in view.stdout
 
 
-def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_path):
+def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_path: Path) -> None:
     """Ctrl-C in the middle, then `swarm run --resume` with the same flags: the world carries on from
     the checkpoint it wrote when stopped, each robot from its saved brain, and the whole run's trace,
     lineage and metrics equal `swarm sim`'s. --resume refuses a folder of another run, or of none."""
@@ -306,7 +306,7 @@ def test_an_interrupted_run_resumed_gives_the_trace_of_an_uninterrupted_one(tmp_
     assert none.returncode == 2 and "holds no run to resume" in none.stderr and not (tmp_path / "empty").exists()
 
 
-def test_a_robot_process_never_loads_numba(tmp_path):
+def test_a_robot_process_never_loads_numba(tmp_path: Path) -> None:
     """numba is the embedded engine's and the world's (about 55 MB of resident memory more): a robot process
     runs the same arithmetic in plain Python. Read from the live process's memory map once it has stepped its
     brain (its warm-up) and opened its session."""
@@ -321,7 +321,7 @@ def test_a_robot_process_never_loads_numba(tmp_path):
     assert "numpy" in mapped and "numba" not in mapped and "llvmlite" not in mapped
 
 
-def test_swarm_run_hands_persist_every_to_its_robots(tmp_path):
+def test_swarm_run_hands_persist_every_to_its_robots(tmp_path: Path) -> None:
     """--persist-every 10 over 300 ticks: 30 saves a robot at least; at the default 50 it makes 6, and
     a few more at births, the world's checkpoints and the way out."""
     out = tmp_path / "run"

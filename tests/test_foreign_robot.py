@@ -33,7 +33,7 @@ STEPS, SEED, ROBOTS = 600, 7, 6  # seed 7: the foreign robot r05 meets natives a
 
 
 @pytest.mark.parametrize("example", ["foreign_robot.py", "foreign_world.py"])
-def test_the_example_imports_nothing_of_this_package(example):
+def test_the_example_imports_nothing_of_this_package(example: str) -> None:
     tree = ast.parse((EXAMPLE.parent / example).read_text())
     imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
@@ -69,7 +69,7 @@ def swarm_with_foreign_r05(tmp_path: Path, steps: int, seed: int, kill_world_at:
     return out, json.loads(printed.strip().splitlines()[-1])
 
 
-def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path):
+def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path: Path) -> None:
     out, mine = swarm_with_foreign_r05(tmp_path, STEPS, SEED)
     assert mine["frames"] == mine["acts"] == STEPS and mine["late_frames"] == 0
     assert not {k: v for k, v in mine.items() if k.startswith("rejected") and v}, mine
@@ -88,7 +88,7 @@ def test_a_robot_written_from_the_protocol_doc_runs_with_native_robots(tmp_path)
 
 
 @pytest.mark.slow
-def test_with_the_example_as_one_robot_a_world_killed_mid_run_gives_the_uninterrupted_trace(tmp_path):
+def test_with_the_example_as_one_robot_a_world_killed_mid_run_gives_the_uninterrupted_trace(tmp_path: Path) -> None:
     """The restart rules of docs/protocol.md, followed by a robot of another codebase: with the world
     SIGKILLed and restarted from its checkpoint, r05 takes the replay and returns to its kept state as the
     natives return to theirs, and the run ends with the trace of the run that was not killed."""
@@ -100,7 +100,7 @@ def test_with_the_example_as_one_robot_a_world_killed_mid_run_gives_the_uninterr
     assert s_killed["trace_sha256"] == s_whole["trace_sha256"]
 
 
-def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_here(tmp_path):
+def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_here(tmp_path: Path) -> None:
     """A robot elsewhere, or of another codebase, writes no robot.json here: the world's part waited its
     ROBOT_REPORT_WAIT (10 s) for it at the end of every such run."""
     (tmp_path / "robots" / "r00").mkdir(parents=True)
@@ -124,7 +124,7 @@ def _example() -> ModuleType:
 class _Query:
     """A genome query as the example's queryable callback sees it (what it reads, and its two answers)."""
 
-    def __init__(self, parameters: str):
+    def __init__(self, parameters: str) -> None:
         self.parameters, self.key_expr, self.answers = zenoh.Parameters(parameters), "k", []
 
     def reply(self, key: str, payload: bytes) -> None:
@@ -158,7 +158,7 @@ def _token(kind: str) -> SimpleNamespace:
     return SimpleNamespace(kind=getattr(zenoh.SampleKind, kind))
 
 
-def test_the_example_returns_to_its_checkpoint_when_a_restarted_world_replays():
+def test_the_example_returns_to_its_checkpoint_when_a_restarted_world_replays() -> None:
     """As docs/protocol.md's Restarts and 'Writing a robot' say: the dead world's last frame, handled after its
     token vanished, does not use up the one frame taken whatever its tick; the replay then takes the robot
     back to its state kept at the checkpoint, turns included, and peers asking for that tick get it."""
@@ -182,7 +182,7 @@ def test_the_example_returns_to_its_checkpoint_when_a_restarted_world_replays():
         robot.close()
 
 
-def test_the_example_counts_a_frame_with_a_bad_robot_id_in_met_and_carries_on():
+def test_the_example_counts_a_frame_with_a_bad_robot_id_in_met_and_carries_on() -> None:
     """A `met` entry that is no robot id would make a bad key expression for the query: a rejected frame,
     not a crash (docs/protocol.md: a bad payload never stops a process)."""
     fr = _example()

@@ -52,7 +52,7 @@ def run(tmp_path: Path, world_config: Path, robots_config: Path, *world_flags: s
     return world.returncode, out, codes
 
 
-def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_protocol_doc(tmp_path):
+def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_protocol_doc(tmp_path: Path) -> None:
     config = plan(tmp_path, SEED)
     status, out, codes = run(tmp_path, config, config)
     assert status == 0, out[-3000:]
@@ -70,7 +70,7 @@ def test_robots_of_this_package_run_a_whole_run_under_a_world_written_from_the_p
     assert made == sum(r["counters"]["queries_served"] for r in reports) > 0  # they met, robot to robot
 
 
-def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path):
+def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path: Path) -> None:
     """The run check holds against a world of another codebase: its `run` reply names another run (here
     another seed), and every robot leaves with status 4 instead of going on in it, without one act: a frame
     that comes before the check's answer waits for it (before, 3 acts in one CI run of seven)."""

@@ -30,7 +30,7 @@ def _temporaries(folder: Path) -> list[str]:
     return [p.name for p in folder.rglob("*") if p.name.endswith(".tmp")]
 
 
-def test_sim_on_a_full_disk_says_so_in_one_line(tmp_path):
+def test_sim_on_a_full_disk_says_so_in_one_line(tmp_path: Path) -> None:
     with tiny_disk(tmp_path / "tiny", "64k") as disk:  # 64 KiB: less than one run's pictures
         r = subprocess.run(swarm_cmd("sim", "--steps", "3000", "--out", str(disk / "sim"), "--quiet"),
                            capture_output=True, text=True, timeout=120)
@@ -40,7 +40,7 @@ def test_sim_on_a_full_disk_says_so_in_one_line(tmp_path):
 
 
 @pytest.mark.slow
-def test_run_on_a_full_disk_stops_every_process_and_says_so(tmp_path):
+def test_run_on_a_full_disk_stops_every_process_and_says_so(tmp_path: Path) -> None:
     # 420 KiB: the run's first files fit, and its first world checkpoint (tick 100) fills the disk
     with tiny_disk(tmp_path / "tiny", "420k") as disk:
         out = disk / "run"

@@ -11,6 +11,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from procs import pid_alive, read_json, running, ticks_done, wait_for
@@ -39,7 +40,7 @@ meet_range = 4.0
 """
 
 
-def _inject_and_check(tmp_path, count: int, rate: float, replies_per_query: int, steps: int) -> dict:
+def _inject_and_check(tmp_path: Path, count: int, rate: float, replies_per_query: int, steps: int) -> dict:
     """Run the swarm and the injector; check everything the issue asks; return the figures."""
     scenario, out = tmp_path / "meet.toml", tmp_path / "run"
     scenario.write_text(SCENARIO)
@@ -101,13 +102,13 @@ def _inject_and_check(tmp_path, count: int, rate: float, replies_per_query: int,
             "kinds": {k: v["kinds"] for k, v in report["keys"].items()}}
 
 
-def test_bad_input_on_every_key_is_counted_and_harmless(tmp_path):
+def test_bad_input_on_every_key_is_counted_and_harmless(tmp_path: Path) -> None:
     # 300 a key at 50 a second: 6 s of injection; 35 s of run leave room for start-up and a loaded box
     _inject_and_check(tmp_path, count=300, rate=50.0, replies_per_query=20, steps=700)
 
 
 @pytest.mark.skipif(os.environ.get("ASICO_SOAK") != "1", reason="the 10,000-a-key soak takes minutes: ASICO_SOAK=1")
-def test_soak_10000_bad_payloads_on_every_key(tmp_path):
+def test_soak_10000_bad_payloads_on_every_key(tmp_path: Path) -> None:
     # 10,000 a key at 50 a second: 200 s; 50 replies a query need 200 robot queries a fake peer;
     # 300 s of run (6000 ticks) leave room for start-up and the injector's last replies
     figures = _inject_and_check(tmp_path, count=10_000, rate=50.0, replies_per_query=50, steps=6000)

@@ -3,6 +3,7 @@ the whole trace and rows, so its size does not grow with the run, and a resume c
 checkpoint counts."""
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -167,7 +168,7 @@ def checkpointed_folder(clean: Scenario, folder: Path, run: str) -> None:
     (lambda raw: None, r"world_journal.bin is missing \(its checkpoint counts \d+ bytes of it\)"),
 ])
 def test_resume_refuses_a_checkpoint_whose_journal_is_short_damaged_or_gone_before_it_starts(
-        clean: Scenario, tmp_path: Path, damage, said: str) -> None:
+        clean: Scenario, tmp_path: Path, damage: Callable[[bytes], bytes | None], said: str) -> None:
     """Said by check_checkpoint, which swarm run --resume and swarm world --resume call before anything
     starts or any result is cleared; in one line naming the journal."""
     from swarm.world_files import Unresumable, check_checkpoint
@@ -186,7 +187,7 @@ def test_resume_refuses_a_checkpoint_whose_journal_is_short_damaged_or_gone_befo
 
 
 def test_a_world_that_starts_over_drops_the_checkpoint_before_its_journal(clean: Scenario, tmp_path: Path,
-                                                                          monkeypatch) -> None:
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     """Without --resume, or over another run's checkpoint, or with a journal and no checkpoint: a crash at
     the new run's first checkpoint must not leave the old checkpoint counting journal records that are gone."""
     import swarm.world_files

@@ -49,7 +49,7 @@ def swarm(*args: str) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def sim_trace(tmp_path_factory) -> str:
+def sim_trace(tmp_path_factory: pytest.TempPathFactory) -> str:
     out = tmp_path_factory.mktemp("sim")
     r = subprocess.run(swarm("sim", *SCENARIO, "--out", str(out)), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -67,7 +67,7 @@ def start_parts(net: netns.Network, out: Path, world: list[str], h2: list[str], 
     return procs
 
 
-def finish(procs, out: Path, timeout: float = RUN_TIMEOUT) -> dict:
+def finish(procs: list[subprocess.Popen], out: Path, timeout: float = RUN_TIMEOUT) -> dict:
     world, *robots = procs
     code = world.wait(timeout)
     assert code == 0, (out.parent / "world.log").read_text()[-3000:]
@@ -112,7 +112,7 @@ def robot_pairs(net: netns.Network) -> set[tuple[int, int]]:
     return {(pid, h3[(peer, local)]) for (local, peer), pid in h2.items() if (peer, local) in h3}
 
 
-def watch_connections(net: netns.Network, world) -> dict[str, int]:
+def watch_connections(net: netns.Network, world: subprocess.Popen) -> dict[str, int]:
     """Poll `ss` in every host while the world runs; the most connections seen between each pair of hosts."""
     most = {"h1-h2": 0, "h1-h3": 0, "h2-h3": 0}
     while world.poll() is None:
@@ -123,7 +123,8 @@ def watch_connections(net: netns.Network, world) -> dict[str, int]:
     return most
 
 
-def test_three_hosts_peer_mesh_equals_sim_and_genomes_go_host_to_host(hosts, sim_trace, tmp_path):
+def test_three_hosts_peer_mesh_equals_sim_and_genomes_go_host_to_host(hosts: netns.Network, sim_trace: str,
+                                                                      tmp_path: Path) -> None:
     net, out = hosts, tmp_path / "run"
     counting = net.count_traffic()
     t0 = time.monotonic()
@@ -159,7 +160,7 @@ def test_three_hosts_peer_mesh_equals_sim_and_genomes_go_host_to_host(hosts, sim
         assert traffic["h2"]["h3"] >= h3_from_h2 * answer_bytes, figures
 
 
-def test_a_router_per_host_with_clients_equals_sim(hosts, sim_trace, tmp_path):
+def test_a_router_per_host_with_clients_equals_sim(hosts: netns.Network, sim_trace: str, tmp_path: Path) -> None:
     net, out = hosts, tmp_path / "run"
     counting = net.count_traffic()
     for h in net.hosts:  # router hN listens on its address and on loopback, and links to the routers before it
@@ -220,7 +221,8 @@ def everyone_back_at(rows: list[dict], since: float, ids: list[str]) -> float | 
     return None
 
 
-def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hosts, tmp_path):
+def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hosts: netns.Network,
+                                                                             tmp_path: Path) -> None:
     net, out = hosts, tmp_path / "run"
     lease = ["--lease-ms", str(LEASE_MS)]
     procs = start_parts(

@@ -3,8 +3,12 @@
 import asyncio
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 from memnodes import DEADLINE, POLL, SETTLE, START, lone_robot, run_on_bus
 
 from swarm import wire
@@ -15,17 +19,18 @@ from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.transport import MemoryBus, MemoryTransport, Reply, key_matches
 from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
 from worldsim.world import World
 
 
-def test_key_matching_follows_zenoh_wildcards():
+def test_key_matching_follows_zenoh_wildcards() -> None:
     assert key_matches("asico/s/robot/*/act", "asico/s/robot/r01/act")
     assert not key_matches("asico/s/robot/*/act", "asico/s/robot/r01/sense")
     assert key_matches("asico/**", "asico/s/robot/r01/act")
     assert not key_matches("asico/s/*", "asico/s/robot/r01")
 
 
-def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean, tmp_path):
+def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean: Scenario, tmp_path: Path) -> None:
     scenario = clean.with_overrides(robots=6)
     params = BrainParams()
     embedded = simulate(scenario, params, seed=4, steps=400)
@@ -39,7 +44,7 @@ def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean, tmp_path):
     assert set(world.received_by_kind) == {"act", "alive"}  # the world never saw a genome
 
 
-def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path):
+def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean: Scenario, tmp_path: Path) -> None:
     scenario = clean.with_overrides(robots=4)
     summary, world, robots = asyncio.run(run_on_bus(scenario, BrainParams(), 2, 200, tmp_path, kill=(50, 1)))
     assert summary["ticks_run"] == 200
@@ -48,11 +53,11 @@ def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean, tmp_path)
     assert max(world.tick_wait) < DEADLINE + 0.2  # never past one deadline (+0.2 s of scheduling)
 
 
-def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
+def test_bad_payloads_are_counted_and_dropped(clean: Scenario, tmp_path: Path) -> None:
     node, attacker = lone_robot(clean, world_timeout=0.5)  # no world here: it may give up soon
     keys = wire.Keys("default")
 
-    async def go():
+    async def go() -> list[Reply]:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         for junk in [b"", b"\x00garbage", np.arange(5).tobytes(), wire.encode_act(wire.Act("r00", 0, 0.0, 1))]:
@@ -71,10 +76,8 @@ def test_bad_payloads_are_counted_and_dropped(clean, tmp_path):
     assert node.counters["frames"] == 0
 
 
-def test_thread_inbox_keeps_order_drops_the_oldest_and_times_out():
+def test_thread_inbox_keeps_order_drops_the_oldest_and_times_out() -> None:
     import threading
-
-    import pytest
 
     from swarm.transport import ThreadInbox
 
@@ -93,20 +96,19 @@ def test_thread_inbox_keeps_order_drops_the_oldest_and_times_out():
     assert got == ["a", "b"]
 
 
-def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
+def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean: Scenario) -> None:
     """Frames without meetings are handled on the transport's thread; an error there must not vanish
     into the transport's callback machinery: run() raises it, so the process fails and is restarted."""
-    import pytest
 
     node, world = lone_robot(clean, world_timeout=5)
     keys = wire.Keys("default")
 
-    def broken(frame):
+    def broken(frame: wire.Sense) -> tuple[float, int]:
         raise RuntimeError("brain fault")
 
     node.step = broken
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         world.put(keys.sense("r00"), wire.encode_sense(wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0,
@@ -117,7 +119,7 @@ def test_a_frame_handler_failing_on_a_receive_thread_fails_the_robot(clean):
         asyncio.run(go())
 
 
-def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced():
+def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced() -> None:
     from swarm.meetings import Meeting
 
     carried: list = []
@@ -135,7 +137,7 @@ def test_a_meeting_carries_on_once_when_its_last_query_ends_or_when_forced():
     assert carried == [m, stuck]
 
 
-def test_a_meeting_keeps_each_peers_first_answer_and_none_once_it_carried_on():
+def test_a_meeting_keeps_each_peers_first_answer_and_none_once_it_carried_on() -> None:
     from swarm.meetings import Meeting
 
     m = Meeting("frame", ["r01", "r02"], lambda _: None)
@@ -149,7 +151,7 @@ def test_a_meeting_keeps_each_peers_first_answer_and_none_once_it_carried_on():
     assert not forced.answer(0, "after the watchdog") and forced.answers == [None]
 
 
-def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(clean):
+def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(clean: Scenario) -> None:
     """The world's membership check (a liveliness query every 0.5 s) may answer with a token that vanished
     meanwhile; the robot must not be taken back, or the world waits a deadline for it every tick."""
     scenario = clean.with_overrides(robots=2)
@@ -160,8 +162,8 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
                         RobotConfig(rid=wire.robot_id(i, 2), world_timeout=30)) for i in range(2)]
     real_alive_now, armed = world.t.alive_now, []
 
-    def alive_now(expr, timeout, on_key, on_done):
-        def done():
+    def alive_now(expr: str, timeout: float, on_key: Callable[[str], None], on_done: Callable[[], None]) -> None:
+        def done() -> None:
             if armed:  # r01 dies after its token went into the answer, before the answer is read
                 armed.clear()
                 robots[1].t.close()
@@ -170,7 +172,7 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
 
     world.t.alive_now = alive_now
 
-    async def go():
+    async def go() -> None:
         tasks = [asyncio.create_task(r.run()) for r in robots]
         world_task = asyncio.create_task(world.run())
         while world.world.tick < 20:
@@ -189,7 +191,7 @@ def test_a_robot_that_leaves_while_the_membership_check_is_answered_stays_out(cl
     assert world.counters["robots_reconciled"] == 0
 
 
-def test_watch_draws_any_world_frame_the_wire_admits(clean):
+def test_watch_draws_any_world_frame_the_wire_admits(clean: Scenario) -> None:
     """`swarm watch` on a well-formed frame with no cells and an arena 2**40 rows high (the wire bounds
     sizes only loosely): one screenful, no ZeroDivisionError, no terabyte of rows."""
     from swarm.watch import MAX_ROWS, Watcher
@@ -204,7 +206,7 @@ def test_watch_draws_any_world_frame_the_wire_admits(clean):
     watcher.close()
 
 
-def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
+def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean: Scenario) -> None:
     """The node's own checks, without the injector: a sense for another robot (a bad route, a foreign
     robot) is a rejected payload; a tick already answered is a late frame. Neither moves the brain."""
     node, world = lone_robot(clean, world_timeout=60)
@@ -213,7 +215,7 @@ def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
     def frame(rid: str, t: int) -> bytes:
         return wire.encode_sense(wire.Sense(rid, t, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, []))
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         world.put(keys.sense("r00"), frame("r01", 0))  # on r00's key, but for r01
@@ -229,7 +231,7 @@ def test_a_frame_for_another_robot_is_rejected_and_an_old_tick_is_late(clean):
     assert node.last_tick == 5 and int(node.brains.age[0]) == 1
 
 
-def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean, tmp_path):
+def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean: Scenario, tmp_path: Path) -> None:
     scenario = clean.with_overrides(robots=2)
     bus = MemoryBus()
     world = WorldNode(MemoryTransport(bus), World(scenario, 1),
@@ -238,7 +240,7 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
                         RobotConfig(rid=wire.robot_id(i, 2), world_timeout=2)) for i in range(2)]
     stranger, keys = MemoryTransport(bus), wire.Keys("default")
 
-    async def go():
+    async def go() -> dict[str, Any]:
         tasks = [asyncio.create_task(r.run()) for r in robots]
         world_task = asyncio.create_task(world.run())
         while world.world.tick < 20:
@@ -255,7 +257,8 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
     assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
 
 
-def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(clean, tmp_path, capsys):
+def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(
+        clean: Scenario, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A status is best-effort on the wire, but its failure is not silent, and the row is still kept."""
     node, _ = lone_robot(clean, world_timeout=60)
     node.cfg.state_dir = tmp_path
@@ -272,7 +275,7 @@ def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_writte
     assert len(said) == 1 and "RuntimeError: session closed" in said[0]
 
 
-def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean):
+def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean: Scenario) -> None:
     """A query with no route to its peer ends at once with no reply (a link of the mesh still being made,
     as right after a resume): it failed, and the run was no longer its seed's (a CI run, once). The robot
     asks again until the query timeout would have run out, and judges the peer it met."""
@@ -282,7 +285,7 @@ def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean)
     public = wire.encode_public(wire.PublicState("r01", -1, np.full(genes, 0.5), None, "r1.0"))
     acts = []
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         world.subscribe(keys.act("r00"), lambda key, payload: acts.append(wire.decode_act(payload)))
@@ -303,7 +306,7 @@ def test_a_peer_not_reachable_yet_is_asked_again_within_the_query_timeout(clean)
     assert node.peers_answered == {"r01": 1}
 
 
-def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
+def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean: Scenario) -> None:
     """In a 100-robot mesh a query that also went out on a link being made or dropped has its answer at
     once, but Zenoh ends it only at its timeout (0.5 s on most ticks). The robot carries its frame on with
     the answer; the query's late end neither fails it nor carries the frame on again."""
@@ -313,7 +316,7 @@ def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
     bad = wire.encode_public(wire.PublicState("r01", 7, np.full(genes, 0.5), None, "r1.0"))  # another tick
     acts, late_ends = [], []
 
-    def query(selector, timeout, on_reply, on_done):
+    def query(selector: str, timeout: float, on_reply: Callable[[Reply], None], on_done: Callable[[], None]) -> None:
         assert selector == keys.genome("r01") + "?tick=-1"
         on_reply(Reply(keys.genome("r01"), ok=bad))
         on_reply(Reply(keys.genome("r01"), ok=public))
@@ -324,7 +327,7 @@ def test_a_query_ends_with_its_answer_not_with_zenohs_end_of_it(clean):
 
     node.t.query = query
 
-    async def go():
+    async def go() -> float:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         world.subscribe(keys.act("r00"), lambda key, payload: acts.append(wire.decode_act(payload)))

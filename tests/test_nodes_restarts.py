@@ -2,8 +2,11 @@
 node keeps on disk, what it resumes, and what it refuses to."""
 
 import asyncio
+from pathlib import Path
+from typing import Any
 
 import numpy as np
+import pytest
 from memnodes import DEADLINE, POLL, SETTLE, START, run_on_bus, sense_frame, slow_lone_robot
 
 from swarm import wire
@@ -16,10 +19,11 @@ from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
 from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
 from worldsim.world import World
 
 
-def test_a_saved_brain_of_another_run_is_not_resumed(clean, tmp_path):
+def test_a_saved_brain_of_another_run_is_not_resumed(clean: Scenario, tmp_path: Path) -> None:
     """The systemd units always pass --resume: after run.json changes (another seed), the old state must not be
     picked up as if it were this run's."""
     body = Body.of(clean.with_overrides(robots=1))
@@ -39,7 +43,7 @@ def test_a_saved_brain_of_another_run_is_not_resumed(clean, tmp_path):
     assert same.last_tick == 299 and same.resumes == 1
 
 
-def test_a_world_checkpoint_of_another_run_is_not_resumed(clean, tmp_path):
+def test_a_world_checkpoint_of_another_run_is_not_resumed(clean: Scenario, tmp_path: Path) -> None:
     from swarm.persist import save_npz_atomic
     from swarm.world_files import CHECKPOINT
 
@@ -54,7 +58,7 @@ def test_a_world_checkpoint_of_another_run_is_not_resumed(clean, tmp_path):
     assert spec.run_id == RunSpec(scenario, BrainParams(), 1, 100).run_id
 
 
-def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean, tmp_path):
+def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean: Scenario, tmp_path: Path) -> None:
     """A unit restarted after the end (a reboot, --resume): the results stay as they were."""
     scenario = clean.with_overrides(robots=2)
     summary, world, _ = asyncio.run(run_on_bus(scenario, BrainParams(), 3, 60, tmp_path))
@@ -70,7 +74,7 @@ def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean, tmp_pa
     assert robot.last_tick == 59
 
 
-def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tmp_path):
+def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean: Scenario, tmp_path: Path) -> None:
     """Parts of one swarm started with different seeds (or steps, scenario, brain): the robot asks the world's
     `run` and stops instead of acting in a world it was not made for."""
     scenario = clean.with_overrides(robots=1)
@@ -92,7 +96,7 @@ def test_a_robot_started_for_another_run_stops_when_it_meets_the_world(clean, tm
     assert robot.counters["frames"] == 0  # frames wait for the check's answer, which stopped it
 
 
-def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(clean, tmp_path):
+def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(clean: Scenario, tmp_path: Path) -> None:
     """The world checkpoints less often than robots save: after both restart (a reboot), the world replays
     ticks the robot already ran. The robot must act on them, not drop each one and cost it a deadline."""
     scenario = clean.with_overrides(robots=1)
@@ -109,7 +113,7 @@ def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(c
                       RobotConfig(rid="r00", state_dir=tmp_path / "r00", resume=True, run_id="run-a",
                                   world_timeout=2))
 
-    async def both():
+    async def both() -> dict[str, Any]:
         robot_task = asyncio.create_task(robot.run())
         summary = await asyncio.wait_for(world.run(), 30)
         await asyncio.gather(robot_task, return_exceptions=True)
@@ -120,7 +124,7 @@ def test_a_robot_resumed_from_a_save_ahead_of_the_world_takes_the_worlds_ticks(c
     assert world.counters["acts_missing"] == 0 and robot.counters["late_frames"] == 0
 
 
-def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(clean, tmp_path):
+def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(clean: Scenario, tmp_path: Path) -> None:
     """SIGTERM (a reboot, systemctl stop) before the last tick: --resume carries on from the tick it stopped
     at, and summary.json and trace.npy cover the ticks that ran, with no zeros after them."""
     from swarm.persist import load_npz
@@ -136,7 +140,7 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
     robots = [RobotNode(MemoryTransport(bus), Brains([i], BrainParams(), Body.of(scenario), 5),
                         RobotConfig(rid=wire.robot_id(i, 2), world_timeout=2)) for i in range(2)]
 
-    async def go():
+    async def go() -> dict[str, Any]:
         tasks = [asyncio.create_task(r.run()) for r in robots]
         world_task = asyncio.create_task(world.run())
         while world.world.tick < 150:
@@ -157,7 +161,7 @@ def test_a_world_stopped_early_checkpoints_and_sums_up_only_the_ticks_it_ran(cle
     assert int(load_npz(out / CHECKPOINT)["world.scalars"][0]) == ran
 
 
-def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(clean):
+def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(clean: Scenario) -> None:
     """A stop (SIGTERM, the world's end) while a frame is in hand and the world keeps sending (real time,
     a SIGCONT backlog): the frames that come after it must not push the stop out of the bounded inbox."""
     import threading
@@ -165,7 +169,7 @@ def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(cle
     node, world, _ = slow_lone_robot(clean, 0.2)  # 0.2 s in hand: all 20 frames below arrive meanwhile
     keys = wire.Keys("default")
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(2 * SETTLE)
         threading.Thread(target=world.put, args=(keys.sense("r00"), sense_frame(0))).start()
@@ -179,13 +183,13 @@ def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(cle
     assert node.counters["frames"] == 1  # the frame in hand, and none of those that came after the stop
 
 
-def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, tmp_path):
+def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean: Scenario, tmp_path: Path) -> None:
     """SIGTERM to every part (a reboot), then all of them with --resume: the world checkpoints at its stop
     and the robots save on exit, so the run carries on bit for bit, recorded trace included."""
     scenario, params, steps = clean.with_overrides(robots=4), BrainParams(), 400
     spec = RunSpec(scenario, params, 3, steps)
 
-    async def part(stop_at: int | None, resume: bool):
+    async def part(stop_at: int | None, resume: bool) -> tuple[dict[str, Any], WorldNode]:
         bus = MemoryBus()
         world = WorldNode(MemoryTransport(bus), World(scenario, 3),
                           WorldConfig(steps=steps, deadline=1.0, start_timeout=START, out=tmp_path / "world",
@@ -214,11 +218,10 @@ def test_a_swarm_stopped_and_resumed_whole_gives_the_uninterrupted_trace(clean, 
     assert second["trace_sha256"] == simulate(scenario, params, 3, steps)["trace_sha256"]
 
 
-def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_path):
+def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean: Scenario, tmp_path: Path) -> None:
     """A checkpoint whose world part loads but whose recorder part is missing: the world does not resume
     at the checkpoint's tick with an empty trace (the recorder and the world out of step), nor start over
     quietly beside robots that resume their brains: it says so and stays at tick 0."""
-    import pytest
 
     from swarm.persist import StateError, save_npz_atomic
     from swarm.recorder import Recorder
@@ -237,7 +240,7 @@ def test_a_checkpoint_that_fails_half_way_leaves_the_world_as_it_was(clean, tmp_
     assert node.world.tick == 0 and node.resumes == 0
 
 
-def test_a_recorder_restore_that_fails_keeps_nothing_of_the_checkpoint(clean):
+def test_a_recorder_restore_that_fails_keeps_nothing_of_the_checkpoint(clean: Scenario) -> None:
     """A checkpoint whose recorder metadata is cut short: the fresh run must not carry its rows."""
     from swarm.recorder import Recorder
 
@@ -251,7 +254,7 @@ def test_a_recorder_restore_that_fails_keeps_nothing_of_the_checkpoint(clean):
     assert rec.rows == [] and not rec.trace.any()
 
 
-def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
+def test_frames_queued_before_a_stop_are_dropped_not_handled(clean: Scenario) -> None:
     """Stop after the frame in hand: the frames that queued behind it (a backlog after SIGCONT) are not
     stepped first, which would delay the stop by a tick each and act for ticks nobody will read."""
     import threading
@@ -260,7 +263,7 @@ def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
     node, world, in_hand = slow_lone_robot(clean, 0.3)
     keys = wire.Keys("default")
 
-    async def go():
+    async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(SETTLE)
         threading.Thread(target=world.put, args=(keys.sense("r00"), sense_frame(0))).start()
@@ -274,10 +277,9 @@ def test_frames_queued_before_a_stop_are_dropped_not_handled(clean):
     assert node.counters["frames"] == 1 and node.last_tick == 0
 
 
-def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean, tmp_path):
+def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean: Scenario, tmp_path: Path) -> None:
     """Both saved files damaged is the disk's doing or a hand's: five identical restarts would not help,
     so the robot keeps working afresh and keeps the files; another robot's brain stays an error."""
-    import pytest
 
     from swarm.persist import StateError
 
@@ -300,7 +302,8 @@ def test_a_damaged_saved_brain_is_moved_aside_and_the_robot_starts_afresh(clean,
         node("r00", 0)._resume()
 
 
-def test_a_saved_brain_that_does_not_fit_starts_the_robot_afresh_not_a_crash_loop(clean, tmp_path, capsys):
+def test_a_saved_brain_that_does_not_fit_starts_the_robot_afresh_not_a_crash_loop(
+        clean: Scenario, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A save of another version of the code (here one whose memory ring is a position shorter, as before commit
     5346d63): five restarts would fail alike, so the robot says so and starts afresh, as for a damaged save."""
     body = Body.of(clean.with_overrides(robots=1))
@@ -320,7 +323,8 @@ def test_a_saved_brain_that_does_not_fit_starts_the_robot_afresh_not_a_crash_loo
     assert "does not fit this robot's" in capsys.readouterr().err
 
 
-def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clean, tmp_path, capsys):
+def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clean: Scenario, tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """Power lost mid-save tears one of the two files: the robot carries on from the other, one save older."""
     body = Body.of(clean.with_overrides(robots=1))
 
@@ -341,13 +345,13 @@ def test_a_robot_whose_last_save_was_cut_short_resumes_from_the_save_before(clea
     assert "resuming from the other save" in capsys.readouterr().err
 
 
-def test_a_world_seen_after_the_robot_stopped_asks_nothing_of_a_closed_session(clean):
+def test_a_world_seen_after_the_robot_stopped_asks_nothing_of_a_closed_session(clean: Scenario) -> None:
     """The liveliness callback is handed to the loop, which may run it at its close, after the session's
     close: asking the world's run then raised "session closed" into asyncio's log (a 100-robot mesh)."""
     body = Body.of(clean.with_overrides(robots=1))
 
     class Closed(MemoryTransport):
-        def query(self, *args, **kwargs) -> None:
+        def query(self, *args: Any, **kwargs: Any) -> None:
             raise RuntimeError("session closed")
 
     node = RobotNode(Closed(MemoryBus()), Brains([0], BrainParams(), body, 1),
@@ -357,7 +361,7 @@ def test_a_world_seen_after_the_robot_stopped_asks_nothing_of_a_closed_session(c
     assert not node.world_alive
 
 
-def test_another_runs_end_mark_is_removed_when_a_world_resumes_a_new_run(clean, tmp_path):
+def test_another_runs_end_mark_is_removed_when_a_world_resumes_a_new_run(clean: Scenario, tmp_path: Path) -> None:
     """A deployed world given a new run config (its unit always resumes): the old run's world_done.json
     would make `swarm watch` call the new run finished at once."""
     import json

@@ -10,7 +10,7 @@ G = Genomes(GenomeLayout())
 
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 2**32 - 1))
-def test_bipolar_crossover_never_blends_toward_the_mean(seed):
+def test_bipolar_crossover_never_blends_toward_the_mean(seed: int) -> None:
     rng = np.random.default_rng(seed)
     a, b = G.random(rng), G.random(rng)
     child = bipolar_crossover(a, b, rng, G, bias=0.6, spread=0.2)
@@ -22,14 +22,14 @@ def test_bipolar_crossover_never_blends_toward_the_mean(seed):
     assert np.all((child >= G.lo) & (child <= G.hi))
 
 
-def test_bipolar_crossover_favours_the_better_parent_per_gene():
+def test_bipolar_crossover_favours_the_better_parent_per_gene() -> None:
     rng = np.random.default_rng(1)
     a, b = G.lo.copy(), G.hi.copy()
     near_a = [np.mean(np.abs(bipolar_crossover(a, b, rng, G, 0.6, 0.2) - a) < np.abs(b - a) / 2) for _ in range(200)]
     assert 0.55 < np.mean(near_a) < 0.65
 
 
-def test_affinity_is_one_for_identical_genomes_and_in_unit_interval():
+def test_affinity_is_one_for_identical_genomes_and_in_unit_interval() -> None:
     rng = np.random.default_rng(2)
     for _ in range(100):
         a, b = G.random(rng), G.random(rng)
@@ -39,7 +39,7 @@ def test_affinity_is_one_for_identical_genomes_and_in_unit_interval():
     assert affinity(G.lo, G.hi, G) == 0.0
 
 
-def test_mutation_changes_about_rate_of_genes_and_stays_in_bounds():
+def test_mutation_changes_about_rate_of_genes_and_stays_in_bounds() -> None:
     rng = np.random.default_rng(3)
     g = G.random(rng)
     changed = [np.mean(mutate(g, rng, G, 0.1, 0.1) != g) for _ in range(300)]
@@ -48,7 +48,7 @@ def test_mutation_changes_about_rate_of_genes_and_stays_in_bounds():
     assert np.all((extreme >= G.lo) & (extreme <= G.hi))
 
 
-def test_decoding_reads_memory_tool_and_affinity_genes():
+def test_decoding_reads_memory_tool_and_affinity_genes() -> None:
     g = G.random(np.random.default_rng(4))
     sl = G.sl
     g[sl["memory"]], g[sl["tool"]], g[sl["affinity"]] = 7.4, 0.7, 2.5

@@ -23,7 +23,7 @@ def same(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
     return a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
 
 
-def test_saves_alternate_between_the_two_files_and_load_takes_the_newest(tmp_path):
+def test_saves_alternate_between_the_two_files_and_load_takes_the_newest(tmp_path: Path) -> None:
     slots = StateSlots(tmp_path, "brain")
     with pytest.raises(StateError, match="do not exist"):
         slots.load()
@@ -36,7 +36,7 @@ def test_saves_alternate_between_the_two_files_and_load_takes_the_newest(tmp_pat
     slots.close()
 
 
-def test_a_save_cut_short_leaves_the_save_before(tmp_path):
+def test_a_save_cut_short_leaves_the_save_before(tmp_path: Path) -> None:
     """Power lost mid-write: the newest file is torn, its checksum fails, the other file is one save older."""
     slots = StateSlots(tmp_path, "brain")
     for k in (1, 2, 3):
@@ -54,7 +54,7 @@ def test_a_save_cut_short_leaves_the_save_before(tmp_path):
     assert same(StateSlots(tmp_path, "brain").load(), state(2))
 
 
-def test_a_reopened_store_carries_on_its_sequence(tmp_path):
+def test_a_reopened_store_carries_on_its_sequence(tmp_path: Path) -> None:
     """A restarted robot's first save must not overwrite the newest record (its sequence goes on)."""
     first = StateSlots(tmp_path, "brain")
     first.save(state(1))
@@ -69,7 +69,7 @@ def test_a_reopened_store_carries_on_its_sequence(tmp_path):
     assert same(third.load(), state(2))
 
 
-def test_damaged_files_are_named_and_objects_refused(tmp_path):
+def test_damaged_files_are_named_and_objects_refused(tmp_path: Path) -> None:
     slots = StateSlots(tmp_path, "brain")
     for path in slots.paths:
         path.write_bytes(b"PK\x03\x04 an old npz")
@@ -85,7 +85,7 @@ def test_damaged_files_are_named_and_objects_refused(tmp_path):
 
 @pytest.mark.parametrize("body", [b"\xc1", b"\x93\x01\x02\x03", b"\x81\xa1a\x93\xa2|O\x90\xc4\x00",
                                   b"\x81\xa1a\x93\xa3<f8\x91\x02\xc4\x03abc"])
-def test_a_valid_checksum_over_a_bad_body_is_a_state_error(tmp_path, body):
+def test_a_valid_checksum_over_a_bad_body_is_a_state_error(tmp_path: Path, body: bytes) -> None:
     """Not msgpack, not a map, an object dtype, a shape its bytes do not fill: one StateError each."""
     header = StateSlots.HEADER.pack(StateSlots.MAGIC, 1, len(body), StateSlots.checksum(1, body))
     slots = StateSlots(tmp_path, "brain")
@@ -94,7 +94,7 @@ def test_a_valid_checksum_over_a_bad_body_is_a_state_error(tmp_path, body):
         slots.load()
 
 
-def test_a_damaged_sequence_number_does_not_pass_for_a_newer_save(tmp_path):
+def test_a_damaged_sequence_number_does_not_pass_for_a_newer_save(tmp_path: Path) -> None:
     slots = StateSlots(tmp_path, "brain")
     slots.save(state(1))
     slots.save(state(2))
@@ -105,7 +105,8 @@ def test_a_damaged_sequence_number_does_not_pass_for_a_newer_save(tmp_path):
     assert same(StateSlots(tmp_path, "brain").load(), state(2))
 
 
-def test_a_write_the_disk_cuts_short_is_finished_or_refused_and_never_counts(tmp_path, monkeypatch):
+def test_a_write_the_disk_cuts_short_is_finished_or_refused_and_never_counts(tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """A full disk lets pwrite write part of a record and return the count: the rest is written, or the
     save fails; a save cut short must never count as the newest (the next would overwrite the only good one)."""
     import os
@@ -128,13 +129,13 @@ def test_a_write_the_disk_cuts_short_is_finished_or_refused_and_never_counts(tmp
     assert same(StateSlots(tmp_path, "brain").load(), state(3))
 
 
-def test_a_state_file_that_cannot_be_written_is_a_state_error(tmp_path, monkeypatch):
+def test_a_state_file_that_cannot_be_written_is_a_state_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A file left read-only (made by another user, say): one clear error, not a PermissionError traceback."""
     import os
 
     real = os.open
 
-    def refuse_the_second_file(path, *args):
+    def refuse_the_second_file(path: str | os.PathLike[str], *args: int) -> int:
         if str(path).endswith("brain-b.state"):
             raise PermissionError(13, "Permission denied")
         return real(path, *args)
@@ -146,7 +147,7 @@ def test_a_state_file_that_cannot_be_written_is_a_state_error(tmp_path, monkeypa
         slots.save(state(2))
 
 
-def test_a_folder_taken_away_mid_run_is_made_again_by_the_next_save(tmp_path):
+def test_a_folder_taken_away_mid_run_is_made_again_by_the_next_save(tmp_path: Path) -> None:
     """The files stay open between saves: one deleted under them must be made again, or every later
     save would go into an unlinked file and be lost with the process."""
     import shutil
@@ -162,7 +163,7 @@ def test_a_folder_taken_away_mid_run_is_made_again_by_the_next_save(tmp_path):
     slots.close()
 
 
-def test_a_folder_held_by_one_process_is_refused_to_a_second_until_it_lets_go(tmp_path):
+def test_a_folder_held_by_one_process_is_refused_to_a_second_until_it_lets_go(tmp_path: Path) -> None:
     with hold_folder(tmp_path, ".x.lock", "robot process"):
         with pytest.raises(FolderInUse, match=rf"in use by another robot process \(pid {os.getpid()}\)"):
             with hold_folder(tmp_path, ".x.lock", "robot process"):  # a second open of the file: a second holder
@@ -173,7 +174,7 @@ def test_a_folder_held_by_one_process_is_refused_to_a_second_until_it_lets_go(tm
         assert (tmp_path / ".x.lock").exists()
 
 
-def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
+def test_a_killed_holder_frees_the_folder_at_once(tmp_path: Path) -> None:
     """A SIGKILLed robot's restart must not find its own folder taken: the kernel drops a flock with
     the last descriptor, with no stale file to clean up."""
     with folder_holder(tmp_path, ".x.lock", "robot process") as holder:
@@ -194,7 +195,7 @@ def test_a_killed_holder_frees_the_folder_at_once(tmp_path):
             pass
 
 
-def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refused(tmp_path):
+def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refused(tmp_path: Path) -> None:
     """`swarm run` holds its world's and robots' locks from before it clears anything to its merge,
     and hands each child its own: the child's hold_folder takes the same lock, a stranger's does not."""
     from swarm.persist import HELD_LOCK_ENV
@@ -221,7 +222,7 @@ def test_a_child_handed_its_parents_lock_holds_it_and_a_stranger_is_still_refuse
         pass
 
 
-def test_an_npz_that_cannot_be_read_is_named_for_what_it_is(tmp_path):
+def test_an_npz_that_cannot_be_read_is_named_for_what_it_is(tmp_path: Path) -> None:
     """Not numpy's pickle advice for a file that is no archive, nor 'no archive' for one it may not read."""
     from swarm.persist import load_npz, save_npz_atomic
 

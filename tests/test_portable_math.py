@@ -2,8 +2,10 @@
 its scalar, array and numba (world kernel) forms."""
 
 import math
+from collections.abc import Callable
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 
 from worldsim import kernels
@@ -12,11 +14,11 @@ from worldsim import portable_math as pm
 RNG = np.random.default_rng(20261218)
 
 
-def bits(values) -> np.ndarray:
+def bits(values: npt.ArrayLike) -> np.ndarray:
     return np.asarray(values, dtype=np.float64).view(np.int64)
 
 
-def ulps(got, want) -> float:
+def ulps(got: npt.ArrayLike, want: npt.ArrayLike) -> float:
     got, want = np.asarray(got, dtype=np.float64), np.asarray(want, dtype=np.float64)
     return float(np.max(np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 1e-300))))
 
@@ -28,7 +30,8 @@ WIDE = np.concatenate([RNG.uniform(-1, 1, 4000), RNG.uniform(-50, 50, 4000), RNG
 
 @pytest.mark.parametrize("name, reference, tolerance", [("exp", math.exp, 2), ("expm1", math.expm1, 8),
                                                      ("tanh", math.tanh, 8)])
-def test_every_form_gives_the_same_bits_and_stays_within_a_few_ulps(name, reference, tolerance):
+def test_every_form_gives_the_same_bits_and_stays_within_a_few_ulps(name: str, reference: Callable[[float], float],
+                                                                    tolerance: int) -> None:
     scalar = getattr(pm, name)
     one_by_one = [scalar(float(v)) for v in WIDE]
     if hasattr(pm, f"{name}_array"):  # the numpy form: the genome's decoding and the dirt table
@@ -39,7 +42,7 @@ def test_every_form_gives_the_same_bits_and_stays_within_a_few_ulps(name, refere
     assert ulps([scalar(float(v)) for v in finite], [reference(float(v)) for v in finite]) <= tolerance
 
 
-def test_sin_and_cos_agree_across_forms_and_with_the_c_library():
+def test_sin_and_cos_agree_across_forms_and_with_the_c_library() -> None:
     x = np.concatenate([RNG.uniform(-8, 8, 20000), RNG.uniform(-1e4, 1e4, 2000), [0.0, -0.0, math.pi, -math.pi,
                                                                                    math.pi / 2, 1e-200]])
     one_by_one = np.array([pm.sincos(float(v)) for v in x])
@@ -49,7 +52,7 @@ def test_sin_and_cos_agree_across_forms_and_with_the_c_library():
     assert all(math.isnan(v) for v in (*pm.sincos(math.inf), *pm.sincos(math.nan), *kernels.sincos(math.nan)))
 
 
-def test_log_and_power():
+def test_log_and_power() -> None:
     x = pm.exp_array(RNG.uniform(-700, 700, 5000))
     assert ulps([pm.log(float(v)) for v in x], [math.log(float(v)) for v in x]) <= 2
     base, exponent = RNG.uniform(0, 1, 5000), RNG.uniform(0, 10, 5000)
@@ -60,7 +63,7 @@ def test_log_and_power():
     assert pm.log(0.0) == -math.inf and math.isnan(pm.log(-1.0)) and pm.log(math.inf) == math.inf
 
 
-def test_exact_points_and_special_values():
+def test_exact_points_and_special_values() -> None:
     assert pm.exp(0.0) == 1.0 and pm.log(1.0) == 0.0 and pm.sincos(0.0) == (0.0, 1.0)
     assert math.copysign(1.0, pm.tanh(-0.0)) == -1.0 and pm.tanh(30.0) == 1.0 and pm.tanh(-30.0) == -1.0
     assert pm.exp(-800.0) == 0.0 and pm.exp(800.0) == math.inf and math.isnan(pm.exp(math.nan))
@@ -68,7 +71,7 @@ def test_exact_points_and_special_values():
     assert np.isnan(out[0]) and list(out[1:]) == [0.0, np.inf, 0.0, np.inf]
 
 
-def test_constants_come_from_the_true_ln2_and_pi_split_as_documented():
+def test_constants_come_from_the_true_ln2_and_pi_split_as_documented() -> None:
     assert float(pm._LN2) == math.log(2.0) and float(pm._PI) == math.pi
     for hi, lo, true, bits_hi in ((pm.LN2_HI, pm.LN2_LO, pm._LN2, 32), (pm.PIO2_HI, pm.PIO2_LO, pm._PI / 2, 33)):
         mantissa = math.frexp(hi)[0]
@@ -76,7 +79,7 @@ def test_constants_come_from_the_true_ln2_and_pi_split_as_documented():
         assert abs(float(true - pm.Fraction(hi) - pm.Fraction(lo))) < 1e-25
 
 
-def test_normal_draws_are_normal_and_use_two_uniform_draws_a_pair():
+def test_normal_draws_are_normal_and_use_two_uniform_draws_a_pair() -> None:
     x = pm.normal(np.random.default_rng(5), 2.0, 200_001)
     assert x.size == 200_001 and abs(x.mean()) < 0.02 and abs(x.std() - 2.0) < 0.02  # SE of the mean: 0.0045
     assert abs((np.abs(x) > 4.0).mean() - 0.0455) < 0.003  # beyond 2 sigma, both tails: 4.55%
@@ -85,7 +88,7 @@ def test_normal_draws_are_normal_and_use_two_uniform_draws_a_pair():
     assert rng.random() == np.random.default_rng(7).random(7)[6]
 
 
-def test_pinned_bits():
+def test_pinned_bits() -> None:
     """What this module answers, as hex: the same on every IEEE-754 machine. A CI on another CPU, libc or numpy
     build that differs here would give other traces for the same seed."""
     pins = {

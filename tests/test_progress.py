@@ -2,10 +2,12 @@
 
 import io
 
+import pytest
+
 from swarm.progress import ProgressBar
 
 
-def test_a_bar_that_stopped_short_of_its_total_ends_its_line_on_close_and_only_once():
+def test_a_bar_that_stopped_short_of_its_total_ends_its_line_on_close_and_only_once() -> None:
     out = io.StringIO()
     bar = ProgressBar("run clean", enabled=True, stream=out)
     bar(1200, 1500, {})  # `swarm run` samples metrics.csv once a second: its last sample may be short
@@ -15,7 +17,7 @@ def test_a_bar_that_stopped_short_of_its_total_ends_its_line_on_close_and_only_o
     assert out.getvalue().endswith("\n") and not out.getvalue().endswith("\n\n")
 
 
-def test_a_finished_bar_has_ended_its_line_already_and_a_silent_one_writes_nothing():
+def test_a_finished_bar_has_ended_its_line_already_and_a_silent_one_writes_nothing() -> None:
     out = io.StringIO()
     bar = ProgressBar("sim", enabled=True, stream=out)
     bar(10, 10, {})
@@ -28,7 +30,7 @@ def test_a_finished_bar_has_ended_its_line_already_and_a_silent_one_writes_nothi
     assert quiet.getvalue() == ""
 
 
-def test_the_rate_counts_from_the_first_tick_not_from_start_up(monkeypatch):
+def test_the_rate_counts_from_the_first_tick_not_from_start_up(monkeypatch: pytest.MonkeyPatch) -> None:
     """`swarm run` starts its processes for seconds before a tick: the bar's rate must not count them."""
     clock = iter([0.0, 10.0, 11.0])  # the bar made at 0; the first tick seen 10 s later; 500 more 1 s after
     monkeypatch.setattr("swarm.progress.time.perf_counter", lambda: next(clock))

@@ -27,7 +27,7 @@ def peer(listen: int, *connect: int) -> zenoh.Config:
     return conf
 
 
-def test_a_queryable_declared_complete_on_a_peers_key_does_not_hide_the_real_one():
+def test_a_queryable_declared_complete_on_a_peers_key_does_not_hide_the_real_one() -> None:
     """Zenoh's default target, BEST_MATCHING, asks only the nearest queryable declared `complete` when
     there is one: an impostor declaring one so on a robot's genome key took every query."""
     p_real, p_asker, p_fake = free_port(), free_port(), free_port()

@@ -22,7 +22,7 @@ STEPS = 120  # enough for a metrics row or two (one a 100 ticks), short enough t
 
 
 @pytest.fixture(scope="module")
-def sweep_dir(tmp_path_factory) -> Path:
+def sweep_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real, finished two-seed sweep (run in this process), copied by each test that changes it."""
     out = tmp_path_factory.mktemp("made") / "sweep"
     sweep(load_scenario("clean"), BrainParams(), [1, 2], STEPS, out, jobs=1)
@@ -30,16 +30,16 @@ def sweep_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture
-def sweep_copy(sweep_dir, tmp_path) -> Path:
+def sweep_copy(sweep_dir: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(sweep_dir, tmp_path / "sweep"))
 
 
 @pytest.fixture
-def run_dir(sweep_copy) -> Path:
+def run_dir(sweep_copy: Path) -> Path:
     return sweep_copy / "seed-1"
 
 
-def _report_error(folder: Path, capsys) -> str:
+def _report_error(folder: Path, capsys: pytest.CaptureFixture[str]) -> str:
     """`swarm report folder` must fail with status 2 and a single line."""
     assert main(["report", str(folder)]) == 2
     err = capsys.readouterr().err
@@ -47,20 +47,20 @@ def _report_error(folder: Path, capsys) -> str:
     return err
 
 
-def test_a_run_folder_is_redrawn(run_dir, capsys):
+def test_a_run_folder_is_redrawn(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (run_dir / "dirt.png").unlink()
     assert main(["report", str(run_dir)]) == 0
     assert (run_dir / "dirt.png").stat().st_size > 0
     assert str(run_dir / "arena_end.png") in capsys.readouterr().out
 
 
-def test_no_metrics_names_the_missing_file(run_dir, capsys):
+def test_no_metrics_names_the_missing_file(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (run_dir / "metrics.csv").unlink()
     assert "metrics.csv is missing" in _report_error(run_dir, capsys)
 
 
 @pytest.mark.parametrize("damage", ["objects", "truncated", "empty", "text", "2-D"])
-def test_a_corrupt_trace_names_the_file(run_dir, capsys, damage):
+def test_a_corrupt_trace_names_the_file(run_dir: Path, capsys: pytest.CaptureFixture[str], damage: str) -> None:
     trace = run_dir / "trace.npy"
     if damage == "objects":
         np.save(trace, np.array([{"a": 1}], dtype=object), allow_pickle=True)
@@ -75,16 +75,17 @@ def test_a_corrupt_trace_names_the_file(run_dir, capsys, damage):
 
 @pytest.mark.parametrize("name, content", [("arena_end.npz", b"junk"), ("metrics.csv", b"tick,dirt\nfoo,1\n"),
                                            ("summary.json", b"{")])
-def test_other_damaged_files_are_named(run_dir, capsys, name, content):
+def test_other_damaged_files_are_named(run_dir: Path, capsys: pytest.CaptureFixture[str], name: str,
+                                       content: bytes) -> None:
     (run_dir / name).write_bytes(content)
     assert f"{run_dir / name} is damaged" in _report_error(run_dir, capsys)
 
 
-def test_an_empty_folder_says_what_to_give(tmp_path, capsys):
+def test_an_empty_folder_says_what_to_give(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert "holds no finished run" in _report_error(tmp_path, capsys)
 
 
-def test_a_sweep_folder_redraws_its_plot_and_each_seed(sweep_copy, capsys):
+def test_a_sweep_folder_redraws_its_plot_and_each_seed(sweep_copy: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for png in [sweep_copy / "sweep_dirt.png", *sweep_copy.glob("seed-*/*.png")]:
         png.unlink()
     assert main(["report", str(sweep_copy)]) == 0
@@ -96,7 +97,7 @@ def test_a_sweep_folder_redraws_its_plot_and_each_seed(sweep_copy, capsys):
     assert draw_report(sweep_copy, seeds=False) == [sweep_copy / "sweep_dirt.png"]
 
 
-def test_a_stopped_sweep_leaves_out_its_unfinished_seed(sweep_copy):
+def test_a_stopped_sweep_leaves_out_its_unfinished_seed(sweep_copy: Path) -> None:
     """A stopped sweep has no sweep.json or sweep.csv yet, and its last seed folder no trace.npy."""
     for name in ("sweep.json", "sweep.csv", "seed-2/trace.npy"):
         (sweep_copy / name).unlink()
@@ -105,18 +106,18 @@ def test_a_stopped_sweep_leaves_out_its_unfinished_seed(sweep_copy):
     assert {p.parent.name for p in paths[1:]} == {"seed-1"}
 
 
-def test_a_damaged_seed_of_a_sweep_is_named(sweep_copy, capsys):
+def test_a_damaged_seed_of_a_sweep_is_named(sweep_copy: Path, capsys: pytest.CaptureFixture[str]) -> None:
     (sweep_copy / "seed-2" / "trace.npy").write_text("junk")
     assert f"{sweep_copy / 'seed-2' / 'trace.npy'} is damaged" in _report_error(sweep_copy, capsys)
 
 
-def test_a_sweep_without_finished_seeds_says_so(sweep_copy, capsys):
+def test_a_sweep_without_finished_seeds_says_so(sweep_copy: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for trace in sweep_copy.glob("seed-*/trace.npy"):
         trace.unlink()
     assert "none of its seed-*/ folders holds a finished run" in _report_error(sweep_copy, capsys)
 
 
-def test_matplotlib_without_a_writable_home_is_quiet(tmp_path):
+def test_matplotlib_without_a_writable_home_is_quiet(tmp_path: Path) -> None:
     """Another user of the install, no $HOME: matplotlib used to warn on every plot and make a new temp folder."""
     (tmp_path / "home").write_text("a file: no ~/.config")
     (tmp_path / "tmp").mkdir()
@@ -129,7 +130,7 @@ def test_matplotlib_without_a_writable_home_is_quiet(tmp_path):
     assert done.stdout.strip() == str(tmp_path / "tmp" / f"asico-matplotlib-{os.getuid()}")
 
 
-def test_a_two_zone_arena_without_its_robots_tools_is_drawn(run_dir, capsys):
+def test_a_two_zone_arena_without_its_robots_tools_is_drawn(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A distributed world writes its arena pictures' data with no species and no tools (it reads no genome);
     the merge fills them in only once every robot's folder is there. Robots elsewhere, or a robot of
     another codebase that writes no folder, left the tools empty, and the report failed to broadcast them."""

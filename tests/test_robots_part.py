@@ -2,7 +2,9 @@
 robots left on the world's end; a part whose robots all failed says why in one line."""
 
 import subprocess
+from pathlib import Path
 
+import pytest
 from procs import free_port, running, swarm_cmd
 
 from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
@@ -11,7 +13,7 @@ from swarm.run_end import robots_part_status
 PART_TIMEOUT = 120  # s: the robots find the world's run id within a second or two of their session opening
 
 
-def test_robots_that_find_the_world_running_another_run_fail_their_part_with_status_2(tmp_path):
+def test_robots_that_find_the_world_running_another_run_fail_their_part_with_status_2(tmp_path: Path) -> None:
     """A flag that differs between the parts (here the seed) is a user mistake: not status 0, as it was."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     common = ["--robots", "2", "--steps", "500", "--quiet"]
@@ -25,7 +27,8 @@ def test_robots_that_find_the_world_running_another_run_fail_their_part_with_sta
     assert "the world runs another run" in errors[0] and "Traceback" not in r.stderr
 
 
-def test_the_status_of_a_robots_part_from_its_robots_exit_codes(tmp_path, capsys):
+def test_the_status_of_a_robots_part_from_its_robots_exit_codes(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
     assert robots_part_status({"r00": 0, "r01": 0}, tmp_path) == 0
     assert capsys.readouterr().err == ""
     assert robots_part_status({"r00": WORLD_LOST, "r01": WORLD_LOST}, tmp_path) == 1

@@ -2,7 +2,9 @@
 world's answer says it runs this robot's run."""
 
 import threading
+from typing import Any
 
+import pytest
 from memnodes import sense_frame
 
 from swarm import wire
@@ -11,6 +13,7 @@ from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.run_gate import RunGate, worlds_log_every
 from swarm.transport import MemoryBus, MemoryTransport, Query
+from worldsim.scenario import Scenario
 
 WAIT = 5.0  # seconds a thread gets to do what it is waiting for: far above what it takes, so no flake
 QUIET = 0.3  # seconds in which a held frame must not be acted on: many times a frame's handling here
@@ -20,7 +23,7 @@ class HeldWorld:
     """A world's `run` queryable that answers each check only when the test lets it: the n-th check
     when the n-th event of `release` is set."""
 
-    def __init__(self, bus: MemoryBus, run_id: str, config: str = "{}"):
+    def __init__(self, bus: MemoryBus, run_id: str, config: str = "{}") -> None:
         self.run_id, self.config, self.answer, self.served = run_id, config, [], 0
         self.transport = MemoryTransport(bus)
         self.transport.queryable(wire.Keys("default").run, self._serve)
@@ -41,7 +44,7 @@ class HeldWorld:
         q.finish()
 
 
-def robot(clean, bus: MemoryBus) -> tuple[RobotNode, list[bytes], threading.Thread]:
+def robot(clean: Scenario, bus: MemoryBus) -> tuple[RobotNode, list[bytes], threading.Thread]:
     """A robot of run "run-b" with its frame thread going, its acts caught in a list."""
     node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
                      RobotConfig(rid="r00", run_id="run-b"))
@@ -62,7 +65,7 @@ def stop_once_acted(node: RobotNode, acts: list[bytes], thread: threading.Thread
     thread.join(WAIT)
 
 
-def test_a_robot_of_another_run_never_acts_on_a_frame_that_came_before_the_checks_answer(clean):
+def test_a_robot_of_another_run_never_acts_on_a_frame_that_came_before_the_checks_answer(clean: Scenario) -> None:
     bus = MemoryBus()
     world = HeldWorld(bus, "run-a")
     let_go = world.release()
@@ -77,7 +80,7 @@ def test_a_robot_of_another_run_never_acts_on_a_frame_that_came_before_the_check
     assert acts == [] and node.counters["frames"] == 0  # the held frame was dropped with the stop
 
 
-def test_a_robot_of_the_worlds_run_acts_on_the_held_frame_once_the_answer_came(clean):
+def test_a_robot_of_the_worlds_run_acts_on_the_held_frame_once_the_answer_came(clean: Scenario) -> None:
     bus = MemoryBus()
     world = HeldWorld(bus, "run-b")
     let_go = world.release()
@@ -91,7 +94,7 @@ def test_a_robot_of_the_worlds_run_acts_on_the_held_frame_once_the_answer_came(c
     assert [wire.decode_act(a).tick for a in acts] == [0] and node.other_run is None
 
 
-def test_only_the_latest_checks_answer_lets_frames_through(clean):
+def test_only_the_latest_checks_answer_lets_frames_through(clean: Scenario) -> None:
     """A world that vanished and came back is checked again: the first check's answer (the world before)
     must not let through frames that the second has yet to clear."""
     bus = MemoryBus()
@@ -110,7 +113,7 @@ def test_only_the_latest_checks_answer_lets_frames_through(clean):
     assert [wire.decode_act(a).tick for a in acts] == [0]
 
 
-def test_the_token_closes_the_gate_on_its_receive_thread_before_the_loop_asks(clean):
+def test_the_token_closes_the_gate_on_its_receive_thread_before_the_loop_asks(clean: Scenario) -> None:
     """A world of our run went; a world of another run came, and its first frame, right behind its token
     on the same receive thread, came before the loop got to ask its run."""
     bus = MemoryBus()
@@ -132,9 +135,10 @@ def test_the_token_closes_the_gate_on_its_receive_thread_before_the_loop_asks(cl
     assert acts == []
 
 
-def test_a_run_check_that_cannot_be_asked_is_taken_on_trust(clean, capsys):
+def test_a_run_check_that_cannot_be_asked_is_taken_on_trust(clean: Scenario,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
     class Closing(MemoryTransport):
-        def query(self, *args, **kwargs) -> None:
+        def query(self, *args: Any, **kwargs: Any) -> None:
             raise RuntimeError("session closing")
 
     node = RobotNode(Closing(MemoryBus()), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
@@ -143,7 +147,7 @@ def test_a_run_check_that_cannot_be_asked_is_taken_on_trust(clean, capsys):
     assert node.run_gate.is_open() and "taking it on trust" in capsys.readouterr().err
 
 
-def test_the_gate_opens_only_for_the_latest_check_and_stays_open_once_stopped():
+def test_the_gate_opens_only_for_the_latest_check_and_stays_open_once_stopped() -> None:
     gate = RunGate(open_=False)
     first, second = gate.hold(), gate.hold()
     gate.let_by(first)
@@ -155,7 +159,7 @@ def test_the_gate_opens_only_for_the_latest_check_and_stays_open_once_stopped():
     assert gate.is_open() and gate.hold() is None and gate.is_open()  # a check begun after a stop holds nothing
 
 
-def test_a_check_without_an_end_is_overdue_after_its_time():
+def test_a_check_without_an_end_is_overdue_after_its_time() -> None:
     gate = RunGate(open_=True)
     assert gate.overdue(0.0) is None  # open: nothing to wait for
     assert RunGate(open_=False).overdue(0.0) is None  # closed until the world's first token: no check to end
@@ -167,7 +171,8 @@ def test_a_check_without_an_end_is_overdue_after_its_time():
     assert gate.overdue(0.0) is None
 
 
-def test_a_robot_takes_the_worlds_status_interval_from_its_answer(clean, capsys):
+def test_a_robot_takes_the_worlds_status_interval_from_its_answer(clean: Scenario,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     """--log-every is no part of the run id: a robots part given another one than the world's wrote rows
     that missed the world's metrics rows (their robot columns were nan). The robot takes the world's."""
     bus = MemoryBus()
@@ -181,7 +186,7 @@ def test_a_robot_takes_the_worlds_status_interval_from_its_answer(clean, capsys)
     assert node.cfg.log_every == 300 and "logs every 300 ticks, not 100" in capsys.readouterr().err
 
 
-def test_only_a_good_status_interval_is_taken():
+def test_only_a_good_status_interval_is_taken() -> None:
     assert worlds_log_every('{"log_every": 50}') == 50
     for config in ('{}', '{"log_every": 0}', '{"log_every": -5}', '{"log_every": true}', '{"log_every": 2.5}',
                    '{"log_every": "100"}', '[1, 2]', 'not json', '"text"'):

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,14 +11,14 @@ from worldsim.world import World
 
 
 @pytest.mark.parametrize("name", list_scenarios())
-def test_every_shipped_scenario_loads_and_steps(name):
+def test_every_shipped_scenario_loads_and_steps(name: str) -> None:
     s = load_scenario(name)
     w = World(s, seed=1)
     w.step(np.zeros(w.n), np.ones(w.n, dtype=np.int64))
     assert w.tick == 1 and w.n == s.robots == 20
 
 
-def test_the_two_task_worlds_have_both_zones_and_the_separate_one_a_door():
+def test_the_two_task_worlds_have_both_zones_and_the_separate_one_a_door() -> None:
     sep, adj = load_scenario("two-zones-separate"), load_scenario("two-zones-adjacent")
     for s in (sep, adj):
         zones = World(s, 1).zone_of_free
@@ -25,7 +27,7 @@ def test_the_two_task_worlds_have_both_zones_and_the_separate_one_a_door():
     assert World(adj, 1).cells == 1584
 
 
-def test_zones_swap_at_the_switch_tick():
+def test_zones_swap_at_the_switch_tick() -> None:
     s = load_scenario("zone-switch").with_overrides(zone_switch_at=3)
     w = World(s, 1)
     before = w.zone_of_free.copy()
@@ -34,7 +36,7 @@ def test_zones_swap_at_the_switch_tick():
     assert np.array_equal(w.zone_of_free[before == ZONE_SWEEP], np.full((before == ZONE_SWEEP).sum(), ZONE_VACUUM))
 
 
-def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
+def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt() -> None:
     s = load_scenario("zone-switch").with_overrides(zone_switch_at=500)
     summary = simulate(s, BrainParams(), seed=2, steps=1000)
     assert sum(summary["tool_counts"].values()) == 20
@@ -42,7 +44,7 @@ def test_a_two_task_summary_has_tool_counts_and_per_zone_dirt():
     assert "recovery_steps" in summary
 
 
-def test_metrics_count_each_tools_robots_and_the_summary_says_when_they_split(tmp_path):
+def test_metrics_count_each_tools_robots_and_the_summary_says_when_they_split(tmp_path: Path) -> None:
     import csv
 
     from swarm.stats import halved_tick, split_tick
@@ -61,7 +63,7 @@ def test_metrics_count_each_tools_robots_and_the_summary_says_when_they_split(tm
     assert {r["robots_sweep"] for r in rows} == {""} and "split_tick" not in one
 
 
-def test_recovery_is_the_time_back_to_the_level_before_the_switch():
+def test_recovery_is_the_time_back_to_the_level_before_the_switch() -> None:
     trace = np.concatenate([np.full(1000, 100.0), np.linspace(100, 300, 200), np.linspace(300, 100, 800),
                             np.full(2000, 100.0)])
     r = recovery_steps(trace, 1000)
@@ -70,7 +72,7 @@ def test_recovery_is_the_time_back_to_the_level_before_the_switch():
     assert recovery_steps(np.full(3000, 100.0), 1000) == 0
 
 
-def test_a_scenario_files_errors_name_the_file_whatever_name_it_gives_itself(tmp_path):
+def test_a_scenario_files_errors_name_the_file_whatever_name_it_gives_itself(tmp_path: Path) -> None:
     """One scenario's errors said 'bad4' (the file) and another's 'x' (the name inside): the file is what to fix."""
     import pytest
 

@@ -48,7 +48,7 @@ REFUSED_S = 2.0  # an intruder that has no link after this long (ten times a gen
 class Node:
     """One child process and the JSON events it prints, read by a thread as they come."""
 
-    def __init__(self, name: str, argv: list[str]):
+    def __init__(self, name: str, argv: list[str]) -> None:
         self.name = name
         self.events: list[dict[str, Any]] = []
         self._cv = threading.Condition()
@@ -207,7 +207,8 @@ def test_test_ca_signs_every_identity_and_a_second_run_changes_nothing(ca: Path)
 
 # ----------------------------------------------------------------------------- mutual TLS
 @pytest.mark.parametrize("intruder", ["rogue-ca", "no-certificate"])
-def test_mtls_mesh_shuts_out_a_certificate_from_another_ca_or_none(spawn, ca: Path, intruder: str) -> None:
+def test_mtls_mesh_shuts_out_a_certificate_from_another_ca_or_none(spawn: Callable[..., Node], ca: Path,
+                                                                   intruder: str) -> None:
     """The intruder trusts our CA (so it could check the world) but cannot prove itself: no link, no data."""
     sense = KEYS.sense("r00")
     world, dial = world_and(spawn, DEPLOY / "peer-mtls.json5", ca, ["--put", sense, "--sub", KEYS.root + "/**"])
@@ -231,8 +232,8 @@ def test_mtls_mesh_shuts_out_a_certificate_from_another_ca_or_none(spawn, ca: Pa
 
 @pytest.mark.parametrize("identity,opens", [("r01", True), ("intruder", False), (None, False)],
                          ids=["swarm-certificate", "rogue-ca", "no-certificate"])
-def test_mtls_client_without_a_swarm_certificate_gets_no_session(spawn, ca: Path, identity: str | None,
-                                                                  opens: bool) -> None:
+def test_mtls_client_without_a_swarm_certificate_gets_no_session(spawn: Callable[..., Node], ca: Path,
+                                                                  identity: str | None, opens: bool) -> None:
     """deploy/client.json5 against a listener of the swarm: the session opens only with our CA's certificate."""
     port = free_port()
     world = spawn("world", "-c", str(DEPLOY / "peer-mtls.json5"), "-l", f"tls/127.0.0.1:{port}", *tls(ca, "world"))
@@ -250,7 +251,8 @@ def test_mtls_client_without_a_swarm_certificate_gets_no_session(spawn, ca: Path
 
 
 # ----------------------------------------------------------------------------- access control (mTLS mesh)
-def test_only_the_world_may_send_sense_frames(spawn, ca: Path, mesh_config: tuple[Path, bool]) -> None:
+def test_only_the_world_may_send_sense_frames(spawn: Callable[..., Node], ca: Path,
+                                              mesh_config: tuple[Path, bool]) -> None:
     """r01 puts on r00's sense key; r00's subscriber must get the world's frames and none of r01's."""
     config, with_policy = mesh_config
     sense = KEYS.sense("r00")
@@ -268,7 +270,7 @@ def test_only_the_world_may_send_sense_frames(spawn, ca: Path, mesh_config: tupl
         assert forged > 0, "without the policy r01's frames should arrive: the channel is real"
 
 
-def test_only_robot_x_may_speak_for_x(spawn, ca: Path, mesh_config: tuple[Path, bool]) -> None:
+def test_only_robot_x_may_speak_for_x(spawn: Callable[..., Node], ca: Path, mesh_config: tuple[Path, bool]) -> None:
     """r01 puts on r00's act key and on its own; the world must hear r00 and r01 each on their own key only."""
     config, with_policy = mesh_config
     act0, act1 = KEYS.act("r00"), KEYS.act("r01")
@@ -287,7 +289,7 @@ def test_only_robot_x_may_speak_for_x(spawn, ca: Path, mesh_config: tuple[Path, 
         assert forged > 0, "without the policy r01's forged acts should arrive: the channel is real"
 
 
-def test_only_robot_x_may_answer_for_x(spawn, ca: Path, mesh_config: tuple[Path, bool]) -> None:
+def test_only_robot_x_may_answer_for_x(spawn: Callable[..., Node], ca: Path, mesh_config: tuple[Path, bool]) -> None:
     """r01 serves r00's genome key too; a querier must get r00's answers and, with the policy, none of r01's."""
     config, with_policy = mesh_config
     g0, g1 = KEYS.genome("r00"), KEYS.genome("r01")
@@ -305,7 +307,8 @@ def test_only_robot_x_may_answer_for_x(spawn, ca: Path, mesh_config: tuple[Path,
         assert forged > 0, "without the policy r01's answers should arrive: the channel is real"
 
 
-def test_the_sender_policy_alone_does_not_protect_the_receiver(spawn, ca: Path, mesh_policy: Path) -> None:
+def test_the_sender_policy_alone_does_not_protect_the_receiver(spawn: Callable[..., Node], ca: Path,
+                                                               mesh_policy: Path) -> None:
     """Where Zenoh enforces: only the forger r01 loads the policy, and its forged frames still reach r00.
 
     The policy's rules are ingress rules and Zenoh applies a process's rules only to its own links,
@@ -321,7 +324,7 @@ def test_the_sender_policy_alone_does_not_protect_the_receiver(spawn, ca: Path, 
     r00.wait(sample(sense, "r01"), "r01's frame (the policy on the sender does not stop it)")
 
 
-def test_egress_rules_bind_the_sender_that_loads_them(spawn, ca: Path, tmp_path: Path) -> None:
+def test_egress_rules_bind_the_sender_that_loads_them(spawn: Callable[..., Node], ca: Path, tmp_path: Path) -> None:
     """The other side of where Zenoh enforces: an egress deny rule stops the (honest) sender that has it.
 
     Useful as a safety net against one's own mistakes, never against a forger, who would not load it.
@@ -346,7 +349,7 @@ def test_egress_rules_bind_the_sender_that_loads_them(spawn, ca: Path, tmp_path:
 
 
 # ----------------------------------------------------------------------------- router per host
-def test_router_checks_its_clients(spawn, ca: Path, tmp_path: Path) -> None:
+def test_router_checks_its_clients(spawn: Callable[..., Node], ca: Path, tmp_path: Path) -> None:
     """`swarm router` with the generated policy; world and robots are its clients (deploy/client.json5)."""
     config = make_acl(tmp_path / "router.json5", "--robots", str(ROBOTS), "--swarm", SWARM, "--relay", "router",
                       "--base", "deploy/router.json5")
@@ -390,7 +393,8 @@ def example_password(user: str) -> str:
 
 @pytest.mark.parametrize("user,password", [("r01", "not-the-password"), ("r99", "change-me-r99"), (None, None)],
                          ids=["wrong-password", "unknown-user", "no-credentials"])
-def test_userpass_admits_only_the_right_password(spawn, user: str | None, password: str | None) -> None:
+def test_userpass_admits_only_the_right_password(spawn: Callable[..., Node], user: str | None,
+                                                 password: str | None) -> None:
     """r00 with its password links and receives; a peer with bad credentials gets no link, a client no session."""
     sense = KEYS.sense("r00")
     port = free_port()
@@ -414,7 +418,7 @@ def test_userpass_admits_only_the_right_password(spawn, user: str | None, passwo
     assert r00.count(sample(sense, "bad")) == 0
 
 
-def test_userpass_names_are_known_only_where_the_link_was_accepted(spawn, tmp_path: Path) -> None:
+def test_userpass_names_are_known_only_where_the_link_was_accepted(spawn: Callable[..., Node], tmp_path: Path) -> None:
     """Why the access-control policy goes with mTLS: with user/password, a policy by user name binds one way.
 
     The world accepts r00's link and so knows r00's name: r00's subscription reaches it and the world

@@ -2,18 +2,20 @@
 genome back: the rows of a day at 20 Hz went from 34 MB to a fraction of that, with nothing lost."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 from memnodes import lone_robot
 
 from swarm.merge import read_robot
+from worldsim.scenario import Scenario
 
 
-def rows_of(folder) -> list[dict]:
+def rows_of(folder: Path) -> list[dict]:
     return [json.loads(line) for line in (folder / "status.jsonl").read_text().splitlines()]
 
 
-def test_the_genome_is_written_where_it_changed_and_read_back_on_every_row(clean, tmp_path):
+def test_the_genome_is_written_where_it_changed_and_read_back_on_every_row(clean: Scenario, tmp_path: Path) -> None:
     node, _ = lone_robot(clean, world_timeout=60)
     node.cfg.state_dir = tmp_path
     first = node.brains.genome[0].copy()
@@ -35,7 +37,8 @@ def test_the_genome_is_written_where_it_changed_and_read_back_on_every_row(clean
         np.testing.assert_array_equal(rows[tick]["genome"], first + 0.5)
 
 
-def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_read(clean, tmp_path):
+def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_read(clean: Scenario,
+                                                                                     tmp_path: Path) -> None:
     for _ in range(2):  # two lives of the robot, as after a restart
         node, _ = lone_robot(clean, world_timeout=60)
         node.cfg.state_dir = tmp_path
@@ -48,7 +51,7 @@ def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_
     assert rows[7]["genome"] == [0.25] * 3
 
 
-def test_rows_whose_genome_row_is_lost_say_nothing(clean, tmp_path):
+def test_rows_whose_genome_row_is_lost_say_nothing(clean: Scenario, tmp_path: Path) -> None:
     """A row cut out by hand (or lost) that held a new genome: the rows after it, of that generation, are
     not given the genome before it."""
     node, _ = lone_robot(clean, world_timeout=60)
@@ -65,7 +68,7 @@ def test_rows_whose_genome_row_is_lost_say_nothing(clean, tmp_path):
     assert sorted(rows) == [0]
 
 
-def test_a_birth_that_left_the_genome_as_it_was_writes_it_again(clean, tmp_path):
+def test_a_birth_that_left_the_genome_as_it_was_writes_it_again(clean: Scenario, tmp_path: Path) -> None:
     """A birth whose embryo equals the genome (no mutation hit, no peer won): the generation moves on with
     the same genome. Its rows must still be read (they were dropped: 17 of 31 metrics rows differed)."""
     node, _ = lone_robot(clean, world_timeout=60)
@@ -80,7 +83,7 @@ def test_a_birth_that_left_the_genome_as_it_was_writes_it_again(clean, tmp_path)
     assert sorted(rows) == [0, 6, 7]
 
 
-def test_a_row_cut_short_by_a_crash_does_not_swallow_the_next_lifes_first_row(clean, tmp_path):
+def test_a_row_cut_short_by_a_crash_does_not_swallow_the_next_lifes_first_row(clean: Scenario, tmp_path: Path) -> None:
     node, _ = lone_robot(clean, world_timeout=60)
     node.cfg.state_dir = tmp_path
     node._append_status(node.status())

@@ -2,6 +2,9 @@
 
 import sys
 import time
+from pathlib import Path
+
+import pytest
 
 from swarm.supervisor import RestartPolicy, Supervisor
 
@@ -16,7 +19,7 @@ def _supervise(sup: Supervisor, seconds: float) -> None:
         time.sleep(0.05)
 
 
-def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path):
+def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path: Path) -> None:
     sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
     failing = sup.spawn("failing", [sys.executable, "-c", "raise SystemExit(1)"])
     other_run = sup.spawn("other-run", [sys.executable, "-c", "raise SystemExit(4)"])
@@ -31,7 +34,7 @@ def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path):
     assert damaged.restarts == [] and damaged.dead and damaged.exits == [5]  # a world's damaged checkpoint
 
 
-def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_path):
+def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_path: Path) -> None:
     """The launcher polls `done` between supervise() calls: a world that died in between was taken for
     one that had finished, and the run stopped instead of restarting it."""
     sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
@@ -49,7 +52,7 @@ def test_a_child_that_just_failed_is_not_done_before_the_supervisor_decides(tmp_
         sup.stop_all()
 
 
-def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path):
+def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path: Path) -> None:
     """A `swarm run` killed by a failing test or harness leaves children in sessions of their own; a paused
     one ignores the SIGTERM its parent's death sends. kill_run_leftovers finds them in processes.json."""
     import json
@@ -77,7 +80,7 @@ def test_the_leftovers_of_a_killed_run_are_killed_even_when_paused(tmp_path):
             p.wait(10)
 
 
-def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_path):
+def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_path: Path) -> None:
     """Each restart of a child failing at once waits twice the last (0.2, 0.4, 0.8 s...); restarts older
     than the window no longer count, so a child that fails now and then is never given up."""
     # a 0.3 s window: by the time a restarted child fails again (0.4 s of backoff), its older restarts
@@ -103,7 +106,7 @@ def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_pat
         strict.stop_all()
 
 
-def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigterm(tmp_path):
+def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigterm(tmp_path: Path) -> None:
     import time
 
     sup = Supervisor(tmp_path / "logs", RestartPolicy(backoff=30.0))  # a restart due in 30 s, never reached
@@ -124,7 +127,7 @@ def test_stop_all_cancels_a_pending_restart_and_kills_a_child_that_ignores_sigte
     assert failing.restarts == [] and failing.due is None  # the pending restart was dropped
 
 
-def test_stop_all_stops_the_first_child_alone_and_waits_for_it(tmp_path):
+def test_stop_all_stops_the_first_child_alone_and_waits_for_it(tmp_path: Path) -> None:
     """A Ctrl-C stops the world first: it ends the tick in hand while every robot is still there to act
     and answer its peers. A robot stopped at the same moment left a resumed run unlike the run."""
     import time
@@ -153,7 +156,7 @@ def test_stop_all_stops_the_first_child_alone_and_waits_for_it(tmp_path):
     assert "world done" in robot.log.read_text()  # the robot was stopped only once the world had left
 
 
-def test_a_child_ends_when_its_supervisor_is_killed(tmp_path):
+def test_a_child_ends_when_its_supervisor_is_killed(tmp_path: Path) -> None:
     """Children live in sessions of their own (a Ctrl-C to the terminal is the supervisor's alone), so
     a SIGKILLed supervisor's group kill cannot reach them: the parent-death signal must."""
     import os
@@ -190,7 +193,8 @@ def test_a_child_ends_when_its_supervisor_is_killed(tmp_path):
             parent.kill()
 
 
-def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run_goes_on(tmp_path, monkeypatch):
+def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run_goes_on(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Seen at 100 robot processes whose mesh never formed: the world wrote summary.json and its DONE
     file, then hung for minutes in its Zenoh session's close, and `swarm run` waited for it."""
     from swarm import run_end
@@ -211,7 +215,7 @@ def test_a_world_that_wrote_its_results_but_does_not_exit_is_stopped_and_the_run
         assert world.proc.poll() is not None and time.monotonic() - began < 1.0 + 3.0 + 3.0
 
 
-def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself():
+def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself() -> None:
     """The world binds its port a second after the launcher picked it, while its robots take `:0`
     ports and open connections: a port from the kernel's own range could be gone by then."""
     import socket
@@ -227,7 +231,7 @@ def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself():
             s.bind(("127.0.0.1", p))  # and free
 
 
-def test_status_2_is_restarted_since_a_robot_may_have_tried_its_router_too_early(tmp_path):
+def test_status_2_is_restarted_since_a_robot_may_have_tried_its_router_too_early(tmp_path: Path) -> None:
     """Exit 2 is also "cannot open a Zenoh session": robots started a moment before the router listens
     exit so, and the next try joins. Made final once, two robots of a --router run stayed dead and
     the world waited its whole start timeout for them."""
@@ -240,7 +244,7 @@ def test_status_2_is_restarted_since_a_robot_may_have_tried_its_router_too_early
     assert len(child.restarts) == 2 and child.exits[:2] == [2, 2]
 
 
-def test_wait_all_among_some_children_does_not_wait_for_the_others(tmp_path):
+def test_wait_all_among_some_children_does_not_wait_for_the_others(tmp_path: Path) -> None:
     """At a run's end the launcher waits for its robots to leave, not for the router, which never does."""
     import time
 
@@ -255,7 +259,7 @@ def test_wait_all_among_some_children_does_not_wait_for_the_others(tmp_path):
         sup.stop_all()
 
 
-def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_first_is_an_error(tmp_path):
+def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_first_is_an_error(tmp_path: Path) -> None:
     """Clients started before their router listens cannot open a session and exit 2 (restarted, but
     noise in the logs); the launcher waits for the router's port instead, and names a router that fails."""
     import socket
@@ -284,7 +288,7 @@ def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_fir
         sup.stop_all()
 
 
-def test_the_router_of_a_router_run_is_never_given_its_clients_mode():
+def test_the_router_of_a_router_run_is_never_given_its_clients_mode() -> None:
     """`swarm run --mode client --router`: --mode client went to the router too, which then could not
     start ('no peer specified'), and every process restarted five times."""
     from swarm.launcher import Network
@@ -295,7 +299,7 @@ def test_the_router_of_a_router_run_is_never_given_its_clients_mode():
     assert "--mode" in net.robot_flags() and net.robot_flags()[net.robot_flags().index("--mode") + 1] == "client"
 
 
-def test_a_runs_pids_are_those_that_name_this_very_folder_relative_paths_too(tmp_path):
+def test_a_runs_pids_are_those_that_name_this_very_folder_relative_paths_too(tmp_path: Path) -> None:
     """`runs/chaos-s10` is not `runs/chaos-s1` (a substring match took it for it), and a child started
     with a relative --out in another working directory is still this run's."""
     import json

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -56,7 +57,7 @@ def _sigint_as_in_a_terminal() -> None:
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _sweep_signalled(tmp_path: Path, send) -> tuple[int, str, list[int]]:
+def _sweep_signalled(tmp_path: Path, send: Callable[[int], None]) -> tuple[int, str, list[int]]:
     """Start a sweep, signal it with `send(pid)` once a worker is at work on a seed; its exit status, its
     output and whatever of its session is still there GONE_TIMEOUT seconds later."""
     out = tmp_path / "sweep"
@@ -84,14 +85,14 @@ def _sweep_signalled(tmp_path: Path, send) -> tuple[int, str, list[int]]:
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
-def test_a_stop_signal_to_the_parent_ends_the_workers_too(tmp_path, sig):
+def test_a_stop_signal_to_the_parent_ends_the_workers_too(tmp_path: Path, sig: signal.Signals) -> None:
     status, output, left = _sweep_signalled(tmp_path, lambda pid: os.kill(pid, sig))
     assert not left, f"still running after {GONE_TIMEOUT} s: {left}\n{output}"
     assert status != 0
     assert "Traceback" not in output, output
 
 
-def test_ctrl_c_to_the_group_is_handled_by_the_parent_alone(tmp_path):
+def test_ctrl_c_to_the_group_is_handled_by_the_parent_alone(tmp_path: Path) -> None:
     status, output, left = _sweep_signalled(tmp_path, lambda pid: os.killpg(pid, signal.SIGINT))
     assert not left, f"still running after {GONE_TIMEOUT} s: {left}\n{output}"
     assert status == 130
@@ -101,7 +102,7 @@ def test_ctrl_c_to_the_group_is_handled_by_the_parent_alone(tmp_path):
     assert "`swarm report " in last, output
 
 
-def test_seed_lists():
+def test_seed_lists() -> None:
     assert parse_seeds("1-3,9") == [1, 2, 3, 9]
     with pytest.raises(ValueError):
         parse_seeds("3-")
@@ -111,7 +112,7 @@ def test_seed_lists():
         parse_seeds("1,5-1")
 
 
-def test_an_unbounded_seed_range_is_refused_before_it_is_expanded():
+def test_an_unbounded_seed_range_is_refused_before_it_is_expanded() -> None:
     """1-10**12 would fill memory if expanded first: refused at once, also when only the sum is too many."""
     from swarm.sweep import MAX_SEEDS
 
@@ -122,7 +123,7 @@ def test_an_unbounded_seed_range_is_refused_before_it_is_expanded():
         parse_seeds(f"1-{MAX_SEEDS // 2},{MAX_SEEDS}-{2 * MAX_SEEDS}")
 
 
-def test_the_cli_refuses_bad_seed_lists_in_one_line():
+def test_the_cli_refuses_bad_seed_lists_in_one_line() -> None:
     for seeds, reason in [("1-100000000", "more than 100,000 seeds"), ("5-1", "a range goes from low to high")]:
         r = subprocess.run(swarm_cmd("sweep", "--seeds", seeds, "--out", "/nonexistent/sweep", "--quiet"),
                            capture_output=True, text=True, timeout=60)
@@ -130,7 +131,7 @@ def test_the_cli_refuses_bad_seed_lists_in_one_line():
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
-def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
+def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path: Path) -> None:
     """A sweep into a used folder: seeds of this configuration stay (a sweep of 11-20 joins 1-10 in the
     folder), its own seeds lose their old results before any runs, and a folder holding seeds of
     another configuration is refused, with nothing deleted. Folders not named seed-<n> are not touched."""
@@ -159,7 +160,7 @@ def test_an_earlier_sweep_in_the_folder_is_never_drawn_as_this_ones(tmp_path):
     assert (out / "seed-2" / "marker").exists() and np.load(out / "seed-2" / "trace.npy").size == 30
 
 
-def test_a_sweep_of_the_same_seeds_in_another_configuration_is_refused_with_nothing_deleted(tmp_path):
+def test_a_sweep_of_the_same_seeds_in_another_configuration_is_refused_with_nothing_deleted(tmp_path: Path) -> None:
     """Seeds in the new list are judged too: a rerun of seeds 1-2 at other steps would replace them."""
     from swarm.params import BrainParams
     from swarm.sweep import SweepError, sweep
@@ -176,7 +177,7 @@ def test_a_sweep_of_the_same_seeds_in_another_configuration_is_refused_with_noth
         assert (out / "sweep.json").exists()
 
 
-def test_the_cli_refuses_a_sweep_into_a_folder_of_another_configuration_in_one_line(tmp_path):
+def test_the_cli_refuses_a_sweep_into_a_folder_of_another_configuration_in_one_line(tmp_path: Path) -> None:
     out = str(tmp_path / "sweep")
     first = subprocess.run(swarm_cmd("sweep", "--seeds", "1", "--robots", "3", "--steps", "30", "--out", out,
                                      "--quiet"), capture_output=True, text=True, timeout=120)
@@ -186,7 +187,7 @@ def test_the_cli_refuses_a_sweep_into_a_folder_of_another_configuration_in_one_l
     assert r.returncode == 2 and "of another configuration" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_a_run_started_in_a_used_folder_first_removes_the_earlier_runs_results(tmp_path):
+def test_a_run_started_in_a_used_folder_first_removes_the_earlier_runs_results(tmp_path: Path) -> None:
     from swarm.genome import GenomeLayout, Genomes
     from swarm.recorder import RESULT_FILES, Recorder
     from worldsim.scenario import load_scenario

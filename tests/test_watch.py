@@ -45,7 +45,7 @@ def watch(*args: str, cwd: Path | None = None, once_wait: float | None = None
 
 
 @pytest.mark.parametrize("once", [["--once"], []])
-def test_watch_on_a_finished_run_says_where_its_results_are_and_exits_0(once, tmp_path):
+def test_watch_on_a_finished_run_says_where_its_results_are_and_exits_0(once: list[str], tmp_path: Path) -> None:
     folder = run_folder(tmp_path / "r5", finished_at=300)
     r = watch("--run", str(folder), *once)
     assert r.returncode == 0, r.stderr
@@ -57,7 +57,7 @@ def test_watch_on_a_finished_run_says_where_its_results_are_and_exits_0(once, tm
     assert "the latest under runs/" in r.stdout
 
 
-def test_watch_once_gives_up_in_one_line_and_does_not_ask_for_the_run_it_was_given(tmp_path):
+def test_watch_once_gives_up_in_one_line_and_does_not_ask_for_the_run_it_was_given(tmp_path: Path) -> None:
     folder = run_folder(tmp_path / "stopped")  # its world is gone, and it did not reach its end
     r = watch("--run", str(folder), "--once", "--interval", "0.2", once_wait=4)
     assert r.returncode == 1
@@ -67,7 +67,7 @@ def test_watch_once_gives_up_in_one_line_and_does_not_ask_for_the_run_it_was_giv
     assert "nothing listens there" in errors[0] and "--run" not in r.stderr
 
 
-def test_live_watch_waits_for_a_run_not_up_and_says_so_without_asking_for_it(tmp_path):
+def test_live_watch_waits_for_a_run_not_up_and_says_so_without_asking_for_it(tmp_path: Path) -> None:
     folder = run_folder(tmp_path / "starting")
     r = watch("--run", str(folder), "--seconds", "4", "--interval", "0.5")
     assert r.returncode == 0, r.stderr
@@ -76,7 +76,7 @@ def test_live_watch_waits_for_a_run_not_up_and_says_so_without_asking_for_it(tmp
     assert hint[0].endswith("still waiting") and "--run" not in hint[0]
 
 
-def test_with_no_flags_watch_takes_a_run_just_started_not_the_one_before(tmp_path):
+def test_with_no_flags_watch_takes_a_run_just_started_not_the_one_before(tmp_path: Path) -> None:
     """A `swarm run` writes its run config as it starts, and its processes file only once its processes are
     spawned (behind --router's router, seconds later): a watch between the two watches the new run, waiting for
     its processes file, and does not call the previous run the latest and finished."""
@@ -99,7 +99,7 @@ def test_with_no_flags_watch_takes_a_run_just_started_not_the_one_before(tmp_pat
     assert r.returncode == 1 and "no world frame within 2 s from the run in runs/new/" in r.stderr  # none runs
 
 
-def test_waiting_for_a_processes_file_ends_at_once_where_no_run_holds_the_folder(tmp_path):
+def test_waiting_for_a_processes_file_ends_at_once_where_no_run_holds_the_folder(tmp_path: Path) -> None:
     folder = tmp_path / "left"
     folder.mkdir()
     (folder / "run_config.json").write_text("{}")
@@ -108,7 +108,7 @@ def test_waiting_for_a_processes_file_ends_at_once_where_no_run_holds_the_folder
     assert time.monotonic() - began < 10  # not the 30 s: nothing holds the folder, so nothing will come
 
 
-def test_a_watch_through_an_endpoint_where_nothing_listens_says_so():
+def test_a_watch_through_an_endpoint_where_nothing_listens_says_so() -> None:
     from swarm.watch import no_frame_line
 
     port = free_port()
@@ -118,7 +118,7 @@ def test_a_watch_through_an_endpoint_where_nothing_listens_says_so():
     assert "--run FOLDER finds it" in line  # a user who gave -e may not know where `swarm run` listens
 
 
-def test_the_tool_column_is_shown_only_for_a_two_task_world():
+def test_the_tool_column_is_shown_only_for_a_two_task_world() -> None:
     """In a single-task arena any tool cleans: a column of `sweep` for every robot would say otherwise."""
     bus = MemoryBus()
     watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
@@ -127,7 +127,7 @@ def test_the_tool_column_is_shown_only_for_a_two_task_world():
                          embryo_updates=0, genome=np.zeros(3))
     world.put(keys.observe_robot("r00"), wire.encode_status(status))
 
-    def table_header(**zones) -> str:
+    def table_header(**zones: float) -> str:
         frame = wire.WorldFrame(tick=10, steps=100, total_dirt=5.0, cells=4, width=2, height=2, robots=["r00"],
                                 pos=np.array([[0.5, 0.5]]), active=np.array([True]), **zones)
         world.put(keys.observe_world, wire.encode_world(frame))
@@ -143,7 +143,8 @@ def test_the_tool_column_is_shown_only_for_a_two_task_world():
 @pytest.mark.parametrize(("width", "height", "x", "y", "columns", "rows"),
                          [(16, 12, 15.5, 11.5, 16, 12), (2, 2, 1.5, 1.5, 2, 2), (0, 0, 0.0, 0.0, 1, 1),
                           (90, 12, 89.5, 11.5, 30, 4)])
-def test_the_arena_is_drawn_one_character_a_cell_with_robots_at_its_edge_inside(width, height, x, y, columns, rows):
+def test_the_arena_is_drawn_one_character_a_cell_with_robots_at_its_edge_inside(
+        width: int, height: int, x: float, y: float, columns: int, rows: int) -> None:
     """A 16 x 12 arena was drawn 17 x 13 (a floor division plus one), found by a world of another codebase."""
     bus = MemoryBus()
     watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)

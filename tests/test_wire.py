@@ -26,7 +26,7 @@ def sample_sense() -> wire.Sense:
     return wire.Sense("r03", 12, 1.5, 2.25, -0.5, (1, 0, 2, 0), 33.0, True, 2, 4.5, ["r01", "r07"])
 
 
-def test_every_message_round_trips_exactly():
+def test_every_message_round_trips_exactly() -> None:
     s = sample_sense()
     assert wire.decode_sense(wire.encode_sense(s)) == s
     a = wire.Act("r03", 12, -0.1234567890123, 2)
@@ -42,7 +42,7 @@ def test_every_message_round_trips_exactly():
     assert wire.decode_control(wire.encode_control(wire.Control("end", 9))) == wire.Control("end", 9)
 
 
-def test_floats_travel_bit_for_bit():
+def test_floats_travel_bit_for_bit() -> None:
     x = math.nextafter(0.1, 1.0)
     assert wire.decode_act(wire.encode_act(wire.Act("r00", 0, x, 1))).turn == x
 
@@ -69,12 +69,12 @@ ACT = {"v": 1, "t": "act", "robot": "r00", "tick": 1, "turn": 0.1, "tool": 1}
     (_raw({k: v for k, v in ACT.items() if k != "tick"}), "missing"),
     (b"\x00" * (wire.MAX_SMALL + 1), "cap"),
 ])
-def test_bad_act_payloads_are_refused_with_a_reason(payload, reason):
+def test_bad_act_payloads_are_refused_with_a_reason(payload: bytes, reason: str) -> None:
     with pytest.raises(wire.WireError, match=reason):
         wire.decode_act(payload)
 
 
-def test_arrays_must_match_their_shape_and_dtype():
+def test_arrays_must_match_their_shape_and_dtype() -> None:
     good = wire.pack_array(np.arange(4.0))
     assert wire.unpack_array(good, "x").tolist() == [0.0, 1.0, 2.0, 3.0]
     for bad in [dict(good, shape=[5]), dict(good, dtype="object"), dict(good, data=b"123"),
@@ -84,7 +84,7 @@ def test_arrays_must_match_their_shape_and_dtype():
             wire.unpack_array(bad, "x")
 
 
-def test_a_genome_of_the_wrong_length_or_with_nan_is_refused():
+def test_a_genome_of_the_wrong_length_or_with_nan_is_refused() -> None:
     g = np.zeros(90)
     raw = wire.encode_public(wire.PublicState("r01", 3, g, 1.0, "r1.0"))
     with pytest.raises(wire.WireError):
@@ -149,7 +149,7 @@ values = st.recursive(leaves, lambda c: st.lists(c, max_size=5) | st.dictionarie
                       max_leaves=20)
 
 
-def _same(a, b) -> bool:
+def _same(a: object, b: object) -> bool:
     """Dataclass equality, with arrays compared bit for bit."""
     for name, x in vars(a).items():
         y = getattr(b, name)
@@ -175,7 +175,7 @@ def _refused(kind: str, d: Any) -> None:
 @pytest.mark.parametrize("kind", KINDS)
 @FAST
 @given(data=st.data())
-def test_every_valid_message_round_trips(kind, data):
+def test_every_valid_message_round_trips(kind: str, data: st.DataObject) -> None:
     encode, decode, messages, _ = MESSAGES[kind]
     m = data.draw(messages)
     raw = encode(m)
@@ -185,7 +185,7 @@ def test_every_valid_message_round_trips(kind, data):
 
 @FAST
 @given(st.binary(max_size=2048))
-def test_random_bytes_only_ever_raise_wire_errors(data):
+def test_random_bytes_only_ever_raise_wire_errors(data: bytes) -> None:
     for decode in DECODERS:
         try:
             decode(data)
@@ -196,7 +196,7 @@ def test_random_bytes_only_ever_raise_wire_errors(data):
 @FAST
 @given(st.dictionaries(st.sampled_from(sorted({f for *_, fields in MESSAGES.values() for f in fields} | {"t"})),
                        values, max_size=12), st.sampled_from(KINDS))
-def test_valid_msgpack_with_a_wrong_schema_only_raises_wire_errors(d, kind):
+def test_valid_msgpack_with_a_wrong_schema_only_raises_wire_errors(d: dict[str, Any], kind: str) -> None:
     d.setdefault("v", 1)
     d.setdefault("t", kind)
     for decode in DECODERS:
@@ -209,7 +209,7 @@ def test_valid_msgpack_with_a_wrong_schema_only_raises_wire_errors(d, kind):
 @pytest.mark.parametrize("kind", KINDS)
 @FAST
 @given(data=st.data())
-def test_a_truncated_payload_is_refused(kind, data):
+def test_a_truncated_payload_is_refused(kind: str, data: st.DataObject) -> None:
     raw = MESSAGES[kind][0](data.draw(MESSAGES[kind][2]))
     cut = data.draw(st.integers(0, len(raw) - 1))
     with pytest.raises(wire.WireError):
@@ -219,7 +219,7 @@ def test_a_truncated_payload_is_refused(kind, data):
 @pytest.mark.parametrize("kind", KINDS)
 @FAST
 @given(data=st.data())
-def test_another_version_or_type_is_refused(kind, data):
+def test_another_version_or_type_is_refused(kind: str, data: st.DataObject) -> None:
     d = _map(kind, data.draw)
     d["v"] = data.draw(values.filter(lambda v: not (type(v) is int and v == wire.PROTOCOL_VERSION)))
     _refused(kind, d)
@@ -234,7 +234,7 @@ def test_another_version_or_type_is_refused(kind, data):
 @pytest.mark.parametrize("kind", KINDS)
 @FAST
 @given(data=st.data())
-def test_a_field_of_the_wrong_type_or_a_missing_field_is_refused(kind, data):
+def test_a_field_of_the_wrong_type_or_a_missing_field_is_refused(kind: str, data: st.DataObject) -> None:
     fields = MESSAGES[kind][3]
     d = _map(kind, data.draw)
     name = data.draw(st.sampled_from(sorted(fields)))
@@ -249,7 +249,7 @@ def test_a_field_of_the_wrong_type_or_a_missing_field_is_refused(kind, data):
 @pytest.mark.parametrize("kind", KINDS)
 @FAST
 @given(data=st.data())
-def test_nan_inf_or_a_bool_for_a_number_is_refused(kind, data):
+def test_nan_inf_or_a_bool_for_a_number_is_refused(kind: str, data: st.DataObject) -> None:
     fields = MESSAGES[kind][3]
     d = _map(kind, data.draw)
     floats = sorted(f for f, t in fields.items() if t in ("num", "optnum"))
@@ -264,7 +264,7 @@ def test_nan_inf_or_a_bool_for_a_number_is_refused(kind, data):
 @pytest.mark.parametrize("kind,field", [("public", "genome"), ("status", "genome"), ("world", "pos")])
 @FAST
 @given(data=st.data(), bad=st.sampled_from([math.nan, math.inf, -math.inf]))
-def test_a_non_finite_value_inside_an_array_is_refused(kind, field, data, bad):
+def test_a_non_finite_value_inside_an_array_is_refused(kind: str, field: str, data: st.DataObject, bad: float) -> None:
     d = _map(kind, data.draw)
     a = np.frombuffer(d[field]["data"], dtype="<f8").copy()
     if a.size == 0:
@@ -277,7 +277,7 @@ def test_a_non_finite_value_inside_an_array_is_refused(kind, field, data, bad):
 @pytest.mark.parametrize("kind", KINDS)
 @settings(max_examples=15, deadline=None)  # each example packs two payloads of up to 4 MiB
 @given(data=st.data(), over=st.integers(1, 4096))
-def test_a_payload_over_its_cap_is_refused_and_one_at_the_cap_is_not(kind, data, over):
+def test_a_payload_over_its_cap_is_refused_and_one_at_the_cap_is_not(kind: str, data: st.DataObject, over: int) -> None:
     cap = wire.MAX_LARGE if kind == "world" else wire.MAX_SMALL
     d = _map(kind, data.draw)
     for size in (cap, cap + over):
@@ -299,7 +299,7 @@ def test_a_payload_over_its_cap_is_refused_and_one_at_the_cap_is_not(kind, data,
 # ----------------------------------------------------------------------------- selectors and keys
 @FAST
 @given(st.text(max_size=300))
-def test_query_parameters_give_a_tick_none_or_a_wire_error(text):
+def test_query_parameters_give_a_tick_none_or_a_wire_error(text: str) -> None:
     try:
         tick = wire.parse_query_tick(text)
     except wire.WireError:
@@ -309,13 +309,13 @@ def test_query_parameters_give_a_tick_none_or_a_wire_error(text):
 
 @FAST
 @given(st.integers(-10**18 + 1, 10**18 - 1), st.lists(st.from_regex(r"\A[a-z]{1,8}=[a-z0-9]{0,8}\Z"), max_size=4))
-def test_a_tick_parameter_round_trips_among_others(tick, others):
+def test_a_tick_parameter_round_trips_among_others(tick: int, others: list[str]) -> None:
     assert wire.parse_query_tick(";".join([*others, f"tick={tick}"])) == tick
 
 
 @FAST
 @given(st.text(max_size=40).filter(lambda v: wire.QUERY_TICK.match(v) is None))
-def test_a_bad_tick_parameter_is_refused(value):
+def test_a_bad_tick_parameter_is_refused(value: str) -> None:
     with pytest.raises(wire.WireError):
         wire.parse_query_tick(f"tick={value}")
 
@@ -323,14 +323,14 @@ def test_a_bad_tick_parameter_is_refused(value):
 @pytest.mark.parametrize("params", ["tick=abc", "tick=", "tick", "tick=1.5", "tick=--3", "tick=+3", "tick=²",
                                     "tick=١٢", "tick=0x10", "tick=1e3", "tick=" + "9" * 30,
                                     "tick=1;" + "pad=x;" * 60])
-def test_the_injectors_bad_selectors_are_refused(params):
+def test_the_injectors_bad_selectors_are_refused(params: str) -> None:
     with pytest.raises(wire.WireError):
         wire.parse_query_tick(params)
 
 
 @FAST
 @given(rids, st.sampled_from(["lab", "robot", "alive", "r00", "a_b-9"]))
-def test_every_robot_key_names_its_robot(rid, swarm):
+def test_every_robot_key_names_its_robot(rid: str, swarm: str) -> None:
     k = wire.Keys(swarm)
     for key in (k.sense(rid), k.act(rid), k.genome(rid), k.alive_robot(rid), k.observe_robot(rid)):
         assert k.robot_of(key) == rid
@@ -338,7 +338,7 @@ def test_every_robot_key_names_its_robot(rid, swarm):
 
 @FAST
 @given(st.text(max_size=120))
-def test_any_key_gives_a_robot_id_or_a_wire_error(key):
+def test_any_key_gives_a_robot_id_or_a_wire_error(key: str) -> None:
     try:
         rid = wire.Keys("s").robot_of(key)
     except wire.WireError:
@@ -348,14 +348,14 @@ def test_any_key_gives_a_robot_id_or_a_wire_error(key):
 
 @FAST
 @given(st.text(max_size=70).filter(lambda s: "/" not in s and not wire.ROBOT_ID.match(s)))
-def test_a_key_without_a_valid_robot_id_is_refused(chunk):
+def test_a_key_without_a_valid_robot_id_is_refused(chunk: str) -> None:
     k = wire.Keys("s")
     for key in (k.alive_robot(chunk), k.act(chunk), "asico/other/robot/r00/act"):
         with pytest.raises(wire.WireError):
             k.robot_of(key)
 
 
-def test_keys_live_under_the_swarm_prefix_and_name_their_robot():
+def test_keys_live_under_the_swarm_prefix_and_name_their_robot() -> None:
     k = wire.Keys("lab-1")
     assert k.sense("r07") == "asico/lab-1/robot/r07/sense"
     assert k.robot_of(k.act("r07")) == "r07" and k.robot_of(k.alive_robot("r12")) == "r12"
@@ -370,7 +370,8 @@ def test_keys_live_under_the_swarm_prefix_and_name_their_robot():
 
 @FAST
 @given(data=st.data(), field=st.sampled_from(sorted(MESSAGES["sense"][3])), value=values)
-def test_the_fast_sense_decoder_never_accepts_what_the_checked_one_refuses(data, field, value):
+def test_the_fast_sense_decoder_never_accepts_what_the_checked_one_refuses(data: st.DataObject, field: str,
+                                                                           value: Any) -> None:
     """decode_sense takes a one-pass path for the usual frame; on any map it must give what the
     field-by-field checks give, or step aside (None) for them."""
     o = _map("sense", data.draw)
@@ -387,7 +388,7 @@ def test_the_fast_sense_decoder_never_accepts_what_the_checked_one_refuses(data,
             pass
 
 
-def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end():
+def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end() -> None:
     """A trailing newline passed `$`; int() reads Arabic-Indic digits: neither may name a robot."""
     assert wire.ROBOT_ID.match("r00\n") is None and wire.QUERY_TICK.match("12\n") is None
     for bad in ("r\u0661", "r\u00b2"):
@@ -398,12 +399,12 @@ def test_robot_ids_and_ticks_are_ascii_and_end_where_they_end():
     assert wire.robot_index("r07") == 7 and wire.parse_robot_ids("r01-r02", 20) == ["r01", "r02"]
 
 
-def test_a_reversed_robot_range_says_it_is_reversed():
+def test_a_reversed_robot_range_says_it_is_reversed() -> None:
     with pytest.raises(ValueError, match=r"'r05-r01': a range goes from low to high \(r01-r05\)"):
         wire.parse_robot_ids("r05-r01", 10)
 
 
-def test_a_frame_without_the_checkpoint_mark_is_not_a_checkpoint_and_a_plain_one_leaves_it_out():
+def test_a_frame_without_the_checkpoint_mark_is_not_a_checkpoint_and_a_plain_one_leaves_it_out() -> None:
     """Optional, so a world in another language may leave it out; left out by ours when false, since
     every tick's frames are the runtime's hot path."""
     plain = wire.Sense("r01", 7, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, [])

@@ -18,7 +18,7 @@ def world_with(poses: list[tuple[float, float, float]], scenario: Scenario | Non
     return w
 
 
-def test_a_move_into_the_arena_wall_does_not_happen_and_sets_the_collision_flag():
+def test_a_move_into_the_arena_wall_does_not_happen_and_sets_the_collision_flag() -> None:
     w = world_with([(0.6, 10.5, math.pi), (20.5, 10.5, 0.0)])
     w.step(np.zeros(2), np.ones(2, dtype=int))
     assert w.collision.tolist() == [True, False]
@@ -26,7 +26,7 @@ def test_a_move_into_the_arena_wall_does_not_happen_and_sets_the_collision_flag(
     assert w.pos[1, 0] == pytest.approx(21.5)
 
 
-def test_a_move_into_a_wall_cell_is_refused():
+def test_a_move_into_a_wall_cell_is_refused() -> None:
     s = load_scenario("clean").with_overrides(walls=(Rect(11, 0, 12, 36),))
     w = world_with([(10.5, 5.5, 0.0)], scenario=s)
     w.step(np.zeros(1), np.ones(1, dtype=int))
@@ -34,7 +34,7 @@ def test_a_move_into_a_wall_cell_is_refused():
     assert w.cells == 44 * 36 - 36
 
 
-def test_two_robots_moving_into_each_other_both_stop():
+def test_two_robots_moving_into_each_other_both_stop() -> None:
     w = world_with([(10.5, 10.5, 0.0), (12.0, 10.5, math.pi), (30.5, 30.5, 0.0)])
     w.step(np.zeros(3), np.ones(3, dtype=int))
     assert w.collision.tolist() == [True, True, False]
@@ -42,7 +42,7 @@ def test_two_robots_moving_into_each_other_both_stop():
     assert d >= 2 * w.scenario.radius
 
 
-def test_no_two_bodies_ever_overlap_on_a_crowded_run():
+def test_no_two_bodies_ever_overlap_on_a_crowded_run() -> None:
     w = World(load_scenario("clean").with_overrides(robots=200), seed=5)
     rng = np.random.default_rng(0)
     for _ in range(200):
@@ -53,14 +53,14 @@ def test_no_two_bodies_ever_overlap_on_a_crowded_run():
         assert np.all((w.pos >= w.scenario.radius) & (w.pos[:, :1] <= w.width) & (w.pos[:, 1:] <= w.height))
 
 
-def test_turn_rate_is_clipped_to_omega_max_and_nan_means_no_turn():
+def test_turn_rate_is_clipped_to_omega_max_and_nan_means_no_turn() -> None:
     w = world_with([(20.5, 10.5, 0.0), (5.5, 30.5, 0.0)])
     w.step(np.array([10.0, np.nan]), np.ones(2, dtype=int))
     assert w.heading[0] == pytest.approx(w.scenario.omega_max)
     assert w.heading[1] == 0.0
 
 
-def test_quadrants_count_robots_relative_to_heading():
+def test_quadrants_count_robots_relative_to_heading() -> None:
     me = (20.5, 20.5, 0.0)
     others = [(22.5, 21.5, 0), (18.5, 21.5, 0), (18.5, 19.5, 0), (22.5, 19.5, 0), (23.5, 20.0, 0),
               (20.5, 35.0, 0)]  # the last is beyond the 8-cell sense range
@@ -71,7 +71,7 @@ def test_quadrants_count_robots_relative_to_heading():
     assert w2.quadrants[0].tolist() == [1, 1, 2, 1]
 
 
-def test_entering_a_cell_cleans_it_and_rewards_its_dirt():
+def test_entering_a_cell_cleans_it_and_rewards_its_dirt() -> None:
     w = world_with([(10.5, 10.5, 0.0)])
     target = w.free_index[10 * w.width + 11]
     expected = w.dirt.at(np.array([target]), 1)[0]
@@ -82,7 +82,7 @@ def test_entering_a_cell_cleans_it_and_rewards_its_dirt():
     assert w.dirt.levels(w.tick)[target] == 0.0
 
 
-def test_a_robot_whose_tool_does_not_match_the_zone_cleans_nothing():
+def test_a_robot_whose_tool_does_not_match_the_zone_cleans_nothing() -> None:
     s = load_scenario("clean").with_overrides(zones=(Rect(0, 0, 44, 36, "vacuum"),))
     w = world_with([(10.5, 10.5, 0.0), (10.5, 20.5, 0.0)], scenario=s)
     w.step(np.zeros(2), np.array([1, 2]))  # sweep tool, vacuum tool
@@ -90,7 +90,7 @@ def test_a_robot_whose_tool_does_not_match_the_zone_cleans_nothing():
     assert w.zone_here.tolist() == [2, 2]
 
 
-def test_meetings_are_reported_once_when_robots_come_within_range():
+def test_meetings_are_reported_once_when_robots_come_within_range() -> None:
     w = world_with([(10.5, 10.5, 0.0), (14.0, 10.5, math.pi)])
     assert w.met == [[], []]
     w.step(np.zeros(2), np.ones(2, dtype=int))  # now 1.5 apart: within the 2-cell meeting range
@@ -99,14 +99,14 @@ def test_meetings_are_reported_once_when_robots_come_within_range():
     assert w.met == [[], []]
 
 
-def test_position_and_collision_sensors_in_the_frame():
+def test_position_and_collision_sensors_in_the_frame() -> None:
     w = world_with([(0.6, 10.5, math.pi)])
     w.step(np.zeros(1), np.ones(1, dtype=int))
     assert (w.pos[0, 0], w.pos[0, 1], bool(w.collision[0]), w.tick) == (0.6, 10.5, True, 1)
     assert w.zone_here[0] == 0 and w.quadrants[0].tolist() == [0, 0, 0, 0]
 
 
-def test_a_world_rebuilt_from_a_checkpoint_continues_bit_for_bit():
+def test_a_world_rebuilt_from_a_checkpoint_continues_bit_for_bit() -> None:
     """World checkpoints (a killed world restarts): save across a zone switch, load into a fresh world
     built from another seed, and both give the same dirt, poses and meetings from then on."""
     sc = load_scenario("zone-switch").with_overrides(zone_switch_at=150)

@@ -22,7 +22,7 @@ def parse(*argv: str) -> zenoh.Config:
     return config_from_args(p.parse_args(list(argv)))
 
 
-def test_standard_flags_become_a_config():
+def test_standard_flags_become_a_config() -> None:
     conf = parse("-e", "tcp/10.0.0.1:7447", "-l", "tcp/0.0.0.0:7448", "--cfg", "transport/link/tx/lease:2000")
     text = str(conf)
     assert "tcp/10.0.0.1:7447" in text and "tcp/0.0.0.0:7448" in text
@@ -31,7 +31,7 @@ def test_standard_flags_become_a_config():
     assert conf.get_json("transport/link/tx/lease") == "2000"
 
 
-def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config():
+def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config() -> None:
     """Not both at once (Zenoh's default): the raced links cost a 100-robot mesh 2% of its genome queries."""
     greater = {"to_router": "always", "to_peer": "greater-zid"}
     assert json.loads(parse().get_json("scouting/gossip/autoconnect_strategy"))["peer"] == greater
@@ -44,7 +44,7 @@ def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config(
 
 
 @pytest.mark.parametrize("command", ["watch", "inject"])
-def test_a_process_that_only_watches_dials_every_peer(command):
+def test_a_process_that_only_watches_dials_every_peer(command: str) -> None:
     """swarm watch listens on loopback by default: from another host, robots of a greater Zenoh id could
     never dial it back, and their status would never reach it."""
     if command == "watch":
@@ -57,13 +57,13 @@ def test_a_process_that_only_watches_dials_every_peer(command):
     assert strategy["peer"] == {"to_router": "always", "to_peer": "always"}
 
 
-def test_deploy_ships_every_config_the_docs_name():
+def test_deploy_ships_every_config_the_docs_name() -> None:
     names = {p.name for p in CONFIGS}
     assert {"peer-loopback.json5", "peer-userpass.json5"} | TLS_CONFIGS <= names
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
-def test_every_shipped_config_loads(path):
+def test_every_shipped_config_loads(path: Path) -> None:
     """Each file loads as Zenoh reads it (Config.from_file) and through our -c flag, in the mode its name says."""
     conf = zenoh.Config.from_file(str(path))
     mode = json.loads(conf.get_json("mode"))
@@ -87,7 +87,7 @@ def test_every_shipped_config_loads(path):
     (["-e", "garbage"], "bad zenoh configuration: Endpoints must be of the form"),
     (["--cfg", "nonexistent/key:3"], r"--cfg 'nonexistent/key:3': unknown key$"),  # not Str("unknown key")
 ])
-def test_bad_zenoh_flags_are_user_errors(argv, message):
+def test_bad_zenoh_flags_are_user_errors(argv: list[str], message: str) -> None:
     with pytest.raises(ZenohConfigError, match=message) as caught:
         parse(*argv)
     assert ".cargo" not in str(caught.value) and "\\n" not in str(caught.value)  # Zenoh's words, not its wrapping
@@ -107,7 +107,7 @@ def test_bad_zenoh_flags_are_user_errors(argv, message):
     ("3", "a Zenoh config is a JSON5 object, this file holds a number"),
     ("", "Empty config file"),
 ])
-def test_a_config_file_zenoh_refuses_is_one_line_naming_the_file(tmp_path, text, message):
+def test_a_config_file_zenoh_refuses_is_one_line_naming_the_file(tmp_path: Path, text: str, message: str) -> None:
     path = tmp_path / "bad.json5"
     path.write_text(text)
     with pytest.raises(ZenohConfigError) as caught:
@@ -116,14 +116,14 @@ def test_a_config_file_zenoh_refuses_is_one_line_naming_the_file(tmp_path, text,
     assert said.startswith(f"-c {path}: {message}") and "\n" not in said and ".cargo" not in said, said
 
 
-def test_a_json5_config_file_still_loads(tmp_path):
+def test_a_json5_config_file_still_loads(tmp_path: Path) -> None:
     """Comments and bare keys are JSON5, not JSON: the top-level check leaves such a file to Zenoh."""
     path = tmp_path / "ok.json5"
     path.write_text('// a comment\n{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7447"] }, }\n')
     assert json.loads(parse("-c", str(path)).get_json("mode")) == "client"
 
 
-def test_a_session_that_cannot_open_is_a_user_error_naming_the_endpoints():
+def test_a_session_that_cannot_open_is_a_user_error_naming_the_endpoints() -> None:
     from swarm.zenoh_transport import ZenohTransport
 
     with pytest.raises(ZenohConfigError, match="cannot open a Zenoh session: invalid port value.*-l/--listen"):
@@ -142,12 +142,12 @@ def exec_start(unit: Path, instance: str) -> list[str]:
     return [word.replace("\0", "%") for word in shlex.split(line)]
 
 
-def test_deploy_ships_the_three_units():
+def test_deploy_ships_the_three_units() -> None:
     assert [u.name for u in UNITS] == ["swarm-robot@.service", "swarm-router.service", "swarm-world.service"]
 
 
 @pytest.mark.parametrize("unit", UNITS, ids=lambda p: p.name)
-def test_systemd_unit_runs_a_command_line_the_cli_accepts(unit):
+def test_systemd_unit_runs_a_command_line_the_cli_accepts(unit: Path) -> None:
     """ExecStart parses with swarm's own parser, and its zenoh flags build a config from the deploy/ template
     that the unit's /etc/asico copy is made from, so a misspelt --cfg key fails here and not on a robot."""
     instance = "r07" if "@" in unit.name else ""
@@ -166,7 +166,7 @@ def test_systemd_unit_runs_a_command_line_the_cli_accepts(unit):
         assert args.id == "r07" and args.state_dir == Path("/var/lib/asico/r07")
 
 
-def test_a_session_that_does_not_close_in_time_is_one_line_not_a_crash(capsys):
+def test_a_session_that_does_not_close_in_time_is_one_line_not_a_crash(capsys: pytest.CaptureFixture[str]) -> None:
     """Under a heavy load Zenoh's close gives up ("close operation timed out!"); a robot must still exit
     with the status it meant (3, 0), not a traceback and status 1 its supervisor takes for a crash. The
     timeout cannot be made on demand, so a session stands in for it here; a real one closes as usual."""
