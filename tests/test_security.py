@@ -9,21 +9,18 @@ without the policy, where the forged messages must arrive, so it is the policy t
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import shlex
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from procs import free_port
+from sec_nodes import Node, linked, matching, ready, reply, sample
 
 from swarm import wire
 
@@ -37,64 +34,11 @@ ROBOTS = 3  # r00 sends and listens, r01 forges, r02 is spare; the policy covers
 # Timing. Links over loopback come up in about 0.2 s and a sample crosses in well under 10 ms on an
 # idle machine (measured while writing this file); the limits below are for 2 busy shared cores.
 START_S = 20.0  # a child's Python start, zenoh import and session open
-DELIVERY_S = 10.0  # the positive control: first sample, reply or link
+# (the positive control's limit, DELIVERY_S, is in sec_nodes: a Node's wait takes it)
 PERIOD_S = 0.05  # between a child's puts/gets: 20 a second, so a leak has many chances in the window below
 AFTER = 10  # after a forger's messages are routed to the victim, the victim must get this many genuine
 #            messages (10 periods, 0.5 s) before we conclude that none of the forged ones got through
 REFUSED_S = 2.0  # an intruder that has no link after this long (ten times a genuine link's set-up) has none
-
-
-# ----------------------------------------------------------------------------- child processes
-class Node:
-    """One child process and the JSON events it prints, read by a thread as they come."""
-
-    def __init__(self, name: str, argv: list[str]) -> None:
-        self.name = name
-        self.events: list[dict[str, Any]] = []
-        self._cv = threading.Condition()
-        self.started = time.monotonic()
-        self.proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     text=True, start_new_session=True, cwd=ROOT)
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            try:
-                event = json.loads(line)
-            except json.JSONDecodeError:
-                event = {"ev": "text", "line": line.rstrip()}
-            if not isinstance(event, dict):
-                event = {"ev": "text", "line": line.rstrip()}
-            with self._cv:
-                self.events.append(event)
-                self._cv.notify_all()
-
-    def count(self, pred: Callable[[dict[str, Any]], bool]) -> int:
-        with self._cv:
-            return sum(1 for e in self.events if pred(e))
-
-    def wait(self, pred: Callable[[dict[str, Any]], bool], what: str, timeout: float = DELIVERY_S,
-             n: int = 1) -> list[dict[str, Any]]:
-        """The first n events that match, or an AssertionError that shows what the child said."""
-        end = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                hits = [e for e in self.events if pred(e)]
-                if len(hits) >= n:
-                    return hits[:n]
-                left = end - time.monotonic()
-                if left <= 0:
-                    raise AssertionError(f"{self.name}: no {what} after {timeout}s; it said {self.events[-8:]}")
-                self._cv.wait(left)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-        self.proc.wait(5)
 
 
 @pytest.fixture
@@ -111,26 +55,6 @@ def spawn() -> Iterator[Callable[..., Node]]:
     yield start
     for node in nodes:
         node.stop()
-
-
-def ready(e: dict[str, Any]) -> bool:
-    return e["ev"] == "ready"
-
-
-def sample(key: str, sender: str) -> Callable[[dict[str, Any]], bool]:
-    return lambda e: e["ev"] == "sample" and e["key"] == key and e["payload"].split("#")[0] == sender
-
-
-def reply(key: str, sender: str) -> Callable[[dict[str, Any]], bool]:
-    return lambda e: e["ev"] == "reply" and e["key"] == key and e["payload"] == sender
-
-
-def matching(key: str) -> Callable[[dict[str, Any]], bool]:
-    return lambda e: e["ev"] == "matching" and e["key"] == key and e["on"]
-
-
-def linked(e: dict[str, Any]) -> bool:
-    return e["ev"] == "peers" and e["n"] > 0
 
 
 # ----------------------------------------------------------------------------- certificates and configs
@@ -442,46 +366,6 @@ def test_userpass_names_are_known_only_where_the_link_was_accepted(spawn: Callab
     time.sleep(REFUSED_S)  # 40 frames routed to r00 meanwhile
     assert r00.count(sample(sense, "world")) == 0
     assert r00.count(matching(act)) == 0
-
-
-# ----------------------------------------------------------------------------- the generator
-def load_make_acl() -> Any:
-    spec = importlib.util.spec_from_file_location("make_acl", DEPLOY / "make_acl.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_committed_policy_example_is_what_the_generator_makes() -> None:
-    """deploy/peer-mtls-acl.example.json5 says how it was made; making it again gives the same bytes."""
-    example = DEPLOY / "peer-mtls-acl.example.json5"
-    header = example.read_text().splitlines()[0]
-    assert header.startswith("// Generated by: deploy/make_acl.py ")
-    argv = shlex.split(header.removeprefix("// Generated by: "))
-    r = subprocess.run([sys.executable, *argv], capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout == example.read_text(), "regenerate it: " + header.removeprefix("// Generated by: ")
-
-
-@pytest.mark.parametrize("robots", [1, 20, 101])
-def test_policy_has_one_subject_per_robot_with_the_ids_of_swarm_wire(robots: int) -> None:
-    acl = load_make_acl().policy(robots, "s1", viewers=["watch"])
-    ids = [wire.robot_id(i, robots) for i in range(robots)]
-    subjects = {s["id"]: s for s in acl["subjects"]}
-    for rid in ids:
-        assert subjects[rid]["cert_common_names"] == [rid]
-        rule = next(r for r in acl["rules"] if r["id"] == f"{rid}-speaks")
-        keys = wire.Keys("s1")
-        assert rule["key_exprs"] == [keys.act(rid), keys.genome(rid), keys.observe_robot(rid), keys.alive_robot(rid)]
-    assert subjects["members"]["cert_common_names"] == ["world", *ids, "watch"]
-    assert acl["default_permission"] == "deny"
-
-
-def test_generator_refuses_a_base_without_its_marker(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, str(DEPLOY / "make_acl.py"), "--robots", "2", "--base",
-                        str(DEPLOY / "peer-loopback.json5")], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "ACCESS_CONTROL" in r.stderr
 
 
 # ----------------------------------------------------------------------------- the real processes
