@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from swarm.argtypes import non_negative_float
-from swarm.cli_parser import build_parser
+from swarm.cli_parser import build_parser, command_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, prepare_out, resolve_run
@@ -372,7 +372,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         hint = " (the flags of swarm run go after --: swarm chaos [flags] -- [swarm run flags])" \
             if args.command == "chaos" else ""
-        parser.error(f"unrecognized arguments: {' '.join(unknown)}{hint}")
+        command_parser(parser, args.command).error(f"unrecognized arguments: {' '.join(unknown)}{hint}")
     try:
         return COMMANDS[args.command](args)
     except (UsageError, ScenarioError, ParamsError, ZenohConfigError, StateError, FolderInUse) as exc:

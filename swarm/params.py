@@ -3,10 +3,13 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 POLICIES = ("evolve", "random")
+INT_MAX = 10**9  # an integer parameter above this is a typo (max_age 1e9 ticks is 1.6 years at 20 Hz), and
+#                  numpy's int64 arithmetic on one near 2**63 would overflow
 
 
 class ParamsError(ValueError):
@@ -49,6 +52,10 @@ class BrainParams:
                 raise ParamsError(f"{f.name} must be true or false, got {value!r}")
             if kind in (int, float) and (isinstance(value, bool) or not isinstance(value, int | float)):
                 raise ParamsError(f"{f.name} must be a number, got {value!r}")
+            if kind in (int, float) and not math.isfinite(value):
+                raise ParamsError(f"{f.name} must be a finite number, got {value!r}")
+            if kind is int and abs(value) > INT_MAX:
+                raise ParamsError(f"{f.name} must be at most {INT_MAX:,} in size, got {value!r}")
             if kind is int and value != int(value):
                 raise ParamsError(f"{f.name} must be an integer, got {value!r}")
             object.__setattr__(self, f.name, kind(value))
@@ -87,6 +94,11 @@ class BrainParams:
         for name in ("crossover_bias", "mutation_rate"):
             if not 0 <= getattr(self, name) <= 1:
                 problems.append(f"{name} is a probability, from 0 to 1 ({name}={getattr(self, name)})")
+        for name in ("energy_cost", "energy_gain", "mutation_sigma"):
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must not be negative ({name}={getattr(self, name)})")
+        if self.quadrant_scale <= 0:
+            problems.append(f"quadrant_scale must be positive (quadrant_scale={self.quadrant_scale})")
         if self.centres < 1:
             problems.append(f"centres must be at least 1 (centres={self.centres})")
         if self.memory_max < 2:  # the memory gene spans 1..memory_max: an empty range divides the affinity by 0

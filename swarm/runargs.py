@@ -13,6 +13,7 @@ from typing import Any
 
 from swarm.argtypes import positive_int, seed
 from swarm.params import BrainParams, ParamsError
+from swarm.runconfig import RunSpec
 from worldsim.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
 
 
@@ -28,6 +29,8 @@ def _param(text: str) -> tuple[str, Any]:
         value = json.loads(raw)
     except json.JSONDecodeError:
         value = raw
+    if value is None:  # else taken for "not given", and the run would quietly keep the default
+        raise argparse.ArgumentTypeError(f"{text!r}: null is no value; give one, or leave the --param out")
     return key.strip(), value
 
 
@@ -70,11 +73,24 @@ def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps:
     A resume finds a run started before folders were so named (the launcher then checks its run id)."""
     out = _described(scenario, params, seed_value, steps, suffix)
     legacy = Path("runs") / f"{scenario.name}-{params.policy}-s{seed_value}{suffix}"
-    if resume and not out.exists() and legacy != out and legacy.is_dir():
+    run_id = RunSpec(scenario, params, seed_value, steps).run_id
+    if resume and not out.exists() and legacy != out and _holds_run(legacy, run_id):
         print(f"note: --resume: carrying on in {legacy}, named before default folders named the robots, steps "
               "and brain", file=sys.stderr)
         return legacy
     return out
+
+
+def _holds_run(folder: Path, run_id: str) -> bool:
+    """Whether a config in `folder` names run `run_id`: the short name is also the default folder of another
+    run (a scenario's own size), which a resume of this one must not take over and clear."""
+    for config in (folder / "config.json", *sorted(folder.glob("run_config*.json"))):
+        try:
+            if json.loads(config.read_text()).get("run_id") == run_id:
+                return True
+        except (OSError, ValueError, AttributeError):  # none, unreadable, or not a run's: not this run's
+            continue
+    return False
 
 
 def _described(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str) -> Path:

@@ -96,7 +96,10 @@ def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path: Pat
     monkeypatch.chdir(tmp_path)
     args = build_parser().parse_args(["run", "--robots", "6", "--resume"])
     assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")
-    (tmp_path / "runs" / "clean-evolve-s1-distributed").mkdir(parents=True)  # the name before
+    before = tmp_path / "runs" / "clean-evolve-s1-distributed"  # the name before
+    before.mkdir(parents=True)
+    scenario, params, steps, _ = resolve_run(args, suffix="-distributed")
+    (before / "run_config.json").write_text(json.dumps({"run_id": RunSpec(scenario, params, 1, steps).run_id}))
     assert resolve_run(args, suffix="-distributed")[3] == Path("runs/clean-evolve-s1-distributed")
     assert "carrying on in runs/clean-evolve-s1-distributed" in capsys.readouterr().err
     (tmp_path / "runs" / "clean-evolve-r6-s1-distributed").mkdir()  # once the new one is there, it wins
@@ -104,3 +107,21 @@ def test_a_resume_finds_a_run_started_under_the_folder_name_before(tmp_path: Pat
     (tmp_path / "runs" / "clean-evolve-r6-s1-distributed").rmdir()
     fresh = build_parser().parse_args(["run", "--robots", "6"])  # and only a resume looks for the old name
     assert resolve_run(fresh, suffix="-distributed")[3] == Path("runs/clean-evolve-r6-s1-distributed")
+
+
+@pytest.mark.parametrize("command", ["run", "world"])
+def test_a_resume_leaves_the_short_name_alone_when_it_holds_another_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], command: str) -> None:
+    """The short name is also the default folder of the scenario's own run: a resume of another run (here
+    6 robots) that was never started must not carry on there, or its world would clear that run's results."""
+    monkeypatch.chdir(tmp_path)
+    own = tmp_path / "runs" / "clean-evolve-s1-distributed"
+    own.mkdir(parents=True)
+    scenario, params, steps, _ = resolve_run(build_parser().parse_args(["run"]), suffix="-distributed")
+    (own / "config.json").write_text(json.dumps({"run_id": RunSpec(scenario, params, 1, steps).run_id}))
+    (own / "run_config.json").write_text("{not json")  # a damaged one names no run either
+    args = build_parser().parse_args([command, "--robots", "6", "--resume"])
+    scenario, params, steps, _ = resolve_run(args, find_out=False)
+    out = default_out(scenario, params, 1, steps, "-distributed", resume=True)
+    assert out == Path("runs/clean-evolve-r6-s1-distributed")
+    assert "carrying on" not in capsys.readouterr().err
