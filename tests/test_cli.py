@@ -107,6 +107,12 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
     (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
+    (["sim", "--param", "max_age=NaN"], "max_age must be a finite number, got nan"),  # was a traceback
+    (["sim", "--param", "max_age=1e30"], "max_age must be at most 1,000,000,000"),  # was an OverflowError
+    (["sim", "--param", "energy_cost=-Infinity"], "energy_cost must be a finite number"),  # ran
+    (["sim", "--param", "energy_cost=-1"], "energy_cost must not be negative"),
+    (["sim", "--param", "energy_max=null"], "null is no value"),  # was the default, quietly
+    (["sim", "--rob", "3"], "swarm sim: error: unrecognized arguments: --rob 3"),  # the command's, not swarm's
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], message: str, tmp_path: Path) -> None:
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
@@ -122,6 +128,7 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], mess
     assert message in r.stderr
     assert r.stdout == "" or args[0] == "router", r.stdout  # nothing half-printed before the error (a table's header)
     assert "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr  # no usage block before it
 
 
 def test_a_router_on_a_port_in_use_says_so_in_one_line() -> None:
