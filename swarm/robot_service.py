@@ -129,6 +129,8 @@ class RobotNode(PeerExchange, RobotFiles):
             t.liveliness(k.alive_world, lambda key, alive: self._on_world_token(alive, loop.call_soon_threadsafe)),
         ]
         self._remember(self.last_tick)  # the state "at the end of tick -1" (or the resumed tick), for peers
+        if self.last_tick == -1:  # the start is a checkpoint too: a world restarted before its first one
+            self.save_checkpoint(-1)  # starts over at tick 0, and robots past it go back here with it
         self._warm_up()
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))

@@ -102,6 +102,8 @@ class WorldFiles:
         """Load the last checkpoint, if any; returns the index of the first tick still to run."""
         path = self.checkpoint_path
         if path is None or not path.exists():
+            if path is not None:  # a world that died before its first checkpoint: its robots go back with it
+                log.info("no checkpoint in %s yet: the run starts at tick 0", path.parent)
             return self._start_over()
         fresh = self.world.state()  # all or nothing: a resume that fails leaves the world at tick 0
         try:

@@ -28,6 +28,9 @@ from worldsim.world import World
 
 ROBOTS, SEED, STEPS = 4, 3, 400
 CRASH_AT = 230  # ticks: past the checkpoint of tick 200 and most robots' next save, before the next checkpoint
+# before the world's first checkpoint (tick 49), past the first saves of r03, r02 and r01 (ticks 28, 35, 42):
+# a stress test's crash there forked the run, robots resuming at those ticks beside a world that started over
+EARLY = 45
 EVERY = 50  # ticks between world checkpoints; the robots save every 50 too, each on its own tick
 
 
@@ -80,8 +83,10 @@ async def crash_at(world: WorldNode, tick: int) -> None:
         await world.run()
 
 
+@pytest.mark.parametrize("crash_tick", [CRASH_AT, EARLY])
 def test_a_world_that_crashed_alone_and_replays_from_its_checkpoint_gives_the_uninterrupted_trace(
-        run: tuple[Scenario, RunSpec, str], tmp_path: Path) -> None:
+        run: tuple[Scenario, RunSpec, str], tmp_path: Path, crash_tick: int) -> None:
+    """Before its first checkpoint the world starts over, and its robots go back to their start with it."""
     scenario, spec, uninterrupted = run
     bus = MemoryBus()
     robots = robot_nodes(bus, scenario, spec, tmp_path, resume=False)
@@ -89,24 +94,26 @@ def test_a_world_that_crashed_alone_and_replays_from_its_checkpoint_gives_the_un
     async def go() -> tuple[dict[str, Any], WorldNode]:
         robot_tasks = [asyncio.create_task(r.run()) for r in robots]
         first = world_node(bus, scenario, spec, tmp_path / "world", resume=False)
-        await crash_at(first, CRASH_AT)
+        await crash_at(first, crash_tick)
         again = world_node(bus, scenario, spec, tmp_path / "world", resume=True)
         summary = await asyncio.wait_for(again.run(), 60)
         await asyncio.gather(*robot_tasks, return_exceptions=True)
         return summary, again
 
     summary, world = asyncio.run(go())
-    assert world.resumes == 1 and summary["final_tick"] == STEPS
-    assert all(r.rollbacks == 1 for r in robots)  # every robot had run past tick 200, and went back to it
+    assert world.resumes == (crash_tick > EVERY) and summary["final_tick"] == STEPS
+    assert all(r.rollbacks == 1 for r in robots)  # every robot had run past the checkpoint, and went back to it
     assert world.counters["acts_missing"] == 0
     assert summary["trace_sha256"] == uninterrupted
 
 
+@pytest.mark.parametrize("crash_tick", [CRASH_AT, EARLY])
 def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run: tuple[Scenario, RunSpec, str],
-                                                                        tmp_path: Path) -> None:
+                                                                        tmp_path: Path, crash_tick: int) -> None:
     """The disk as it was at one instant mid-run (a power loss: nobody saved on the way out), then every
     part with --resume: the world goes back to its checkpoint, each robot from its own last save (most
-    of them past it, some behind) to its state at that checkpoint."""
+    of them past it, some behind) to its state at that checkpoint; before the world's first checkpoint,
+    the world and the robots that saved go back to the start (r00 had saved nothing)."""
     scenario, spec, uninterrupted = run
     live, frozen = tmp_path / "live", tmp_path / "frozen"
 
@@ -122,7 +129,7 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run: tup
                 task.cancel()
             crash()
 
-        at_tick(world, CRASH_AT, power_loss)
+        at_tick(world, crash_tick, power_loss)
         with pytest.raises(Crash):
             await world.run()
         await asyncio.gather(*tasks, return_exceptions=True)
@@ -138,8 +145,8 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(run: tup
 
     asyncio.run(first_life())
     summary, world, robots = asyncio.run(second_life())
-    assert world.resumes == 1 and summary["final_tick"] == STEPS
-    assert all(r.resumes == 1 for r in robots) and sum(r.rollbacks for r in robots) >= ROBOTS - 1
+    assert world.resumes == (crash_tick > EVERY) and summary["final_tick"] == STEPS
+    assert sum(r.resumes for r in robots) >= ROBOTS - 1 and sum(r.rollbacks for r in robots) >= ROBOTS - 1
     assert summary["trace_sha256"] == uninterrupted
 
 
