@@ -38,7 +38,7 @@ from swarm.run_end import (
     wait_for_robot_reports,
 )
 from swarm.runconfig import TRACE_VERSION, RunSpec
-from swarm.supervisor import Child, RestartPolicy, Supervisor, last_error
+from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
 PARTS = ("all", "world", "robots")
@@ -262,7 +262,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     try:
         if net.router:
             router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
-                                                     *net.router_flags(), *net.identity("router")))
+                                                     *net.router_flags(), *net.identity("router")),
+                               death_signal=PARENT_GONE)
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
@@ -272,7 +273,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid),
                                *robot_flags)
-            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid))))
+            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid)),
+                                    death_signal=PARENT_GONE))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
         ended = supervise_until_done(sup, world, robots, out, spec, progress)

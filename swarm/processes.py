@@ -25,6 +25,7 @@ from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
+from swarm.supervisor import PARENT_GONE
 from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
 from swarm.zenoh_transport import tune_runtime
 
@@ -34,6 +35,9 @@ if TYPE_CHECKING:
     from swarm.world_service import WorldNode
 
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+# s a robot or router outlives its killed launcher at most (PARENT_GONE): the world, stopped in the same instant,
+# first ends the tick in hand (waiting up to --deadline, 2 s, for a robot that is gone) and writes its results
+ORPHAN_GRACE = 10.0
 
 
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
@@ -49,7 +53,10 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
     return RunSpec(scenario, params, args.seed, steps, args.log_every)
 
 
-async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namespace) -> Any:
+async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namespace,
+                 stops_with_world: bool = False) -> Any:
+    """Run the node until it ends or a stop signal; `stops_with_world`: a robot, which on PARENT_GONE (its
+    launcher was killed) stops once the world has stopped, not in the same instant."""
     from swarm.zenoh_transport import ZenohTransport, config_from_args
 
     loop = asyncio.get_running_loop()
@@ -61,8 +68,16 @@ async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namesp
         if node is not None:
             node.stop()
 
+    def on_parent_gone() -> None:
+        if node is None:
+            on_signal()
+        else:
+            node.stop_with_world(ORPHAN_GRACE)
+
     for sig in STOP_SIGNALS:
         loop.add_signal_handler(sig, on_signal)
+    if stops_with_world:
+        loop.add_signal_handler(PARENT_GONE, on_parent_gone)
     transport = ZenohTransport(config_from_args(args))
     try:
         node = node_factory(transport)
@@ -138,7 +153,7 @@ def robot_main(args: argparse.Namespace) -> int:
 
     held = hold_folder(args.state_dir, ROBOT_LOCK, "robot process") if args.state_dir is not None else nullcontext()
     with held:
-        asyncio.run(_serve(factory, args))
+        asyncio.run(_serve(factory, args, stops_with_world=True))
     if nodes and nodes[0].other_run:
         return RUN_MISMATCH
     if nodes and nodes[0].gave_up:
@@ -166,13 +181,17 @@ def router_main(args: argparse.Namespace) -> int:
     for endpoint in args.connect or ():
         check_protocol(endpoint)
         check_connect(endpoint)  # a router that dials nothing, for ever, would look up and linked
-    stop = {"now": False}
+    stop: dict[str, Any] = {"now": False, "at": float("inf")}
 
     def on_signal(signum: int, frame: object) -> None:
         stop["now"] = True
 
+    def on_parent_gone(signum: int, frame: object) -> None:  # the world and its robots still need it a moment
+        stop["at"] = min(stop["at"], time.monotonic() + ORPHAN_GRACE)
+
     for sig in STOP_SIGNALS:  # before the session opens: Zenoh's threads inherit the handlers
         signal.signal(sig, on_signal)
+    signal.signal(PARENT_GONE, on_parent_gone)
     conf = config_from_args(args)
     session = open_session(conf)
     try:
@@ -180,7 +199,7 @@ def router_main(args: argparse.Namespace) -> int:
         listen = json.loads(conf.get_json("listen/endpoints"))  # as the session got them: flags, or the config file
         print(json.dumps({"router": str(info.zid()), "listen": listen}), flush=True)
         last = time.monotonic()
-        while not stop["now"]:
+        while not stop["now"] and time.monotonic() < stop["at"]:
             time.sleep(0.1)
             if args.status_every and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()

@@ -98,6 +98,7 @@ class RobotNode(PeerExchange, RobotFiles):
         # until a frame comes after the world's token is back: the vanished world's last frame, taken after the
         # news of its end (it waited for the frame before), must not use up the one frame taken whatever its tick
         self._world_back = True
+        self._stops_with_world = False  # its launcher was killed: it stops when the world has (stop_with_world)
         # the public history: written by whoever handles a frame, read by the query server (receive
         # threads), and held from storing a birth's state until that state is on disk (see _act)
         self._public = threading.Lock()
@@ -186,6 +187,16 @@ class RobotNode(PeerExchange, RobotFiles):
         self.run_gate.stop()  # a frame thread held by a run check sees the stop
         self.frames.push_threadsafe(None)
 
+    def stop_with_world(self, grace: float) -> None:
+        """Stop once the world has stopped (its end, or its token gone), or after `grace` seconds: the launcher
+        was killed, and the world, stopped in the same instant, ends the tick in hand with its robots still there
+        to act on it (a robot gone mid-tick would fork a resumed run). On the loop."""
+        if not self.world_alive:
+            self.stop()
+            return
+        self._stops_with_world = True
+        asyncio.get_running_loop().call_later(grace, self.stop)
+
     def _on_world_token(self, alive: bool, hop: Callable[..., Any]) -> None:
         """On the receive thread that brings the world's token: frames wait from here on (the world's
         first frame comes right behind its token), and the loop asks the world's run."""
@@ -200,6 +211,8 @@ class RobotNode(PeerExchange, RobotFiles):
         self._world_back = alive
         if not alive:
             self._accept_any_tick = True
+            if self._stops_with_world:
+                self.stop()
             return
         if not self.cfg.run_id:
             return

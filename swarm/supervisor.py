@@ -13,6 +13,7 @@ that exits with a status no restart can help (`final_statuses`) is marked dead a
 from __future__ import annotations
 
 import ctypes
+import functools
 import json
 import os
 import signal
@@ -24,11 +25,15 @@ from pathlib import Path
 
 GRACE_SECONDS = 3.0  # SIGTERM to SIGKILL; together with the poll interval, every child is gone within 5 s
 PR_SET_PDEATHSIG = 1
+# The parent-death signal of the processes the world needs to end its tick (robots, the router): with SIGTERM,
+# a killed launcher stopped them in the same instant as the world, which then lost the acts of the tick in hand,
+# and a resumed run was another run. On it they stop once the world has (swarm.processes, ORPHAN_GRACE at most).
+PARENT_GONE = signal.SIGUSR1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+def _die_with_parent(sig: int) -> None:  # runs in the child between fork and exec
     try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
     except OSError:
         pass
 
@@ -76,6 +81,7 @@ class Child:
     dead: bool = False  # past its restart budget
     env: dict[str, str] | None = None
     pass_fds: tuple[int, ...] = ()  # descriptors the child inherits, at every restart (a lock held for it)
+    death_signal: int = signal.SIGTERM  # what the child gets when its parent dies (PARENT_GONE: once the world stops)
 
     @property
     def done(self) -> bool:
@@ -94,21 +100,23 @@ class Supervisor:
     stopping: bool = False
 
     def spawn(self, name: str, argv: list[str], resume_argv: list[str] | None = None,
-              env: dict[str, str] | None = None, pass_fds: tuple[int, ...] = ()) -> Child:
+              env: dict[str, str] | None = None, pass_fds: tuple[int, ...] = (),
+              death_signal: int = signal.SIGTERM) -> Child:
         self.logs.mkdir(parents=True, exist_ok=True)
         log = self.logs / f"{name}.log"
-        child = Child(name, argv, resume_argv or argv, log, self._popen(argv, log, "wb", env, pass_fds), env=env,
-                      pass_fds=pass_fds)
+        child = Child(name, argv, resume_argv or argv, log, self._popen(argv, log, "wb", env, pass_fds, death_signal),
+                      env=env, pass_fds=pass_fds, death_signal=death_signal)
         self.children.append(child)
         self._changed()
         return child
 
     @staticmethod
     def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None,
-               pass_fds: tuple[int, ...] = ()) -> subprocess.Popen:
+               pass_fds: tuple[int, ...] = (), death_signal: int = signal.SIGTERM) -> subprocess.Popen:
+        die_with_parent = functools.partial(_die_with_parent, death_signal)
         with open(log, mode) as fh:
             return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, preexec_fn=_die_with_parent, env=env, pass_fds=pass_fds)
+                                    start_new_session=True, preexec_fn=die_with_parent, env=env, pass_fds=pass_fds)
 
     def _changed(self) -> None:
         if self.on_change is not None:
@@ -139,7 +147,7 @@ class Supervisor:
                         fh.write(f"\n--- supervisor: restart {len(c.restarts) + 1} after status {code}\n".encode())
                 except OSError:
                     pass
-                c.proc = self._popen(c.resume_argv, c.log, "ab", c.env, c.pass_fds)
+                c.proc = self._popen(c.resume_argv, c.log, "ab", c.env, c.pass_fds, c.death_signal)
                 c.restarts.append(now)
                 c.due = None
                 self.events.append({"t": time.time(), "child": c.name, "event": "restarted", "pid": c.proc.pid})

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from procs import read_json, running, swarm_cmd, ticks_done, wait_for
+from procs import pid_alive, read_json, running, swarm_cmd, ticks_done, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -26,6 +26,13 @@ KILL_AFTER = 1200  # ticks: past the world's first checkpoints (one a second at 
 # written, which is also when the world checkpoints (both every 100 ticks): once in CI the world was killed
 # just after writing that checkpoint, so it had nothing to replay and the robots nothing to return to
 BETWEEN_CHECKPOINTS = 0.3
+# s until a killed launcher's children have all exited: the world's tick in hand, its results (~1 s idle), then
+# the robots, which wait for the world's end (at most swarm.processes.ORPHAN_GRACE, 10 s)
+ORPHANS_GONE = 60
+# s the world stays paused after its launcher's kill: a robot told to stop at once is gone by then (~0.3 s idle),
+# and one that waits for its world's end waits up to 10 s
+HELD = 3.0
+STOPPED = 30  # s for a router to close its session and exit once it stops (~0.1 s idle)
 
 
 @pytest.fixture(scope="module")
@@ -81,6 +88,60 @@ def test_a_swarm_that_lost_its_power_resumes_to_the_uninterrupted_trace(tmp_path
                            timeout=RUN)
     assert again.returncode == 0, again.stderr
     assert_uninterrupted(out, sim)
+
+
+def test_a_launcher_killed_mid_run_leaves_a_run_that_resumes_to_the_uninterrupted_trace(tmp_path: Path,
+                                                                                       sim: Path) -> None:
+    """SIGKILL of `swarm run` alone: the kernel signals its children (their parent-death signal). The world
+    stops and ends the tick in hand; the robots stop only once it has, so every act of that tick comes in and
+    the resumed run is the uninterrupted one. When all of them had SIGTERM, some robots left mid-tick: 7 of 17
+    such kills in a stress test forked the run, with status 0 and no word. Here the world is paused across
+    the kill, so that robots that did not wait for it would be gone before it goes on."""
+    out = tmp_path / "run"
+    with running("run", *ARGS, "--out", str(out), log=tmp_path / "first.log") as proc:
+        pids = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")["pids"]
+        wait_for_mid_run(out)
+        os.kill(pids["world"], signal.SIGSTOP)  # its parent-death signal waits for the SIGCONT
+        proc.kill()
+        proc.wait(RUN)
+        time.sleep(HELD)
+        gone = [rid for rid, pid in pids.items() if rid != "world" and not pid_alive(pid)]
+        os.kill(pids["world"], signal.SIGCONT)
+        assert not gone, f"robots {gone} left before their world had stopped"
+        wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), ORPHANS_GONE, "the children's exit")
+    world = json.loads((out / "summary.json").read_text())["world_counters"]  # the world's own: no merge came
+    assert world["acts"] == world["frames_sent"] and world["acts_missing"] == 0, world
+    again = subprocess.run(swarm_cmd("run", *ARGS, "--out", str(out), "--resume"), capture_output=True, text=True,
+                           timeout=RUN)
+    assert again.returncode == 0, again.stderr
+    s_run, s_sim = (json.loads((folder / "summary.json").read_text()) for folder in (out, sim))
+    assert s_run["steps_run"] == 3000 and s_run["world_resumes"] == 1
+    assert s_run["trace_sha256"] == s_sim["trace_sha256"]
+    for name in ("lineage.csv", "metrics.csv"):
+        assert (out / name).read_text() == (sim / name).read_text(), name
+
+
+def test_a_router_whose_launcher_died_serves_on_for_its_grace_then_stops(tmp_path: Path) -> None:
+    """The world and its robots still need the router to end the tick in hand (PARENT_GONE, its parent-death
+    signal under `swarm run`): it stops after swarm.processes.ORPHAN_GRACE, not at once."""
+    from procs import free_port
+
+    from swarm.processes import ORPHAN_GRACE
+    from swarm.supervisor import PARENT_GONE
+
+    argv = swarm_cmd("router", "-l", f"tcp/127.0.0.1:{free_port()}")
+    with open(tmp_path / "router.log", "wb") as log:
+        router = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        wait_for(lambda: b'"router"' in (tmp_path / "router.log").read_bytes(), STARTED, "the router's id")
+        sent = time.monotonic()
+        router.send_signal(PARENT_GONE)
+        assert router.wait(ORPHAN_GRACE + STOPPED) == 0
+        assert time.monotonic() - sent >= ORPHAN_GRACE - 0.5  # s: the signal's way and the loop's 0.1 s look
+    finally:
+        if router.poll() is None:
+            os.killpg(router.pid, signal.SIGKILL)
+            router.wait(5)
 
 
 @pytest.mark.parametrize("sig,status,says", [
