@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import csv
 import json
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -30,20 +31,53 @@ from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
 
 
-def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
-    """A robot folder's status rows by tick, each with its genome, and its robot.json."""
+class RobotRecord(NamedTuple):
+    rows: dict[int, dict[str, Any]]  # status rows by tick, each with its genome
+    info: dict[str, Any]  # its robot.json ({} when it wrote none)
+    skipped: int  # status lines that are no row (cut short by a crash, or damaged) or lost their genome's row
+
+
+ROW_NUMBERS = ("energy", "generation", "tool", "deaths", "embryo_updates")
+
+
+def _status_row(line: str, genes: int | None) -> dict[str, Any] | None:
+    """The status row a line holds, or None when it holds none: cut short by a crash, or damaged."""
+    try:
+        row = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    if not isinstance(row, dict) or not _is_number(row.get("tick"), whole=True):
+        return None
+    if not all(_is_number(row.get(key)) for key in ROW_NUMBERS) or not (row.get("utility") is None
+                                                                       or _is_number(row["utility"])):
+        return None
+    genome = row.get("genome", [])
+    if not isinstance(genome, list) or "genome" in row and genes is not None and len(genome) != genes:
+        return None
+    return row
+
+
+def _is_number(value: Any, whole: bool = False) -> bool:
+    return isinstance(value, int if whole else int | float) and not isinstance(value, bool)
+
+
+def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
+    """A robot folder's status rows by tick, each with its genome (of `genes` numbers, when given), and
+    its robot.json."""
     rows: dict[int, dict[str, Any]] = {}
+    skipped = 0
     path = folder / "status.jsonl"
     genome, generation = None, None  # of the last row that held one: a row holds it only when it changed
     if path.exists():
         for line in path.read_text().splitlines():
-            try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by a crash
+            row = _status_row(line, genes)
+            if row is None:
+                skipped += 1
+                continue
             if "genome" in row:
                 genome, generation = row["genome"], row.get("generation")
             elif genome is None or row.get("generation") != generation:
+                skipped += 1
                 continue  # the row that held its genome is lost: this one says nothing either
             else:
                 row["genome"] = genome
@@ -56,7 +90,10 @@ def read_robot(folder: Path) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]
             raise ValueError(f"{folder / 'robot.json'} is damaged ({exc})") from None
         if not isinstance(info, dict):
             raise ValueError(f"{folder / 'robot.json'} is damaged (not a JSON object)")
-    return rows, info
+        if info.get("robot") != folder.name or not isinstance(info.get("counters"), dict):
+            raise ValueError(f"{folder / 'robot.json'} is not robot {folder.name}'s (it names no such robot, or "
+                             "has no counters)")
+    return RobotRecord(rows, info, skipped)
 
 
 def _run_of(folder: Path, info: dict[str, Any]) -> str | None:
@@ -84,7 +121,12 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
     genes = genomes.layout.size
     two_task = spec.scenario.two_task
-    robots = {rid: read_robot(out / "robots" / rid) for rid in ids}
+    records = {rid: read_robot(out / "robots" / rid, genes) for rid in ids}
+    robots = {rid: (record.rows, record.info) for rid, record in records.items()}
+    skipped = {rid: record.skipped for rid, record in records.items() if record.skipped}
+    for rid, lines in skipped.items():
+        print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
+              "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
     other_run = sorted(rid for rid, (_, info) in robots.items()
                        if _run_of(out / "robots" / rid, info) not in (None, spec.run_id))
     for rid in other_run:
@@ -151,6 +193,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         # returns to a state kept at a world checkpoint, as a restarted world replayed (docs/fault-tolerance.md)
         robot_rollbacks=sum(info.get("rollbacks", 0) for _, info in robots.values()),
         robots_of_another_run=other_run,
+        robot_status_lines_left_out=skipped,
     )
     write_json_atomic(out / "summary.json", summary)
     return summary

@@ -215,6 +215,9 @@ def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_pa
     (tmp_path / "robots" / "r01" / "robot.json").write_text("{cut short")
     r = swarm("merge", str(tmp_path))
     assert r.returncode == 2 and "r01/robot.json is damaged" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "robots" / "r01" / "robot.json").write_text('{"x": 1}')  # was merged as r01's, counters 0
+    r = swarm("merge", str(tmp_path))
+    assert r.returncode == 2 and "r01/robot.json is not robot r01's" in r.stderr and "Traceback" not in r.stderr
     (tmp_path / "robots" / "r01" / "robot.json").unlink()
     (tmp_path / "metrics.csv").unlink()
     r = swarm("merge", str(tmp_path))

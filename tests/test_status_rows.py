@@ -29,7 +29,7 @@ def test_the_genome_is_written_where_it_changed_and_read_back_on_every_row(clean
         node._append_status(node.status())
     written = rows_of(tmp_path)
     assert ["genome" in r for r in written] == [True, False, False, True, False]
-    rows, _ = read_robot(tmp_path)
+    rows = read_robot(tmp_path).rows
     assert sorted(rows) == [1, 2, 3, 4, 5]
     for tick in (1, 2, 3):
         np.testing.assert_array_equal(rows[tick]["genome"], first)
@@ -47,7 +47,7 @@ def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_
     old = {"tick": 7, "utility": None, "energy": 1.0, "generation": 0, "tool": 0, "deaths": 0, "embryo_updates": 0,
            "genome": [0.25] * 3, "final": False, "resumed": False}
     (tmp_path / "status.jsonl").write_text(json.dumps(old) + "\n")
-    rows, _ = read_robot(tmp_path)
+    rows = read_robot(tmp_path).rows
     assert rows[7]["genome"] == [0.25] * 3
 
 
@@ -64,7 +64,7 @@ def test_rows_whose_genome_row_is_lost_say_nothing(clean: Scenario, tmp_path: Pa
         node._append_status(node.status())
     lines = (tmp_path / "status.jsonl").read_text().splitlines()
     (tmp_path / "status.jsonl").write_text(lines[0] + "\n" + lines[2] + "\n")  # the birth's row is gone
-    rows, _ = read_robot(tmp_path)
+    rows = read_robot(tmp_path).rows
     assert sorted(rows) == [0]
 
 
@@ -79,7 +79,7 @@ def test_a_birth_that_left_the_genome_as_it_was_writes_it_again(clean: Scenario,
         node.last_tick = tick
         node._append_status(node.status())
     assert ["genome" in r for r in rows_of(tmp_path)] == [True, True, False]
-    rows, _ = read_robot(tmp_path)
+    rows = read_robot(tmp_path).rows
     assert sorted(rows) == [0, 6, 7]
 
 
@@ -94,5 +94,33 @@ def test_a_row_cut_short_by_a_crash_does_not_swallow_the_next_lifes_first_row(cl
     again._append_status(again.status(), resumed=True)
     again.last_tick = 10
     again._append_status(again.status())
-    rows, _ = read_robot(tmp_path)
+    rows = read_robot(tmp_path).rows
     assert sorted(rows) == [0, 10, 11]
+
+
+def test_lines_that_hold_no_status_row_are_left_out_and_counted(clean: Scenario, tmp_path: Path) -> None:
+    """A merge used a damaged status.jsonl without a word (species 3 for 4): each line that is no row is
+    left out and counted, and so is a row whose genome's row was lost; `swarm merge` says so in a note."""
+    node, _ = lone_robot(clean, world_timeout=60)
+    node.cfg.state_dir = tmp_path
+    for tick in range(3):
+        node.last_tick = tick
+        node._append_status(node.status())
+    good = rows_of(tmp_path)
+    genes = len(good[0]["genome"])
+    damaged = [
+        json.dumps(good[0])[:50],  # cut short
+        json.dumps({**good[0], "tick": "one"}),
+        json.dumps({k: v for k, v in good[0].items() if k != "energy"}),
+        json.dumps({**good[0], "genome": good[0]["genome"][:-1]}),  # a genome of another length
+        json.dumps({**good[0], "utility": "high"}),
+        "[1, 2]",
+        json.dumps(good[1]),  # whole, but its genome's row (the first) is gone
+        json.dumps(good[2]),
+        json.dumps({**good[0], "tick": 9}),  # whole, with its genome: kept, and the rows after it again
+        json.dumps({**good[1], "tick": 10}),
+    ]
+    (tmp_path / "status.jsonl").write_text("\n".join(damaged) + "\n")
+    record = read_robot(tmp_path, genes)
+    assert sorted(record.rows) == [9, 10] and record.skipped == 8
+    assert record.rows[10]["genome"] == good[0]["genome"]
