@@ -15,7 +15,7 @@ from swarm.argtypes import non_negative_float
 from swarm.cli_parser import build_parser, command_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
-from swarm.runargs import UsageError, prepare_out, resolve_run
+from swarm.runargs import UsageError, default_sweep_out, prepare_out, resolve_run
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_transport import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
@@ -278,8 +278,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     scenario, params, steps, _ = resolve_run(args, find_out=False)
-    out = prepare_out(args.out or Path("runs") / f"sweep-{scenario.name}-{params.policy}-affinity-"
-                      f"{'on' if params.affinity else 'off'}")
+    out = prepare_out(args.out or default_sweep_out(scenario, params, steps))
     jobs = args.jobs or max(1, min(len(seeds), os.cpu_count() or 1))
 
     def done(summary: dict[str, Any]) -> None:
@@ -287,7 +286,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             print(summary_line(summary, out / f"seed-{summary['seed']}"), flush=True)
 
     try:
-        with hold_folder(out, ".sweep.lock", "swarm sweep"):
+        # and the folder's world lock, which a sim, world or run into it takes: each would write over the other
+        with hold_folder(out, ".sweep.lock", "swarm sweep"), hold_folder(out, WORLD_LOCK, "swarm sweep"):
             agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
     except SweepError as exc:
         raise UsageError(str(exc)) from None

@@ -126,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(status 1 if it is not seen within --seconds)")
     add_zenoh_arguments(p, dials_every_peer=True)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
-    add_run_arguments(p, out_default="runs/sweep-<scenario>-<policy>-affinity-<on|off>", with_seed=False)
+    add_run_arguments(p, out_default="runs/sweep-<scenario>-<policy>-affinity-<on|off>[-r<robots>][-n<steps>]"
+                      "[-x<hash>]", with_seed=False)
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
     p.add_argument("--jobs", type=positive_int, help="parallel runs (default: one per core)")
     p = sub.add_parser("merge", help="merge robots' folders (robots/<id>/, copied from their hosts) into a run")

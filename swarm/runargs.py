@@ -72,7 +72,7 @@ def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps:
     differs (a --param, --affinity, a scenario file), so a run never clears another run's results.
     A resume finds a run started before folders were so named (the launcher then checks its run id)."""
     out = _described(scenario, params, seed_value, steps, suffix)
-    legacy = Path("runs") / f"{scenario.name}-{params.policy}-s{seed_value}{suffix}"
+    legacy = Path("runs") / f"{name_part(scenario.name)}-{params.policy}-s{seed_value}{suffix}"
     run_id = RunSpec(scenario, params, seed_value, steps).run_id
     if resume and not out.exists() and legacy != out and _holds_run(legacy, run_id):
         print(f"note: --resume: carrying on in {legacy}, named before default folders named the robots, steps "
@@ -93,20 +93,44 @@ def _holds_run(folder: Path, run_id: str) -> bool:
     return False
 
 
+def default_sweep_out(scenario: Scenario, params: BrainParams, steps: int) -> Path:
+    """`runs/sweep-<scenario>-<policy>-affinity-<on|off>[-r<robots>][-n<steps>][-x<hash>]`: a sweep of another
+    configuration gets another folder, as a run does."""
+    named = ["sweep", name_part(scenario.name), params.policy, f"affinity-{'on' if params.affinity else 'off'}",
+             *differences(scenario, params, steps, named_affinity=True)]
+    return Path("runs") / "-".join(named)
+
+
 def _described(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str) -> Path:
-    parts = [scenario.name, params.policy]
+    parts = [name_part(scenario.name), params.policy, *differences(scenario, params, steps)]
+    return Path("runs") / f"{'-'.join(parts)}-s{seed_value}{suffix}"
+
+
+def differences(scenario: Scenario, params: BrainParams, steps: int, named_affinity: bool = False) -> list[str]:
+    """What a folder's name adds to the scenario's and policy's: `r<robots>` and `n<steps>` when they are not
+    the scenario's own, `x<hash>` when anything else in the scenario or brain differs from it (`named_affinity`:
+    the name says the affinity already, as a sweep's does)."""
     try:
         base: Scenario | None = load_scenario(scenario.name)
     except ScenarioError:  # a scenario file's name: nothing to compare with
         base = None
+    parts = []
     if base is None or scenario.robots != base.robots:
         parts.append(f"r{scenario.robots}")
     if base is None or steps != base.steps:
         parts.append(f"n{steps}")
-    if base is None or not _same_run(scenario, params, steps, base):
+    compared = params.with_overrides(affinity=base_params(base).affinity) if named_affinity and base else params
+    if base is None or not _same_run(scenario, compared, steps, base):
         both = json.dumps({"scenario": scenario.to_dict(), "brain": params.to_dict()}, sort_keys=True)
         parts.append("x" + hashlib.sha256(both.encode()).hexdigest()[:6])
-    return Path("runs") / f"{'-'.join(parts)}-s{seed_value}{suffix}"
+    return parts
+
+
+def name_part(name: str) -> str:
+    """A scenario's name as one part of a folder name: a scenario file's `name` may hold anything, and a
+    `../` in it wrote a run outside runs/."""
+    cleaned = "".join(c if c.isalnum() or c in "_.-" else "_" for c in name).strip("._")
+    return cleaned or "scenario"
 
 
 def _same_run(scenario: Scenario, params: BrainParams, steps: int, base: Scenario) -> bool:

@@ -267,7 +267,10 @@ RUN_5 = ["run", "--robots", "5", "--steps", "10", "--out", "{out}"]
     # a run whose robot r00 is alive: another run into the folder would clear that robot's saves
     ("robots/r00/.robot.lock", "robot process", [RUN_5, ["run", "--only", "robots", "-e", "tcp/127.0.0.1:1",
                                                           "--robots", "5", "--steps", "10", "--out", "{out}"]]),
-    (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{out}"], RUN_5]),
+    (".world.lock", "swarm sim or world", [["sim", "--robots", "5", "--steps", "10", "--out", "{out}"], RUN_5,
+                                            # a sweep wrote its seeds beside a sim's results
+                                            ["sweep", "--seeds", "1", "--robots", "5", "--steps", "10", "--out",
+                                             "{out}"]]),
     (".run-all.lock", "swarm run", [RUN_5]),
     (".sweep.lock", "swarm sweep", [["sweep", "--seeds", "1-2", "--robots", "5", "--steps", "10", "--out", "{out}"]]),
 ])

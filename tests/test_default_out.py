@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from swarm.cli_parser import build_parser
-from swarm.runargs import default_out, resolve_run
+from swarm.runargs import default_out, default_sweep_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 
 
@@ -125,3 +125,27 @@ def test_a_resume_leaves_the_short_name_alone_when_it_holds_another_run(
     out = default_out(scenario, params, 1, steps, "-distributed", resume=True)
     assert out == Path("runs/clean-evolve-r6-s1-distributed")
     assert "carrying on" not in capsys.readouterr().err
+
+
+def sweep_folder(*flags: str) -> Path:
+    scenario, params, steps, _ = resolve_run(build_parser().parse_args(["sweep", *flags]), find_out=False)
+    return default_sweep_out(scenario, params, steps)
+
+
+def test_a_sweep_of_another_configuration_gets_another_folder() -> None:
+    """Sweeps of 2 and 3 robots shared one folder, and the second was refused: give --out."""
+    assert sweep_folder() == Path("runs/sweep-clean-evolve-affinity-off")
+    assert sweep_folder("--affinity", "on") == Path("runs/sweep-clean-evolve-affinity-on")  # named: no hash
+    assert sweep_folder("--robots", "3", "--steps", "50") == Path("runs/sweep-clean-evolve-affinity-off-r3-n50")
+    assert sweep_folder("--param", "max_age=800").name.startswith("sweep-clean-evolve-affinity-off-x")
+    assert len({sweep_folder(*f) for f in [(), ("--robots", "3"), ("--param", "max_age=800"), ("--policy", "random"),
+                                           ("--scenario", "two-zones-separate")]}) == 5
+
+
+def test_a_scenario_files_name_stays_one_part_of_the_folder_name(tmp_path: Path) -> None:
+    """A `name` of "../../../tmp/x" wrote the run outside runs/, and "" gave a folder named -evolve-…."""
+    for name, part in (("../../../tmp/x", "tmp_x"), ("", "scenario"), ("a b", "a_b")):
+        path = tmp_path / "s.toml"
+        path.write_text(f'name = "{name}"\nrobots = 2\n')
+        out = folder("--scenario", str(path))
+        assert out.parent == Path("runs") and out.name.startswith(f"{part}-evolve-"), out
