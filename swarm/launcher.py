@@ -18,7 +18,7 @@ import sys
 import time
 from collections.abc import Callable
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -222,7 +222,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     # each part its own: in a folder shared by hosts, a robots part of another seed must not change the world's
     run_config = out / ("run_config.json" if part.runs_world else f"run_config-{part.name}.json")
     if resume:
-        _check_resumable(run_config, spec)
+        every = _check_resumable(run_config, spec)
+        if every != spec.log_every:  # no part of the run id; but the world's rows so far fall on the run's own
+            print(f"note: --resume: carrying on with --log-every {every}, the run's own (its {run_config.name}), "
+                  f"not {spec.log_every}", file=sys.stderr)
+            spec = replace(spec, log_every=every)
         if part.runs_world:
             try:
                 check_checkpoint(out, spec.run_id)
@@ -338,12 +342,14 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     return summary
 
 
-def _check_resumable(run_config: Path, spec: RunSpec) -> None:
+def _check_resumable(run_config: Path, spec: RunSpec) -> int:
     """--resume carries on the run a folder holds, and only that one: the same seed, steps, scenario and
-    brain (its run id), or each process would find state of another run and quietly start afresh."""
+    brain (its run id), or each process would find state of another run and quietly start afresh. Returns
+    the run's --log-every."""
     try:
         config = json.loads(run_config.read_text())
         held, version = config.get("run_id"), config.get("trace_version", 1)  # 1: written before there was one
+        every = config.get("log_every", spec.log_every)
     except FileNotFoundError:
         raise LaunchError(f"--resume: {run_config.parent} holds no run to resume (no {run_config.name}); "
                           "run without --resume to start one") from None
@@ -356,6 +362,7 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> None:
     if held != spec.run_id:
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
                           f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
+    return every if isinstance(every, int) and not isinstance(every, bool) and every > 0 else spec.log_every
 
 
 def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:

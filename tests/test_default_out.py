@@ -149,3 +149,16 @@ def test_a_scenario_files_name_stays_one_part_of_the_folder_name(tmp_path: Path)
         path.write_text(f'name = "{name}"\nrobots = 2\n')
         out = folder("--scenario", str(path))
         assert out.parent == Path("runs") and out.name.startswith(f"{part}-evolve-"), out
+
+
+def test_a_resume_carries_on_with_the_runs_own_log_every(tmp_path: Path) -> None:
+    """--log-every is no part of the run id: a resume given another one wrote it into config.json while the
+    world's rows went on at the run's own. The run's own is what a resume carries on with."""
+    from swarm.launcher import _check_resumable
+
+    spec = RunSpec(*resolve_run(build_parser().parse_args(["run"]), find_out=False)[:2], 1, 8000, log_every=300)
+    config = tmp_path / "run_config.json"
+    config.write_text(json.dumps(RunSpec(spec.scenario, spec.params, 1, 8000).to_config("distributed")))
+    assert _check_resumable(config, spec) == 100
+    config.write_text(json.dumps({**json.loads(config.read_text()), "log_every": "often"}))  # a hand's
+    assert _check_resumable(config, spec) == 300
