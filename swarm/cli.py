@@ -154,6 +154,8 @@ def cmd_chaos(args: argparse.Namespace) -> int:
         kill_world_at = tuple(non_negative_float(x) for x in args.kill_world_at.split(",") if x)
     except argparse.ArgumentTypeError:
         raise UsageError(f"--kill-world-at {args.kill_world_at!r} is not a list of seconds") from None
+    if len(set(kill_world_at)) != len(kill_world_at):  # one world, killed once at a time
+        raise UsageError(f"--kill-world-at {args.kill_world_at!r} gives a time twice")
     schedule = make_schedule(args.seed, args.duration, ids, kill_every=args.kill_every, pause_every=args.pause_every,
                              pause_seconds=args.pause_seconds, kill_world_at=kill_world_at)
     out = prepare_out(args.out or Path("runs") / f"chaos-s{args.seed}")
@@ -236,6 +238,8 @@ def cmd_watch(args: argparse.Namespace) -> int:
     )
 
     folder = args.run
+    if folder is not None and not folder.is_dir():  # else it waits for a processes.json that cannot come
+        raise UsageError(f"--run {folder}: {'not a folder' if folder.exists() else 'no such folder'}")
     if folder is None and not args.connect and not args.config:
         folder = latest_run()
     args.folder = args.run  # the run watched, if watch knows it: its end ends the watch

@@ -138,6 +138,9 @@ def robot_main(args: argparse.Namespace) -> int:
     if index >= spec.robots:
         raise UsageError(f"robot {args.id} is outside a swarm of {spec.robots} robots")
     rid = wire.robot_id(index, spec.robots)
+    if rid != args.id:  # the world and its peers know it by this id only
+        first, last = wire.robot_id(0, spec.robots), wire.robot_id(spec.robots - 1, spec.robots)
+        raise UsageError(f"--id {args.id}: a robot of a swarm of {spec.robots} is {rid} (ids {first}..{last})")
     if args.state_dir is not None:
         prepare_out(args.state_dir, "--state-dir")
     brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
@@ -165,6 +168,8 @@ def robot_main(args: argparse.Namespace) -> int:
 def router_main(args: argparse.Namespace) -> int:
     """A Zenoh router from the same library, until SIGTERM/SIGINT; prints its id and, with
     --status-every, the peers and routers it is linked to."""
+    if args.mode not in (None, "router"):  # it would run as a peer or client, and print that it is a router
+        raise UsageError(f"swarm router runs as a router: drop --mode {args.mode}")
     tune_runtime()
     from swarm.zenoh_transport import (
         check_connect,

@@ -125,6 +125,8 @@ def parse_robot_ids(text: str, robots: int) -> list[str]:
         if not 0 <= a <= b < robots:
             last = robot_id(robots - 1, robots)
             raise ValueError(f"{item!r} is outside a swarm of {robots} robots ({robot_id(0, robots)}..{last})")
+        if twice := sorted(set(ids) & set(range(a, b + 1))):
+            raise ValueError(f"{robot_id(twice[0], robots)} is given twice")
         ids.extend(range(a, b + 1))
     if not ids:
         raise ValueError("no robot ids given")

@@ -103,7 +103,7 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["run", "--mode", "client"], "give the router to connect to"),
     (["run", "--ids", "r00"], "use it with --only robots"),  # else the world waits its start timeout for r01..
     (["run", "--only", "robots"], "give the world part's endpoint with -e"),  # else they dial a random port
-    (["router", "--mode", "client"], "cannot open a Zenoh session: No peer specified"),
+    (["router", "--mode", "client"], "swarm router runs as a router: drop --mode client"),
     (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
     (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
@@ -113,6 +113,11 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["sim", "--param", "energy_cost=-1"], "energy_cost must not be negative"),
     (["sim", "--param", "energy_max=null"], "null is no value"),  # was the default, quietly
     (["sim", "--rob", "3"], "swarm sim: error: unrecognized arguments: --rob 3"),  # the command's, not swarm's
+    (["robot", "--id", "r0", "--robots", "5"], "--id r0: a robot of a swarm of 5 is r00"),  # ran as r00
+    (["run", "--only", "robots", "--ids", "r00,r00-r01", "-e", "tcp/127.0.0.1:7447"], "r00 is given twice"),
+    (["chaos", "--kill-world-at", "3,3"], "gives a time twice"),
+    (["watch", "--run", "A_FILE"], "not a folder"),  # it waited 20 s for a processes.json
+    (["router", "--mode", "peer"], "swarm router runs as a router: drop --mode peer"),  # said it was a router
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], message: str, tmp_path: Path) -> None:
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')

@@ -404,6 +404,14 @@ def test_a_reversed_robot_range_says_it_is_reversed() -> None:
         wire.parse_robot_ids("r05-r01", 10)
 
 
+def test_a_robot_given_twice_is_refused() -> None:
+    """`--ids r00,r00` ran r00 once and was labelled "robots r00,r00"; as `--seeds 1,1`, it is a mistake."""
+    for text, twice in (("r00,r00", "r00"), ("r01-r04,r03", "r03"), ("2,r00-r02", "r02")):
+        with pytest.raises(ValueError, match=f"{twice} is given twice"):
+            wire.parse_robot_ids(text, 10)
+    assert wire.parse_robot_ids("r03,r00-r01", 10) == ["r00", "r01", "r03"]
+
+
 def test_a_frame_without_the_checkpoint_mark_is_not_a_checkpoint_and_a_plain_one_leaves_it_out() -> None:
     """Optional, so a world in another language may leave it out; left out by ours when false, since
     every tick's frames are the runtime's hot path."""
