@@ -2,6 +2,6 @@
 
 import sys
 
-from swarm.cli import main
+from swarm.entry import main
 
 sys.exit(main())

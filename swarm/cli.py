@@ -55,9 +55,10 @@ def cmd_world(args: argparse.Namespace) -> int:
 
 def cmd_robot(args: argparse.Namespace) -> int:
     from swarm.processes import robot_main
+    from swarm.watch import WORLD_DEFAULT
 
     if not args.connect and not args.config:
-        args.connect = ["tcp/127.0.0.1:7447"]
+        args.connect = [WORLD_DEFAULT]
     return robot_main(args)
 
 

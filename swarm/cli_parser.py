@@ -109,8 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
                       quiet_help="no effect: a robot draws no progress bar (accepted: deploy/'s unit passes it)")
     add_process_arguments(p)
     add_robot_arguments(p)
-    add_zenoh_arguments(p)
     from swarm.watch import ONCE_WAIT, WORLD_DEFAULT
+
+    add_zenoh_arguments(p, connect_default=f"{WORLD_DEFAULT}, where swarm world listens by default")
 
     p = sub.add_parser("watch", help="show a running swarm live (from the observer stream)",
                        description="Without --run, -e or -c: the swarm run under ./runs/ that started, or restarted a "

@@ -58,7 +58,8 @@ def tune_runtime() -> None:
 
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | None = None,
-                        mode_default: str = "peer", dials_every_peer: bool = False) -> None:
+                        mode_default: str = "peer", dials_every_peer: bool = False,
+                        connect_default: str | None = None) -> None:
     """`dials_every_peer`: a process that only watches or probes the swarm (swarm watch, the injector) dials
     every peer it learns of, not only those of a smaller Zenoh id: it listens on loopback by default, so
     robots on other hosts could never dial it back."""
@@ -66,7 +67,8 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | 
     g.add_argument("--mode", choices=["peer", "client", "router"], default=None,
                    help=f"zenoh mode (default {mode_default})")
     g.add_argument("-e", "--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable)")
+                   help="endpoint to connect to, e.g. tcp/192.168.1.10:7447 (repeatable"
+                   + (f"; default {connect_default} without -c)" if connect_default else ")"))
     g.add_argument("-l", "--listen", action="append", default=None, metavar="ENDPOINT",
                    help=f"endpoint to listen on (repeatable; default {listen_default or ['tcp/127.0.0.1:0']})")
     g.add_argument("-c", "--config", type=Path, metavar="FILE.json5", help="a zenoh JSON5 config file")
@@ -74,7 +76,7 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, listen_default: list[str] | 
                    help="set one config key to a JSON5 value, e.g. --cfg 'transport/link/tx/lease:2000'")
     g.add_argument("--multicast-scouting", action="store_true", help="turn multicast scouting on (off by default)")
     g.add_argument("--lease-ms", type=positive_int, default=None,
-                   help="link lease in ms (how fast a silent peer is dropped)")
+                   help="link lease in ms (how fast a silent peer is dropped; default Zenoh's, 10000)")
     p.set_defaults(_listen_default=listen_default or ["tcp/127.0.0.1:0"], mode_default=mode_default,
                    _dials_every_peer=dials_every_peer)
 
