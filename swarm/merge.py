@@ -123,14 +123,15 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     two_task = spec.scenario.two_task
     records = {rid: read_robot(out / "robots" / rid, genes) for rid in ids}
     robots = {rid: (record.rows, record.info) for rid, record in records.items()}
-    skipped = {rid: record.skipped for rid, record in records.items() if record.skipped}
-    for rid, lines in skipped.items():
-        print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
-              "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
     other_run = sorted(rid for rid, (_, info) in robots.items()
                        if _run_of(out / "robots" / rid, info) not in (None, spec.run_id))
     for rid in other_run:
         robots[rid] = ({}, {})
+    # of this run's robots (another run's rows, of another genome length maybe, are left out whole)
+    skipped = {rid: record.skipped for rid, record in records.items() if record.skipped and rid not in other_run}
+    for rid, lines in skipped.items():
+        print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
+              "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
     summary = json.loads((out / "summary.json").read_text())
 
     def at(tick: int) -> list[dict[str, Any]]:

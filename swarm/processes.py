@@ -191,7 +191,7 @@ def router_main(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: object) -> None:
         stop["now"] = True
 
-    def on_parent_gone(signum: int, frame: object) -> None:  # the world and its robots still need it a moment
+    def on_parent_gone(signum: int, frame: object) -> None:  # the world and its robots may still need it a moment
         stop["at"] = min(stop["at"], time.monotonic() + ORPHAN_GRACE)
 
     for sig in STOP_SIGNALS:  # before the session opens: Zenoh's threads inherit the handlers
@@ -206,6 +206,8 @@ def router_main(args: argparse.Namespace) -> int:
         last = time.monotonic()
         while not stop["now"] and time.monotonic() < stop["at"]:
             time.sleep(0.1)
+            if stop["at"] != float("inf") and not _a_world_is_alive(session):
+                break  # its launcher is gone and so is the world: the robots have had its end, or lost it
             if args.status_every and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()
                 print(json.dumps({"routers": [str(z) for z in info.routers_zid()],
@@ -213,6 +215,16 @@ def router_main(args: argparse.Namespace) -> int:
     finally:
         close_session(session)
     return 0
+
+
+def _a_world_is_alive(session: Any) -> bool:
+    """Whether a world's liveliness token (of any swarm) is alive, as this session sees it."""
+    from swarm.wire import ANY_WORLD_ALIVE
+
+    try:
+        return any(reply.ok is not None for reply in session.liveliness().get(ANY_WORLD_ALIVE, timeout=0.5))
+    except Exception:  # a session closing: nothing to serve any more
+        return False
 
 
 def add_process_arguments(p: argparse.ArgumentParser) -> None:

@@ -70,14 +70,22 @@ def default_out(scenario: Scenario, params: BrainParams, seed_value: int, steps:
     """`runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed><suffix>`: the robots and steps
     when they are not the scenario's own, and a hash of the scenario and brain when anything else
     differs (a --param, --affinity, a scenario file), so a run never clears another run's results.
-    A resume finds a run started before folders were so named (the launcher then checks its run id)."""
+    A resume finds a run started before folders were so named, or before a scenario's name was made one part
+    of a folder name, when that folder's config names this very run."""
     out = _described(scenario, params, seed_value, steps, suffix)
-    legacy = Path("runs") / f"{name_part(scenario.name)}-{params.policy}-s{seed_value}{suffix}"
+    if not resume or out.exists():
+        return out
     run_id = RunSpec(scenario, params, seed_value, steps).run_id
-    if resume and not out.exists() and legacy != out and _holds_run(legacy, run_id):
-        print(f"note: --resume: carrying on in {legacy}, named before default folders named the robots, steps "
-              "and brain", file=sys.stderr)
-        return legacy
+    raw = scenario.name if "/" not in scenario.name and scenario.name.strip(".") else None  # as written then
+    earlier = [(_described(scenario, params, seed_value, steps, suffix, raw), "before a scenario's name was made "
+                "one part of a folder name")] if raw is not None else []
+    for name in dict.fromkeys(n for n in (raw, name_part(scenario.name)) if n is not None):
+        earlier.append((Path("runs") / f"{name}-{params.policy}-s{seed_value}{suffix}",
+                        "before default folders named the robots, steps and brain"))
+    for folder, when in earlier:
+        if folder != out and _holds_run(folder, run_id):
+            print(f"note: --resume: carrying on in {folder}, named {when}", file=sys.stderr)
+            return folder
     return out
 
 
@@ -101,8 +109,9 @@ def default_sweep_out(scenario: Scenario, params: BrainParams, steps: int) -> Pa
     return Path("runs") / "-".join(named)
 
 
-def _described(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str) -> Path:
-    parts = [name_part(scenario.name), params.policy, *differences(scenario, params, steps)]
+def _described(scenario: Scenario, params: BrainParams, seed_value: int, steps: int, suffix: str,
+               name: str | None = None) -> Path:
+    parts = [name or name_part(scenario.name), params.policy, *differences(scenario, params, steps)]
     return Path("runs") / f"{'-'.join(parts)}-s{seed_value}{suffix}"
 
 

@@ -194,7 +194,8 @@ class Supervisor:
 
 def kill_run_leftovers(folder: Path) -> None:
     """SIGKILL what a `swarm run` in `folder` may have left when it was itself killed: each child is in a
-    session of its own, and gets only a SIGTERM when its parent dies (which a paused one never acts on)."""
+    session of its own, and gets only its parent-death signal when its parent dies (SIGTERM, or PARENT_GONE,
+    on which robots wait for the world's end), which a paused one never acts on."""
     for pid in run_pids(folder).values():
         try:
             os.killpg(pid, signal.SIGKILL)

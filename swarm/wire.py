@@ -20,6 +20,7 @@ import numpy as np
 
 PROTOCOL_VERSION = 1
 PREFIX = "asico"
+ANY_WORLD_ALIVE = f"{PREFIX}/*/alive/world"  # the world's liveliness token of any swarm (Keys.alive_world)
 MAX_SMALL = 64 * 1024  # sense, act, public state, status, control
 MAX_LARGE = 4 * 1024 * 1024  # world observation frames (every body's pose)
 MAX_ARRAY_ITEMS = 1_000_000

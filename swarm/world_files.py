@@ -16,7 +16,7 @@ from swarm.persist import StateError, fsync_folder, load_npz, save_npz_atomic
 log = logging.getLogger("swarm.world")
 CHECKPOINT = "world_checkpoint.npz"
 MEMBERSHIP = "membership.jsonl"  # every join and leave, appended (it outlives a world restart)
-WORLD_LOCK = ".world.lock"  # held by the one process writing a run's results here: a world, or swarm sim
+WORLD_LOCK = ".world.lock"  # held by the one process writing a run's results here: a world, swarm sim or sweep
 WORLD_WRITER = "swarm sim or world"  # how a second writer's refusal names that process
 DONE = "world_done.json"  # written when a run reaches its last tick: a --resume after that has nothing to do
 MISSING_KEPT = 100  # ticks with missing acts a world keeps, with their counts, for the summary and checkpoint

@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -33,6 +34,7 @@ ORPHANS_GONE = 60
 # and one that waits for its world's end waits up to 10 s
 HELD = 3.0
 STOPPED = 30  # s for a router to close its session and exit once it stops (~0.1 s idle)
+TOKEN_SEEN = 1.0  # s for a client's liveliness token to reach its router over loopback (~10 ms idle)
 
 
 @pytest.fixture(scope="module")
@@ -121,27 +123,59 @@ def test_a_launcher_killed_mid_run_leaves_a_run_that_resumes_to_the_uninterrupte
         assert (out / name).read_text() == (sim / name).read_text(), name
 
 
-def test_a_router_whose_launcher_died_serves_on_for_its_grace_then_stops(tmp_path: Path) -> None:
+# a world of swarm `default` as far as a router can tell: its liveliness token, through the router
+WORLD_TOKEN = """
+import sys, zenoh
+conf = '{mode: "client", connect: {endpoints: ["%s"]}, scouting: {multicast: {enabled: false}}}'
+session = zenoh.open(zenoh.Config.from_json5(conf))
+token = session.liveliness().declare_token("asico/default/alive/world")
+print("ready", flush=True)
+sys.stdin.read()
+"""
+
+
+def start_router(tmp_path: Path, endpoint: str) -> subprocess.Popen:
+    with open(tmp_path / "router.log", "wb") as log:
+        router = subprocess.Popen(swarm_cmd("router", "-l", endpoint), stdout=log, stderr=subprocess.STDOUT,
+                                  start_new_session=True)
+    wait_for(lambda: b'"router"' in (tmp_path / "router.log").read_bytes(), STARTED, "the router's id")
+    return router
+
+
+def test_a_router_whose_launcher_died_serves_until_the_world_is_gone(tmp_path: Path) -> None:
     """The world and its robots still need the router to end the tick in hand (PARENT_GONE, its parent-death
-    signal under `swarm run`): it stops after swarm.processes.ORPHAN_GRACE, not at once."""
+    signal under `swarm run`): it serves on while a world's token is alive, and stops once none is, not after
+    the whole grace (the port of a fixed -l was still taken then, and a resume was refused)."""
     from procs import free_port
 
     from swarm.processes import ORPHAN_GRACE
     from swarm.supervisor import PARENT_GONE
 
-    argv = swarm_cmd("router", "-l", f"tcp/127.0.0.1:{free_port()}")
-    with open(tmp_path / "router.log", "wb") as log:
-        router = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = start_router(tmp_path, endpoint)
+    world = subprocess.Popen([sys.executable, "-c", WORLD_TOKEN % endpoint], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True, start_new_session=True)
+    alone: subprocess.Popen | None = None
     try:
-        wait_for(lambda: b'"router"' in (tmp_path / "router.log").read_bytes(), STARTED, "the router's id")
-        sent = time.monotonic()
+        assert world.stdout is not None and world.stdout.readline().strip() == "ready"
+        time.sleep(TOKEN_SEEN)
         router.send_signal(PARENT_GONE)
-        assert router.wait(ORPHAN_GRACE + STOPPED) == 0
-        assert time.monotonic() - sent >= ORPHAN_GRACE - 0.5  # s: the signal's way and the loop's 0.1 s look
+        time.sleep(HELD)
+        assert router.poll() is None, "the router left while a world was there"
+        assert world.stdin is not None
+        world.stdin.close()  # the world exits, and its token goes with its session
+        gone = time.monotonic()
+        assert router.wait(STOPPED) == 0
+        assert time.monotonic() - gone < ORPHAN_GRACE - HELD, "it waited for its grace, not for the world"
+        alone = start_router(tmp_path, endpoint)  # the port is free again; with no world it stops at once
+        sent = time.monotonic()
+        alone.send_signal(PARENT_GONE)
+        assert alone.wait(STOPPED) == 0 and time.monotonic() - sent < ORPHAN_GRACE - HELD
     finally:
-        if router.poll() is None:
-            os.killpg(router.pid, signal.SIGKILL)
-            router.wait(5)
+        for proc in (router, world, alone):
+            if proc is not None and proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(5)
 
 
 @pytest.mark.parametrize("sig,status,says", [

@@ -162,3 +162,20 @@ def test_a_resume_carries_on_with_the_runs_own_log_every(tmp_path: Path) -> None
     assert _check_resumable(config, spec) == 100
     config.write_text(json.dumps({**json.loads(config.read_text()), "log_every": "often"}))  # a hand's
     assert _check_resumable(config, spec) == 300
+
+
+def test_a_resume_finds_a_run_whose_folder_took_the_scenarios_name_as_it_was(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """Folders written before a scenario's name was made one part of a name keep its spaces: a resume of such
+    a run carries on there, not in a fresh folder, which would fork it."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "s.toml").write_text('name = "my arena"\nrobots = 2\n')
+    args = build_parser().parse_args(["run", "--scenario", "s.toml", "--resume"])
+    fresh = resolve_run(args, suffix="-distributed")[3]
+    assert fresh is not None and fresh.name.startswith("my_arena-evolve-")
+    before = Path("runs") / fresh.name.replace("my_arena", "my arena")
+    before.mkdir(parents=True)
+    scenario, params, steps, _ = resolve_run(args, find_out=False)
+    (before / "run_config.json").write_text(json.dumps({"run_id": RunSpec(scenario, params, 1, steps).run_id}))
+    assert resolve_run(args, suffix="-distributed")[3] == before
+    assert f"carrying on in {before}" in capsys.readouterr().err

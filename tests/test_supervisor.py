@@ -1,5 +1,6 @@
 """The supervisor's restart policy over real child processes."""
 
+import signal
 import sys
 import time
 from pathlib import Path
@@ -327,3 +328,23 @@ def test_a_runs_pids_are_those_that_name_this_very_folder_relative_paths_too(tmp
         for p in procs.values():
             p.kill()
             p.wait(10)
+
+
+def test_a_child_keeps_its_parent_death_signal_across_restarts(tmp_path: Path) -> None:
+    """Robots get PARENT_GONE, not SIGTERM, when the launcher dies (they wait for the world's end): a
+    restarted robot must too, or a kill of the launcher after a robot's restart forks the run again."""
+    from swarm.supervisor import PARENT_GONE
+
+    says = ("import ctypes; sig = ctypes.c_int(); ctypes.CDLL('libc.so.6').prctl(2, ctypes.byref(sig)); "  # GET
+            "print('pdeathsig', sig.value, flush=True); raise SystemExit(1)")
+    sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=1, window=60.0))
+    robot = sup.spawn("r00", [sys.executable, "-c", says], death_signal=PARENT_GONE)
+    world = sup.spawn("world", [sys.executable, "-c", says])
+    try:
+        _supervise(sup, POLL_SECONDS)
+    finally:
+        sup.stop_all()
+    assert len(robot.restarts) == 1 and len(world.restarts) == 1
+    for child, sig in ((robot, PARENT_GONE), (world, signal.SIGTERM)):
+        said = [line for line in child.log.read_text().splitlines() if line.startswith("pdeathsig")]
+        assert said == [f"pdeathsig {int(sig)}"] * 2, said
