@@ -72,7 +72,7 @@ class WorldNode(WorldFiles):
         self._waiting_tick = -1  # the tick whose last act wakes the loop
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
-                         "ticks_held": 0}  # docs/protocol.md has a line for each
+                         "ticks_held": 0, "acts_lost_robot_left": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
@@ -126,6 +126,8 @@ class WorldNode(WorldFiles):
             if i in self.present:
                 self.present.discard(i)
                 self.counters["robots_left"] += 1
+                if i in self.pending and self._waiting_tick >= 0:  # the tick in hand goes on without its act
+                    self.counters["acts_lost_robot_left"] += 1
                 self.world.set_active(i, False)
                 self._settle(i)
                 self._log_membership(i, False)

@@ -416,3 +416,29 @@ def test_another_runs_end_mark_is_removed_when_a_world_resumes_a_new_run(clean: 
     assert not node._done_already() and not (tmp_path / DONE).exists()
     (tmp_path / DONE).write_text(json.dumps({"run": "run-b", "final_tick": 100}))
     assert node._done_already() and (tmp_path / DONE).exists()  # its own end stays
+
+
+def test_a_robot_that_leaves_while_the_world_waits_for_its_act_is_counted(clean: Scenario) -> None:
+    """A robot whose token vanished in the tick in hand (a world frozen past its lease, a robot killed) is
+    parked and the tick goes on without its act; that was counted nowhere, so a run that had forked this way
+    said nothing of it. A robot that leaves between ticks, or after the deadline gave up on it, is not."""
+    scenario = clean.with_overrides(robots=3)
+    spec = RunSpec(scenario, BrainParams(), 1, 100)
+    world = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1),
+                      WorldConfig(steps=100, deadline=DEADLINE, start_timeout=START, config=spec.to_config("memory")),
+                      Genomes(GenomeLayout()))
+    world._loop, world._all_in = asyncio.new_event_loop(), asyncio.Event()  # as run() sets them
+    keys, (r0, r1, r2) = wire.Keys("default"), (wire.robot_id(i, 3) for i in range(3))
+    try:
+        for rid in (r0, r1, r2):
+            world._on_alive(keys.alive_robot(rid), True)
+        world._await_acts(0, [0, 1, 2])
+        world._on_alive(keys.alive_robot(r0), False)  # in the tick in hand
+        assert world.counters["acts_lost_robot_left"] == 1
+        world._waiting_tick = -1  # the deadline gave up on r1 and r2 (counted in acts_missing there)
+        world._on_alive(keys.alive_robot(r1), False)
+        world._await_acts(1, [])
+        world._on_alive(keys.alive_robot(r2), False)  # between ticks: nothing of it was awaited
+        assert world.counters["acts_lost_robot_left"] == 1 and world.counters["robots_left"] == 3
+    finally:
+        world._loop.close()
