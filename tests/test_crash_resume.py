@@ -33,6 +33,9 @@ ORPHANS_GONE = 60
 # s the world stays paused after its launcher's kill: a robot told to stop at once is gone by then (~0.3 s idle),
 # and one that waits for its world's end waits up to 10 s
 HELD = 3.0
+# a lockstep deadline past the pause: the world is paused as it waits for a tick's acts, and with the 2 s default
+# its wait ran out in the pause, and the acts already in were counted missing (once in CI)
+PAUSED_PACE = ["--deadline", "30"]
 STOPPED = 30  # s for a router to close its session and exit once it stops (~0.1 s idle)
 TOKEN_SEEN = 1.0  # s for a client's liveliness token to reach its router over loopback (~10 ms idle)
 
@@ -100,7 +103,7 @@ def test_a_launcher_killed_mid_run_leaves_a_run_that_resumes_to_the_uninterrupte
     such kills in a stress test forked the run, with status 0 and no word. Here the world is paused across
     the kill, so that robots that did not wait for it would be gone before it goes on."""
     out = tmp_path / "run"
-    with running("run", *ARGS, "--out", str(out), log=tmp_path / "first.log") as proc:
+    with running("run", *ARGS, *PAUSED_PACE, "--out", str(out), log=tmp_path / "first.log") as proc:
         pids = wait_for(lambda: read_json(out / "processes.json"), STARTED, "processes.json")["pids"]
         wait_for_mid_run(out)
         os.kill(pids["world"], signal.SIGSTOP)  # its parent-death signal waits for the SIGCONT
@@ -113,8 +116,8 @@ def test_a_launcher_killed_mid_run_leaves_a_run_that_resumes_to_the_uninterrupte
         wait_for(lambda: not any(pid_alive(pid) for pid in pids.values()), ORPHANS_GONE, "the children's exit")
     world = json.loads((out / "summary.json").read_text())["world_counters"]  # the world's own: no merge came
     assert world["acts"] == world["frames_sent"] and world["acts_missing"] == 0, world
-    again = subprocess.run(swarm_cmd("run", *ARGS, "--out", str(out), "--resume"), capture_output=True, text=True,
-                           timeout=RUN)
+    again = subprocess.run(swarm_cmd("run", *ARGS, *PAUSED_PACE, "--out", str(out), "--resume"), capture_output=True,
+                           text=True, timeout=RUN)
     assert again.returncode == 0, again.stderr
     s_run, s_sim = (json.loads((folder / "summary.json").read_text()) for folder in (out, sim))
     assert s_run["steps_run"] == 3000 and s_run["world_resumes"] == 1
