@@ -37,7 +37,7 @@ from swarm.run_end import (
     ticks_done,
     wait_for_robot_reports,
 )
-from swarm.runconfig import TRACE_VERSION, RunSpec
+from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of
 from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
@@ -349,7 +349,6 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> int:
     try:
         config = json.loads(run_config.read_text())
         held, version = config.get("run_id"), config.get("trace_version", 1)  # 1: written before there was one
-        every = config.get("log_every", spec.log_every)
     except FileNotFoundError:
         raise LaunchError(f"--resume: {run_config.parent} holds no run to resume (no {run_config.name}); "
                           "run without --resume to start one") from None
@@ -362,7 +361,7 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> int:
     if held != spec.run_id:
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
                           f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
-    return every if isinstance(every, int) and not isinstance(every, bool) and every > 0 else spec.log_every
+    return log_every_of(config) or spec.log_every
 
 
 def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:

@@ -14,6 +14,8 @@ import json
 import threading
 import time
 
+from swarm.runconfig import log_every_of
+
 
 class RunGate:
     """Open, or closed for the latest of a numbered series of checks: only that check's end opens it,
@@ -71,7 +73,6 @@ def worlds_log_every(config: str) -> int | None:
     parts may be given different `--log-every`s, which the run id leaves out: a robot takes the world's,
     so that its status rows fall on the world's metrics rows."""
     try:
-        every = json.loads(config).get("log_every")
-    except (ValueError, AttributeError):
+        return log_every_of(json.loads(config))
+    except ValueError:
         return None
-    return every if isinstance(every, int) and not isinstance(every, bool) and every > 0 else None

@@ -72,6 +72,13 @@ class RunSpec:
         }
 
 
+def log_every_of(config: Any) -> int | None:
+    """The status interval a run's config gives, if it gives a good one (a positive integer): it is no part of
+    the run id, so a resume and a robot read it from the run's own config, not from their flags."""
+    every = config.get("log_every") if isinstance(config, dict) else None
+    return every if isinstance(every, int) and not isinstance(every, bool) and every > 0 else None
+
+
 def load_run_config(path: Path) -> RunSpec:
     try:
         raw = json.loads(Path(path).read_text())
