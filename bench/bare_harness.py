@@ -31,7 +31,8 @@ from swarm import wire
 from swarm.launcher import free_port
 from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
-from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
+from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime
+from swarm.zenoh_transport import ZenohTransport
 
 WORK = ("none", "decode", "brain", "act", "save")  # each rung does the work of the rungs before it too
 SWARM = "bench"

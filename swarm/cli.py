@@ -17,7 +17,7 @@ from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, default_sweep_out, prepare_out, resolve_run
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
-from swarm.zenoh_transport import ZenohConfigError
+from swarm.zenoh_config import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
 
@@ -69,7 +69,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.report import draw_report
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
-    from swarm.zenoh_transport import check_zenoh_flags, child_zenoh_flags
+    from swarm.zenoh_config import check_zenoh_flags, child_zenoh_flags
 
     scenario, params, steps, out = resolve_run(args, suffix="-distributed")
     spec = RunSpec(scenario, params, args.seed, steps, args.log_every)

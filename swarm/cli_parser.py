@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="run world and robots in one process (the embedded engine)")
     add_run_arguments(p)
     from swarm.processes import add_pace_arguments, add_process_arguments, add_robot_arguments, add_world_arguments
-    from swarm.zenoh_transport import add_zenoh_arguments
+    from swarm.zenoh_config import add_zenoh_arguments
 
     p = sub.add_parser("run", help="run the world and one process per robot on this host, over Zenoh")
     add_run_arguments(p, out_default=OUT_DEFAULT + "-distributed",

@@ -35,7 +35,8 @@ import numpy as np
 
 from swarm import malformed, wire
 from swarm.argtypes import non_negative_int, positive_float, positive_int, seed, swarm_name
-from swarm.zenoh_transport import ZenohTransport, add_zenoh_arguments, config_from_args, tune_runtime
+from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime
+from swarm.zenoh_transport import ZenohTransport
 
 tune_runtime()  # before zenoh is imported: the runtime reads its settings once
 import zenoh  # noqa: E402  (the injector talks Zenoh itself: blocking puts, raw queries)

@@ -391,7 +391,7 @@ def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) ->
 
 def tcp_address(endpoint: str) -> tuple[str, int] | None:
     """('host', port) of a tcp/ or tls/ endpoint (`tcp/[::1]:7447#iface=lo` too), else None."""
-    from swarm.zenoh_transport import endpoint_parts
+    from swarm.zenoh_config import endpoint_parts
 
     scheme, host, port = endpoint_parts(endpoint)
     if scheme not in ("tcp", "tls") or not port.isdigit():

@@ -27,7 +27,7 @@ from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.supervisor import PARENT_GONE
 from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
-from swarm.zenoh_transport import tune_runtime
+from swarm.zenoh_config import tune_runtime
 
 if TYPE_CHECKING:
     from swarm.robot_service import RobotNode
@@ -57,7 +57,8 @@ async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namesp
                  stops_with_world: bool = False) -> Any:
     """Run the node until it ends or a stop signal; `stops_with_world`: a robot, which on PARENT_GONE (its
     launcher was killed) stops once the world has stopped, not in the same instant."""
-    from swarm.zenoh_transport import ZenohTransport, config_from_args
+    from swarm.zenoh_config import config_from_args
+    from swarm.zenoh_transport import ZenohTransport
 
     loop = asyncio.get_running_loop()
     stop_requested = asyncio.Event()
@@ -171,14 +172,8 @@ def router_main(args: argparse.Namespace) -> int:
     if args.mode not in (None, "router"):  # it would run as a peer or client, and print that it is a router
         raise UsageError(f"swarm router runs as a router: drop --mode {args.mode}")
     tune_runtime()
-    from swarm.zenoh_transport import (
-        check_connect,
-        check_listen,
-        check_protocol,
-        close_session,
-        config_from_args,
-        open_session,
-    )
+    from swarm.zenoh_config import check_connect, check_listen, check_protocol, config_from_args
+    from swarm.zenoh_transport import close_session, open_session
 
     for endpoint in args.listen or ([] if args.config else args._listen_default):  # a config file names its own
         check_protocol(endpoint)

@@ -228,7 +228,8 @@ def no_frame_line(args: Any, within: float | None = None) -> str:
 def watch(args: Any) -> int:
     """Refresh the view until stopped, --seconds pass or the run ends; with --once, print the first view of the
     world, or one line and exit status 1 if none comes within --seconds (default ONCE_WAIT)."""
-    from swarm.zenoh_transport import ZenohTransport, config_from_args, tune_runtime
+    from swarm.zenoh_config import config_from_args, tune_runtime
+    from swarm.zenoh_transport import ZenohTransport
 
     tune_runtime()
     folder: Path | None = getattr(args, "folder", None)

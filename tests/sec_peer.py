@@ -22,7 +22,7 @@ import threading
 import time
 from typing import Any
 
-from swarm.zenoh_transport import ZenohConfigError, add_zenoh_arguments, config_from_args
+from swarm.zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
 _print_lock = threading.Lock()
 

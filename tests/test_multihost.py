@@ -244,7 +244,7 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
     back = wait_for(lambda: everyone_back_at(membership(out), healed, H2_IDS + H3_IDS), REJOIN_LIMIT + 30,
                     "every robot back in the world", step=0.2)
     # and every pair of robots across the cut linked again: each pair has one dialler (the greater Zenoh id,
-    # swarm.zenoh_transport.AUTOCONNECT_STRATEGY), which dials when gossip tells it of the other
+    # swarm.zenoh_config.AUTOCONNECT_STRATEGY), which dials when gossip tells it of the other
     relinked = wait_for(lambda: len(robot_pairs(net)) >= pairs and time.time(), RELINK_LIMIT,
                         f"the {pairs} robot pairs of h2 and h3 linked again", step=0.5)
     s = finish(procs, out)
@@ -270,7 +270,7 @@ def test_a_silent_host_loss_is_noticed_after_the_lease_and_its_robots_rejoin(hos
     assert s["ticks_run"] == 1000 and s["robots_reporting"] == 20, figures
     assert all(code == 0 for code in read_json(out / "robots-r10-r19.json")["robot_exit_codes"].values()), figures
     # every robot of h3 noticed at the lease, and the others kept working: no robot of h2 dropped. Before the
-    # receive pool (swarm.zenoh_transport.RX_WORKERS), Zenoh's 10 s SO_LINGER close of each dead link blocked
+    # receive pool (swarm.zenoh_config.RX_WORKERS), Zenoh's 10 s SO_LINGER close of each dead link blocked
     # the one runtime worker: the world noticed 1 or 2 of h3's robots and dropped h2's too (docs/deploy.md)
     assert len(h3_left) == 10 and h3_left[-1] <= LEASE_MS / 1000 + NOTICE_SLACK, figures
     assert not collateral, figures

@@ -8,7 +8,7 @@ import pytest
 import zenoh
 
 from swarm.cli import build_parser
-from swarm.zenoh_transport import ZenohConfigError, add_zenoh_arguments, config_from_args
+from swarm.zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 CONFIGS = sorted(DEPLOY.rglob("*.json5"))
