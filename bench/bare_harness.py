@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from swarm import wire
-from swarm.launcher import free_port
+from swarm.endpoints import free_port
 from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime

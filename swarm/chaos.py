@@ -26,12 +26,10 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -39,59 +37,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from swarm.births_log import births_count
+from swarm.chaos_schedule import Fault
 from swarm.chaos_verdicts import end_membership, membership, verdicts
-from swarm.params import ParamsError
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.supervisor import kill_run_leftovers, last_error, run_pids
 from swarm.world_files import MEMBERSHIP, WORLD_LOCK
-
-
-class ScheduleError(ParamsError):
-    """Chaos settings that cannot be carried out (a ParamsError, so the CLI prints it as one line)."""
-
-
-@dataclass(frozen=True)
-class Fault:
-    at: float  # seconds after the swarm started working
-    kind: str  # kill-robot | pause-robot | kill-world | partition-host | packet-loss
-    target: str  # a robot id, "world" or a host name
-    seconds: float = 0.0  # how long a pause, partition or loss lasts
-    amount: float = 0.0  # the fraction of packets lost
-
-
-def make_schedule(seed: int, duration: float, robots: list[str], kill_every: float = 0.0, pause_every: float = 0.0,
-                  pause_seconds: float = 15.0, kill_world_at: tuple[float, ...] = (), hosts: tuple[str, ...] = (),
-                  partition_every: float = 0.0, partition_seconds: float = 15.0, loss_every: float = 0.0,
-                  loss: float = 0.1, loss_seconds: float = 10.0) -> list[Fault]:
-    """The faults of one chaos run, from its seed alone."""
-    _check_world_kills(kill_world_at, duration)
-    rng = random.Random(seed)
-    faults: list[Fault] = []
-
-    def every(period: float, make: Callable[[float], Fault]) -> None:
-        if period > 0:
-            t = period
-            while t < duration:
-                faults.append(make(t))
-                t += period
-
-    every(kill_every, lambda t: Fault(round(t, 3), "kill-robot", rng.choice(robots)))
-    every(pause_every, lambda t: Fault(round(t + rng.uniform(1.0, 3.0), 3), "pause-robot", rng.choice(robots),
-                                       pause_seconds))  # a little off the kill grid: one fault never hides another
-    faults += [Fault(float(t), "kill-world", "world") for t in kill_world_at]
-    if hosts:
-        every(partition_every, lambda t: Fault(round(t, 3), "partition-host", rng.choice(hosts), partition_seconds))
-        every(loss_every, lambda t: Fault(round(t, 3), "packet-loss", rng.choice(hosts), loss_seconds, loss))
-    return sorted(faults, key=lambda f: (f.at, f.kind, f.target))
-
-
-def _check_world_kills(kill_world_at: tuple[float, ...], duration: float) -> None:
-    """A world kill at or after the end of the faults would never happen: refuse it, not drop it."""
-    late = [t for t in kill_world_at if not 0 <= t < duration]
-    if late:
-        raise ScheduleError(f"--kill-world-at {late[0]:g} is not within the {duration:g} s of --duration: "
-                            "that world kill would never happen")
 
 
 class Network(Protocol):

@@ -142,7 +142,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_chaos(args: argparse.Namespace) -> int:
     from swarm import wire
-    from swarm.chaos import ChaosRun, SwarmDidNotStart, make_schedule
+    from swarm.chaos import ChaosRun, SwarmDidNotStart
+    from swarm.chaos_schedule import make_schedule
     from swarm.chaos_verdicts import verdict_lines
 
     run_args = [a for a in args.run_args if a != "--"]
@@ -262,7 +263,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             endpoint, swarm, tls_dir = found
             args.connect, args.swarm, args.folder = [endpoint], args.swarm or swarm, folder
             if tls_dir:  # a --tls-dir run: present its `watch` identity (deploy/make-test-ca.sh makes one)
-                from swarm.launcher import Network
+                from swarm.endpoints import Network
 
                 args.cfg = [*Network(tls_dir=Path(tls_dir)).identity_cfg("watch"), *args.cfg]
                 args.listen = args.listen or ["tls/127.0.0.1:0"]  # TLS only: no tcp listener

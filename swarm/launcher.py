@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import shutil
 import signal
-import socket
 import sys
 import time
 from collections.abc import Callable
@@ -24,6 +22,7 @@ from typing import Any
 
 from swarm import wire
 from swarm.births_log import BIRTHS_LOG
+from swarm.endpoints import LaunchError, Network, accepts_tcp
 from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
@@ -46,113 +45,6 @@ ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its 
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for the final states of robots elsewhere sharing its folder
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
 # close well under 1 s), before the robots are stopped too: with the supervisor's 3 s grace, all within 5 s
-
-FIRST_CHOSEN_PORT = 20000  # free_port draws from here up to the ephemeral range (clear of the usual 7447)
-
-
-class LaunchError(RuntimeError):
-    """A run that cannot start or go on; `status` is the exit status `swarm run` gives for it."""
-
-    def __init__(self, message: str, status: int = 2) -> None:
-        super().__init__(message)
-        self.status = status
-
-
-def free_port() -> int:
-    """A port free now, for a world started a moment later. Drawn below the kernel's ephemeral range:
-    a port the kernel hands out itself (to the robots' `:0` listeners, to every outgoing connection)
-    could be taken in the second before the world binds it; one below is taken only by a bind that
-    names it."""
-    low = _ephemeral_low()
-    rng = random.SystemRandom()
-    for _ in range(64):
-        port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 else 0
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return s.getsockname()[1]
-    raise LaunchError("no free TCP port on 127.0.0.1 for the world; give it one with -l tcp/127.0.0.1:PORT")
-
-
-def _ephemeral_low() -> int:
-    try:
-        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
-    except (OSError, ValueError, IndexError):  # not Linux: the usual IANA range starts here
-        return 49152
-
-
-@dataclass(frozen=True)
-class Network:
-    """Where the parts of a run meet: the zenoh endpoints and flags of `swarm run`."""
-
-    world_listen: tuple[str, ...] = ()  # default: tcp/127.0.0.1:<a free port>
-    connect: tuple[str, ...] = ()  # where robots connect (default: the world's listen endpoints)
-    robot_listen: str = "tcp/127.0.0.1:0"  # across hosts: tcp/<this host's address>:0
-    zenoh_flags: tuple[str, ...] = ()  # -c FILE, --cfg KEY:VALUE, --lease-ms, --mode: for every child
-    router: bool = False  # a Zenoh router on world_listen, the world and every robot its clients
-    tls_dir: Path | None = None  # mutual TLS: DIR/ca.pem and DIR/<process name>/{cert,key}.pem
-
-    def resolved(self) -> Network:
-        scheme = "tls" if self.tls_dir else "tcp"
-        listen = self.world_listen or (f"{scheme}/127.0.0.1:{free_port()}",)
-        connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
-        robot_listen = self.robot_listen.replace("tcp/", "tls/", 1) if self.tls_dir else self.robot_listen
-        return Network(listen, connect, robot_listen, self.zenoh_flags, self.router, self.tls_dir)
-
-    def identity_cfg(self, name: str) -> list[str]:
-        """The --cfg KEY:VALUE items that give one process its own certificate (none without --tls-dir)."""
-        if self.tls_dir is None:
-            return []
-        d = self.tls_dir.resolve()
-        files = {"root_ca_certificate": d / "ca.pem", "listen_certificate": d / name / "cert.pem",
-                 "listen_private_key": d / name / "key.pem", "connect_certificate": d / name / "cert.pem",
-                 "connect_private_key": d / name / "key.pem"}
-        return ['transport/link/protocols:["tls"]', "transport/link/tls/enable_mtls:true",
-                *(f'transport/link/tls/{key}:"{path}"' for key, path in files.items())]
-
-    def identity(self, name: str) -> list[str]:
-        """identity_cfg as command-line flags for a child process."""
-        return [f for item in self.identity_cfg(name) for f in ("--cfg", item)]
-
-    def missing_identities(self, names: list[str]) -> list[str]:
-        if self.tls_dir is None:
-            return []
-        need = [self.tls_dir / "ca.pem"] + [self.tls_dir / n / f for n in names for f in ("cert.pem", "key.pem")]
-        return [str(p) for p in need if not p.is_file()]
-
-    @property
-    def client(self) -> bool:
-        """The world and robots dial a router (theirs, or one per host) instead of meshing."""
-        flags = list(self.zenoh_flags)
-        return self.router or any(a == "--mode" and b == "client" for a, b in zip(flags, flags[1:], strict=False))
-
-    def router_flags(self) -> list[str]:
-        """zenoh_flags with --mode router: the router is a router, whatever mode its clients were given (a
-        --mode, or a -c FILE that says `mode: "client"`, which the flag overrides)."""
-        flags, keep, i = list(self.zenoh_flags), [], 0
-        while i < len(flags):
-            if flags[i] == "--mode":  # child_zenoh_flags gives it as a pair
-                i += 2
-                continue
-            keep.append(flags[i])
-            i += 1
-        return [*keep, "--mode", "router"]
-
-    def _client_flags(self) -> list[str]:
-        mode = ["--mode", "client"] if self.router else []  # else --mode client is in zenoh_flags already
-        return [*mode, *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
-
-    def world_flags(self) -> list[str]:
-        if self.client:
-            return self._client_flags()
-        return [*[f for e in self.world_listen for f in ("--listen", e)], *self.zenoh_flags]
-
-    def robot_flags(self) -> list[str]:
-        if self.client:
-            return self._client_flags()
-        return [*[f for e in self.connect for f in ("--connect", e)], "--listen", self.robot_listen, *self.zenoh_flags]
 
 
 @dataclass
@@ -375,28 +267,6 @@ def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) ->
         if accepts_tcp(endpoints, 0.2) is not False:  # listening, or no tcp/tls endpoint to try
             return
         time.sleep(0.02)
-
-
-def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) -> bool | None:
-    """Whether one of the tcp/ or tls/ `endpoints` accepts a connection (None: none of them is one)."""
-    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
-    for host, port in addresses:
-        try:
-            socket.create_connection((host, port), timeout=timeout).close()
-            return True
-        except OSError:
-            pass
-    return False if addresses else None
-
-
-def tcp_address(endpoint: str) -> tuple[str, int] | None:
-    """('host', port) of a tcp/ or tls/ endpoint (`tcp/[::1]:7447#iface=lo` too), else None."""
-    from swarm.zenoh_config import endpoint_parts
-
-    scheme, host, port = endpoint_parts(endpoint)
-    if scheme not in ("tcp", "tls") or not port.isdigit():
-        return None
-    return host, int(port)
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:

@@ -208,7 +208,7 @@ def no_frame_line(args: Any, within: float | None = None) -> str:
     folder: Path | None = getattr(args, "folder", None)
     through = ", ".join(args.connect) or "the config file's endpoints"
     seen = "no world frame " + (f"within {within:.0f} s" if within else "yet")
-    from swarm.launcher import accepts_tcp  # to tell a world that sends nothing from no world there at all
+    from swarm.endpoints import accepts_tcp  # to tell a world that sends nothing from no world there at all
 
     listening = accepts_tcp(args.connect)
     if folder is not None:

@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
-from swarm.launcher import free_port  # noqa: F401  (re-exported: below the ephemeral range, as the world's)
+from swarm.endpoints import free_port  # noqa: F401  (re-exported: below the ephemeral range, as the world's)
 from swarm.run_end import ticks_done  # noqa: F401  (re-exported for the tests)
 from swarm.supervisor import kill_run_leftovers
 

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 from procs import folder_holder
 
-from swarm.chaos import ChaosRun, Fault, make_schedule
+from swarm.chaos import ChaosRun
+from swarm.chaos_schedule import Fault, make_schedule
 
 ROBOTS = [f"r{i:02d}" for i in range(6)]
 

@@ -10,7 +10,8 @@ from typing import Any
 
 import pytest
 
-from swarm.chaos import ChaosRun, Fault, ScheduleError, make_schedule
+from swarm.chaos import ChaosRun
+from swarm.chaos_schedule import Fault, ScheduleError, make_schedule
 from swarm.chaos_verdicts import end_membership, verdict_lines, verdicts
 from swarm.cli import main
 

@@ -222,7 +222,7 @@ def test_the_worlds_port_is_drawn_below_the_range_the_kernel_hands_out_itself() 
     import socket
     from pathlib import Path
 
-    from swarm.launcher import FIRST_CHOSEN_PORT, free_port
+    from swarm.endpoints import FIRST_CHOSEN_PORT, free_port
 
     low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
     ports = {free_port() for _ in range(20)}
@@ -267,7 +267,8 @@ def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_fir
 
     import pytest
 
-    from swarm.launcher import LaunchError, _wait_listening, free_port, tcp_address
+    from swarm.endpoints import free_port, tcp_address
+    from swarm.launcher import LaunchError, _wait_listening
 
     assert tcp_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
     assert tcp_address("tls/[::1]:7447#iface=lo") == ("::1", 7447)
@@ -292,7 +293,7 @@ def test_a_router_runs_clients_start_once_it_listens_and_a_router_that_fails_fir
 def test_the_router_of_a_router_run_is_never_given_its_clients_mode() -> None:
     """`swarm run --mode client --router`: --mode client went to the router too, which then could not
     start ('no peer specified'), and every process restarted five times."""
-    from swarm.launcher import Network
+    from swarm.endpoints import Network
 
     net = Network(zenoh_flags=("--mode", "client", "--cfg", "timestamping/enabled:true", "--lease-ms", "2000"),
                   router=True)
