@@ -14,7 +14,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
-from swarm.persist import StateError
+from swarm.persist import StateError, save_npz_atomic
 from swarm.recorder import (
     RobotsView,
     format_row,
@@ -22,6 +22,7 @@ from swarm.recorder import (
     robot_columns,
     split_of,
     tool_counts,
+    write_csv_atomic,
     write_json_atomic,
     write_lineage,
 )
@@ -152,10 +153,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         row.update(format_row(robot_columns(view, genomes, two_task)))
         row["deaths"], row["embryo_updates"] = view.deaths - last_deaths, view.embryo_updates - last_updates
         last_deaths, last_updates = view.deaths, view.embryo_updates
-    with open(out / "metrics.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=METRIC_COLUMNS)
-        w.writeheader()
-        w.writerows(metrics)
+    write_csv_atomic(out / "metrics.csv", METRIC_COLUMNS, metrics)  # a crash here leaves the world's rows whole
 
     # species at the start and the end, into the arena pictures' data
     first = [min(rows.items())[1] for rows, _ in robots.values() if rows]
@@ -166,7 +164,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
             snap = dict(np.load(path))
             view = _view(rows, genes)
             snap["species"], snap["tool"] = labels_of(view, genomes, two_task), view.tool
-            np.savez_compressed(path, **snap)
+            save_npz_atomic(path, snap, compressed=True)
     births = [(b[0], wire.robot_index(rid), *b[1:]) for rid, (_, info) in robots.items()
               for b in info.get("births", [])]
     write_lineage(out / "lineage.csv", births)  # as swarm sim's, from the robots that reported
@@ -177,8 +175,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         summary["tool_counts"] = tool_counts(end.tool)
         summary["split_tick"] = split_of(complete)
     if end is not None and len(last) == len(ids):  # as swarm sim's, once every robot has reported
-        np.savez_compressed(out / "genomes_end.npz", genome=end.genome, utility=end.utility, tool=end.tool,
-                            species=labels)
+        save_npz_atomic(out / "genomes_end.npz", {"genome": end.genome, "utility": end.utility, "tool": end.tool,
+                                                  "species": labels}, compressed=True)
     else:  # the world's own holds no genome (it reads none), and an earlier merge's robots this one leaves out
         (out / "genomes_end.npz").unlink(missing_ok=True)
     summary.update(

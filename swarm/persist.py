@@ -180,11 +180,11 @@ def fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:
     """The .npz is built in memory and written in one go: into a file, zipfile's seeks and small
     writes cost a robot more CPU a save than the fsyncs do."""
     buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
+    (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
     data = buffer.getbuffer()
     write_atomic(path, lambda fh: fh.write(data))
 

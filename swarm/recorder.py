@@ -5,6 +5,7 @@ a crash leaves everything up to the last interval on disk. Shared by `swarm sim`
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import time
@@ -41,10 +42,21 @@ def write_json_atomic(path: Path, data: Any) -> None:
 def write_lineage(path: Path, births: list[tuple]) -> None:
     """Every birth (tick, robot index, generation, parent_a, parent_b) in the order they happened:
     by tick, and by robot within a tick, as the embedded engine steps them."""
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(["tick", "robot", "generation", "parent_a", "parent_b"])
-        w.writerows(sorted(births, key=lambda b: (b[0], b[1])))
+    text = io.StringIO(newline="")
+    w = csv.writer(text)
+    w.writerow(["tick", "robot", "generation", "parent_a", "parent_b"])
+    w.writerows(sorted(births, key=lambda b: (b[0], b[1])))
+    write_atomic(path, lambda fh: fh.write(text.getvalue().encode()))
+
+
+def write_csv_atomic(path: Path, fieldnames: list[str], rows: list[dict[str, Any]]) -> None:
+    """A table that replaces one a crash must not leave half-written (swarm merge rewrites the world's
+    metrics.csv: torn, a resumed merge would read fewer rows and keep them)."""
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=fieldnames)
+    w.writeheader()
+    w.writerows(rows)
+    write_atomic(path, lambda fh: fh.write(text.getvalue().encode()))
 
 
 def _json_default(value: Any) -> Any:

@@ -229,6 +229,34 @@ def test_merge_names_a_damaged_robot_folder_or_a_missing_file_in_one_line(tmp_pa
     assert r.returncode == 2 and "metrics.csv is missing" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_a_merge_that_fails_halfway_through_metrics_csv_leaves_the_worlds_rows_whole(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """swarm merge rewrites the world's metrics.csv with the robots' columns, and a merge done again (a
+    `--resume`, a later `swarm merge`) reads it back: one that dies halfway through it (here the disk fills
+    after half its rows) must leave the old file, or the next merge keeps only the rows that were written."""
+    import csv
+
+    from swarm.cli import main
+
+    assert swarm("sim", "--steps", "200", "--robots", "3", "--log-every", "10", "--out", str(tmp_path),
+                 "--quiet").returncode == 0
+    config = json.loads((tmp_path / "config.json").read_text())
+    (tmp_path / "config.json").write_text(json.dumps({**config, "engine": "distributed"}))  # as a world's
+    before = (tmp_path / "metrics.csv").read_text()
+    assert before.count("\n") == 21  # the header and a row every 10 ticks
+    write_rows = csv.DictWriter.writerows
+
+    def half_then_full_disk(self: csv.DictWriter, rows: list[dict]) -> None:
+        write_rows(self, rows[: len(rows) // 2])
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(csv.DictWriter, "writerows", half_then_full_disk)
+    assert main(["merge", str(tmp_path)]) == 2  # cmd_merge says what it could not do in one line
+    assert "No space left on device" in capsys.readouterr().err
+    assert (tmp_path / "metrics.csv").read_text() == before
+    assert not list(tmp_path.glob(".metrics.csv.*"))  # no temporary file left behind either
+
+
 def test_config_json_names_the_commit_of_the_code_that_ran(tmp_path: Path) -> None:
     """`version` stays 0.1.0 across commits: from a checkout, config.json also says which commit ran."""
     import shutil
