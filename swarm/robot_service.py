@@ -287,20 +287,37 @@ class RobotNode(PeerExchange, RobotFiles):
 
     def _on_sense(self, key: str, raw: bytes) -> None:
         """On a receive thread: handle the frame here if it is next, else queue it (none once stopping:
-        frames queued then could push the stop marker out of the bounded inbox)."""
+        frames queued then could push the stop marker out of the bounded inbox). It is decoded first: a
+        payload that is no frame of this robot's is dropped here, and never takes a place in the inbox,
+        which drops its oldest when full (a flood of garbage pushed the world's frames out)."""
         if self.stopping.is_set():
+            return
+        frame = self._decode(raw)
+        if frame is None:
             return
         if self.run_gate.is_open() and self._turn.acquire(blocking=False):
             if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
-                self._take(raw)
+                self._take(frame)
                 return
             self._turn.release()
-        self.frames.push_threadsafe(raw)
+        self.frames.push_threadsafe(frame)
 
-    def _take(self, raw: bytes) -> None:
+    def _decode(self, raw: bytes) -> wire.Sense | None:
+        """The frame if it is well formed and this robot's, else None (counted)."""
+        try:
+            frame = wire.decode_sense(raw)
+        except wire.WireError:
+            self._reject("sense")
+            return None
+        if frame.robot != self.rid:
+            self._reject("sense")
+            return None
+        return frame
+
+    def _take(self, frame: wire.Sense) -> None:
         """Begin a frame, holding `_turn`; `_turn` is let go when the frame is done, here or later."""
         try:
-            frame = self._admit(raw)
+            frame = self._admit(frame)
             if frame is None:
                 self._turn.release()
             elif frame.met:
@@ -338,16 +355,8 @@ class RobotNode(PeerExchange, RobotFiles):
                 self.stop()
                 return
 
-    def _admit(self, raw: bytes) -> wire.Sense | None:
-        """The frame if it is this robot's and new, else None (counted)."""
-        try:
-            frame = wire.decode_sense(raw)
-        except wire.WireError:
-            self._reject("sense")
-            return None
-        if frame.robot != self.rid:
-            self._reject("sense")
-            return None
+    def _admit(self, frame: wire.Sense) -> wire.Sense | None:
+        """The frame if it is new, else None (counted)."""
         if frame.tick <= self.last_tick and not self._accept_any_tick:
             self.counters["late_frames"] += 1
             return None

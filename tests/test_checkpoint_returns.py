@@ -233,12 +233,16 @@ def test_the_vanished_worlds_last_frame_does_not_use_up_the_replays_free_pass(tm
     node = lone(tmp_path)
     live_to(node, tuple(range(230)), checkpoints=(199,))
     node._accept_any_tick = False  # well into the run
+
+    def admit(tick: int) -> wire.Sense | None:
+        return node._admit(wire.decode_sense(sense_frame(tick)))
+
     node._world_seen(False)
-    assert node._admit(sense_frame(230)) is not None  # the last frame of the world that died
+    assert admit(230) is not None  # the last frame of the world that died
     node.last_tick = 230
     node._world_seen(True)  # the restarted world's token
-    assert node._admit(sense_frame(200)) is not None and node.last_tick == 199 and node.rollbacks == 1
-    assert node._admit(sense_frame(150)) is None and node.counters["late_frames"] == 1  # that pass was the one
+    assert admit(200) is not None and node.last_tick == 199 and node.rollbacks == 1
+    assert admit(150) is None and node.counters["late_frames"] == 1  # that pass was the one
 
 
 def test_the_world_puts_its_end_only_once_its_results_are_written(clean: Scenario, tmp_path: Path) -> None:

@@ -191,3 +191,21 @@ def test_only_a_good_status_interval_is_taken() -> None:
     for config in ('{}', '{"log_every": 0}', '{"log_every": -5}', '{"log_every": true}', '{"log_every": 2.5}',
                    '{"log_every": "100"}', '[1, 2]', 'not json', '"text"'):
         assert worlds_log_every(config) is None, config
+
+
+def test_a_flood_of_garbage_on_the_sense_key_never_pushes_the_worlds_frame_out_of_the_inbox(clean: Scenario) -> None:
+    """The inbox drops its oldest when full: a payload that is no frame of this robot's must be dropped before
+    it takes a place there (a fuzzer's flood of `{"v": 2}` pushed the world's frames out and forked the run)."""
+    bus = MemoryBus()
+    world = HeldWorld(bus, "run-b")
+    let_go = world.release()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))  # held in the inbox behind the run check
+    for _ in range(100):  # far more than the inbox holds
+        node._on_sense("sense", b"\x81\xa1v\x02")  # {"v": 2}: no frame at all
+    node._on_sense("sense", sense_frame(0, rid="r07"))  # another robot's frame
+    assert node.frames.dropped == 0 and len(node.frames.items) == 1 and node.counters["rejected"] == 101
+    let_go.set()
+    stop_once_acted(node, acts, thread)
+    assert [wire.decode_act(a).tick for a in acts] == [0]
