@@ -72,7 +72,8 @@ class WorldNode(WorldFiles):
         self._waiting_tick = -1  # the tick whose last act wakes the loop
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
-                         "ticks_held": 0, "acts_lost_robot_left": 0}  # docs/protocol.md has a line for each
+                         "ticks_held": 0, "acts_lost_robot_left": 0,
+                         "acts_duplicate": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
@@ -149,6 +150,9 @@ class WorldNode(WorldFiles):
             return
         if act.tick > self.world.tick:  # no frame of that tick was sent: it would block the robot's real acts
             self.rejects.reject("act")
+            return
+        if act.tick == self.act_tick[i]:  # this robot's act of that tick is in already: a copy, not an act
+            self.counters["acts_duplicate"] += 1
             return
         if act.tick > self.act_tick[i]:
             self.act_tick[i] = act.tick
