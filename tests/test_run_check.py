@@ -125,7 +125,7 @@ def test_the_token_closes_the_gate_on_its_receive_thread_before_the_loop_asks(cl
     node._world_seen(False)
     world.run_id, answer = "run-a", world.release()  # the next world runs another run
     hops = []
-    node._on_world_token(True, lambda fn, *args: hops.append((fn, args)))  # on the receive thread
+    node._on_world_token(node.keys.alive_world, True, lambda fn, *args: hops.append((fn, args)))  # on its thread
     node._on_sense("sense", sense_frame(5))  # its first frame, before the loop ran the hop
     fn, args = hops.pop()
     fn(*args)  # the loop's turn: it asks the run
@@ -209,3 +209,47 @@ def test_a_flood_of_garbage_on_the_sense_key_never_pushes_the_worlds_frame_out_o
     let_go.set()
     stop_once_acted(node, acts, thread)
     assert [wire.decode_act(a).tick for a in acts] == [0]
+
+
+@pytest.mark.parametrize("impostor_first", [True, False])
+def test_an_answer_of_another_run_beside_the_worlds_own_does_not_stop_the_robot(clean: Scenario,
+                                                                                impostor_first: bool) -> None:
+    """Anyone on the network can answer the `run` key: one outsider answering another run stopped every robot
+    of a running swarm (a fuzzer's). The check's end decides, and one answer of our run wins."""
+    bus = MemoryBus()
+    worlds = [HeldWorld(bus, "run-x"), HeldWorld(bus, "run-b")]  # an impostor, and the world of our run
+    if not impostor_first:
+        worlds.reverse()
+    answers = [w.release() for w in worlds]
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))
+    for answer in answers:
+        answer.set()
+    stop_once_acted(node, acts, thread)
+    assert [wire.decode_act(a).tick for a in acts] == [0] and node.other_run is None
+    assert node.rejects["run"] == 1  # the other run's answer, counted
+
+
+def test_only_answers_of_another_run_stop_the_robot_at_the_checks_end(clean: Scenario) -> None:
+    bus = MemoryBus()
+    worlds = [HeldWorld(bus, "run-x"), HeldWorld(bus, "run-y")]
+    for w in worlds:
+        w.release().set()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))
+    thread.join(WAIT)
+    assert not thread.is_alive() and node.other_run == "run-x" and acts == []
+
+
+def test_a_token_that_only_intersects_the_worlds_key_is_no_world(clean: Scenario) -> None:
+    """`alive/*` matches the world's token key: its end made every robot take its world for gone."""
+    node, _, _ = robot(clean, MemoryBus())
+    hops: list[Any] = []
+    for alive in (True, False):
+        node._on_world_token(node.keys.alive_world.rsplit("/", 1)[0] + "/*", alive, lambda *a: hops.append(a))
+    assert hops == [] and node.rejects["alive"] == 1
+    node._on_world_token(node.keys.alive_world, True, lambda *a: hops.append(a))
+    assert len(hops) == 1
+    node.stop()
