@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from swarm.argtypes import positive_int
+from swarm.wire import MAX_LARGE
 
 if TYPE_CHECKING:
     import zenoh
@@ -40,6 +41,13 @@ AUTOCONNECT_STRATEGY = '{peer: {to_router: "always", to_peer: "greater-zid"}}'
 DIAL_EVERY_PEER = '{peer: {to_router: "always", to_peer: "always"}}'  # Zenoh's default (see add_zenoh_arguments)
 DEFAULT_RUNTIME = f"(app: (worker_threads: 1), rx: (worker_threads: {RX_WORKERS}), tx: (handover: app), " \
                   "net: (handover: app), acc: (handover: app))"
+
+
+# Zenoh drops a message over this as it comes in, and keeps the link. Its default, 1 GiB, let one put from anyone
+# on the network cost every process it reached that much memory, kept after (a fuzzer's 200 MiB puts took robots
+# from 56 MB to 585-961): the payload was read whole before wire's cap could refuse it. Twice the largest payload
+# the protocol has, a world frame (wire.MAX_LARGE); the shipped config files say the same.
+MAX_MESSAGE_BYTES = 2 * MAX_LARGE
 
 
 class ZenohConfigError(ValueError):
@@ -114,6 +122,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
             # 20 MB) mapped for the rest of its life (eclipse-zenoh 1.10, zenoh#2787), and observer frames of
             # more than ~130 robots pass Zenoh's SHM size threshold. The shipped config files turn it off too.
             conf.insert_json5("transport/shared_memory/enabled", "false")
+            conf.insert_json5("transport/link/rx/max_message_size", str(MAX_MESSAGE_BYTES))
         default_listen = None if args.config or args.mode == "client" else args._listen_default  # clients dial
         listen = args.listen if args.listen is not None else default_listen
         if listen:

@@ -43,6 +43,50 @@ def test_one_peer_of_each_pair_dials_the_other_with_or_without_a_shipped_config(
             assert strategy["peer"] == greater, path.name
 
 
+def test_zenoh_drops_a_message_over_twice_the_largest_payload_with_or_without_a_shipped_config() -> None:
+    """Zenoh's default (1 GiB) let one put from anyone cost every process it reached that much memory, kept."""
+    from swarm.wire import MAX_LARGE
+
+    assert json.loads(parse().get_json("transport/link/rx/max_message_size")) == 2 * MAX_LARGE
+    for path in CONFIGS:
+        assert json.loads(parse("-c", str(path)).get_json("transport/link/rx/max_message_size")) == 2 * MAX_LARGE, \
+            path.name
+
+
+def test_a_message_over_the_limit_is_dropped_and_the_link_stays() -> None:
+    """What the limit relies on: Zenoh drops the message, not the link (eclipse-zenoh 1.10)."""
+    import threading
+
+    from swarm.endpoints import free_port
+    from swarm.wire import MAX_LARGE
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    receiver, sender = zenoh.open(parse("-l", endpoint)), zenoh.open(parse("-e", endpoint, "-l", "tcp/127.0.0.1:0"))
+    sizes, small_came = [], threading.Event()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        sizes.append(len(sample.payload.to_bytes()))
+        if sizes[-1] == 10:
+            small_came.set()
+
+    try:
+        receiver.declare_subscriber("limit/test", on_sample)
+        publisher = sender.declare_publisher("limit/test", congestion_control=zenoh.CongestionControl.BLOCK)
+        for _ in range(100):  # until the link is up and the subscription known: a first small put comes through
+            publisher.put(b"1")
+            if sizes:
+                break
+            small_came.wait(0.05)
+        publisher.put(b"x" * (2 * MAX_LARGE + 1))
+        publisher.put(b"y" * MAX_LARGE)  # the protocol's largest payload still comes
+        publisher.put(b"z" * 10)
+        assert small_came.wait(10.0)  # s: far longer than 4 MiB takes over loopback
+        assert 2 * MAX_LARGE + 1 not in sizes and MAX_LARGE in sizes
+    finally:
+        sender.close()
+        receiver.close()
+
+
 @pytest.mark.parametrize("command", ["watch", "inject"])
 def test_a_process_that_only_watches_dials_every_peer(command: str) -> None:
     """swarm watch listens on loopback by default: from another host, robots of a greater Zenoh id could
