@@ -25,6 +25,9 @@ from swarm.world_files import DONE, WORLD_LOCK
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
 TOOLS = {1: "sweep", 2: "vacuum"}
 MAX_ROWS = 40  # arena rows drawn at most: a frame claiming a huge arena still fits the terminal
+# robots whose reports are kept at most: species cost n^2 to find, and 20,000 made-up ids (a fuzzer's) held watch
+# at 400 MB past its --seconds. Ten times the largest swarm this package has been run with
+MAX_WATCHED = 1000
 HINT_AFTER = 3.0  # seconds with no world frame before saying where else to look (frames come every ~0.1 s)
 WORLD_DEFAULT = "tcp/127.0.0.1:7447"  # where `swarm world` listens by default
 # seconds --once waits for a first world frame before it gives up: a session links in about 1 s and a ticking world
@@ -124,6 +127,8 @@ class Watcher:
         self.lock = threading.Lock()
         self.world: wire.WorldFrame | None = None
         self.robots: dict[str, wire.Status] = {}
+        self._world_ids: set[str] = set()  # the robots of the last world frame: reports of others are dropped
+        self._world_order: list[str] = []
         self.rejected = 0
         self.history: list[tuple[int, float]] = []
         self.last_frame = 0.0  # time.monotonic() of the last world frame
@@ -138,6 +143,9 @@ class Watcher:
             return
         with self.lock:
             self.world, self.last_frame = frame, time.monotonic()
+            if frame.robots != self._world_order:  # a run's frames list the same robots: mostly a quick compare
+                self._world_order, self._world_ids = frame.robots, set(frame.robots)
+                self.robots = {rid: s for rid, s in self.robots.items() if rid in self._world_ids}
             self.history.append((frame.tick, frame.total_dirt))
             del self.history[:-200]
 
@@ -147,7 +155,14 @@ class Watcher:
         except wire.WireError:
             self.rejected += 1
             return
+        if key != self.keys.observe_robot(status.robot):  # one robot's report on another's key
+            self.rejected += 1
+            return
         with self.lock:
+            known = self.world is None or status.robot in self._world_ids
+            if not known or (status.robot not in self.robots and len(self.robots) >= MAX_WATCHED):
+                self.rejected += 1
+                return
             self.robots[status.robot] = status
 
     def close(self) -> None:

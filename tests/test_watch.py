@@ -158,3 +158,31 @@ def test_the_arena_is_drawn_one_character_a_cell_with_robots_at_its_edge_inside(
     assert all(len(row) == columns + 2 for row in grid)
     assert grid[0][columns] != " "  # the robot in the top-right cell is drawn in the last column and top row
     watcher.close()
+
+
+def test_watch_keeps_reports_only_of_the_worlds_robots_each_on_its_own_key() -> None:
+    """20,000 made-up robot ids on one key (a fuzzer's) held watch at 400 MB past its --seconds: species cost
+    n^2. A report on another robot's key, or of a robot the world does not list, is dropped and counted."""
+    from swarm.watch import MAX_WATCHED
+
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    keys = wire.Keys("default")
+
+    def report(rid: str, key_of: str | None = None) -> None:
+        status = wire.Status(robot=rid, tick=9, utility=1.0, energy=300.0, generation=1, tool=1, deaths=0,
+                             embryo_updates=0, genome=np.zeros(88))
+        world.put(keys.observe_robot(key_of or rid), wire.encode_status(status))
+
+    for i in range(MAX_WATCHED + 50):  # before any world frame: at most MAX_WATCHED robots are kept
+        report(f"r{i:04d}")
+    assert len(watcher.robots) == MAX_WATCHED and watcher.rejected == 50
+    frame = wire.WorldFrame(tick=10, steps=100, total_dirt=5.0, cells=4, width=2, height=2, robots=["r0000", "r0001"],
+                            pos=np.array([[0.5, 0.5], [1.5, 1.5]]), active=np.array([True, True]))
+    world.put(keys.observe_world, wire.encode_world(frame))
+    assert sorted(watcher.robots) == ["r0000", "r0001"]  # the world's robots only, from its first frame on
+    report("r0005")  # not the world's
+    report("r0001", key_of="r0000")  # on another robot's key
+    assert watcher.rejected == 52 and sorted(watcher.robots) == ["r0000", "r0001"]
+    assert "r0000" in watcher.render()
+    watcher.close()
