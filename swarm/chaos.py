@@ -23,6 +23,7 @@ passed; a swarm run that ends by itself before the schedule is carried out says 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -41,7 +42,8 @@ from swarm.chaos_schedule import Fault
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
-from swarm.supervisor import kill_run_leftovers, last_error, run_pids
+from swarm.stop_signals import stop_signals_interrupt
+from swarm.supervisor import die_with_parent, kill_run_leftovers, last_error, run_pids
 from swarm.world_files import MEMBERSHIP, WORLD_LOCK
 
 
@@ -99,27 +101,32 @@ class ChaosRun:
         argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
                                 "--quiet"]
         began = time.time()
-        with open(self.out / "chaos_swarm.log", "wb") as fh:
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        with open(self.out / "chaos_swarm.log", "wb") as fh:  # its own session: Ctrl-C is the harness's to pass on
+            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                    preexec_fn=functools.partial(die_with_parent, signal.SIGTERM))  # a killed harness
+        pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
         try:
-            self._wait_started(proc, began)
-            t0 = time.monotonic()
-            self._event(event="started", pids=self.pids())
-            pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
-            while pending or time.monotonic() - t0 < duration:
-                if proc.poll() is not None:
-                    self._event(event="swarm exited early", status=proc.returncode,
-                                after_seconds=round(time.monotonic() - t0, 3))
-                    break
-                pending.sort(key=lambda p: p[0])
-                if pending and time.monotonic() - t0 >= pending[0][0]:
-                    at, phase, fault = pending.pop(0)
-                    end = self._apply(fault) if phase == "begin" else self._undo(fault)
-                    if end:
-                        pending.append((at + fault.seconds, "end", fault))
-                time.sleep(0.02)
-            self._settle(proc)
-            exits = self._stop_all(proc)
+            with stop_signals_interrupt():  # SIGTERM or SIGHUP: the swarm is stopped, as on Ctrl-C
+                self._wait_started(proc, began)
+                t0 = time.monotonic()
+                self._event(event="started", pids=self.pids())
+                while pending or time.monotonic() - t0 < duration:
+                    if proc.poll() is not None:
+                        self._event(event="swarm exited early", status=proc.returncode,
+                                    after_seconds=round(time.monotonic() - t0, 3))
+                        break
+                    pending.sort(key=lambda p: p[0])
+                    if pending and time.monotonic() - t0 >= pending[0][0]:
+                        at, phase, fault = pending.pop(0)
+                        end = self._apply(fault) if phase == "begin" else self._undo(fault)
+                        if end:
+                            pending.append((at + fault.seconds, "end", fault))
+                    time.sleep(0.02)
+                self._settle(proc)
+                exits = self._stop_all(proc)
+        except KeyboardInterrupt:  # Ctrl-C, or Stopped: undo what is in force, stop the swarm, check nothing
+            self._interrupted(proc, [fault for _, phase, fault in pending if phase == "end"])
+            raise
         finally:
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
@@ -128,6 +135,21 @@ class ChaosRun:
         report = {"settings": self.settings, **self.check(exits, proc.returncode)}
         (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report
+
+    def _interrupted(self, proc: subprocess.Popen, in_force: list[Fault]) -> None:
+        """The harness was stopped: end the faults in force (a paused robot, a cut host), then stop the swarm as
+        Ctrl-C stops a `swarm run` (its world first; every process within 5 s), SIGKILL after 10 s."""
+        for fault in in_force:
+            self._undo(fault)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)  # s: twice the 5 s a swarm run takes at most to stop everything
+            except subprocess.TimeoutExpired:
+                pass
+        self._event(event="interrupted", swarm_status=proc.poll())
+        print(f"chaos: interrupted; the swarm is stopped and nothing was checked (log in {self.out}/chaos_log.jsonl)",
+              file=sys.stderr, flush=True)
 
     def _settle(self, proc: subprocess.Popen) -> None:
         """Give robots killed near the end their `back_within` to return before the harness stops them."""

@@ -390,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # the machine's doing (a full disk, a folder taken away), not a mistake in the flags
         print(f"swarm: error: {os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal a command turned into one (swarm.sweep.Stopped)
+    except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal a command turned into one (swarm.stop_signals.Stopped)
         print(f"swarm: {str(exc) or 'interrupted'}", file=sys.stderr)
         return 128 + getattr(exc, "signum", 2)
 

@@ -31,7 +31,7 @@ PR_SET_PDEATHSIG = 1
 PARENT_GONE = signal.SIGUSR1
 
 
-def _die_with_parent(sig: int) -> None:  # runs in the child between fork and exec
+def die_with_parent(sig: int) -> None:  # runs in the child between fork and exec
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
     except OSError:
@@ -113,10 +113,10 @@ class Supervisor:
     @staticmethod
     def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None,
                pass_fds: tuple[int, ...] = (), death_signal: int = signal.SIGTERM) -> subprocess.Popen:
-        die_with_parent = functools.partial(_die_with_parent, death_signal)
         with open(log, mode) as fh:
             return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, preexec_fn=die_with_parent, env=env, pass_fds=pass_fds)
+                                    start_new_session=True, preexec_fn=functools.partial(die_with_parent, death_signal),
+                                    env=env, pass_fds=pass_fds)
 
     def _changed(self) -> None:
         if self.on_change is not None:

@@ -10,8 +10,7 @@ import multiprocessing
 import signal
 import threading
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +19,7 @@ import numpy as np
 from swarm.params import BrainParams
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.stats import MIN_TOOL_GROUP
+from swarm.stop_signals import stop_signals_interrupt
 from worldsim.scenario import Scenario
 
 TABLE_KEYS = ["seed", "steady_dirt_per_cell", "revisit_interval", "dirt_equivalent_interval",
@@ -51,38 +51,6 @@ def parse_seeds(text: str) -> list[int]:
     if twice := sorted(s for s, n in Counter(seeds).items() if n > 1):
         raise ValueError(f"seed {twice[0]} is given twice in {text!r}: two runs of it would share one folder")
     return seeds
-
-
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)  # what systemd, kill and a closed terminal send
-
-
-class Stopped(KeyboardInterrupt):
-    """SIGTERM or SIGHUP in the sweep's parent: unwinds like Ctrl-C, so the pool's workers are terminated."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(f"stopped by {signal.Signals(signum).name}")
-        self.signum = signum
-
-
-def _raise_stopped(signum: int, _frame: Any) -> None:
-    for sig in STOP_SIGNALS:  # a second signal must not interrupt the pool's own clean-up
-        signal.signal(sig, signal.SIG_IGN)
-    raise Stopped(signum)
-
-
-@contextmanager
-def _stop_signals_interrupt() -> Iterator[None]:
-    """While the sweep runs, SIGTERM/SIGHUP raise Stopped in the parent instead of killing it outright
-    (which left the workers running and writing seed folders)."""
-    if threading.current_thread() is not threading.main_thread():  # signal handlers live in the main thread
-        yield
-        return
-    old = {sig: signal.signal(sig, _raise_stopped) for sig in STOP_SIGNALS}
-    try:
-        yield
-    finally:
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
 
 
 def _ignore_sigint() -> None:
@@ -188,7 +156,7 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
     _prepare_folder(out, scenario, params, seeds, steps)
     work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
     rows: list[dict[str, Any]] = []
-    with _stop_signals_interrupt():
+    with stop_signals_interrupt():  # a sweep killed outright left its workers writing seed folders
         if jobs <= 1:
             _collect(map(_one, work), rows, on_done)
         else:

@@ -87,3 +87,43 @@ def test_chaos_into_a_folder_a_run_is_writing_is_refused_before_it_writes_or_sig
         assert r.returncode == 2 and f"in use by another swarm run (pid {holder.pid})" in r.stderr, r.stderr
         assert holder.poll() is None and not list(out.glob("chaos_*"))
         assert "chaos_schedule.json" not in r.stdout + r.stderr  # no line naming a file it never wrote
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGKILL"])
+def test_a_stopped_harness_stops_its_swarm_and_leaves_no_process_behind(tmp_path: Path, sig: str) -> None:
+    """The harness's swarm runs in a session of its own: a SIGTERM killed the harness outright and left the swarm
+    running for ever (a user's audit). SIGTERM now stops it as Ctrl-C does; a SIGKILLed harness's swarm run gets
+    SIGTERM from the kernel (its parent-death signal)."""
+    import os
+    import signal
+    import time
+
+    from swarm.supervisor import run_pids
+
+    out = tmp_path / "chaos"
+    proc = subprocess.Popen([sys.executable, "-m", "swarm.cli", "chaos", "--duration", "300", "--kill-every", "100",
+                             "--out", str(out), "--", "--robots", "3", "--steps", "10000000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    pids: dict[str, int] = {}
+    try:
+        for _ in range(1200):  # 120 s at most for 4 processes to start on a loaded machine (it takes ~5)
+            log = out / "chaos_log.jsonl"
+            if log.exists() and '"started"' in log.read_text():
+                pids = run_pids(out)
+                break
+            time.sleep(0.1)
+        assert set(pids) == {"world", "r00", "r01", "r02"}, pids
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=30)  # s: the harness waits 10 s at most for its swarm
+        gone_by = time.monotonic() + 15  # s: a swarm run stops everything within 5 s of its SIGTERM
+        while time.monotonic() < gone_by and any(os.path.exists(f"/proc/{pid}") for pid in pids.values()):
+            time.sleep(0.1)
+        assert not [name for name, pid in pids.items() if os.path.exists(f"/proc/{pid}")], (pids, err)
+        if sig == "SIGTERM":
+            assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err, err
+            assert "chaos: interrupted; the swarm is stopped" in err and "stopped by SIGTERM" in err, err
+    finally:  # on a failure: every process whose command line names this folder (the swarm run's restarts too)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        subprocess.run(["pkill", "-KILL", "-f", str(out)], check=False)
