@@ -130,6 +130,23 @@ class WorldFiles:
         log.info("resumed from %s at tick %d", path, self.world.tick)
         return self.world.tick
 
+    def _robots_at_checkpoint(self) -> set[int]:
+        """The robots a resumed world waits for before it goes on: those present at its checkpoint, whose acts
+        the ticks it replays had (one absent then is no part of them, and a host lost for good held a restarted
+        world for all of --start-timeout). Every robot when it starts the run, or over (`_resume` says why)."""
+        everyone = set(range(self.n))
+        path = self.checkpoint_path
+        if not self.cfg.resume or path is None or not path.exists():
+            return everyone
+        try:
+            state = load_npz(path)
+            if json.loads(str(state["node.meta"])).get("run", self.cfg.run_id) != self.cfg.run_id:
+                return everyone
+            active = np.asarray(state["world.active"], dtype=bool)
+        except (StateError, KeyError, ValueError, TypeError, AttributeError):
+            return everyone
+        return {i for i in everyone if active[i]} if active.shape == (self.n,) else everyone
+
     def _start_over(self) -> int:
         """A run that does not carry on from the checkpoint here drops it, and then its journal, before it
         writes its own: a crash in between must not leave a checkpoint that counts records no longer

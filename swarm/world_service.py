@@ -33,6 +33,7 @@ from swarm.world_files import DONE, MISSING_KEPT, WorldFiles
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
+WAIT_SAID_EVERY = 5.0  # s between the log's lines on the robots a starting world still waits for
 RECONCILE_SECONDS = 0.5  # how often the world checks the liveliness stream against a liveliness query
 
 
@@ -254,11 +255,20 @@ class WorldNode(WorldFiles):
                     feed.push_threadsafe((key, True))
 
     async def _wait_for_robots(self) -> None:
-        deadline = time.monotonic() + self.cfg.start_timeout
-        while len(self.present) < self.n and time.monotonic() < deadline and not self.stopping.is_set():
+        """Up to --start-timeout for every robot (a resumed world: those present at its checkpoint), saying
+        in its log, now and then, which it waits for."""
+        expected = self._robots_at_checkpoint()
+        began = time.monotonic()
+        deadline, said = began + self.cfg.start_timeout, began + WAIT_SAID_EVERY
+        while not expected <= self.present and time.monotonic() < deadline and not self.stopping.is_set():
+            if time.monotonic() >= said:
+                said += WAIT_SAID_EVERY
+                waiting = [self.ids[i] for i in sorted(expected - self.present)]
+                log.info("waiting for %d robots (%s), %.0f s more at most (--start-timeout)", len(waiting),
+                         ", ".join(waiting[:10]), deadline - time.monotonic())
             await asyncio.sleep(0.05)
-        if len(self.present) < self.n and not self.stopping.is_set():
-            missing = [self.ids[i] for i in range(self.n) if i not in self.present]
+        if not expected <= self.present and not self.stopping.is_set():
+            missing = [self.ids[i] for i in sorted(expected - self.present)]
             log.warning("starting without %d robots: %s", len(missing), ", ".join(missing[:10]))
         for i in range(self.n):
             self.world.set_active(i, i in self.present)

@@ -58,6 +58,29 @@ def test_a_world_checkpoint_of_another_run_is_not_resumed(clean: Scenario, tmp_p
     assert spec.run_id == RunSpec(scenario, BrainParams(), 1, 100).run_id
 
 
+def test_a_resumed_world_waits_only_for_the_robots_present_at_its_checkpoint(clean: Scenario, tmp_path: Path) -> None:
+    """A robot absent at the checkpoint is no part of the ticks the world replays: a restarted world that waited
+    for every robot sat --start-timeout (120 s) when a host was lost for good (a user's audit)."""
+    from swarm.persist import save_npz_atomic
+
+    cfg = WorldConfig(steps=10, out=tmp_path, resume=True, run_id="run-b", start_timeout=60.0)
+    world = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=3), 1), cfg,
+                      Genomes(GenomeLayout()))
+    assert world._robots_at_checkpoint() == {0, 1, 2}  # no checkpoint yet: every robot
+
+    def checkpoint(run: str) -> None:
+        save_npz_atomic(world.checkpoint_path, {"node.meta": np.array(f'{{"run": "{run}"}}'),
+                                                "world.active": np.array([True, False, True])})
+
+    checkpoint("run-a")
+    assert world._robots_at_checkpoint() == {0, 1, 2}  # another run's: the world starts over
+    checkpoint("run-b")
+    assert world._robots_at_checkpoint() == {0, 2}
+    world.present = {0, 2}
+    asyncio.run(asyncio.wait_for(world._wait_for_robots(), 5))  # s: far less than its 60 s --start-timeout
+    assert [bool(a) for a in world.world.active] == [True, False, True]
+
+
 def test_a_world_resumed_after_its_run_finished_does_not_run_again(clean: Scenario, tmp_path: Path) -> None:
     """A unit restarted after the end (a reboot, --resume): the results stay as they were."""
     scenario = clean.with_overrides(robots=2)
