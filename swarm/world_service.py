@@ -67,6 +67,7 @@ class WorldNode(WorldFiles):
         self.tool = np.ones(self.n, dtype=np.int64)
         self.act_tick = np.full(self.n, -1, dtype=np.int64)
         self.pending: set[int] = set()
+        self._doubled: set[int] = set()  # robots whose act for a tick came twice (acts_duplicate), said once each
         # what acts change (pending, turn, tool, act_tick, the act counters) and what reads it: acts
         # come in on receive threads, the loop steps the world with them
         self._acts = threading.Lock()
@@ -154,6 +155,11 @@ class WorldNode(WorldFiles):
             return
         if act.tick == self.act_tick[i]:  # this robot's act of that tick is in already: a copy, not an act
             self.counters["acts_duplicate"] += 1
+            if i not in self._doubled:  # said once a robot: the first act of each tick is taken, whoever's it is
+                self._doubled.add(i)
+                log.warning("robot %s acted twice for tick %d: two processes may run as %s (on two hosts?), and "
+                            "then the run is no longer its seed's; stop one of them", self.ids[i], act.tick,
+                            self.ids[i])
             return
         if act.tick > self.act_tick[i]:
             self.act_tick[i] = act.tick

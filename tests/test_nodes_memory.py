@@ -257,7 +257,8 @@ def test_the_world_counts_tokens_and_acts_of_robots_not_in_its_swarm_apart(clean
     assert summary["world_counters"]["acts_unknown_robot"] == 1 and summary["ticks_run"] == 200
 
 
-def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(clean: Scenario) -> None:
+def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(
+        clean: Scenario, caplog: pytest.LogCaptureFixture) -> None:
     """A copy or a replay of an act is no act: `acts` would pass `frames_sent`, and a replay of another
     turn would change the tick's move after the fact."""
     world = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=2), 1), WorldConfig(steps=10),
@@ -268,6 +269,9 @@ def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(c
     world._on_act(key, wire.encode_act(wire.Act("r00", 0, -0.5, 2)))  # another act of the same tick
     assert world.counters["acts"] == 1 and world.counters["acts_duplicate"] == 2
     assert world.turn[0] == 0.25 and world.tool[0] == 1
+    said = [r.getMessage() for r in caplog.records if "acted twice" in r.getMessage()]
+    assert said == ["robot r00 acted twice for tick 0: two processes may run as r00 (on two hosts?), and then the "
+                    "run is no longer its seed's; stop one of them"]  # once, for two copies
 
 
 def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(
