@@ -13,7 +13,7 @@ The policy (default deny: what it does not name is dropped):
 - members (world, robots, viewers such as `swarm watch`, relays) may declare subscribers,
   liveliness subscribers and queries under asico/<swarm>/**: listening and asking are open;
 - only the world may put sense frames (robot/*/sense), control and observe/world, hold the
-  alive/world token, and serve and answer `run`;
+  alive/world token (and its own alive/worlds/<instance>), and serve and answer `run`;
 - only robot X may put robot/X/act and observe/robot/X, serve and answer robot/X/genome, and hold
   the alive/robot/X token;
 - a relay (`--relay router`) may forward anything: routers trust each other and check their own
@@ -70,7 +70,8 @@ def policy(robots: int, swarm: str = "default", by: str = "cn", viewers: list[st
         {"id": "send", "permission": "allow", "flows": ["egress"], "messages": EVERY,
          "key_exprs": [everything]},
         {"id": "world-speaks", "permission": "allow", "flows": ["ingress"], "messages": WORLD_SPEAKS,
-         "key_exprs": [keys.sense("*"), keys.control, keys.observe_world, keys.alive_world]},
+         "key_exprs": [keys.sense("*"), keys.control, keys.observe_world, keys.alive_world,
+                       keys.alive_world_instances]},
         {"id": "world-serves-run", "permission": "allow", "flows": ["ingress"], "messages": WORLD_SERVES,
          "key_exprs": [keys.run]},
     ]

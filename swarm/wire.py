@@ -73,6 +73,15 @@ class Keys:
     def alive_world(self) -> str:
         return f"{self.root}/alive/world"
 
+    def alive_world_instance(self, instance: str) -> str:
+        """One world process's own token beside `alive_world` (whose key all worlds share, and Zenoh reports
+        once): how a world learns of a second world of its swarm."""
+        return f"{self.root}/alive/worlds/{instance}"
+
+    @property
+    def alive_world_instances(self) -> str:
+        return f"{self.root}/alive/worlds/*"
+
     @property
     def observe_world(self) -> str:
         return f"{self.root}/observe/world"

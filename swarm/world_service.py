@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import secrets
 import threading
 import time
 from array import array
@@ -68,6 +69,8 @@ class WorldNode(WorldFiles):
         self.act_tick = np.full(self.n, -1, dtype=np.int64)
         self.pending: set[int] = set()
         self._doubled: set[int] = set()  # robots whose act for a tick came twice (acts_duplicate), said once each
+        self.instance = secrets.token_hex(8)  # this process's own world token: see _on_world_instance
+        self._other_worlds: set[str] = set()
         # what acts change (pending, turn, tool, act_tick, the act counters) and what reads it: acts
         # come in on receive threads, the loop steps the world with them
         self._acts = threading.Lock()
@@ -75,7 +78,7 @@ class WorldNode(WorldFiles):
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
                          "ticks_held": 0, "acts_lost_robot_left": 0,
-                         "acts_duplicate": 0}  # docs/protocol.md has a line for each
+                         "acts_duplicate": 0, "other_worlds_seen": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
@@ -134,6 +137,21 @@ class WorldNode(WorldFiles):
                 self.world.set_active(i, False)
                 self._settle(i)
                 self._log_membership(i, False)
+
+    def _on_world_instance(self, key: str, alive: bool) -> None:
+        """On a receive thread: another world's own token. Two worlds of one swarm split its robots between
+        them, and each waits for the robots the other took (one sat for ten minutes, in a user's audit)."""
+        if not alive or key == self.keys.alive_world_instance(self.instance):
+            return
+        with self._acts:
+            first = key not in self._other_worlds
+            self._other_worlds.add(key)
+            if first:
+                self.counters["other_worlds_seen"] += 1
+        if first:
+            log.error("another world of swarm %r is on the network (its token %s): two worlds split the robots "
+                      "between them, and neither run is its seed's; give each run its own --swarm", self.keys.swarm,
+                      key)
 
     def _on_act(self, key: str, payload: bytes) -> None:
         self.received_by_kind["act"] += 1
@@ -201,6 +219,8 @@ class WorldNode(WorldFiles):
             t.subscribe(k.all_acts, self._on_act_threadsafe),
             t.queryable(k.run, self._serve_run),  # before the token: a robot that sees the world may ask at once
             t.token(k.alive_world),
+            t.token(k.alive_world_instance(self.instance)),
+            t.liveliness(k.alive_world_instances, self._on_world_instance),
         ]
         self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
         self._observe = t.publisher(k.observe_world)

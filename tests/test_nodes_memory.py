@@ -274,6 +274,31 @@ def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(
                     "run is no longer its seed's; stop one of them"]  # once, for two copies
 
 
+def test_a_world_says_when_another_world_of_its_swarm_is_on_the_network(clean: Scenario,
+                                                                        caplog: pytest.LogCaptureFixture) -> None:
+    """Two worlds of one swarm split its robots, and each waited for the ones the other took, without a word
+    (a user's audit): both share the `alive/world` key, so each also declares a token of its own."""
+    bus = MemoryBus()
+
+    def world() -> WorldNode:
+        return WorldNode(MemoryTransport(bus), World(clean.with_overrides(robots=1), 1),
+                         WorldConfig(steps=50, deadline=DEADLINE, start_timeout=START), Genomes(GenomeLayout()))
+
+    first, second = world(), world()
+
+    async def go() -> None:
+        tasks = [asyncio.create_task(w.run()) for w in (first, second)]
+        await asyncio.sleep(SETTLE)
+        for w in (first, second):
+            w.stop()
+        await asyncio.gather(*tasks)
+
+    asyncio.run(go())
+    assert first.counters["other_worlds_seen"] == second.counters["other_worlds_seen"] == 1  # not its own token
+    said = [r.getMessage() for r in caplog.records if "another world of swarm" in r.getMessage()]
+    assert len(said) == 2 and all("give each run its own --swarm" in line for line in said)
+
+
 def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(
         clean: Scenario, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """A status is best-effort on the wire, but its failure is not silent, and the row is still kept."""
