@@ -103,6 +103,7 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """A zenoh.Config from the flags: file first, then flags, then --cfg (last word wins)."""
     import zenoh
 
+    check_endpoints(listen=args.listen or (), connect=args.connect or ())  # every process: one line, not a hang
     try:
         if args.config:
             conf = config_from_file(args.config)
@@ -191,10 +192,16 @@ def check_zenoh_flags(args: argparse.Namespace, *endpoints: str, client_needs_ro
             zenoh.Config().insert_json5("listen/endpoints", json.dumps([endpoint]))
         except Exception as exc:
             raise ZenohConfigError(f"bad endpoint {endpoint!r}: {zenoh_message(exc)}") from None
-    for endpoint in [*(args.listen or ()), *endpoints]:
+    check_endpoints(listen=endpoints)
+
+
+def check_endpoints(listen: tuple[str, ...] | list[str] = (), connect: tuple[str, ...] | list[str] = ()) -> None:
+    """Endpoints given as flags that Zenoh's config check passes but a session cannot use (it fails to open,
+    or dials nothing for ever): refused in one line."""
+    for endpoint in listen:
         check_protocol(endpoint)
         check_listen(endpoint)
-    for endpoint in args.connect or ():
+    for endpoint in connect:
         check_protocol(endpoint)
         check_connect(endpoint)
 
@@ -235,6 +242,10 @@ def check_connect(endpoint: str) -> None:
 def check_listen(endpoint: str) -> None:
     """A TCP or TLS listen endpoint this host can bind: its port in range, its address one of this
     host's and its port free (Zenoh's config check passes all three; the session would fail to open)."""
+    protocol, host, port = endpoint_parts(endpoint)
+    if protocol in HOST_PORT and (not host or not port.isdigit()):  # else Zenoh: "invalid socket address", no name
+        raise ZenohConfigError(f"cannot listen on {endpoint}: give an address and a port from 0 to 65535 (0: any "
+                               f"free one), as in {protocol}/192.168.1.10:7447")
     m = LISTEN.match(endpoint)
     if m is None:
         return  # another protocol: Zenoh alone checks it

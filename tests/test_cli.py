@@ -79,7 +79,7 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["watch", "--interval", "0"], "--interval: 0 must be above 0"),
     (["router", "--status-every", "-1"], "must be 0 or more"),
     (["run", "--swarm", "a/b"], "swarm name 'a/b' must be"),
-    (["run", "-e", "garbage"], "Endpoints must be of the form"),  # refused before any process starts
+    (["run", "-e", "garbage"], "no Zenoh protocol 'garbage'"),  # refused before any process starts
     (["run", "--robot-listen", "tcp/"], "bad endpoint 'tcp/'"),
     (["run", "--cfg", "transport/link/tx/lease:abc"], "--cfg 'transport/link/tx/lease:abc': expected"),
     (["chaos", "--kill-world-at", "5,nan"], "is not a list of seconds"),
@@ -118,6 +118,13 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["chaos", "--kill-world-at", "3,3"], "gives a time twice"),
     (["watch", "--run", "A_FILE"], "not a folder"),  # it waited 20 s for a processes.json
     (["router", "--mode", "peer"], "swarm router runs as a router: drop --mode peer"),  # said it was a router
+    (["run", "--only", "robots", "--ids", "r00-r02", "-e", "tcp/127.0.0.1:7447", "--robot-listen",
+      "tcp/127.0.0.1:7600"], "3 robots cannot listen on one port"),  # two of them restarted till given up
+    (["run", "--only", "world", "-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address and a port"),
+    (["world", "-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address"),  # Zenoh: no endpoint named
+    (["router", "-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address"),
+    (["robot", "--id", "r00", "-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1: give a host and a port"),
+    (["watch", "--once", "-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1"),  # it waited 30 s
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], message: str, tmp_path: Path) -> None:
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')

@@ -128,7 +128,9 @@ def test_every_shipped_config_loads(path: Path) -> None:
     (["--cfg", "no-colon-here"], "KEY:VALUE"),
     (["--cfg", "mode:not json"], "--cfg 'mode:not json': expected array"),
     (["--cfg", 'mode:"martian"'], "unknown variant `martian`"),
-    (["-e", "garbage"], "bad zenoh configuration: Endpoints must be of the form"),
+    (["-e", "garbage"], "bad endpoint 'garbage': no Zenoh protocol 'garbage'"),
+    (["-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address and a port"),  # every process's
+    (["-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1: give a host and a port"),  # it dialled nothing
     (["--cfg", "nonexistent/key:3"], r"--cfg 'nonexistent/key:3': unknown key$"),  # not Str("unknown key")
 ])
 def test_bad_zenoh_flags_are_user_errors(argv: list[str], message: str) -> None:
@@ -171,7 +173,7 @@ def test_a_session_that_cannot_open_is_a_user_error_naming_the_endpoints() -> No
     from swarm.zenoh_transport import ZenohTransport
 
     with pytest.raises(ZenohConfigError, match="cannot open a Zenoh session: invalid port value.*-l/--listen"):
-        ZenohTransport(parse("-l", "tcp/127.0.0.1:99999"))
+        ZenohTransport(parse("--cfg", 'listen/endpoints:["tcp/127.0.0.1:99999"]'))  # flags are refused before
 
 
 def exec_start(unit: Path, instance: str) -> list[str]:
