@@ -331,7 +331,10 @@ class RobotNode(PeerExchange, RobotFiles):
         except wire.WireError:
             self._reject("sense")
             return None
-        if frame.robot != self.rid:
+        body = self.brains.body  # what wire cannot check: the arena's bounds (a made-up reward of 1e308 made
+        # the robot's utility infinite, and its peers rejected its states from then on)
+        if frame.robot != self.rid or not (-1.0 <= frame.x <= body.width + 1.0 and -1.0 <= frame.y <= body.height + 1.0
+                                           and frame.dirt_here <= body.d_max and frame.reward <= 1000.0 * body.d_max):
             self._reject("sense")
             return None
         return frame

@@ -253,3 +253,17 @@ def test_a_token_that_only_intersects_the_worlds_key_is_no_world(clean: Scenario
     node._on_world_token(node.keys.alive_world, True, lambda *a: hops.append(a))
     assert len(hops) == 1
     node.stop()
+
+
+@pytest.mark.parametrize("field, value", [("x", 1e308), ("y", -50.0), ("reward", 1e308), ("dirt_here", 1e6)])
+def test_a_frame_outside_the_arena_is_rejected(clean: Scenario, field: str, value: float) -> None:
+    """Numbers wire cannot bound, the robot can, from its scenario: a reward of 1e308 (a fuzzer's) overflowed the
+    robot's utility to infinity, and its peers rejected its public states from then on."""
+    import dataclasses
+
+    node, _, _ = robot(clean, MemoryBus())
+    good = wire.Sense("r00", 0, clean.width - 0.5, 0.5, 0.0, (0, 0, 0, 0), clean.d_max, False, 0, clean.d_max, [])
+    assert node._decode(wire.encode_sense(good)) is not None  # at the arena's edge, the most dirt there is
+    bad = dataclasses.replace(good, **{field: value})
+    assert node._decode(wire.encode_sense(bad)) is None and node.rejects["sense"] == 1
+    node.stop()
