@@ -314,7 +314,8 @@ class Recorder:
             if self.start_snapshot is not None:
                 np.savez_compressed(self.out / "arena_start.npz", **self.start_snapshot)
             np.savez_compressed(self.out / "arena_end.npz", **self.snapshot(robots))
-            np.savez_compressed(self.out / "genomes_end.npz", genome=robots.genome, utility=robots.utility,
-                                tool=robots.tool, species=labels)
+            if len(robots.genome):  # not a world's, which reads no genome: swarm merge writes it from the robots'
+                np.savez_compressed(self.out / "genomes_end.npz", genome=robots.genome, utility=robots.utility,
+                                    tool=robots.tool, species=labels)
             write_json_atomic(self.out / "summary.json", summary)
         return summary

@@ -433,7 +433,8 @@ class WorldNode(WorldFiles):
                                  "missing_ticks": self.missing_ticks, "world_resumes": self.resumes,
                                  "final_tick": self.world.tick,
                                  "world_checkpoints": self.checkpoints,
-                                 "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3}
+                                 "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3,
+                                 "robots_reporting": 0}  # until swarm merge (or swarm run's own) adds the robots
         extra.update(_milliseconds("tick_wait", self.tick_wait))
         if self.lateness:
             extra.update(_milliseconds("lateness", self.lateness), tick_hz=self.cfg.tick_hz,

@@ -42,6 +42,8 @@ def test_world_and_robot_nodes_reproduce_the_embedded_trace(clean: Scenario, tmp
     served = sum(r.counters["queries_served"] for r in robots)
     assert served == sum(r.counters["queries_made"] for r in robots)
     assert set(world.received_by_kind) == {"act", "alive"}  # the world never saw a genome
+    # and writes none: a genomes_end.npz of 0 rows was there beside a bare world's results (a user's audit)
+    assert summary["robots_reporting"] == 0 and not (tmp_path / "world" / "genomes_end.npz").exists()
 
 
 def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean: Scenario, tmp_path: Path) -> None:
