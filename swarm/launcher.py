@@ -129,6 +129,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             clear_results(out)
             for stale in (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)
+        if only == "robots":  # robots of this very run, started afresh beside a world that may be running it
+            _note_saved_robots(out, part.ids, spec.run_id)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
             # brain.npz: of an older version
             for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, BIRTHS_LOG, "brain.npz", "status.jsonl", "robot.json"):
@@ -267,6 +269,19 @@ def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) ->
         if accepts_tcp(endpoints, 0.2) is not False:  # listening, or no tcp/tls endpoint to try
             return
         time.sleep(0.02)
+
+
+def _note_saved_robots(out: Path, ids: list[str], run_id: str) -> None:
+    """Say so when a robots part started without --resume clears saved states of its own run: mid-run (a host
+    restarted, say) its robots then start their lives afresh, which no --resume would have done."""
+    from swarm.merge import run_of
+
+    saved = [rid for rid in ids
+             if run_of(out / "robots" / rid, read_json(out / "robots" / rid / "robot.json") or {}) == run_id]
+    if saved:
+        named = ", ".join(saved[:5]) + (", ..." if len(saved) > 5 else "")
+        print(f"note: {len(saved)} robots ({named}) had saved states of this run; started without --resume, they "
+              "start afresh (`--resume` carries them on)", file=sys.stderr)
 
 
 def _drop_other_runs_robots(out: Path, ids: list[str]) -> None:

@@ -97,7 +97,7 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
     return RobotRecord(rows, info, skipped)
 
 
-def _run_of(folder: Path, info: dict[str, Any]) -> str | None:
+def run_of(folder: Path, info: dict[str, Any]) -> str | None:
     """The run id a robot folder belongs to: its robot.json's, or (a robot killed before it wrote one)
     its saved brain's; None when neither says."""
     if "run" in info:
@@ -125,7 +125,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     records = {rid: read_robot(out / "robots" / rid, genes) for rid in ids}
     robots = {rid: (record.rows, record.info) for rid, record in records.items()}
     other_run = sorted(rid for rid, (_, info) in robots.items()
-                       if _run_of(out / "robots" / rid, info) not in (None, spec.run_id))
+                       if run_of(out / "robots" / rid, info) not in (None, spec.run_id))
     for rid in other_run:
         robots[rid] = ({}, {})
     # of this run's robots (another run's rows, of another genome length maybe, are left out whole)

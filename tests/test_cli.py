@@ -299,6 +299,27 @@ def test_merge_leaves_out_a_killed_robots_folder_of_another_run_by_its_saved_bra
     assert not (tmp_path / "genomes_end.npz").exists()
 
 
+def test_a_robots_part_started_afresh_over_saved_states_of_its_run_says_so(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """A host's robots part restarted mid-run without --resume cleared its robots' saves without a word (a user's
+    audit): they started their lives afresh beside a world running on."""
+    from swarm.brain import Body, Brains
+    from swarm.launcher import _note_saved_robots
+    from swarm.params import BrainParams
+    from swarm.robot_service import RobotConfig, RobotNode
+    from swarm.transport import MemoryBus, MemoryTransport
+    from worldsim.scenario import load_scenario
+
+    body = Body.of(load_scenario("clean").with_overrides(robots=3))
+    node = RobotNode(MemoryTransport(MemoryBus()), Brains([1], BrainParams(), body, 9),
+                     RobotConfig(rid="r01", state_dir=tmp_path / "robots" / "r01", run_id="0123456789abcdef"))
+    node.persist()
+    _note_saved_robots(tmp_path, ["r00", "r01", "r02"], "fedcba9876543210")  # another run's saves: not this run
+    assert capsys.readouterr().err == ""
+    _note_saved_robots(tmp_path, ["r00", "r01", "r02"], "0123456789abcdef")
+    assert "note: 1 robots (r01) had saved states of this run; started without --resume" in capsys.readouterr().err
+
+
 RUN_5 = ["run", "--robots", "5", "--steps", "10", "--out", "{out}"]
 
 
