@@ -238,7 +238,8 @@ def add_pace_arguments(p: argparse.ArgumentParser) -> None:
 def add_world_arguments(p: argparse.ArgumentParser) -> None:
     add_pace_arguments(p)
     p.add_argument("--start-timeout", type=positive_float, default=120.0,
-                   help="seconds to wait for every robot before starting with those here (default 120); "
+                   help="seconds to wait for every robot (a resumed world: those present at its checkpoint) before "
+                   "starting with those here (default 120); "
                    "with none here, the world holds its clock until one comes")
     p.add_argument("--observe-every", type=positive_int, default=10, help="ticks between observer frames")
     p.add_argument("--checkpoint-every", type=non_negative_int, default=100,

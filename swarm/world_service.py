@@ -181,7 +181,10 @@ class WorldNode(WorldFiles):
             return
         if act.tick > self.act_tick[i]:
             self.act_tick[i] = act.tick
-            self.turn[i], self.tool[i] = act.turn, act.tool
+            # real time steps with each robot's newest act; lockstep takes an act for its own tick only: one that
+            # came after its deadline steered the robot on the next tick, where the docs have it keep its heading
+            if act.tick == self.world.tick or self.cfg.tick_hz:
+                self.turn[i], self.tool[i] = act.turn, act.tool
         if act.tick == self.world.tick:
             self.counters["acts"] += 1
             self._settle(i)

@@ -271,6 +271,9 @@ def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(
     world._on_act(key, wire.encode_act(wire.Act("r00", 0, -0.5, 2)))  # another act of the same tick
     assert world.counters["acts"] == 1 and world.counters["acts_duplicate"] == 2
     assert world.turn[0] == 0.25 and world.tool[0] == 1
+    world.world.tick = 1  # tick 1 in hand, and robot r01's act for tick 0 comes only now: lockstep keeps its heading
+    world._on_act(world.keys.act("r01"), wire.encode_act(wire.Act("r01", 0, 0.5, 2)))
+    assert world.counters["acts_late"] == 1 and world.turn[1] == 0.0 and world.tool[1] == 1
     said = [r.getMessage() for r in caplog.records if "acted twice" in r.getMessage()]
     assert said == ["robot r00 acted twice for tick 0: two processes may run as r00 (on two hosts?), and then the "
                     "run is no longer its seed's; stop one of them"]  # once, for two copies
