@@ -42,7 +42,7 @@ from swarm.chaos_schedule import Fault
 from swarm.chaos_verdicts import end_membership, membership, verdicts
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
-from swarm.stop_signals import stop_signals_interrupt
+from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
 from swarm.supervisor import die_with_parent, kill_run_leftovers, last_error, run_pids
 from swarm.world_files import MEMBERSHIP, WORLD_LOCK
 
@@ -67,6 +67,7 @@ class ChaosRun:
     log: list[dict[str, Any]] = field(default_factory=list)
     command: list[str] | None = None  # how to start the swarm (default: `swarm run`), e.g. inside a namespace
     paused: dict[Fault, int] = field(default_factory=dict)  # the pid each pause stopped, to continue that process
+    cut: set[Fault] = field(default_factory=set)  # network faults in force (a partition, a packet loss), to heal
     applied: int = 0  # faults carried out: fewer than scheduled when the swarm run ended first
     duration: float = 0.0  # seconds of faults asked for (set by run)
     settings: dict[str, Any] = field(default_factory=dict)  # the chaos seed and flags, kept in the report
@@ -105,8 +106,8 @@ class ChaosRun:
             proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
                                     preexec_fn=functools.partial(die_with_parent, signal.SIGTERM))  # a killed harness
         pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
-        try:
-            with stop_signals_interrupt():  # SIGTERM or SIGHUP: the swarm is stopped, as on Ctrl-C
+        with stop_signals_interrupt():  # SIGTERM or SIGHUP unwind like Ctrl-C, the clean-up below still under it
+            try:
                 self._wait_started(proc, began)
                 t0 = time.monotonic()
                 self._event(event="started", pids=self.pids())
@@ -124,22 +125,25 @@ class ChaosRun:
                     time.sleep(0.02)
                 self._settle(proc)
                 exits = self._stop_all(proc)
-        except KeyboardInterrupt:  # Ctrl-C, or Stopped: undo what is in force, stop the swarm, check nothing
-            self._interrupted(proc, [fault for _, phase, fault in pending if phase == "end"])
-            raise
-        finally:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(5)
-            kill_run_leftovers(self.out)  # the swarm's children, each in a session of its own
+            except KeyboardInterrupt:  # Ctrl-C, or Stopped: end the faults in force, stop the swarm, check nothing
+                self._interrupted(proc)
+                raise
+            finally:
+                if proc.poll() is None:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait(5)
+                kill_run_leftovers(self.out)  # the swarm's children, each in a session of its own
         report = {"settings": self.settings, **self.check(exits, proc.returncode)}
         (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report
 
-    def _interrupted(self, proc: subprocess.Popen, in_force: list[Fault]) -> None:
+    def _interrupted(self, proc: subprocess.Popen) -> None:
         """The harness was stopped: end the faults in force (a paused robot, a cut host), then stop the swarm as
-        Ctrl-C stops a `swarm run` (its world first; every process within 5 s), SIGKILL after 10 s."""
-        for fault in in_force:
+        Ctrl-C stops a `swarm run` (its world first; every process within 5 s), SIGKILL after 10 s. A second
+        Ctrl-C or SIGTERM does not cut this short."""
+        for sig in (signal.SIGINT, *STOP_SIGNALS):
+            signal.signal(sig, signal.SIG_IGN)  # stop_signals_interrupt puts the handlers back on the way out
+        for fault in [*self.paused, *self.cut]:
             self._undo(fault)
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -193,10 +197,11 @@ class ChaosRun:
             self._event(event=f.kind, target=f.target, pid=pid, saved=self._saved(f.target), t=at)
             return False
         if f.kind == "pause-robot":
+            self.paused[f] = pid  # before the signal: a harness stopped in between still continues the robot
             _signal(pid, signal.SIGSTOP)
             self._event(event="pause", target=f.target, pid=pid, t=at)
-            self.paused[f] = pid
             return True
+        self.cut.add(f)  # before the fault, for the same reason
         if f.kind == "partition-host":
             self.network.partition(f.target)
         else:
@@ -213,6 +218,7 @@ class ChaosRun:
                 _signal(pid, signal.SIGCONT)
             self._event(event="continue", target=f.target, t=at)
         elif self.network is not None:
+            self.cut.discard(f)
             self.network.heal(f.target)
             self._event(event="heal", target=f.target, kind=f.kind)
         return False

@@ -195,3 +195,38 @@ def test_a_run_ended_by_the_harnesss_own_stop_is_completed() -> None:
 def test_a_fault_whose_target_was_between_exit_and_restart_is_the_schedules_coincidence() -> None:
     ok, _ = verdicts(_facts(faults_applied=1, faults_on_no_process=1), DEADLINE, BACK_WITHIN)
     assert ok["schedule_carried_out"]
+
+
+def test_a_stopped_harness_heals_the_host_it_had_cut(tmp_path: Path) -> None:
+    """A harness stopped while a host was cut (or a robot paused) ends those faults before it stops its swarm:
+    a partition left in force outlived the harness (a review)."""
+    import signal
+    import subprocess
+
+    class Net:
+        def __init__(self) -> None:
+            self.cut: set[str] = set()
+
+        def partition(self, host: str) -> None:
+            self.cut.add(host)
+
+        def heal(self, host: str) -> None:
+            self.cut.discard(host)
+
+        def packet_loss(self, host: str, fraction: float) -> None:
+            self.cut.add(host)
+
+    net = Net()
+    run = ChaosRun(tmp_path, [], [], network=net)
+    fault = Fault(1.0, "partition-host", "h3", seconds=15.0)
+    assert run._apply(fault) and net.cut == {"h3"}
+    done = subprocess.Popen(["true"])
+    done.wait()
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}  # it ignores them
+    try:
+        run._interrupted(done)
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+    assert net.cut == set() and not run.cut
+    assert [e["event"] for e in run.log] == ["partition-host", "heal", "interrupted"]
