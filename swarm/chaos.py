@@ -102,9 +102,9 @@ class ChaosRun:
         argv = self.command or [sys.executable, "-m", "swarm.cli", "run", *self.run_args, "--out", str(self.out),
                                 "--quiet"]
         began = time.time()
+        gone = functools.partial(die_with_parent, signal.SIGTERM, os.getpid())  # a killed harness's swarm stops too
         with open(self.out / "chaos_swarm.log", "wb") as fh:  # its own session: Ctrl-C is the harness's to pass on
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
-                                    preexec_fn=functools.partial(die_with_parent, signal.SIGTERM))  # a killed harness
+            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=gone)
         pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
         with stop_signals_interrupt():  # SIGTERM or SIGHUP unwind like Ctrl-C, the clean-up below still under it
             try:

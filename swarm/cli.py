@@ -95,13 +95,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--router makes the world and every robot a client of its router: drop --mode {args.mode}")
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
+    # clients (of --router's router, or --mode client) listen on nothing
+    listening = 0 if args.only == "world" or args.router or args.mode == "client" else len(ids or ()) or spec.robots
+    port = endpoint_parts(args.robot_listen)[2]
+    if listening > 1 and port.isdigit() and int(port) != 0:  # one robot got it, the others restarted till dead
+        raise UsageError(f"--robot-listen {args.robot_listen}: {listening} robots cannot listen on one port; give "
+                         "port 0 (each robot takes a free one), or start each robot with `swarm robot -l`")
     # here, not in a child restarting five times on a bad flag
     check_zenoh_flags(args, args.robot_listen, client_needs_router=not args.router)
-    robots_here = 0 if args.only == "world" or args.router else len(ids) if ids is not None else spec.robots
-    port = endpoint_parts(args.robot_listen)[2]
-    if robots_here > 1 and port.isdigit() and int(port) != 0:  # one robot got it, the others restarted till dead
-        raise UsageError(f"--robot-listen {args.robot_listen}: {robots_here} robots cannot listen on one port; give "
-                         "port 0 (each robot takes a free one), or start each robot with `swarm robot -l`")
     net = Network(world_listen=tuple(args.listen or ()), connect=tuple(args.connect), robot_listen=args.robot_listen,
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,

@@ -172,15 +172,11 @@ def router_main(args: argparse.Namespace) -> int:
     if args.mode not in (None, "router"):  # it would run as a peer or client, and print that it is a router
         raise UsageError(f"swarm router runs as a router: drop --mode {args.mode}")
     tune_runtime()
-    from swarm.zenoh_config import check_connect, check_listen, check_protocol, config_from_args
+    from swarm.zenoh_config import check_endpoints, config_from_args
     from swarm.zenoh_transport import close_session, open_session
 
-    for endpoint in args.listen or ([] if args.config else args._listen_default):  # a config file names its own
-        check_protocol(endpoint)
-        check_listen(endpoint)  # a port in use or out of range: one line before Zenoh says it its way
-    for endpoint in args.connect or ():
-        check_protocol(endpoint)
-        check_connect(endpoint)  # a router that dials nothing, for ever, would look up and linked
+    if not args.listen and not args.config:  # its default port in use: one line before Zenoh says it its way
+        check_endpoints(listen=args._listen_default)  # (config_from_args checks the -l and -e given)
     stop: dict[str, Any] = {"now": False, "at": float("inf")}
 
     def on_signal(signum: int, frame: object) -> None:

@@ -31,11 +31,14 @@ PR_SET_PDEATHSIG = 1
 PARENT_GONE = signal.SIGUSR1
 
 
-def die_with_parent(sig: int) -> None:  # runs in the child between fork and exec
+def die_with_parent(sig: int, parent: int | None = None) -> None:  # runs in the child between fork and exec
+    """Have the kernel send `sig` when the parent dies; a parent (its pid) gone before the prctl took, sent now."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
     except OSError:
-        pass
+        return
+    if parent is not None and os.getppid() != parent:
+        os.kill(os.getpid(), sig)
 
 
 def rss_mb(pid: int) -> float | None:
@@ -113,10 +116,10 @@ class Supervisor:
     @staticmethod
     def _popen(argv: list[str], log: Path, mode: str, env: dict[str, str] | None,
                pass_fds: tuple[int, ...] = (), death_signal: int = signal.SIGTERM) -> subprocess.Popen:
+        gone = functools.partial(die_with_parent, death_signal, os.getpid())
         with open(log, mode) as fh:
             return subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    start_new_session=True, preexec_fn=functools.partial(die_with_parent, death_signal),
-                                    env=env, pass_fds=pass_fds)
+                                    start_new_session=True, preexec_fn=gone, env=env, pass_fds=pass_fds)
 
     def _changed(self) -> None:
         if self.on_change is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +92,8 @@ class WorldFiles:
     def _checkpoint(self) -> None:
         began = time.perf_counter()
         node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
-                "missing_ticks": self.missing_ticks, "resumes": self.resumes, "run": self.cfg.run_id}
+                "missing_ticks": self.missing_ticks, "resumes": self.resumes, "run": self.cfg.run_id,
+                "other_worlds": sorted(self._other_worlds)}
         state = {**self.world.state(), **self.recorder.checkpoint_state(), "node.turn": self.turn,
                  "node.tool": self.tool, "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
         save_npz_atomic(self.checkpoint_path, state)
@@ -125,6 +127,7 @@ class WorldFiles:
         self.rejects.update(node["rejects"])
         self.missing_ticks = [tuple(m) for m in node["missing_ticks"]]
         self.resumes = node["resumes"] + 1
+        self._other_worlds.update(node.get("other_worlds", []))  # each counted and said once a run
         self.turn[:], self.tool[:], self.act_tick[:] = state["node.turn"], state["node.tool"], state["node.act_tick"]
         self._sync_active()
         log.info("resumed from %s at tick %d", path, self.world.tick)
@@ -139,11 +142,11 @@ class WorldFiles:
         if not self.cfg.resume or path is None or not path.exists():
             return everyone
         try:
-            state = load_npz(path)
-            if json.loads(str(state["node.meta"])).get("run", self.cfg.run_id) != self.cfg.run_id:
-                return everyone
-            active = np.asarray(state["world.active"], dtype=bool)
-        except (StateError, KeyError, ValueError, TypeError, AttributeError):
+            with np.load(path) as state:  # two arrays of it, not the whole (check_checkpoint and _resume read it all)
+                if json.loads(str(state["node.meta"])).get("run", self.cfg.run_id) != self.cfg.run_id:
+                    return everyone
+                active = np.asarray(state["world.active"], dtype=bool)
+        except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, AttributeError):
             return everyone
         return {i for i in everyone if active[i]} if active.shape == (self.n,) else everyone
 

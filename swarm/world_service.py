@@ -150,8 +150,9 @@ class WorldNode(WorldFiles):
                 self.counters["other_worlds_seen"] += 1
         if first:
             log.error("another world of swarm %r is on the network (its token %s): two worlds split the robots "
-                      "between them, and neither run is its seed's; give each run its own --swarm", self.keys.swarm,
-                      key)
+                      "between them, and neither run is its seed's; give each run its own --swarm (a world of this "
+                      "swarm that died without closing its links, as on a power loss, keeps its token until its "
+                      "lease runs out)", self.keys.swarm, key)
 
     def _on_act(self, key: str, payload: bytes) -> None:
         self.received_by_kind["act"] += 1
