@@ -84,7 +84,8 @@ class WorldFiles:
         """One line per join or leave in out/membership.jsonl (appended, so it outlives a world restart)."""
         if self.cfg.out is None:
             return
-        line = json.dumps({"t": time.time(), "tick": self.world.tick, "robot": self.ids[i], "joined": joined})
+        tick = self.world.tick or self.first_tick  # a restarted world's joins while it waits: its checkpoint's tick
+        line = json.dumps({"t": time.time(), "tick": tick, "robot": self.ids[i], "joined": joined})
         self.cfg.out.mkdir(parents=True, exist_ok=True)  # robots may join before the recorder makes it
         with open(self.cfg.out / MEMBERSHIP, "a") as fh:
             fh.write(line + "\n")
@@ -146,7 +147,8 @@ class WorldFiles:
                 if json.loads(str(state["node.meta"])).get("run", self.cfg.run_id) != self.cfg.run_id:
                     return everyone
                 active = np.asarray(state["world.active"], dtype=bool)
-        except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, AttributeError):
+                self.first_tick = int(state["world.scalars"][0])  # what joins before the resume are logged at
+        except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, AttributeError, IndexError):
             return everyone
         return {i for i in everyone if active[i]} if active.shape == (self.n,) else everyone
 

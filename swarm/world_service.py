@@ -71,6 +71,7 @@ class WorldNode(WorldFiles):
         self._doubled: set[int] = set()  # robots whose act for a tick came twice (acts_duplicate), said once each
         self.instance = secrets.token_hex(8)  # this process's own world token: see _on_world_instance
         self._other_worlds: set[str] = set()
+        self.first_tick = 0  # the tick the run starts or resumes at, once known (see _robots_at_checkpoint)
         # what acts change (pending, turn, tool, act_tick, the act counters) and what reads it: acts
         # come in on receive threads, the loop steps the world with them
         self._acts = threading.Lock()

@@ -2,6 +2,7 @@
 node keeps on disk, what it resumes, and what it refuses to."""
 
 import asyncio
+import json
 from pathlib import Path
 from typing import Any
 
@@ -70,12 +71,15 @@ def test_a_resumed_world_waits_only_for_the_robots_present_at_its_checkpoint(cle
 
     def checkpoint(run: str) -> None:
         save_npz_atomic(world.checkpoint_path, {"node.meta": np.array(f'{{"run": "{run}"}}'),
-                                                "world.active": np.array([True, False, True])})
+                                                "world.active": np.array([True, False, True]),
+                                                "world.scalars": np.array([700, 0, 0, 3])})
 
     checkpoint("run-a")
     assert world._robots_at_checkpoint() == {0, 1, 2}  # another run's: the world starts over
     checkpoint("run-b")
     assert world._robots_at_checkpoint() == {0, 2}
+    world._log_membership(0, True)  # a join while it waits is logged at the tick it resumes at, not 0
+    assert json.loads((tmp_path / "membership.jsonl").read_text())["tick"] == 700
     world.present = {0, 2}
     asyncio.run(asyncio.wait_for(world._wait_for_robots(), 5))  # s: far less than its 60 s --start-timeout
     assert [bool(a) for a in world.world.active] == [True, False, True]
