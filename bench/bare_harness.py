@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from swarm import wire
-from swarm.endpoints import free_port
+from swarm.endpoints import accepts_tcp, free_port
 from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime
@@ -199,6 +199,11 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
     try:
         if router:  # as `swarm run --router`: the router listens, everyone else dials it
             sup.spawn("router", [sys.executable, "-m", "swarm.cli", "router", "--listen", endpoint])
+            # its clients fail to open a session with no router to dial (the world is not restarted): as swarm run
+            # --router does, wait for it to listen (it takes ~0.5 s; 10 s covers a loaded machine)
+            listening_by = time.monotonic() + 10.0
+            while not accepts_tcp([endpoint], 0.2) and time.monotonic() < listening_by:
+                time.sleep(0.02)
             world_net = ["--mode", "client", "-e", endpoint]
         else:
             world_net = ["-l", endpoint]
