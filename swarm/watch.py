@@ -184,7 +184,8 @@ class Watcher:
         lines = [f"swarm {self.keys.swarm}  {world.mode}  tick {world.tick}/{world.steps}  "
                  f"total dirt {world.total_dirt:,.0f} ({world.total_dirt / max(world.cells, 1):.1f} a cell)  "
                  f"robots {int(world.active.sum())}/{len(world.robots)} live  "
-                 f"species {len(set(labels.values())) if labels else '?'}"]
+                 f"species {len(set(labels.values())) if labels else '?'}"
+                 + (f"  ({self.rejected} payloads dropped: bad, or not the world's robots')" if self.rejected else "")]
         if len(history) > 1:
             lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
         # any arena a frame may claim (its sizes are only bounded by the wire) fits the terminal

@@ -184,5 +184,6 @@ def test_watch_keeps_reports_only_of_the_worlds_robots_each_on_its_own_key() -> 
     report("r0005")  # not the world's
     report("r0001", key_of="r0000")  # on another robot's key
     assert watcher.rejected == 52 and sorted(watcher.robots) == ["r0000", "r0001"]
-    assert "r0000" in watcher.render()
+    view = watcher.render()
+    assert "r0000" in view and "(52 payloads dropped" in view.splitlines()[0]
     watcher.close()
