@@ -31,11 +31,10 @@ from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
 from swarm.world_files import DONE, MISSING_KEPT, WorldFiles
+from swarm.world_membership import WorldMembership
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
-WAIT_SAID_EVERY = 5.0  # s between the log's lines on the robots a starting world still waits for
-RECONCILE_SECONDS = 0.5  # how often the world checks the liveliness stream against a liveliness query
 
 
 @dataclass
@@ -55,7 +54,7 @@ class WorldConfig:
     run_id: str = ""  # the run's (RunSpec.run_id): a checkpoint of another run is not resumed
 
 
-class WorldNode(WorldFiles):
+class WorldNode(WorldFiles, WorldMembership):
     def __init__(self, transport: Transport, world: World, cfg: WorldConfig, genomes: Genomes):
         self.t, self.world, self.cfg = transport, world, cfg
         self.keys = wire.Keys(cfg.swarm)
@@ -102,58 +101,11 @@ class WorldNode(WorldFiles):
     def stop(self) -> None:
         self.stopping.set()
 
-    # ----------------------------------------------------------------- inbound (on the loop)
-    def _on_items(self, items: list[tuple[str, Any]]) -> None:
-        for key, alive in items:
-            with self._acts:
-                self._on_alive(key, alive)
-
+    # ------------------------------------------- acts, on receive threads (membership: world_membership.py)
     def _on_act_threadsafe(self, key: str, payload: bytes) -> None:
         """On a receive thread."""
         with self._acts:
             self._on_act(key, payload)
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        self.received_by_kind["alive"] += 1
-        try:
-            i = self.index.get(self.keys.robot_of(key))
-        except wire.WireError:
-            i = None
-        if i is None:
-            self.counters["tokens_unknown_robot"] += 1
-            if alive:  # a token with a bad or unknown robot key: counted once, when it appears
-                self.rejects.reject("alive")
-            return
-        if alive and i not in self.present:
-            self.present.add(i)
-            self.counters["robots_joined"] += 1
-            self._log_membership(i, True)
-        elif not alive:
-            self._leaves[i] = self._leaves.get(i, 0) + 1
-            if i in self.present:
-                self.present.discard(i)
-                self.counters["robots_left"] += 1
-                if i in self.pending and self._waiting_tick >= 0:  # the tick in hand goes on without its act
-                    self.counters["acts_lost_robot_left"] += 1
-                self.world.set_active(i, False)
-                self._settle(i)
-                self._log_membership(i, False)
-
-    def _on_world_instance(self, key: str, alive: bool) -> None:
-        """On a receive thread: another world's own token. Two worlds of one swarm split its robots between
-        them, and each waits for the robots the other took (one sat for ten minutes, in a user's audit)."""
-        if not alive or key == self.keys.alive_world_instance(self.instance):
-            return
-        with self._acts:
-            first = key not in self._other_worlds
-            self._other_worlds.add(key)
-            if first:
-                self.counters["other_worlds_seen"] += 1
-        if first:
-            log.error("another world of swarm %r is on the network (its token %s): two worlds split the robots "
-                      "between them, and neither run is its seed's; give each run its own --swarm (a world of this "
-                      "swarm that died without closing its links, as on a power loss, keeps its token until its "
-                      "lease runs out)", self.keys.swarm, key)
 
     def _on_act(self, key: str, payload: bytes) -> None:
         self.received_by_kind["act"] += 1
@@ -258,58 +210,6 @@ class WorldNode(WorldFiles):
             reconcile.cancel()
             for h in reversed(handles):
                 h.close()
-
-    async def _reconcile_membership(self, feed: Feed) -> None:
-        """Ask which robot tokens are alive, now and then, and take back any robot the liveliness
-        stream lost. A safety net: with a one-worker runtime, Zenoh 1.10 was seen to report a burst
-        of token deletions and puts for live peers when a peer paused past its lease came back; if a
-        put of such a burst were ever missed, a live robot would otherwise stay parked for good."""
-        k, loop = self.keys, asyncio.get_running_loop()
-        while True:
-            await asyncio.sleep(RECONCILE_SECONDS)
-            seen: list[str] = []
-            done = asyncio.Event()
-            leaves = dict(self._leaves)  # a robot that leaves while the answer is on its way stays out
-            try:
-                self.t.alive_now(k.alive_robots, RECONCILE_SECONDS, seen.append,
-                                 lambda done=done: loop.call_soon_threadsafe(done.set))
-                await asyncio.wait_for(done.wait(), RECONCILE_SECONDS * 4)
-            except Exception:  # a failed query changes nothing: the stream's own events still count
-                continue
-            for key in list(seen):
-                try:
-                    i = self.index.get(k.robot_of(key))
-                except wire.WireError:
-                    continue
-                if i is not None and i not in self.present and self._leaves.get(i, 0) == leaves.get(i, 0):
-                    self.counters["robots_reconciled"] += 1
-                    feed.push_threadsafe((key, True))
-
-    async def _wait_for_robots(self) -> None:
-        """Up to --start-timeout for every robot (a resumed world: those present at its checkpoint), saying
-        in its log, now and then, which it waits for."""
-        expected = self._robots_at_checkpoint()
-        began = time.monotonic()
-        deadline, said = began + self.cfg.start_timeout, began + WAIT_SAID_EVERY
-        while not expected <= self.present and time.monotonic() < deadline and not self.stopping.is_set():
-            if time.monotonic() >= said:
-                said += WAIT_SAID_EVERY
-                waiting = [self.ids[i] for i in sorted(expected - self.present)]
-                log.info("waiting for %d robots (%s), %.0f s more at most (--start-timeout)", len(waiting),
-                         ", ".join(waiting[:10]), deadline - time.monotonic())
-            await asyncio.sleep(0.05)
-        if not expected <= self.present and not self.stopping.is_set():
-            missing = [self.ids[i] for i in sorted(expected - self.present)]
-            log.warning("starting without %d robots: %s", len(missing), ", ".join(missing[:10]))
-        for i in range(self.n):
-            self.world.set_active(i, i in self.present)
-
-    def _sync_active(self) -> None:
-        w = self.world
-        for i in range(self.n):
-            want = i in self.present
-            if bool(w.active[i]) != want:
-                w.set_active(i, want)
 
     def _checkpoint_due(self, index: int) -> bool:
         """Whether the world checkpoints once tick `index`'s acts are in: decided before its frames go
