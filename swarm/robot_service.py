@@ -20,7 +20,6 @@ import copy
 import os
 import sys
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,8 +32,8 @@ from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
-from swarm.run_gate import RunGate, worlds_log_every
-from swarm.transport import Inbox, Reply, ThreadInbox, Transport
+from swarm.run_gate import RunCheck, RunGate
+from swarm.transport import Inbox, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
@@ -57,7 +56,7 @@ class RobotConfig:
     steps: int | None = None  # the run's length: a robot resumed past its last tick has nothing to do
 
 
-class RobotNode(PeerExchange, RobotFiles):
+class RobotNode(PeerExchange, RobotFiles, RunCheck):
     def __init__(self, transport: Transport, brains: Brains, config: RobotConfig):
         if brains.n != 1:
             raise ValueError("a robot node drives exactly one robot")
@@ -196,81 +195,6 @@ class RobotNode(PeerExchange, RobotFiles):
             return
         self._stops_with_world = True
         asyncio.get_running_loop().call_later(grace, self.stop)
-
-    def _on_world_token(self, key: str, alive: bool, hop: Callable[..., Any]) -> None:
-        """On the receive thread that brings the world's token: frames wait from here on (the world's
-        first frame comes right behind its token), and the loop asks the world's run. A token whose key
-        only intersects the world's (`alive/*`) is no world's: its end made every robot think its world gone."""
-        if key != self.keys.alive_world:
-            if alive:
-                self._reject("alive")
-            return
-        check = self.run_gate.hold() if alive and self.cfg.run_id else None
-        hop(self._world_seen, alive, check)
-
-    def _world_seen(self, alive: bool, check: int | None = None) -> None:
-        """On the loop: the world came (with the run check holding the gate, or one to begin) or went."""
-        if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
-            return
-        self.world_alive = alive
-        self._world_back = alive
-        if not alive:
-            self._accept_any_tick = True
-            if self._stops_with_world:
-                self.stop()
-            return
-        if not self.cfg.run_id:
-            return
-        check = check if check is not None else self.run_gate.hold()
-        if check is None:  # stopped meanwhile
-            return
-        answers: dict[str, str | None] = {"ours": None, "other": None}  # the first run id of each kind
-        try:
-            self.t.query(self.keys.run, self.cfg.query_timeout * 4,
-                         lambda reply: self._check_run(reply, check, answers),
-                         lambda: self._run_check_done(check, answers))
-        except Exception as exc:  # a session closing under us: nothing to check against, as before the gate
-            self.run_gate.let_by(check)
-            print(f"{self.rid}: could not ask the world's run ({type(exc).__name__}: {exc}); taking it on trust",
-                  file=sys.stderr, flush=True)
-
-    def _check_run(self, reply: Reply, check: int, answers: dict[str, str | None]) -> None:
-        """One answer to the run check `check`. The first that names our run lets its frames through, and
-        gives the world's status interval; an answer naming another run is kept for the check's end."""
-        try:
-            run = wire.decode_run(reply.ok) if reply.ok is not None else None
-        except wire.WireError:
-            self._reject("run")
-            return
-        theirs = run.run_id if run is not None else None
-        if theirs and theirs != self.cfg.run_id:
-            answers["other"] = answers["other"] or theirs
-        if theirs != self.cfg.run_id or answers["ours"] is not None:  # later answers of our run change nothing
-            return
-        answers["ours"] = theirs
-        every = worlds_log_every(run.config)  # no part of the run id, but our rows must fall on the world's
-        if every is not None and every != self.cfg.log_every:
-            print(f"{self.rid}: the world logs every {every} ticks, not {self.cfg.log_every}: so does this "
-                  "robot", file=sys.stderr, flush=True)
-            self.cfg.log_every = every
-        self.run_gate.let_by(check)
-
-    def _run_check_done(self, check: int, answers: dict[str, str | None]) -> None:
-        """The check's end. With no answer of our run and one of another, the world runs another run (another
-        seed, steps, scenario or brain), in which this robot's acts would be nonsense: it stops. One answer of
-        another run beside one of ours is no reason to (anyone on the network can answer the `run` key), but
-        it is said. A world that does not answer is taken on trust."""
-        theirs = answers["other"]
-        if theirs is not None and answers["ours"] is None and self.other_run is None:
-            self.other_run = theirs
-            print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
-                  "another seed, steps, scenario, brain or code version); stopping", file=sys.stderr, flush=True)
-            self.stop()
-        elif theirs is not None and answers["ours"] is not None:
-            self._reject("run")
-            print(f"{self.rid}: besides the world of this run, something on the network answered the run check "
-                  f"with another run (run id {theirs}); going on with this run's world", file=sys.stderr, flush=True)
-        self.run_gate.let_by(check)
 
     async def _watch_control(self) -> None:
         while True:

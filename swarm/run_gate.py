@@ -11,10 +11,15 @@ the answer comes on one. The answer also gives the world's status interval, whic
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
+from collections.abc import Callable
+from typing import Any
 
+from swarm import wire
 from swarm.runconfig import log_every_of
+from swarm.transport import Reply
 
 
 class RunGate:
@@ -76,3 +81,83 @@ def worlds_log_every(config: str) -> int | None:
         return log_every_of(json.loads(config))
     except ValueError:
         return None
+
+
+class RunCheck:
+    """A robot's side of the check, a part of `RobotNode` (swarm/robot_service.py), whose state it uses: the
+    world's token coming and going, the query of its `run`, and what the answers decide."""
+
+    def _on_world_token(self, key: str, alive: bool, hop: Callable[..., Any]) -> None:
+        """On the receive thread that brings the world's token: frames wait from here on (the world's
+        first frame comes right behind its token), and the loop asks the world's run. A token whose key
+        only intersects the world's (`alive/*`) is no world's: its end made every robot think its world gone."""
+        if key != self.keys.alive_world:
+            if alive:
+                self._reject("alive")
+            return
+        check = self.run_gate.hold() if alive and self.cfg.run_id else None
+        hop(self._world_seen, alive, check)
+
+    def _world_seen(self, alive: bool, check: int | None = None) -> None:
+        """On the loop: the world came (with the run check holding the gate, or one to begin) or went."""
+        if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
+            return
+        self.world_alive = alive
+        self._world_back = alive
+        if not alive:
+            self._accept_any_tick = True
+            if self._stops_with_world:
+                self.stop()
+            return
+        if not self.cfg.run_id:
+            return
+        check = check if check is not None else self.run_gate.hold()
+        if check is None:  # stopped meanwhile
+            return
+        answers: dict[str, str | None] = {"ours": None, "other": None}  # the first run id of each kind
+        try:
+            self.t.query(self.keys.run, self.cfg.query_timeout * 4,
+                         lambda reply: self._check_run(reply, check, answers),
+                         lambda: self._run_check_done(check, answers))
+        except Exception as exc:  # a session closing under us: nothing to check against, as before the gate
+            self.run_gate.let_by(check)
+            print(f"{self.rid}: could not ask the world's run ({type(exc).__name__}: {exc}); taking it on trust",
+                  file=sys.stderr, flush=True)
+
+    def _check_run(self, reply: Reply, check: int, answers: dict[str, str | None]) -> None:
+        """One answer to the run check `check`. The first that names our run lets its frames through, and
+        gives the world's status interval; an answer naming another run is kept for the check's end."""
+        try:
+            run = wire.decode_run(reply.ok) if reply.ok is not None else None
+        except wire.WireError:
+            self._reject("run")
+            return
+        theirs = run.run_id if run is not None else None
+        if theirs and theirs != self.cfg.run_id:
+            answers["other"] = answers["other"] or theirs
+        if theirs != self.cfg.run_id or answers["ours"] is not None:  # later answers of our run change nothing
+            return
+        answers["ours"] = theirs
+        every = worlds_log_every(run.config)  # no part of the run id, but our rows must fall on the world's
+        if every is not None and every != self.cfg.log_every:
+            print(f"{self.rid}: the world logs every {every} ticks, not {self.cfg.log_every}: so does this "
+                  "robot", file=sys.stderr, flush=True)
+            self.cfg.log_every = every
+        self.run_gate.let_by(check)
+
+    def _run_check_done(self, check: int, answers: dict[str, str | None]) -> None:
+        """The check's end. With no answer of our run and one of another, the world runs another run (another
+        seed, steps, scenario or brain), in which this robot's acts would be nonsense: it stops. One answer of
+        another run beside one of ours is no reason to (anyone on the network can answer the `run` key), but
+        it is said. A world that does not answer is taken on trust."""
+        theirs = answers["other"]
+        if theirs is not None and answers["ours"] is None and self.other_run is None:
+            self.other_run = theirs
+            print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
+                  "another seed, steps, scenario, brain or code version); stopping", file=sys.stderr, flush=True)
+            self.stop()
+        elif theirs is not None and answers["ours"] is not None:
+            self._reject("run")
+            print(f"{self.rid}: besides the world of this run, something on the network answered the run check "
+                  f"with another run (run id {theirs}); going on with this run's world", file=sys.stderr, flush=True)
+        self.run_gate.let_by(check)
