@@ -302,6 +302,12 @@ def test_a_world_says_when_another_world_of_its_swarm_is_on_the_network(clean: S
     assert first.counters["other_worlds_seen"] == second.counters["other_worlds_seen"] == 1  # not its own token
     said = [r.getMessage() for r in caplog.records if "another world of swarm" in r.getMessage()]
     assert len(said) == 2 and all("give each run its own --swarm" in line for line in said)
+    keys = wire.Keys("default")
+    first._on_world_instance(keys.alive_world_instance("not-an-instance"), True)
+    for i in range(20):  # a flood of made-up worlds: a few named and kept (they go in every checkpoint), no more
+        first._on_world_instance(keys.alive_world_instance(f"{i:016x}"), True)
+    assert first.counters["other_worlds_seen"] == 8 and len(first._other_worlds) == 8
+    assert first.rejects["alive"] == 1 + 13
 
 
 def test_a_status_that_cannot_be_published_is_counted_said_once_and_still_written(
