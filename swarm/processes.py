@@ -25,6 +25,7 @@ from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
+from swarm.stop_signals import STOP_SIGNALS as TERMINAL_SIGNALS
 from swarm.supervisor import PARENT_GONE
 from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
 from swarm.zenoh_config import tune_runtime
@@ -34,7 +35,7 @@ if TYPE_CHECKING:
     from swarm.transport import Transport
     from swarm.world_service import WorldNode
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+STOP_SIGNALS = (signal.SIGINT, *TERMINAL_SIGNALS)  # a node's: Ctrl-C too (stop_signals' are a launcher's)
 # s a robot or router outlives its killed launcher at most (PARENT_GONE): the world, stopped in the same instant,
 # first ends the tick in hand (waiting up to --deadline, 2 s, for a robot that is gone) and writes its results
 ORPHAN_GRACE = 10.0

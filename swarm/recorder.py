@@ -34,9 +34,12 @@ from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM, ZONE_SWEEP, ZONE_VACUUM
 from worldsim.world import World
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
-    text = json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n"
+def write_text_atomic(path: Path, text: str) -> None:
     write_atomic(path, lambda fh: fh.write(text.encode()))
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    write_text_atomic(path, json.dumps(data, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
 def write_lineage(path: Path, births: list[tuple]) -> None:
@@ -46,7 +49,7 @@ def write_lineage(path: Path, births: list[tuple]) -> None:
     w = csv.writer(text)
     w.writerow(["tick", "robot", "generation", "parent_a", "parent_b"])
     w.writerows(sorted(births, key=lambda b: (b[0], b[1])))
-    write_atomic(path, lambda fh: fh.write(text.getvalue().encode()))
+    write_text_atomic(path, text.getvalue())
 
 
 def write_csv_atomic(path: Path, fieldnames: list[str], rows: list[dict[str, Any]]) -> None:
@@ -56,7 +59,7 @@ def write_csv_atomic(path: Path, fieldnames: list[str], rows: list[dict[str, Any
     w = csv.DictWriter(text, fieldnames=fieldnames)
     w.writeheader()
     w.writerows(rows)
-    write_atomic(path, lambda fh: fh.write(text.getvalue().encode()))
+    write_text_atomic(path, text.getvalue())
 
 
 def _json_default(value: Any) -> Any:

@@ -31,13 +31,13 @@ PR_SET_PDEATHSIG = 1
 PARENT_GONE = signal.SIGUSR1
 
 
-def die_with_parent(sig: int, parent: int | None = None) -> None:  # runs in the child between fork and exec
+def die_with_parent(sig: int, parent: int) -> None:  # runs in the child between fork and exec
     """Have the kernel send `sig` when the parent dies; a parent (its pid) gone before the prctl took, sent now."""
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, sig)
     except OSError:
         return
-    if parent is not None and os.getppid() != parent:
+    if os.getppid() != parent:
         os.kill(os.getpid(), sig)
 
 
