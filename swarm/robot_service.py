@@ -20,6 +20,7 @@ import copy
 import os
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
-from swarm.run_gate import RunCheck, RunGate
+from swarm.run_gate import RECHECK_FIRST, RunCheck, RunGate
 from swarm.transport import Inbox, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -81,6 +82,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self._handles: list[Any] = []
         self.gave_up = False  # no world and no frame for world_timeout seconds
         self.other_run: str | None = None  # the run id of a world that runs another run than ours
+        self._recheck_at: float | None = None  # time.monotonic() to ask again a run no world answered (RunCheck)
+        self._recheck_wait = RECHECK_FIRST
         self.resumes = 0  # restarts of this robot that carried on from its saved state
         self.saves = 0
         self.slots = brain_slots(config.state_dir) if config.state_dir is not None else None
@@ -284,8 +287,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self._turn.release()
 
     async def _watch_world(self) -> None:
-        """Stop when there has been no world and no frame for `world_timeout` seconds; and the
-        meetings' watchdog."""
+        """Stop when there has been no world and no frame for `world_timeout` seconds; the meetings'
+        watchdog; and asking again a run check taken on trust."""
         last_frames, quiet_since = -1, asyncio.get_running_loop().time()
         while True:
             await asyncio.sleep(min(1.0, self.cfg.world_timeout / 4))
@@ -296,6 +299,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
             if check is not None:  # a run check whose end never came: taken on trust, as a silent world is
                 print(f"{self.rid}: the world's run check had no end; taking it on trust", file=sys.stderr, flush=True)
                 self.run_gate.let_by(check)
+                self._recheck_at = time.monotonic() + self._recheck_wait  # and asked again, as a silent world is
+            self.recheck_if_due(time.monotonic())
             now = asyncio.get_running_loop().time()
             if self.counters["frames"] != last_frames or self.world_alive:
                 last_frames, quiet_since = self.counters["frames"], now

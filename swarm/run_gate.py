@@ -21,6 +21,12 @@ from swarm import wire
 from swarm.runconfig import log_every_of
 from swarm.transport import Reply
 
+# seconds after a check no world answered before the run is asked again, doubling up to RECHECK_MAX: a check
+# taken on trust (a 100-robot start once outlasted the query's timeout) is not trusted for good. The gate
+# stays open meanwhile; an answer of another run stops the robot then, as it would have at the first check
+RECHECK_FIRST = 5.0
+RECHECK_MAX = 60.0  # a world that never answers `run` (one of another codebase may not) is asked once a minute
+
 
 class RunGate:
     """Open, or closed for the latest of a numbered series of checks: only that check's end opens it,
@@ -104,6 +110,7 @@ class RunCheck:
             return
         self.world_alive = alive
         self._world_back = alive
+        self._recheck_at, self._recheck_wait = None, RECHECK_FIRST  # a new world, or none: its own check
         if not alive:
             self._accept_any_tick = True
             if self._stops_with_world:
@@ -114,15 +121,29 @@ class RunCheck:
         check = check if check is not None else self.run_gate.hold()
         if check is None:  # stopped meanwhile
             return
+        self._ask_run(check)
+
+    def _ask_run(self, check: int | None) -> None:
+        """Query the world's run: for the check `check`, which holds the gate, or (None) again, with it open."""
         answers: dict[str, str | None] = {"ours": None, "other": None}  # the first run id of each kind
         try:
             self.t.query(self.keys.run, self.cfg.query_timeout * 4,
                          lambda reply: self._check_run(reply, check, answers),
                          lambda: self._run_check_done(check, answers))
         except Exception as exc:  # a session closing under us: nothing to check against, as before the gate
-            self.run_gate.let_by(check)
+            self._let_by(check)
             print(f"{self.rid}: could not ask the world's run ({type(exc).__name__}: {exc}); taking it on trust",
                   file=sys.stderr, flush=True)
+
+    def _let_by(self, check: int | None) -> None:
+        if check is not None:
+            self.run_gate.let_by(check)
+
+    def recheck_if_due(self, now: float) -> None:
+        """On the loop (the robot's watch): ask again a run that no world answered, once its time has come."""
+        if self._recheck_at is not None and now >= self._recheck_at and not self.stopping.is_set():
+            self._recheck_at = None
+            self._ask_run(None)
 
     def _check_run(self, reply: Reply, check: int, answers: dict[str, str | None]) -> None:
         """One answer to the run check `check`. The first that names our run lets its frames through, and
@@ -143,13 +164,13 @@ class RunCheck:
             print(f"{self.rid}: the world logs every {every} ticks, not {self.cfg.log_every}: so does this "
                   "robot", file=sys.stderr, flush=True)
             self.cfg.log_every = every
-        self.run_gate.let_by(check)
+        self._let_by(check)
 
     def _run_check_done(self, check: int, answers: dict[str, str | None]) -> None:
         """The check's end. With no answer of our run and one of another, the world runs another run (another
         seed, steps, scenario or brain), in which this robot's acts would be nonsense: it stops. One answer of
         another run beside one of ours is no reason to (anyone on the network can answer the `run` key), but
-        it is said. A world that does not answer is taken on trust."""
+        it is said. A world that does not answer is taken on trust, and asked again later (RECHECK_FIRST)."""
         theirs = answers["other"]
         if theirs is not None and answers["ours"] is None and self.other_run is None:
             self.other_run = theirs
@@ -160,4 +181,10 @@ class RunCheck:
             self._reject("run")
             print(f"{self.rid}: besides the world of this run, something on the network answered the run check "
                   f"with another run (run id {theirs}); going on with this run's world", file=sys.stderr, flush=True)
-        self.run_gate.let_by(check)
+        elif theirs is None and answers["ours"] is None and self.world_alive:
+            if self._recheck_wait == RECHECK_FIRST:  # said once a world, not at every asking again
+                print(f"{self.rid}: the world did not answer the run check; taking it on trust, and asking again "
+                      f"in {RECHECK_FIRST:.0f} s", file=sys.stderr, flush=True)
+            self._recheck_at = time.monotonic() + self._recheck_wait
+            self._recheck_wait = min(RECHECK_MAX, self._recheck_wait * 2)
+        self._let_by(check)

@@ -2,6 +2,7 @@
 world's answer says it runs this robot's run."""
 
 import threading
+import time
 from typing import Any
 
 import pytest
@@ -11,7 +12,7 @@ from swarm import wire
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.run_gate import RunGate, worlds_log_every
+from swarm.run_gate import RECHECK_FIRST, RECHECK_MAX, RunGate, worlds_log_every
 from swarm.transport import MemoryBus, MemoryTransport, Query
 from worldsim.scenario import Scenario
 
@@ -267,3 +268,61 @@ def test_a_frame_outside_the_arena_is_rejected(clean: Scenario, field: str, valu
     bad = dataclasses.replace(good, **{field: value})
     assert node._decode(wire.encode_sense(bad)) is None and node.rejects["sense"] == 1
     node.stop()
+
+
+def wait_for_recheck(node: RobotNode) -> float:
+    """When the robot will ask its world's run again, once a check no world answered has ended."""
+    for _ in range(int(WAIT / 0.01)):
+        if node._recheck_at is not None:
+            return node._recheck_at
+        threading.Event().wait(0.01)
+    raise AssertionError("the check never ended with a time to ask again")
+
+
+def test_a_run_no_world_answered_is_asked_again_and_an_answer_of_another_run_then_stops_the_robot(
+        clean: Scenario, capsys: pytest.CaptureFixture[str]) -> None:
+    bus = MemoryBus()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)  # nobody serves `run` yet: the check ends with no answer
+    due = wait_for_recheck(node)
+    node._on_sense("sense", sense_frame(0))
+    for _ in range(int(WAIT / 0.01)):  # taken on trust: the frame is acted on
+        if acts:
+            break
+        thread.join(0.01)
+    assert [wire.decode_act(a).tick for a in acts] == [0] and "taking it on trust" in capsys.readouterr().err
+    world = HeldWorld(bus, "run-x")  # the world answers now, and runs another run
+    world.release().set()
+    node.recheck_if_due(due - 0.01)
+    assert world.served == 0  # not before its time
+    node.recheck_if_due(due)
+    thread.join(WAIT)
+    assert not thread.is_alive() and world.served == 1 and node.other_run == "run-x"
+
+
+def test_asking_again_waits_twice_as_long_each_time_and_ends_with_an_answer_of_the_run(
+        clean: Scenario, capsys: pytest.CaptureFixture[str]) -> None:
+    bus = MemoryBus()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    waits = []
+    for _ in range(6):
+        due = wait_for_recheck(node)
+        waits.append(due - time.monotonic())  # the wait before this asking (s), set just now: WAIT covers the lag
+        node.recheck_if_due(due)  # asks again, and again nobody answers
+    wait_for_recheck(node)
+    expected = [5, 10, 20, 40, 60, 60]  # doubling from RECHECK_FIRST to RECHECK_MAX, a minute at most
+    assert (RECHECK_FIRST, RECHECK_MAX) == (5, 60)
+    assert all(e - WAIT < w <= e for w, e in zip(waits, expected, strict=True)), waits
+    assert capsys.readouterr().err.count("did not answer the run check") == 1  # said once, not at every asking
+    world = HeldWorld(bus, "run-b")
+    world.release().set()
+    node.recheck_if_due(node._recheck_at)
+    for _ in range(int(WAIT / 0.01)):
+        if world.served:
+            break
+        thread.join(0.01)
+    thread.join(QUIET)  # the answer's end, on the query's thread
+    assert world.served == 1 and node._recheck_at is None and not node.stopping.is_set()
+    node.stop()
+    thread.join(WAIT)
