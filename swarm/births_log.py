@@ -84,20 +84,22 @@ class BirthsLog:
             self._unchecked = 0
         c = self.chain
         if len(births) > c.count:
-            lines, new = [], Chain(c.count, c.head, bytearray(c.digests), array("q", c.ats))
-            offset = self._size
+            lines, digests, ats = [], bytearray(), array("q")  # the chain takes them once they are on disk
+            head, at, offset = c.head, c.at, self._size
             for i, b in enumerate(births[c.count:], start=c.count):
                 texts = _texts(b)  # a peer's name may hold a tab: JSON-escaped
-                digest = _digest(i, new.head, texts)
-                line = "\t".join([str(i), digest.hex(), new.head, str(new.at), *texts]) + "\n"
+                digest = _digest(i, head, texts)
+                line = "\t".join([str(i), digest.hex(), head, str(at), *texts]) + "\n"
                 lines.append(line)
-                new.count, new.head = i + 1, digest.hex()
-                new.digests += digest
-                new.ats.append(offset)
+                head, at = digest.hex(), offset
+                digests += digest
+                ats.append(offset)
                 offset += len(line.encode())
             self._append("".join(lines).encode())
-            self.chain = new
-        return self.chain.mark()
+            c.count, c.head = len(births), head
+            c.digests += digests
+            c.ats.extend(ats)
+        return c.mark()
 
     def read(self, state: dict[str, np.ndarray], births_now: list[Birth]) -> tuple[list[Birth], Chain] | None:
         """The births a save names and their chain, for `take_up` once the save has loaded; None for a save

@@ -25,6 +25,7 @@ import numpy as np
 
 from swarm.controller import decode_centres, rbf_turn, rbf_turn_one
 from swarm.genome import GenomeLayout, Genomes
+from swarm.lineage import Birth, Lineage
 from swarm.operators import affinity, bipolar_crossover, mutate
 from swarm.params import BrainParams
 from worldsim.portable_math import power, sincos, uniform
@@ -67,14 +68,6 @@ def births_of(state: dict[str, np.ndarray], meta: dict[str, Any]) -> list[list[A
     return json.loads(np.asarray(state["births"], dtype=np.uint8).tobytes())
 
 
-@dataclass
-class Birth:
-    tick: int
-    robot: int
-    generation: int
-    parents: tuple[str, str]
-
-
 class Brains:
     def __init__(self, indices: list[int], params: BrainParams, body: Body, seed: int):
         self.indices = list(indices)
@@ -94,7 +87,7 @@ class Brains:
         self.generation = np.zeros(n, dtype=np.int64)
         self.hist = np.zeros((n, params.memory_max + 1), dtype=np.complex128)  # positions x + iy, now and past
         self.hist_len = np.zeros(n, dtype=np.int64)
-        self.births: list[Birth] = []
+        self.births = Lineage()
         self.deaths = 0
         self.embryo_updates = 0
         self.judgements = 0
@@ -231,7 +224,7 @@ class Brains:
         out["births"] = np.frombuffer(births.encode(), dtype=np.uint8)
         return out
 
-    def load_state(self, state: dict[str, np.ndarray], births: list[Birth] | None = None) -> None:
+    def load_state(self, state: dict[str, np.ndarray], births: Sequence[Birth] | None = None) -> None:
         """All or nothing: a state that does not fit this bank raises before any field of it changes.
         `births`: the lineage of a state saved without it (else the state's own)."""
         meta = json.loads(str(state["meta"]))
@@ -249,7 +242,8 @@ class Brains:
         counts = meta["deaths"], meta["embryo_updates"], meta["judgements"]
         random_pos = meta["random_pos"]
         if births is None:
-            births = [Birth(b[0], b[1], b[2], (b[3], b[4])) for b in births_of(state, meta)]
+            births = (Birth(b[0], b[1], b[2], (b[3], b[4])) for b in births_of(state, meta))
+        births = births if isinstance(births, Lineage) else Lineage(births)
         for rng, st in zip(self.rngs, meta["rngs"], strict=True):
             type(rng.bit_generator)().state = st  # a bad stream state raises here, on a throw-away generator
         for name, value in arrays.items():
