@@ -252,3 +252,123 @@ def test_a_birth_resets_the_embryos_pre_utility_and_parents() -> None:
     b.advance(**r)
     assert b.generation[0] == 1 and b.pre_utility[0] == 0.0
     assert b.embryo_parents[0] == ("r0.1", "r0.1")
+
+
+def step(b: Brains, path: str, tick: int, reward: float) -> float:
+    """One tick of a one-robot bank through the batch `advance` ("bank") or the scalar `advance_one` ("one")."""
+    if path == "bank":
+        turn, _ = b.advance(**frame(1, reward, tick))
+        return float(turn[0])
+    turn, _ = b.advance_one(tick, 10.5, 10.5, 0.0, (0.0, 0.0, 0.0, 0.0), 0.0, False, 0, reward)
+    return turn
+
+
+PATHS = pytest.mark.parametrize("path", ["bank", "one"])
+
+
+@PATHS
+def test_energy_is_capped_at_energy_max(path: str) -> None:
+    b = Brains([0], BrainParams(), BODY, seed=9)
+    for t in range(3):
+        step(b, path, t, 10_000.0)
+        assert b.energy[0] == b.params.energy_max
+    assert b.deaths == 0
+
+
+@PATHS
+def test_a_robot_left_with_exactly_zero_energy_dies(path: str) -> None:
+    b = Brains([0], BrainParams(energy_cost=3.0), BODY, seed=9)
+    b.energy[0] = 3.5
+    step(b, path, 0, 0.0)  # 0.5 left: alive
+    assert b.deaths == 0 and b.energy[0] == 0.5
+    b.energy[0] = 3.0
+    step(b, path, 1, 0.0)  # 3 - 3 = 0 exactly: dead, reborn with energy_initial
+    assert b.deaths == 1 and b.generation[0] == 1 and b.energy[0] == b.params.energy_initial
+
+
+@PATHS
+def test_a_birth_clears_cleaned_dirt_and_the_memory_history(path: str) -> None:
+    b = Brains([0], BrainParams(energy_cost=3.0), BODY, seed=9)
+    for t in range(50):
+        step(b, path, t, 3.0)  # gains its cost: lives on, with 150 cleaned and a full history
+    assert b.cleaned[0] == 150.0 and b.hist_len[0] == b.params.memory_max + 1
+    b.energy[0] = 1.0
+    step(b, path, 50, 0.0)
+    assert b.deaths == 1
+    assert b.cleaned[0] == 0.0 and b.age[0] == 0
+    assert b.hist_len[0] == 1  # cleared at the birth, then this tick's position
+
+
+def test_lifespans_never_fall_below_maturity_plus_one() -> None:
+    """max_age 120 with jitter 0.25 draws 90..150: the draws under 101 are raised to maturity_age + 1."""
+    p = BrainParams(max_age=120, lifespan_jitter=0.25, maturity_age=100)
+    life = Brains(list(range(200)), p, BODY, seed=3).lifespan
+    assert life.min() == 101 and life.max() <= 150
+    assert 0.1 < np.mean(life == 101) < 0.4  # the floor is reached (draws of 90..101 are about 18%)
+
+
+def test_a_random_policy_robot_never_takes_an_embryo() -> None:
+    b = Brains([0, 1], BrainParams(policy="random"), BODY, seed=9)
+    for t in range(b.params.maturity_age):
+        b.advance(**frame(2, 10.0, t))
+    embryo, pre = b.embryo[0].copy(), b.pre_utility[0]
+    genome, utility, name = b.public(1)
+    assert not b.judge(0, genome, 1000.0, name)
+    assert np.array_equal(b.embryo[0], embryo) and b.pre_utility[0] == pre
+    assert b.judgements == 0 and b.embryo_updates == 0 and b.embryo_parents[0] == ("r0.0", "r0.0")
+
+
+def test_judgements_count_each_judged_meeting_taken_or_not() -> None:
+    b = mature_bank(BrainParams(affinity=False))
+    genome, _, name = b.public(1)
+    assert not b.judge(0, genome, None, name)  # an immature peer is not judged
+    assert b.judgements == 0
+    assert b.judge(0, genome, 1000.0, name)  # taken
+    assert not b.judge(0, genome, 0.0, name)  # judged, not taken
+    assert not b.judge(0, genome, 0.0, name)
+    assert b.judgements == 3 and b.embryo_updates == 1
+
+
+@PATHS
+def test_random_policy_turns_have_both_signs_within_omega_max(path: str) -> None:
+    b = Brains([0], BrainParams(policy="random"), BODY, seed=9)
+    turns = np.array([step(b, path, t, 0.0) for t in range(600)])  # past two refills of the buffer
+    assert np.all(np.abs(turns) <= BODY.omega_max)
+    assert turns.min() < -0.9 * BODY.omega_max and turns.max() > 0.9 * BODY.omega_max
+    assert 0.4 < np.mean(turns < 0) < 0.6
+
+
+def saved_and_fresh() -> tuple[dict[str, np.ndarray], Brains]:
+    a = Brains([0], BrainParams(), BODY, seed=3)
+    for t in range(300):
+        a.advance(**frame(1, 2.0, t))
+    return a.state(), Brains([0], BrainParams(), BODY, seed=4)
+
+
+def assert_same_state(x: dict[str, np.ndarray], y: dict[str, np.ndarray]) -> None:
+    assert x.keys() == y.keys()
+    for key in x:
+        assert np.array_equal(x[key], y[key]), key
+
+
+def test_load_state_refuses_an_age_of_another_dtype_and_changes_nothing() -> None:
+    state, b = saved_and_fresh()
+    before = b.state()
+    bad = {**state, "age": state["age"].astype(np.float64)}
+    with pytest.raises(ValueError, match="age"):
+        b.load_state(bad)
+    assert_same_state(b.state(), before)
+
+
+def test_load_state_refuses_a_corrupted_random_stream_and_changes_nothing() -> None:
+    import json
+
+    state, b = saved_and_fresh()
+    before = b.state()
+    meta = json.loads(str(state["meta"]))
+    meta["rngs"][0]["bit_generator"] = "MT19937"
+    with pytest.raises(ValueError, match="PCG64"):
+        b.load_state({**state, "meta": np.array(json.dumps(meta))})
+    assert_same_state(b.state(), before)
+    b.load_state(state)  # the same state, uncorrupted, loads
+    assert not np.array_equal(b.genome, before["genome"])

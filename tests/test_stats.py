@@ -1,8 +1,9 @@
 import hashlib
+import math
 
 import numpy as np
 
-from swarm.stats import halved_tick, split_tick, steady_window_start, steps_to_stable, trace_sha256
+from swarm.stats import halved_tick, nan_stats, split_tick, steady_window_start, steps_to_stable, trace_sha256
 
 
 def test_trace_hash_is_sha256_of_little_endian_float64() -> None:
@@ -39,3 +40,27 @@ def test_halved_tick_is_the_first_interval_with_both_zones_under_half_their_firs
     rows = [(100, 80.0, 60.0), (200, 30.0, 50.0), (300, 45.0, 29.0), (400, 39.9, 29.9), (500, 10.0, 10.0)]
     assert halved_tick(rows) == 400  # at 300 the sweep zone is back above 40
     assert halved_tick(rows[:4]) == 400 and halved_tick(rows[:3]) is None and halved_tick([]) is None
+
+
+def test_the_steady_window_holds_at_least_one_step() -> None:
+    assert steady_window_start(3) == 2 and steady_window_start(1) == 0  # a fifth of 3 is 0: one step
+    assert steady_window_start(10) == 8
+
+
+def test_steps_to_stable_is_the_tick_ending_the_first_window_that_stays_within_tolerance() -> None:
+    """600 ones then 100s, window 100: the window from index k holds 600 - k ones and averages 100 - 0.99 (600 - k),
+    outside 10% of 100 up to k = 589 (11 ones), inside from k = 590 on: that window ends at index 689, tick 690."""
+    trace = np.concatenate([np.ones(600), np.full(1400, 100.0)])
+    assert steps_to_stable(trace, steady=100.0, window=100) == 690
+    assert steps_to_stable(np.full(2000, 100.0), steady=100.0, window=100) == 100  # settled from the first window
+
+
+def test_steps_to_stable_clamps_its_window_to_half_a_short_trace() -> None:
+    """300 ticks, the default window of 500: the window is 150; 50 ones then 100s is inside from k = 35 (15 ones)."""
+    trace = np.concatenate([np.ones(50), np.full(250, 100.0)])
+    assert steps_to_stable(trace, steady=100.0) == 35 + 150
+
+
+def test_nan_stats_leaves_out_nan() -> None:
+    assert nan_stats(np.array([np.nan, 1.0, 3.0])) == (1.0, 2.0, 3.0)
+    assert all(math.isnan(x) for x in nan_stats(np.array([np.nan, np.nan])))
