@@ -33,6 +33,8 @@ def species_labels(pop: np.ndarray, genomes: Genomes, threshold: float = SPECIES
     worlds), robots of one genome cluster that carry different tools are different species: the
     tool is one gene, so it barely moves the distance, yet it decides what a robot can clean."""
     n = len(pop)
+    if tools is not None and len(tools) != n:  # a caller's mistake: labels without the tools would pass unseen
+        raise ValueError(f"{len(tools)} tools for {n} genomes")
     if n == 0:
         return np.zeros(0, dtype=np.int64)
     linked = _linked(pop, genomes, threshold)
@@ -49,7 +51,7 @@ def species_labels(pop: np.ndarray, genomes: Genomes, threshold: float = SPECIES
                 labels[j] = current
                 frontier.append(int(j))
         current += 1
-    if tools is not None and len(tools) == n:
+    if tools is not None:
         _, labels = np.unique(np.stack([labels, np.asarray(tools)], axis=1), axis=0, return_inverse=True)
         labels = labels.reshape(-1)
     sizes = np.bincount(labels)

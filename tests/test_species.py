@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 
 from swarm.genome import GenomeLayout, Genomes
 from swarm.species import SPECIES_THRESHOLD, species_labels, species_sizes
@@ -64,3 +65,9 @@ def test_a_distance_exactly_at_the_threshold_does_not_link() -> None:
     big = np.stack([a] * 120 + [b] * 100)  # 220 * 220 * 88 entries: the row-by-row path
     assert species_sizes(species_labels(big, G, threshold=exact)) == [120, 100]
     assert species_sizes(species_labels(big, G, threshold=np.nextafter(exact, 1.0))) == [220]
+
+
+def test_tools_of_another_length_than_the_genomes_are_refused() -> None:
+    pop = cluster(0.5, 5, np.random.default_rng(2))
+    with pytest.raises(ValueError, match="4 tools for 5 genomes"):  # not labels that left the tools out unseen
+        species_labels(pop, G, tools=np.full(4, TOOL_SWEEP))
