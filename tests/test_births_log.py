@@ -231,3 +231,22 @@ def test_a_line_with_a_lone_surrogate_is_a_state_error(tmp_path: Path) -> None:
     (tmp_path / BIRTHS_LOG).write_text("\t".join([*parts[:7], '"\\ud800"', parts[8]]) + "\n")
     with pytest.raises(StateError, match="lacks birth 1"):
         BirthsLog(tmp_path).read(saved(mark), [])
+
+
+def test_a_torn_line_longer_than_the_next_append_is_gone_after_it(tmp_path: Path) -> None:
+    """The next line overwrites the torn one from its start; what of it lies beyond must not stay behind."""
+    log = BirthsLog(tmp_path)
+    mark = log.mark(births(4))
+    log.close()
+    whole = (tmp_path / BIRTHS_LOG).read_bytes()
+    with open(tmp_path / BIRTHS_LOG, "ab") as fh:
+        fh.write(b"4\t" + b"f" * 1000)  # a line torn by a crash, far longer than the next one
+    resumed = BirthsLog(tmp_path)
+    found = resumed.read(saved(mark), [])
+    assert found is not None
+    resumed.take_up(found[1])
+    longer = resumed.mark(births(5))
+    resumed.close()
+    raw = (tmp_path / BIRTHS_LOG).read_bytes()
+    assert raw.startswith(whole) and raw.count(b"\n") == 5 and raw.endswith(b"\n") and b"fff" not in raw
+    assert BirthsLog(tmp_path).read(saved(longer), [])[0] == births(5)

@@ -12,7 +12,7 @@ import pytest
 
 from swarm.chaos import ChaosRun
 from swarm.chaos_schedule import Fault, ScheduleError, make_schedule
-from swarm.chaos_verdicts import end_membership, kill_back_seconds, verdict_lines, verdicts
+from swarm.chaos_verdicts import SLACK_MS, end_membership, kill_back_seconds, verdict_lines, verdicts
 from swarm.cli import main
 
 ROBOTS = ["r00", "r01", "r02"]
@@ -241,3 +241,17 @@ def test_a_killed_robot_paused_again_before_it_was_back_is_back_in_its_running_t
     members = [{"robot": "r15", "joined": False, "t": 837.12}, {"robot": "r15", "joined": True, "t": 853.3},
                {"robot": "r01", "joined": True, "t": 859.0}, {"robot": "r01", "joined": True, "t": 860.9}]
     assert kill_back_seconds(log, members) == [1.2, 0.9, None]  # r15: 1.1 s before the pause, 0.1 after it
+
+
+def test_never_stalled_allows_the_deadline_plus_the_slack_and_not_a_millisecond_more() -> None:
+    limit = DEADLINE * 1000 + SLACK_MS
+    assert verdicts(_facts(tick_wait_max_ms=limit), DEADLINE, BACK_WITHIN)[0]["never_stalled"]
+    assert not verdicts(_facts(tick_wait_max_ms=limit + 1), DEADLINE, BACK_WITHIN)[0]["never_stalled"]
+
+
+def test_a_pause_whose_sigcont_came_after_the_rejoin_counts_only_up_to_the_rejoin() -> None:
+    """Back 2 s after the kill, paused from 1 s after it: 1 s of running time, whenever its SIGCONT came."""
+    log = [{"event": "kill-robot", "target": "r03", "t": 10.0}, {"event": "pause", "target": "r03", "t": 11.0},
+           {"event": "continue", "target": "r03", "t": 20.0}]
+    members = [{"robot": "r03", "joined": False, "t": 10.1}, {"robot": "r03", "joined": True, "t": 12.0}]
+    assert kill_back_seconds(log, members) == [1.0]

@@ -253,3 +253,21 @@ def test_a_record_that_does_not_decode_is_named_in_words(tmp_path: Path) -> None
     mark = dict(zip(MARK_KEYS, (np.array(length), np.array(0), np.array(0)), strict=True))
     with pytest.raises(StateError, match=r"has a record that does not decode \(record 1: \w+"):
         read_world_records(Journal(tmp_path / WORLD_JOURNAL), mark)
+
+
+@pytest.mark.parametrize("ticks, rows", [(3, 3), (3, 1), (4, 2), (2, 2)])
+def test_a_journal_holding_other_counts_of_ticks_or_rows_than_its_mark_is_damaged(tmp_path: Path, ticks: int,
+                                                                                 rows: int) -> None:
+    from swarm.journal import JournalDamaged, append_world_record, read_world_records
+
+    journal = Journal(tmp_path / WORLD_JOURNAL)
+    length = append_world_record(journal, np.arange(3.0), [{"tick": 1}, {"tick": 2}], None)
+    journal.close()
+
+    def mark(t: int, r: int) -> dict[str, np.ndarray]:
+        return dict(zip(MARK_KEYS, (np.array(length), np.array(t), np.array(r)), strict=True))
+
+    trace, got = read_world_records(Journal(tmp_path / WORLD_JOURNAL), mark(3, 2))
+    assert trace.tolist() == [0.0, 1.0, 2.0] and got == [{"tick": 1}, {"tick": 2}]
+    with pytest.raises(JournalDamaged, match=f"holds 3 ticks and 2 rows, its checkpoint counts {ticks} and {rows}"):
+        read_world_records(Journal(tmp_path / WORLD_JOURNAL), mark(ticks, rows))

@@ -1,4 +1,5 @@
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ import pytest
 from swarm.engine import simulate
 from swarm.params import BrainParams
 from swarm.recorder import recovery_steps
-from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, list_scenarios, load_scenario
+from worldsim.scenario import ZONE_SWEEP, ZONE_VACUUM, Rect, ScenarioError, list_scenarios, load_scenario
 from worldsim.world import World
 
 
@@ -85,3 +86,30 @@ def test_a_scenario_files_errors_name_the_file_whatever_name_it_gives_itself(tmp
         with pytest.raises(ScenarioError, match=rf"^scenario file {path}(: | is not valid TOML).*") as err:
             load_scenario(str(path))
         assert what in str(err.value) and "'x'" not in str(err.value)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"radius": 0.5}, "radius must be in (0, 0.5) cells"),
+    ({"radius": 0.0}, "radius must be in (0, 0.5) cells"),
+    ({"robots": 44 * 36 // 2 + 1}, "793 robots do not fit in 1584 free cells (at most 792)"),
+    ({"walls": (Rect(0, 0, 44, 35),), "robots": 23}, "23 robots do not fit in 44 free cells (at most 22)"),
+    ({"width": 4.5}, "scenario field width must be an integer, got 4.5"),
+    ({"width": 3}, "arena 3x36 must be between 4 and 4096 cells a side"),
+])
+def test_a_scenario_out_of_its_bounds_is_refused_with_the_reason(changes: dict[str, Any], message: str) -> None:
+    with pytest.raises(ScenarioError) as err:
+        load_scenario("clean").with_overrides(**changes)
+    assert message in str(err.value)
+
+
+def test_a_scenario_at_its_bounds_is_taken() -> None:
+    s = load_scenario("clean")
+    assert s.with_overrides(radius=0.49, robots=792, width=44.0).robots == 792
+    assert s.with_overrides(walls=(Rect(0, 0, 44, 35),), robots=22).robots == 22
+
+
+@pytest.mark.parametrize("kinds, two_task", [(("vacuum",), True), (("sweep",), True), (("any",), False), ((), False),
+                                             (("sweep", "vacuum"), True)])
+def test_a_world_with_a_sweep_or_a_vacuum_zone_is_a_two_task_world(kinds: tuple[str, ...], two_task: bool) -> None:
+    zones = tuple(Rect(0, 10 * i, 44, 10 * i + 10, kind) for i, kind in enumerate(kinds))
+    assert load_scenario("clean").with_overrides(zones=zones).two_task is two_task

@@ -4,7 +4,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from worldsim.scenario import Rect, Scenario, load_scenario
+from worldsim.scenario import ZONE_ANY, ZONE_SWEEP, ZONE_VACUUM, Rect, Scenario, load_scenario
 from worldsim.world import World
 
 
@@ -125,3 +125,47 @@ def test_a_world_rebuilt_from_a_checkpoint_continues_bit_for_bit() -> None:
         assert a.total_dirt() == b.total_dirt()
         assert np.array_equal(a.pos, b.pos) and a.met_count == b.met_count
     assert a.tick == b.tick == 500 and not b.active[3]
+
+
+def test_zone_dirt_sums_the_levels_of_each_zones_own_cells() -> None:
+    w = World(load_scenario("two-zones-separate"), seed=2)
+    for _ in range(20):
+        w.step(np.zeros(w.n), np.ones(w.n, dtype=int))  # sweep tools: the vacuum zone is left to grow
+    levels, zones = w.dirt.levels(w.tick), w.zone_of_free
+    got = w.zone_dirt()
+    want = {name: float(levels[zones == code].sum())
+            for name, code in (("any", ZONE_ANY), ("sweep", ZONE_SWEEP), ("vacuum", ZONE_VACUUM))}
+    assert got == pytest.approx(want, rel=1e-12) and got["sweep"] != pytest.approx(got["vacuum"], rel=1e-3)
+
+
+def test_a_world_restored_from_a_checkpoint_keeps_which_cells_were_ever_cleaned_and_its_revisit_figures() -> None:
+    """A cell first cleaned before the checkpoint and again after it has an interval: the restored world must
+    count it as the uninterrupted one does."""
+    sc = load_scenario("clean")
+    rng = np.random.default_rng(5)
+    a = World(sc, seed=4)
+    a.start_revisit_window()
+    for _ in range(150):
+        a.step(rng.uniform(-0.5, 0.5, a.n), np.ones(a.n, dtype=int))
+    b = World(sc, seed=78)
+    b.load_state({k: v.copy() for k, v in a.state().items()})
+    assert np.array_equal(b.dirt.cleaned_ever, a.dirt.cleaned_ever) and a.dirt.cleaned_ever.any()
+    for _ in range(250):
+        turn = rng.uniform(-0.5, 0.5, a.n)
+        a.step(turn, np.ones(a.n, dtype=int))
+        b.step(turn, np.ones(b.n, dtype=int))
+    assert b.revisit_stats() == a.revisit_stats() and math.isfinite(a.revisit_stats()["revisit_interval"])
+    assert np.array_equal(b.window_interval_n, a.window_interval_n)
+
+
+def test_the_revisit_window_counts_from_the_very_next_tick_and_not_before() -> None:
+    w = world_with([(10.5, 10.5, 0.0)])
+    w.step(np.zeros(1), np.ones(1, dtype=int))  # cleans a cell before the window: not counted
+    assert w.window_cleanings.sum() == 0
+    w.start_revisit_window()
+    w.step(np.zeros(1), np.ones(1, dtype=int))  # the next tick's cleaning is the window's first
+    assert w.window_cleanings.sum() == 1 and w.window_cleanings[w.cell[0]] == 1
+    fresh = world_with([(10.5, 10.5, 0.0)])
+    fresh.start_revisit_window()  # at tick 0: the run's first tick is the window's first
+    fresh.step(np.zeros(1), np.ones(1, dtype=int))
+    assert fresh.window_cleanings.sum() == 1
