@@ -121,7 +121,7 @@ class PeerExchange:
                 q.reply_err(b"bad query")
             except Exception:
                 pass
-        except Exception:
-            self._count("queries_failed")
+        except Exception:  # the reply could not go out (an asker that gave up, a closing session): not a meeting
+            self._count("queries_unserved")  # of this robot's that failed, which queries_failed counts
         finally:
             q.finish()

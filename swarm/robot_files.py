@@ -205,7 +205,7 @@ class RobotFiles:
         try:
             self.t.put(self.keys.observe_robot(self.rid), wire.encode_status(status))
         except Exception as exc:  # a status is a best-effort report: the row below is what is kept
-            self.counters["status_puts_failed"] += 1
+            self._count("status_puts_failed")  # under the lock persist() copies the counters with
             if self.counters["status_puts_failed"] == 1:  # said once: a closed session fails every later put too
                 print(f"{self.rid}: could not publish its status ({type(exc).__name__}: {exc}); "
                       "its status rows are still written", file=sys.stderr, flush=True)

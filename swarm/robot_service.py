@@ -72,8 +72,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self._generation = -1
         self.last_tick = -1
         self.counters = {"frames": 0, "late_frames": 0, "queries_made": 0, "queries_served": 0,
-                         "queries_failed": 0, "queries_retried": 0, "queries_missing": 0, "rejected": 0,
-                         "status_puts_failed": 0}
+                         "queries_failed": 0, "queries_retried": 0, "queries_missing": 0, "queries_unserved": 0,
+                         "rejected": 0, "status_puts_failed": 0}
         self.peers_answered: dict[str, int] = {}
         self.rejects = wire.Rejects()
         self.stopping = threading.Event()  # set by the loop, read by receive threads

@@ -232,7 +232,6 @@ class MemoryBus:
         self.queryables: list[tuple[str, QueryCallback, MemoryTransport]] = []
         self.tokens: list[tuple[str, MemoryTransport]] = []
         self.watchers: list[tuple[str, AliveCallback, MemoryTransport]] = []
-        self.dropped: set[MemoryTransport] = set()  # partitioned transports: they send and hear nothing
 
 
 @dataclass
@@ -268,7 +267,7 @@ class MemoryTransport(Transport):
         self.closed = False
 
     def _live(self, other: MemoryTransport) -> bool:
-        return not (other.closed or other in self.bus.dropped or self in self.bus.dropped)
+        return not other.closed
 
     def put(self, key: str, payload: bytes) -> None:
         with self.bus.lock:
