@@ -326,3 +326,35 @@ def test_asking_again_waits_twice_as_long_each_time_and_ends_with_an_answer_of_t
     assert world.served == 1 and node._recheck_at is None and not node.stopping.is_set()
     node.stop()
     thread.join(WAIT)
+
+
+def test_a_world_that_comes_again_is_asked_again_after_the_first_wait_not_the_last(clean: Scenario) -> None:
+    bus = MemoryBus()
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    for _ in range(2):  # two checks nobody answered: the next wait is 20 s
+        node.recheck_if_due(wait_for_recheck(node))
+    wait_for_recheck(node)
+    node._world_seen(False)  # the world goes, and comes again: a new world, checked from the start
+    assert node._recheck_at is None
+    node._world_seen(True)
+    due = wait_for_recheck(node)
+    assert RECHECK_FIRST - WAIT < due - time.monotonic() <= RECHECK_FIRST
+    node.stop()
+    thread.join(WAIT)
+
+
+def test_a_run_answer_that_does_not_decode_is_counted_and_taken_as_no_answer(clean: Scenario) -> None:
+    bus = MemoryBus()
+
+    def garbage(q: Query) -> None:
+        q.reply(q.key, b"\xc1 not msgpack")
+        q.finish()
+
+    MemoryTransport(bus).queryable(wire.Keys("default").run, garbage)
+    node, acts, thread = robot(clean, bus)
+    node._world_seen(True)
+    wait_for_recheck(node)  # no answer of any run: trusted for now, asked again later
+    assert node.rejects["run"] == 1 and node.other_run is None and node.run_gate.is_open()
+    node.stop()
+    thread.join(WAIT)
