@@ -181,6 +181,7 @@ def test_a_robot_keeps_its_states_at_the_last_two_checkpoints(tmp_path: Path) ->
     genome_then = node.at_checkpoints[199][0]
     assert node.return_to_checkpoint(199) and node.last_tick == 199 and node.rollbacks == 1
     assert np.array_equal(node.brains.genome[0], genome_then)
+    assert sorted(node.at_checkpoints) == [199]  # 299, of the future the world abandoned, is not served to peers
     # saved as its brain at once: a kill now resumes the state it returned to, not the abandoned one
     assert json.loads(str(brain_slots(tmp_path).load()["node"]))["last_tick"] == 199
 
