@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -33,15 +32,20 @@ def run_folder(folder: Path, finished_at: int | None = None, exist_ok: bool = Fa
     return folder
 
 
-def watch(*args: str, cwd: Path | None = None, once_wait: float | None = None
-          ) -> subprocess.CompletedProcess[str]:
-    """`swarm watch ARGS` as a real process; `once_wait` stands in for ONCE_WAIT, to test it in seconds."""
+def watch_argv(*args: str, once_wait: float | None = None) -> list[str]:
+    """`swarm watch ARGS` as a command; `once_wait` stands in for ONCE_WAIT, to test it in seconds."""
     code = "import sys; import swarm.watch; from swarm.cli import main\n"
     if once_wait is not None:
         code += f"swarm.watch.ONCE_WAIT = {once_wait}\n"
     code += "sys.exit(main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, "watch", *args], capture_output=True, text=True,
-                          timeout=QUICK, cwd=cwd)
+    return [sys.executable, "-c", code, "watch", *args]
+
+
+def watch(*args: str, cwd: Path | None = None, once_wait: float | None = None
+          ) -> subprocess.CompletedProcess[str]:
+    """`swarm watch ARGS` as a real process, run to its end."""
+    return subprocess.run(watch_argv(*args, once_wait=once_wait), capture_output=True, text=True, timeout=QUICK,
+                          cwd=cwd)
 
 
 @pytest.mark.parametrize("once", [["--once"], []])
@@ -87,16 +91,20 @@ def test_with_no_flags_watch_takes_a_run_just_started_not_the_one_before(tmp_pat
     (new / "run_config.json").write_text("{}")
     with folder_holder(new, ".run-all.lock", "swarm run"):
         assert latest_run(tmp_path / "runs") == new
-        # the run's processes come up while watch waits (0.5 s: well after watch has started waiting)
-        writer = threading.Timer(0.5, lambda: run_folder(new, exist_ok=True))
-        writer.start()
+        proc = subprocess.Popen(watch_argv("--once", "--interval", "0.2", once_wait=2), cwd=tmp_path, text=True,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
-            r = watch("--once", "--interval", "0.2", cwd=tmp_path, once_wait=2)
+            assert proc.stderr is not None
+            first = proc.stderr.readline()  # the run's processes come up only once watch says it waits for them
+            run_folder(new, exist_ok=True)
+            out, rest = proc.communicate(timeout=QUICK)
         finally:
-            writer.join()
-    assert "finished" not in r.stdout, r.stdout
-    assert "the run in runs/new/ is starting" in r.stderr and "watching the run in runs/new/" in r.stderr
-    assert r.returncode == 1 and "no world frame within 2 s from the run in runs/new/" in r.stderr  # none runs
+            proc.kill()
+            proc.wait()
+    err = first + rest
+    assert "finished" not in out, out
+    assert "the run in runs/new/ is starting" in first and "watching the run in runs/new/" in err
+    assert proc.returncode == 1 and "no world frame within 2 s from the run in runs/new/" in err  # none runs
 
 
 def test_waiting_for_a_processes_file_ends_at_once_where_no_run_holds_the_folder(tmp_path: Path) -> None:
