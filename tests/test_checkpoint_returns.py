@@ -281,3 +281,15 @@ def test_only_the_save_on_the_worlds_end_says_the_run_is_over(tmp_path: Path) ->
         node._act(wire.decode_sense(sense_frame(tick)), [])
     assert node.last_tick == 99
     assert json.loads(str(brain_slots(tmp_path).load()["node"]))["last_tick"] < 99
+
+
+def test_a_robots_state_at_a_checkpoint_is_on_disk_before_its_act_goes_out(tmp_path: Path) -> None:
+    """The world writes its checkpoint once every act of that tick is in: a checkpoint on disk must always find
+    its robots' states on disk too, whatever crashes when."""
+    node = lone(tmp_path)
+    live_to(node, tuple(range(49)))
+    on_disk_when_sent: list[list[int]] = []
+    node._put_act = lambda payload: on_disk_when_sent.append(kept_on_disk(tmp_path))
+    node._turn.acquire()  # as the frame thread holds it: _act lets it go
+    node._act(wire.Sense("r00", 49, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, [], checkpoint=True), [])
+    assert on_disk_when_sent == [[49]]
