@@ -1,6 +1,7 @@
 import argparse
 import configparser
 import json
+import os
 import shlex
 from pathlib import Path
 
@@ -8,7 +9,14 @@ import pytest
 import zenoh
 
 from swarm.cli import build_parser
-from swarm.zenoh_config import ZenohConfigError, add_zenoh_arguments, config_from_args
+from swarm.zenoh_config import (
+    DEFAULT_RUNTIME,
+    ZenohConfigError,
+    add_zenoh_arguments,
+    child_zenoh_flags,
+    config_from_args,
+    tune_runtime,
+)
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 CONFIGS = sorted(DEPLOY.rglob("*.json5"))
@@ -143,6 +151,7 @@ def test_every_shipped_config_loads(path: Path) -> None:
     (["-e", "garbage"], "bad endpoint 'garbage': no Zenoh protocol 'garbage'"),
     (["-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address and a port"),  # every process's
     (["-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1: give a host and a port"),  # it dialled nothing
+    (["-e", "tcp/127.0.0.1:0"], "cannot connect to tcp/127.0.0.1:0: give a host and a port from 1"),  # no port 0
     (["--cfg", "nonexistent/key:3"], r"--cfg 'nonexistent/key:3': unknown key$"),  # not Str("unknown key")
 ])
 def test_bad_zenoh_flags_are_user_errors(argv: list[str], message: str) -> None:
@@ -242,3 +251,47 @@ def test_a_session_that_does_not_close_in_time_is_one_line_not_a_crash(capsys: p
     session = zenoh.open(conf)
     close_session(session)
     assert capsys.readouterr().err == "" and session.is_closed()
+
+
+def test_shared_memory_is_off_with_or_without_a_shipped_config() -> None:
+    """A receiver over SHM kept each local sender's ~20 MB segment mapped for life (zenoh#2787). Without -c our
+    flags turn it off; with -c the file decides, and every shipped file turns it off itself."""
+    assert json.loads(parse().get_json("transport/shared_memory/enabled")) is False
+    for path in CONFIGS:
+        assert json.loads(parse("-c", str(path)).get_json("transport/shared_memory/enabled")) is False, path.name
+
+
+def test_lease_ms_sets_the_link_lease_and_is_passed_on_to_every_child() -> None:
+    conf = parse("--lease-ms", "2000")
+    assert json.loads(conf.get_json("transport/link/tx/lease")) == 2000
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    flags = child_zenoh_flags(p.parse_args(["--lease-ms", "2000", "-e", "tcp/10.0.0.1:7447"]))
+    assert flags == ["--lease-ms", "2000"]  # the lease, not the launcher's own endpoints
+
+
+def test_multicast_scouting_is_honoured_with_a_config_file_too() -> None:
+    loopback = str(DEPLOY / "peer-loopback.json5")  # a file that turns multicast off
+    assert json.loads(parse("-c", loopback).get_json("scouting/multicast/enabled")) is False
+    assert json.loads(parse("-c", loopback, "--multicast-scouting").get_json("scouting/multicast/enabled")) is True
+    assert json.loads(parse("--multicast-scouting").get_json("scouting/multicast/enabled")) is True
+
+
+def test_a_client_listens_nowhere_by_default_but_a_peer_does() -> None:
+    """A client dials its router; the launcher's default listen endpoint is a peer's."""
+    listen = json.loads(parse("--mode", "client").get_json("listen/endpoints"))
+    # untouched, Zenoh's default is per mode ({"router": [...], "peer": [...]}): none for a client
+    assert listen == [] or (isinstance(listen, dict) and not listen.get("client")), listen
+    assert json.loads(parse("--mode", "peer").get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(parse("--mode", "client", "-l", "tcp/127.0.0.1:0").get_json("listen/endpoints")) == \
+        ["tcp/127.0.0.1:0"]  # one it is told to, it does
+
+
+def test_a_users_zenoh_runtime_setting_is_left_as_it_is(monkeypatch: pytest.MonkeyPatch) -> None:
+    mine = "(app: (worker_threads: 3))"
+    monkeypatch.setenv("ZENOH_RUNTIME", mine)
+    tune_runtime()
+    assert os.environ["ZENOH_RUNTIME"] == mine
+    monkeypatch.delenv("ZENOH_RUNTIME")  # monkeypatch restores the caller's value after the test
+    tune_runtime()
+    assert os.environ["ZENOH_RUNTIME"] == DEFAULT_RUNTIME
