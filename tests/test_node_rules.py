@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from pathlib import Path
 
 import numpy as np
 from memnodes import DEADLINE, SETTLE, START, sense_frame
@@ -185,3 +186,13 @@ def test_the_genome_queryable_answers_the_newest_state_without_a_tick_and_an_err
     assert len(newest) == 1 and wire.decode_public(newest[0].ok, node.genes).tick == 2
     assert len(missing) == 1 and missing[0].ok is None and missing[0].err == b"no public state for tick 50"
     assert node.counters["queries_missing"] == 1 and node.counters["queries_served"] == 1
+
+
+def test_the_world_checkpoints_every_n_ticks_but_never_on_the_runs_last(clean: Scenario, tmp_path: Path) -> None:
+    """A robot's save of the last tick says the run is over; a checkpoint there would have nothing to resume."""
+    scenario = clean.with_overrides(robots=1)
+    spec = RunSpec(scenario, BrainParams(), 1, 300)
+    world = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1),
+                      WorldConfig(steps=300, out=tmp_path, checkpoint_every=100, checkpoint_min_seconds=0,
+                                  config=spec.to_config("memory")), Genomes(GenomeLayout()))
+    assert [t for t in range(300) if world._checkpoint_due(t)] == [99, 199]  # not 299, the run's last
