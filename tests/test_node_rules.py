@@ -196,3 +196,12 @@ def test_the_world_checkpoints_every_n_ticks_but_never_on_the_runs_last(clean: S
                       WorldConfig(steps=300, out=tmp_path, checkpoint_every=100, checkpoint_min_seconds=0,
                                   config=spec.to_config("memory")), Genomes(GenomeLayout()))
     assert [t for t in range(300) if world._checkpoint_due(t)] == [99, 199]  # not 299, the run's last
+
+
+def test_a_frame_never_overtakes_one_already_waiting_in_the_inbox(clean: Scenario) -> None:
+    node = robot_node(clean, MemoryBus())  # no frame thread: a frame is taken only by _on_sense itself
+    acts: list[bytes] = []
+    node._put_act = acts.append
+    node.frames.push_threadsafe(wire.decode_sense(sense_frame(0)))  # waiting for the frame thread
+    node._on_sense("sense", sense_frame(1))  # the gate open and nobody's turn: yet 0 goes first
+    assert acts == [] and [f.tick for f in node.frames.items] == [0, 1]
