@@ -205,3 +205,24 @@ def test_a_frame_never_overtakes_one_already_waiting_in_the_inbox(clean: Scenari
     node.frames.push_threadsafe(wire.decode_sense(sense_frame(0)))  # waiting for the frame thread
     node._on_sense("sense", sense_frame(1))  # the gate open and nobody's turn: yet 0 goes first
     assert acts == [] and [f.tick for f in node.frames.items] == [0, 1]
+
+
+def test_a_robot_whose_world_is_there_but_silent_does_not_give_up(clean: Scenario) -> None:
+    """A world holding its clock (no robot yet, a restart replaying) sends no frame for a while: its token says
+    it is there, and only a world gone for --world-timeout makes a robot give up."""
+    bus = MemoryBus()
+    # world_timeout 1 s: the quiet below (3 s) is three of them, and the watch looks every 0.25 s
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", world_timeout=1))
+    world = MemoryTransport(bus)
+
+    async def go() -> bool:
+        world.token(KEYS.alive_world)
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(3.0)
+        gave_up = node.gave_up
+        node.stop()
+        await asyncio.wait_for(task, WAIT)
+        return gave_up
+
+    assert asyncio.run(go()) is False
