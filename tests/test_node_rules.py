@@ -226,3 +226,35 @@ def test_a_robot_whose_world_is_there_but_silent_does_not_give_up(clean: Scenari
         return gave_up
 
     assert asyncio.run(go()) is False
+
+
+def test_a_meeting_whose_query_never_ends_is_carried_on_by_the_watchdog(clean: Scenario) -> None:
+    """Zenoh ends every query; a transport that lost one must not hold the robot's frame for ever."""
+
+    class Lost(MemoryTransport):
+        def query(self, *args: object, **kwargs: object) -> None:  # no reply, no end
+            pass
+
+    bus = MemoryBus()
+    # query_timeout 0.5 s: the watchdog forces a meeting after it and 1 s more, and looks every 0.25 s
+    node = RobotNode(Lost(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", world_timeout=60, query_timeout=0.5))
+    world = MemoryTransport(bus)
+    acts: list[int] = []
+    frame = wire.Sense("r00", 0, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, ["r01"])
+
+    async def go() -> None:
+        world.subscribe(KEYS.act("r00"), lambda key, payload: acts.append(wire.decode_act(payload).tick))
+        world.token(KEYS.alive_world)
+        task = asyncio.create_task(node.run())
+        await asyncio.sleep(2 * SETTLE)
+        world.put(KEYS.sense("r00"), wire.encode_sense(frame))
+        for _ in range(int(WAIT / 0.05)):
+            if acts:
+                break
+            await asyncio.sleep(0.05)
+        node.stop()
+        await asyncio.wait_for(task, WAIT)
+
+    asyncio.run(go())
+    assert acts == [0] and node.counters["queries_failed"] == 1  # carried on without the peer, counted
