@@ -74,6 +74,7 @@ def test_a_robot_that_leaves_while_the_world_waits_for_its_act_is_counted(clean:
         world._await_acts(0, [0, 1, 2])
         world._on_alive(keys.alive_robot(r0), False)  # in the tick in hand
         assert world.counters["acts_lost_robot_left"] == 1
+        assert world.pending == {1, 2}  # the tick waits no longer for the one that left: not its deadline
         world._waiting_tick = -1  # the deadline gave up on r1 and r2 (counted in acts_missing there)
         world._on_alive(keys.alive_robot(r1), False)
         world._await_acts(1, [])
