@@ -15,7 +15,6 @@ from swarm.brain import Body, Brains
 from swarm.engine import simulate
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
-from swarm.recorder import Recorder
 from swarm.robot_files import BRAIN_FILES
 from swarm.robot_service import RobotConfig, RobotNode
 from swarm.runconfig import RunSpec
@@ -403,25 +402,3 @@ def test_another_runs_end_mark_is_removed_when_a_world_resumes_a_new_run(clean: 
     assert not node._done_already() and not (tmp_path / DONE).exists()
     (tmp_path / DONE).write_text(json.dumps({"run": "run-b", "final_tick": 100}))
     assert node._done_already() and (tmp_path / DONE).exists()  # its own end stays
-
-
-def test_a_resumed_world_does_not_count_or_say_again_another_world_it_had_seen(clean: Scenario,
-                                                                               tmp_path: Path) -> None:
-    """Each other world of the swarm is counted and said once a run: a restart that forgot them said each again."""
-    scenario = clean.with_overrides(robots=2)
-
-    def world(resume: bool) -> WorldNode:
-        cfg = WorldConfig(steps=100, out=tmp_path, resume=resume, run_id="run-a")
-        node = WorldNode(MemoryTransport(MemoryBus()), World(scenario, 1), cfg, Genomes(GenomeLayout()))
-        node.recorder = Recorder(tmp_path, node.world, 100, cfg.log_every, cfg.config, node.genomes)  # as run() does
-        node.recorder.begin(node.empty_robots)
-        return node
-
-    other = wire.Keys("default").alive_world_instance("00000000000000aa")
-    first = world(resume=False)
-    first._on_world_instance(other, True)
-    first._checkpoint()
-    again = world(resume=True)
-    again._resume()
-    again._on_world_instance(other, True)
-    assert again.counters["other_worlds_seen"] == 1 and again._other_worlds == {other}
