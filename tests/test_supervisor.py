@@ -349,3 +349,26 @@ def test_a_child_keeps_its_parent_death_signal_across_restarts(tmp_path: Path) -
     for child, sig in ((robot, PARENT_GONE), (world, signal.SIGTERM)):
         said = [line for line in child.log.read_text().splitlines() if line.startswith("pdeathsig")]
         assert said == [f"pdeathsig {int(sig)}"] * 2, said
+
+
+def test_robots_gone_while_the_world_writes_its_results_is_waited_for_not_stopped(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Robots leave on the world's `end`, which it puts after its results: a world that wrote summary.json is on
+    its way out, not holding its clock for robots that will never come back."""
+    from swarm import run_end
+
+    monkeypatch.setattr(run_end, "ROBOTS_GONE_GRACE", 0.3)  # s: the real grace is 10; the world below takes 2
+    results = "import pathlib, sys, time; pathlib.Path(sys.argv[1]).write_text('{}'); time.sleep(2)"
+    holds = "import time; time.sleep(30)"  # 30 s: only ROBOTS_GONE ends this one in time
+    # a robot leaves once the world's results are there (on its `end`), or after 3 s of a world without them
+    leaves_on_the_end = ("import os, sys, time; t = time.time() + 3\n"
+                         "while not os.path.exists(sys.argv[1]) and time.time() < t: time.sleep(0.01)")
+    for script, expected in ((results, run_end.WORLD_DONE), (holds, run_end.ROBOTS_GONE)):
+        (tmp_path / "summary.json").unlink(missing_ok=True)
+        sup = Supervisor(tmp_path / "logs")
+        try:
+            world = sup.spawn("world", [sys.executable, "-c", script, str(tmp_path / "summary.json")])
+            robot = sup.spawn("r00", [sys.executable, "-c", leaves_on_the_end, str(tmp_path / "summary.json")])
+            assert run_end.supervise_until_done(sup, world, [robot], tmp_path, None, None) == expected
+        finally:
+            sup.stop_all()
