@@ -4,11 +4,12 @@ A robot keeps its whole lineage in memory: its saves name births in its births.l
 and a log deleted under it is written again whole from here. As a list of `Birth` objects that took
 about 365 bytes a birth (an object, its dict, a tuple and two strings): a megabyte a day at 20 Hz, and
 more in the allocator's fragments, for as long as the robot runs. Here a birth is three integers, two
-offsets and its parents' names as UTF-8, about 50 bytes.
+offsets and its parents' names as UTF-8, about 60 bytes.
 """
 
 from __future__ import annotations
 
+import operator
 from array import array
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -39,10 +40,12 @@ class Lineage(Sequence[Birth]):
         """ValueError for a birth that is not one (names that are not strings, numbers that are not integers)."""
         if not all(isinstance(name, str) for name in birth.parents) or len(birth.parents) != 2:
             raise ValueError(f"a birth's parents are two names, not {birth.parents!r:.80}")
-        if not all(isinstance(n, int) for n in (birth.tick, birth.robot, birth.generation)):
-            raise ValueError(f"a birth's tick, robot and generation are integers: {birth!r:.120}")
+        try:  # numpy's integers too, as a bank's arrays give them
+            numbers = [operator.index(n) for n in (birth.tick, birth.robot, birth.generation)]
+        except TypeError:
+            raise ValueError(f"a birth's tick, robot and generation are integers: {birth!r:.120}") from None
         first, second = (name.encode("utf-8", "surrogatepass") for name in birth.parents)
-        self._ints.extend((birth.tick, birth.robot, birth.generation))
+        self._ints.extend(numbers)
         self._names += first
         middle = len(self._names)
         self._names += second

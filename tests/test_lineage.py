@@ -2,6 +2,7 @@
 
 import tracemalloc
 
+import numpy as np
 import pytest
 
 from swarm.lineage import Birth, Lineage
@@ -38,6 +39,8 @@ def test_a_birth_that_is_not_one_is_refused() -> None:
         with pytest.raises(ValueError):
             lineage.append(bad)
     assert lineage == births(2)  # nothing of a refused birth stays
+    lineage.append(Birth(np.int64(7), np.int32(1), np.int64(2), ("a", "b")))  # a bank's integers are integers
+    assert lineage[-1] == Birth(7, 1, 2, ("a", "b")) and type(lineage[-1].tick) is int
 
 
 def test_a_lineage_takes_under_a_quarter_of_the_memory_of_a_list_of_births() -> None:
