@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 from array import array
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -75,7 +76,7 @@ class BirthsLog:
         self._size = 0
         self._unchecked = 0
 
-    def mark(self, births: list[Birth]) -> np.ndarray:
+    def mark(self, births: Sequence[Birth]) -> np.ndarray:
         """Append the births beyond those already chained, durable once this returns; what a save keeps."""
         appending = len(births) > self.chain.count
         self._unchecked += 1
@@ -101,7 +102,7 @@ class BirthsLog:
             c.ats.extend(ats)
         return c.mark()
 
-    def read(self, state: dict[str, np.ndarray], births_now: list[Birth]) -> tuple[list[Birth], Chain] | None:
+    def read(self, state: dict[str, np.ndarray], births_now: Sequence[Birth]) -> tuple[Sequence[Birth], Chain] | None:
         """The births a save names and their chain, for `take_up` once the save has loaded; None for a save
         of an earlier version, which holds its births itself. From memory when the save is on this
         process's chain (`births_now`: the brain's births), else from the log. StateError when the log

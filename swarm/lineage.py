@@ -95,8 +95,7 @@ class Lineage(Sequence[Birth]):
     def _birth(self, i: int) -> Birth:
         start = self._ends[2 * i - 1] if i else 0
         middle, end = self._ends[2 * i], self._ends[2 * i + 1]
-        names = bytes(self._names[start:end])
-        first = names[: middle - start].decode("utf-8", "surrogatepass")
-        second = names[middle - start :].decode("utf-8", "surrogatepass")
+        first = self._names[start:middle].decode("utf-8", "surrogatepass")
+        second = self._names[middle:end].decode("utf-8", "surrogatepass")
         tick, robot, generation = self._ints[3 * i : 3 * i + 3]
         return Birth(tick, robot, generation, (first, second))

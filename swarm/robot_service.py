@@ -299,7 +299,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
             if check is not None:  # a run check whose end never came: taken on trust, as a silent world is
                 print(f"{self.rid}: the world's run check had no end; taking it on trust", file=sys.stderr, flush=True)
                 self.run_gate.let_by(check)
-                self._recheck_at = time.monotonic() + self._recheck_wait  # and asked again, as a silent world is
+                self.recheck_later()  # and asked again, as a silent world is
             self.recheck_if_due(time.monotonic())
             now = asyncio.get_running_loop().time()
             if self.counters["frames"] != last_frames or self.world_alive:

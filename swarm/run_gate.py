@@ -185,6 +185,10 @@ class RunCheck:
             if self._recheck_wait == RECHECK_FIRST:  # said once a world, not at every asking again
                 print(f"{self.rid}: the world did not answer the run check; taking it on trust, and asking again "
                       f"in {RECHECK_FIRST:.0f} s", file=sys.stderr, flush=True)
-            self._recheck_at = time.monotonic() + self._recheck_wait
-            self._recheck_wait = min(RECHECK_MAX, self._recheck_wait * 2)
+            self.recheck_later()
         self._let_by(check)
+
+    def recheck_later(self) -> None:
+        """A check taken on trust (no answer, or no end): ask again after the wait, which doubles each time."""
+        self._recheck_at = time.monotonic() + self._recheck_wait
+        self._recheck_wait = min(RECHECK_MAX, self._recheck_wait * 2)

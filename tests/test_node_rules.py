@@ -281,3 +281,29 @@ def test_a_resumed_world_does_not_count_or_say_again_another_world_it_had_seen(c
     again._resume()
     again._on_world_instance(other, True)
     assert again.counters["other_worlds_seen"] == 1 and again._other_worlds == {other}
+
+
+class GoneAsker(Query):
+    """A query whose asker gave up: every reply raises, as a Zenoh reply to a dropped query does."""
+
+    def __init__(self, parameters: str = "") -> None:
+        self.key, self.parameters, self.finished = KEYS.genome("r00"), parameters, False
+
+    def reply(self, key: str, payload: bytes) -> None:
+        raise RuntimeError("query dropped")
+
+    def reply_err(self, payload: bytes) -> None:
+        raise RuntimeError("query dropped")
+
+    def finish(self) -> None:
+        self.finished = True
+
+
+def test_a_reply_that_cannot_go_out_counts_as_unserved_not_as_a_failed_meeting(clean: Scenario) -> None:
+    node = robot_node(clean, MemoryBus())
+    genome, utility, name = node.brains.public(0)
+    node.history[4] = (genome, utility, name)
+    asked = GoneAsker("tick=4")
+    node._serve_query(asked)
+    assert asked.finished and node.counters["queries_unserved"] == 1
+    assert node.counters["queries_failed"] == 0 and node.counters["queries_served"] == 0  # summed as meetings
