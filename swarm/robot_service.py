@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from swarm import wire
+from swarm import heap, wire
 from swarm.births_log import BirthsLog
 from swarm.brain import Brains
 from swarm.meetings import Meeting
@@ -73,7 +73,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self.last_tick = -1
         self.counters = {"frames": 0, "late_frames": 0, "queries_made": 0, "queries_served": 0,
                          "queries_failed": 0, "queries_retried": 0, "queries_missing": 0, "queries_unserved": 0,
-                         "rejected": 0, "status_puts_failed": 0}
+                         "rejected": 0, "status_puts_failed": 0, "heap_trimmed_kb": 0}
         self.peers_answered: dict[str, int] = {}
         self.rejects = wire.Rejects()
         self.stopping = threading.Event()  # set by the loop, read by receive threads
@@ -138,7 +138,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         # the token goes last: once peers see it, every subscription of ours is up
         self._handles.append(t.token(k.alive_robot(self.rid)))
         tasks = [asyncio.create_task(self._watch_control()),
-                 asyncio.create_task(self._watch_world())]
+                 asyncio.create_task(self._watch_world()),
+                 asyncio.create_task(heap.keep_trimmed(on_trim=self._count_trimmed))]
         self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
         frames_done = loop.create_future()
         thread = threading.Thread(target=self._frames_thread, args=(loop, frames_done), name=f"{self.rid}-frames",
@@ -285,6 +286,10 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self._failure = self._failure or exc
         self.frames.push_threadsafe(None)
         self._turn.release()
+
+    def _count_trimmed(self, freed_mb: float) -> None:
+        with self._counting:
+            self.counters["heap_trimmed_kb"] += round(freed_mb * 1024)
 
     async def _watch_world(self) -> None:
         """Stop when there has been no world and no frame for `world_timeout` seconds; the meetings'

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from swarm import wire
+from swarm import heap, wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
@@ -76,8 +76,8 @@ class WorldNode(WorldFiles, WorldMembership):
         self._waiting_tick = -1  # the tick whose last act wakes the loop
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
-                         "ticks_held": 0, "acts_lost_robot_left": 0,
-                         "acts_duplicate": 0, "other_worlds_seen": 0}  # docs/protocol.md has a line for each
+                         "ticks_held": 0, "acts_lost_robot_left": 0, "acts_duplicate": 0, "other_worlds_seen": 0,
+                         "heap_trimmed_kb": 0}  # docs/protocol.md has a line for each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
@@ -181,6 +181,7 @@ class WorldNode(WorldFiles, WorldMembership):
         self._sense_pubs = [t.publisher(k.sense(rid)) for rid in self.ids]
         self._observe = t.publisher(k.observe_world)
         reconcile = asyncio.create_task(self._reconcile_membership(feed))
+        trimming = asyncio.create_task(heap.keep_trimmed(on_trim=self._count_trimmed))
         try:
             if self._done_already():
                 t.put(k.control, wire.encode_control(wire.Control("end", self.cfg.steps)))
@@ -207,8 +208,12 @@ class WorldNode(WorldFiles, WorldMembership):
                 t.put(k.control, wire.encode_control(wire.Control("end", self.world.tick)))
         finally:
             reconcile.cancel()
+            trimming.cancel()
             for h in reversed(handles):
                 h.close()
+
+    def _count_trimmed(self, freed_mb: float) -> None:  # on the loop, the one writer of this counter
+        self.counters["heap_trimmed_kb"] += round(freed_mb * 1024)
 
     def _checkpoint_due(self, index: int) -> bool:
         """Whether the world checkpoints once tick `index`'s acts are in: decided before its frames go
