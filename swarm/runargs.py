@@ -35,7 +35,8 @@ def _param(text: str) -> tuple[str, Any]:
 
 
 OUT_DEFAULT = "runs/<scenario>-<policy>[-r<robots>][-n<steps>][-x<hash>]-s<seed>"
-OUT_PARTS = ("; -r and -n when the robots and steps are not the scenario's, -x when anything else in the "
+OUT_PARTS = ("; -r and -n when the robots and steps are not the scenario's (always for a scenario file not named as "
+             "a shipped one: there is nothing to compare), -x when anything else in the "
              "scenario or brain differs from it (a --param, --affinity, a scenario file), so runs that compute "
              "different things do not share a folder")
 
