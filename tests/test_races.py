@@ -1,0 +1,167 @@
+"""Interleavings of a robot's and a world's threads, each forced with events over the in-memory transport: the
+loop's news of the world against a frame being taken, a run check's stop against a frame on its way in, and
+the world's membership check against a robot's leave still on its way to the loop."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from types import SimpleNamespace
+
+import pytest
+from memnodes import sense_frame
+
+from swarm import wire, world_membership
+from swarm.brain import Body, Brains
+from swarm.genome import GenomeLayout, Genomes
+from swarm.params import BrainParams
+from swarm.robot_service import RobotConfig, RobotNode
+from swarm.transport import Feed, MemoryBus, MemoryTransport
+from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
+from worldsim.world import World
+
+KEYS = wire.Keys("default")
+WAIT = 5.0  # s at most for a thread to get where the test waits for it: only a hang hits it
+BLOCKED = 0.2  # s the loop's thread is given to finish where a lock may rightly hold it
+
+
+def robot(clean: Scenario, cls: type[RobotNode] = RobotNode, run_id: str = "") -> RobotNode:
+    return cls(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+               RobotConfig(rid="r00", world_timeout=60, run_id=run_id))
+
+
+class PausedAdmit(RobotNode):
+    """A robot whose frame thread, in `_admit`, stops right after reading `_world_back` until `go` is set."""
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        self.pausing = False
+        self.read, self.go = threading.Event(), threading.Event()
+        super().__init__(*args, **kwargs)
+
+    @property
+    def _world_back(self) -> bool:
+        value = self.__dict__["_world_back_value"]
+        if self.pausing and threading.current_thread() is not threading.main_thread():
+            self.pausing = False
+            self.read.set()
+            self.go.wait(WAIT)
+        return value
+
+    @_world_back.setter
+    def _world_back(self, value: bool) -> None:
+        self.__dict__["_world_back_value"] = value
+
+
+@pytest.mark.xfail(strict=True, reason="_admit reads _world_back and writes _accept_any_tick unlocked: "
+                                "the loop's pass given in between is lost")
+def test_the_news_of_the_worlds_end_during_a_frames_admission_still_lets_the_replay_in(clean: Scenario) -> None:
+    """The dead world's last frame is admitted on the frame thread while the loop hears of the world's end: the
+    loop's `_accept_any_tick = True` must not be overwritten by the frame's use of the pass it read before.
+    Lost, the restarted world's replay (ticks already run) is dropped as late, and the robot never returns
+    to its checkpoint: the world waits a deadline for it on every replayed tick and the run forks."""
+    node = robot(clean, PausedAdmit)
+    node.last_tick, node._accept_any_tick = 229, False  # well into the run, the world there
+    node.pausing = True
+    admitted: list[wire.Sense | None] = []
+    frame_thread = threading.Thread(target=lambda: admitted.append(node._admit(wire.decode_sense(sense_frame(230)))))
+    frame_thread.start()
+    assert node.read.wait(WAIT)  # the frame thread read _world_back (True): the world was there
+    loop_thread = threading.Thread(target=node._world_seen, args=(False,))  # the world's token went
+    loop_thread.start()
+    loop_thread.join(BLOCKED)
+    node.go.set()
+    frame_thread.join(WAIT)
+    loop_thread.join(WAIT)
+    assert admitted[0] is not None
+    node.last_tick = 230
+    node._world_seen(True)  # the restarted world's token
+    replay = node._admit(wire.decode_sense(sense_frame(200)))  # its first frame: a tick this robot ran
+    assert replay is not None and node.counters["late_frames"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="_on_sense checks stopping before the gate, not again under _turn: "
+                                "a stop opens the gate")
+def test_a_frame_on_its_way_in_as_the_run_check_stops_the_robot_is_not_acted_on(clean: Scenario) -> None:
+    """A frame of a world of another run, come in while the run check held the gate: the check's end says
+    another run and stops the robot, and the stop opens the gate (for a frame thread waiting there). A
+    receive thread that passed `_on_sense`'s stopping check before the stop and looks at the gate after
+    it must not take the frame: no frame that came before the check's answer is acted on."""
+    node = robot(clean, run_id="run-b")
+    acts: list[bytes] = []
+    node._put_act = acts.append
+    check = node.run_gate.hold()  # the world's token came: the check holds the gate
+    decoding, go = threading.Event(), threading.Event()
+    real_decode, real_stop = node._decode, node.run_gate.stop
+
+    def slow_decode(raw: bytes) -> wire.Sense | None:
+        decoding.set()
+        go.wait(WAIT)
+        return real_decode(raw)
+
+    node._decode = slow_decode
+    receive = threading.Thread(target=node._on_sense, args=(KEYS.sense("r00"), sense_frame(0)))
+
+    def stop_then_frame() -> None:  # stop() opens the gate, then pushes its marker: the frame goes in between
+        real_stop()
+        go.set()
+        receive.join(WAIT)
+
+    node.run_gate.stop = stop_then_frame
+    receive.start()
+    assert decoding.wait(WAIT)  # past the stopping check, before the stop
+    node._run_check_done(check, {"ours": None, "other": "run-a"})  # on a receive thread: another run; stopping
+    receive.join(WAIT)
+    assert node.other_run == "run-a" and node.stopping.is_set()
+    assert acts == [] and node.counters["frames"] == 0
+
+
+@pytest.mark.xfail(strict=True, reason="the membership check looks before the Feed's pending leave is drained, "
+                                "then queues its take-back behind it")
+def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(clean: Scenario,
+                                                                               monkeypatch: pytest.MonkeyPatch
+                                                                               ) -> None:
+    """r00 is alive but not present (the liveliness stream lost its put: what the membership check is for); the
+    check's liveliness query answers with its token; r00 dies as the answer is read: its leave, pushed into
+    the world's Feed on a receive thread, is not yet drained when the check looks. Taking r00 back behind its
+    own leave leaves a ghost present for good (nothing takes a robot out but a leave), and the world waits
+    a deadline for it on every tick."""
+    monkeypatch.setattr(world_membership, "RECONCILE_SECONDS", 0.01)
+    bus = MemoryBus()
+    scenario = clean.with_overrides(robots=2)
+    world = WorldNode(MemoryTransport(bus), World(scenario, 1), WorldConfig(steps=100), Genomes(GenomeLayout()))
+    key = KEYS.alive_robot(wire.robot_id(0, 2))
+    token = MemoryTransport(bus).token(key)  # r00's: no liveliness subscription here, so never `present`
+    armed = [True]
+
+    async def go() -> None:
+        loop = asyncio.get_running_loop()
+        world._loop, world._all_in = loop, asyncio.Event()  # as run() sets them
+        feed = Feed(loop, world._on_items)
+        real_wait_for = asyncio.wait_for
+
+        async def wait_for(aw: object, timeout: float) -> object:
+            result = await real_wait_for(aw, timeout)
+            if armed:  # the query's answer (with r00's token) is in: r00 dies, its leave comes on a receive thread
+                armed.clear()
+
+                def dies() -> None:
+                    token.close()
+                    feed.push_threadsafe((key, False))
+
+                receive = threading.Thread(target=dies)
+                receive.start()
+                receive.join()
+            return result
+
+        monkeypatch.setattr(world_membership, "asyncio", SimpleNamespace(**{**vars(asyncio), "wait_for": wait_for}))
+        task = asyncio.create_task(world._reconcile_membership(feed))
+        while armed:
+            await asyncio.sleep(0.005)
+        await asyncio.sleep(0.2)  # many more checks: the token is gone, none may take r00 back
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(go())
+    assert world._leaves == {0: 1}
+    assert world.present == set() and world.counters["robots_reconciled"] == 0
