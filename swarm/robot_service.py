@@ -100,6 +100,8 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         # until a frame comes after the world's token is back: the vanished world's last frame, taken after the
         # news of its end (it waited for the frame before), must not use up the one frame taken whatever its tick
         self._world_back = True
+        # those two: set by the loop's news of the world, read and used up by whoever admits a frame
+        self._world_news = threading.Lock()
         self._stops_with_world = False  # its launcher was killed: it stops when the world has (stop_with_world)
         # the public history: written by whoever handles a frame, read by the query server (receive
         # threads), and held from storing a birth's state until that state is on disk (see _act)
@@ -316,13 +318,15 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
 
     def _admit(self, frame: wire.Sense) -> wire.Sense | None:
         """The frame if it is new, else None (counted)."""
-        if frame.tick <= self.last_tick and not self._accept_any_tick:
-            self.counters["late_frames"] += 1
-            return None
-        if self._accept_any_tick and frame.tick != self.last_tick + 1:  # a world restarted from a checkpoint
+        with self._world_news:  # a pass the loop gives as this frame uses up the last must not be lost
+            any_tick = self._accept_any_tick
+            if frame.tick <= self.last_tick and not any_tick:
+                self.counters["late_frames"] += 1
+                return None
+            if self._world_back:
+                self._accept_any_tick = False
+        if any_tick and frame.tick != self.last_tick + 1:  # a world restarted from a checkpoint
             self.return_to_checkpoint(frame.tick - 1)
-        if self._world_back:
-            self._accept_any_tick = False
         self.counters["frames"] += 1
         return frame
 

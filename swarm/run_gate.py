@@ -109,10 +109,12 @@ class RunCheck:
         if self.stopping.is_set():  # maybe run at the loop's close, after the session's: it asks nothing
             return
         self.world_alive = alive
-        self._world_back = alive
+        with self._world_news:  # against a frame being admitted (RobotNode._admit)
+            self._world_back = alive
+            if not alive:
+                self._accept_any_tick = True
         self._recheck_at, self._recheck_wait = None, RECHECK_FIRST  # a new world, or none: its own check
         if not alive:
-            self._accept_any_tick = True
             if self._stops_with_world:
                 self.stop()
             return

@@ -53,8 +53,6 @@ class PausedAdmit(RobotNode):
         self.__dict__["_world_back_value"] = value
 
 
-@pytest.mark.xfail(strict=True, reason="_admit reads _world_back and writes _accept_any_tick unlocked: "
-                                "the loop's pass given in between is lost")
 def test_the_news_of_the_worlds_end_during_a_frames_admission_still_lets_the_replay_in(clean: Scenario) -> None:
     """The dead world's last frame is admitted on the frame thread while the loop hears of the world's end: the
     loop's `_accept_any_tick = True` must not be overwritten by the frame's use of the pass it read before.
