@@ -248,10 +248,14 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         if frame is None:
             return
         if self.run_gate.is_open() and self._turn.acquire(blocking=False):
-            if not self.frames.items:  # nothing older is waiting (the frame thread takes only under _turn)
+            # nothing older is waiting (the frame thread takes only under _turn), and no stop came since the
+            # look above: a stop opens the gate, and a frame that came before a run check's answer must not pass
+            if not self.frames.items and not self.stopping.is_set():
                 self._take(frame)
                 return
             self._turn.release()
+            if self.stopping.is_set():
+                return
         self.frames.push_threadsafe(frame)
 
     def _decode(self, raw: bytes) -> wire.Sense | None:

@@ -78,8 +78,6 @@ def test_the_news_of_the_worlds_end_during_a_frames_admission_still_lets_the_rep
     assert replay is not None and node.counters["late_frames"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="_on_sense checks stopping before the gate, not again under _turn: "
-                                "a stop opens the gate")
 def test_a_frame_on_its_way_in_as_the_run_check_stops_the_robot_is_not_acted_on(clean: Scenario) -> None:
     """A frame of a world of another run, come in while the run check held the gate: the check's end says
     another run and stops the robot, and the stop opens the gate (for a frame thread waiting there). A
