@@ -121,6 +121,10 @@ class Feed:
             except RuntimeError:  # the loop is closed: the process is shutting down
                 pass
 
+    def flush(self) -> None:
+        """On the loop: hand on now what has come in (a drain already scheduled then finds less or nothing)."""
+        self._drain()
+
     def _drain(self) -> None:
         self._scheduled = False
         items = []

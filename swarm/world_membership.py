@@ -89,6 +89,9 @@ class WorldMembership:
                 await asyncio.wait_for(done.wait(), RECONCILE_SECONDS * 4)
             except Exception:  # a failed query changes nothing: the stream's own events still count
                 continue
+            # the events that came in meanwhile first: a leave still in the feed, behind this answer's token, would
+            # not be in _leaves yet, and the take-back pushed below would go in after it, for good
+            feed.flush()
             for key in list(seen):
                 try:
                     i = self.index.get(k.robot_of(key))

@@ -112,8 +112,6 @@ def test_a_frame_on_its_way_in_as_the_run_check_stops_the_robot_is_not_acted_on(
     assert acts == [] and node.counters["frames"] == 0
 
 
-@pytest.mark.xfail(strict=True, reason="the membership check looks before the Feed's pending leave is drained, "
-                                "then queues its take-back behind it")
 def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(clean: Scenario,
                                                                                monkeypatch: pytest.MonkeyPatch
                                                                                ) -> None:
