@@ -86,7 +86,10 @@ class WorldMembership:
             try:
                 self.t.alive_now(k.alive_robots, RECONCILE_SECONDS, seen.append,
                                  lambda done=done: loop.call_soon_threadsafe(done.set))
-                await asyncio.wait_for(done.wait(), RECONCILE_SECONDS * 4)
+                # not wait_for: Python 3.11's returns the result and drops a cancel that comes as what it awaits is
+                # done (cpython gh-86296, mended in 3.12), and this task then lived on past the world's end
+                async with asyncio.timeout(RECONCILE_SECONDS * 4):
+                    await done.wait()
             except Exception:  # a failed query changes nothing: the stream's own events still count
                 continue
             # the events that came in meanwhile first: a leave still in the feed, behind this answer's token, would

@@ -274,7 +274,8 @@ class WorldNode(WorldFiles, WorldMembership):
             self._send_frames(checkpoint)
             if active:
                 try:
-                    await asyncio.wait_for(self._all_in.wait(), self.cfg.deadline)
+                    async with asyncio.timeout(self.cfg.deadline):  # not wait_for (see WorldMembership)
+                        await self._all_in.wait()
                 except TimeoutError:
                     with self._acts:
                         self._waiting_tick = -1

@@ -5,11 +5,14 @@ the world's membership check against a robot's leave still on its way to the loo
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
+from collections.abc import AsyncIterator, Callable
 from types import SimpleNamespace
 
 import pytest
 from memnodes import sense_frame
+from test_node_rules import world_node
 
 from swarm import wire, world_membership
 from swarm.brain import Body, Brains
@@ -24,6 +27,7 @@ from worldsim.world import World
 KEYS = wire.Keys("default")
 WAIT = 5.0  # s at most for a thread to get where the test waits for it: only a hang hits it
 BLOCKED = 0.2  # s the loop's thread is given to finish where a lock may rightly hold it
+ENDS = 1.0  # s for a cancelled check to end: it ends on the loop's next turn, well under 1 ms
 
 
 def robot(clean: Scenario, cls: type[RobotNode] = RobotNode, run_id: str = "") -> RobotNode:
@@ -132,10 +136,12 @@ def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(c
         loop = asyncio.get_running_loop()
         world._loop, world._all_in = loop, asyncio.Event()  # as run() sets them
         feed = Feed(loop, world._on_items)
-        real_wait_for = asyncio.wait_for
+        real_timeout = asyncio.timeout
 
-        async def wait_for(aw: object, timeout: float) -> object:
-            result = await real_wait_for(aw, timeout)
+        @contextlib.asynccontextmanager
+        async def timeout(delay: float) -> AsyncIterator[None]:
+            async with real_timeout(delay):
+                yield
             if armed:  # the query's answer (with r00's token) is in: r00 dies, its leave comes on a receive thread
                 armed.clear()
 
@@ -146,9 +152,8 @@ def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(c
                 receive = threading.Thread(target=dies)
                 receive.start()
                 receive.join()
-            return result
 
-        monkeypatch.setattr(world_membership, "asyncio", SimpleNamespace(**{**vars(asyncio), "wait_for": wait_for}))
+        monkeypatch.setattr(world_membership, "asyncio", SimpleNamespace(**{**vars(asyncio), "timeout": timeout}))
         task = asyncio.create_task(world._reconcile_membership(feed))
         while armed:
             await asyncio.sleep(0.005)
@@ -159,3 +164,44 @@ def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(c
     asyncio.run(go())
     assert world._leaves == {0: 1}
     assert world.present == set() and world.counters["robots_reconciled"] == 0
+
+
+@pytest.mark.parametrize("turns", range(6))
+def test_the_membership_check_ends_when_cancelled_as_its_answer_comes(clean: Scenario, turns: int,
+                                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """The world cancels its membership check at its end. A cancel that came `turns` turns of the loop after the
+    check's answer was handed to the loop was dropped by Python 3.11's `asyncio.wait_for` when what it awaited was
+    done by then: the check lived on, and the world's exit waited for it for ever."""
+    monkeypatch.setattr(world_membership, "RECONCILE_SECONDS", 0.01)
+    world = world_node(clean, robots=1)
+
+    async def go() -> bool:
+        loop = asyncio.get_running_loop()
+        feed = Feed(loop, world._on_items)
+        task: asyncio.Task[None] | None = None
+        real_alive_now = world.t.alive_now
+
+        def later(turns_left: int) -> None:
+            if turns_left:
+                loop.call_soon(later, turns_left - 1)
+            else:
+                assert task is not None
+                task.cancel()
+
+        def alive_now(key_expr: str, timeout: float, on_key: Callable[[str], None],
+                      on_done: Callable[[], None]) -> None:
+            def done_then_cancel() -> None:
+                on_done()
+                loop.call_soon_threadsafe(later, turns)
+
+            real_alive_now(key_expr, timeout, on_key, done_then_cancel)
+
+        world.t.alive_now = alive_now
+        task = asyncio.create_task(world._reconcile_membership(feed))
+        finished, _ = await asyncio.wait([task], timeout=ENDS)
+        if not finished:
+            world.t.alive_now = real_alive_now
+            task.cancel()  # once more, so that the test ends
+        return bool(finished) and task.cancelled()
+
+    assert asyncio.run(go())
