@@ -290,6 +290,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         """The frame in hand failed (on whatever thread holds `_turn`): never lost there, run() raises
         it; lets go of `_turn`."""
         self._failure = self._failure or exc
+        self.stopping.set()  # no frame is queued after this: enough of them would push the marker out
         self.frames.push_threadsafe(None)
         self._turn.release()
 

@@ -205,3 +205,15 @@ def test_the_membership_check_ends_when_cancelled_as_its_answer_comes(clean: Sce
         return bool(finished) and task.cancelled()
 
     assert asyncio.run(go())
+
+
+def test_frames_that_come_after_a_frame_failed_never_push_its_marker_out_of_the_inbox(clean: Scenario) -> None:
+    """A frame handler that failed leaves a marker in the bounded inbox, which drops its oldest item when full:
+    the frames the world sent on (one a deadline) were still queued behind it, and 16 of them dropped the
+    marker, so the failure came out only at the robot's next stop while it went on acting."""
+    node = robot(clean)
+    assert node._turn.acquire(blocking=False)  # the frame in hand
+    node._fail(RuntimeError("the disk is full"))
+    for tick in range(1, 3 * node.frames.maxsize):
+        node._on_sense(KEYS.sense("r00"), sense_frame(tick))
+    assert list(node.frames.items) == [None] and node.frames.dropped == 0
