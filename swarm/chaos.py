@@ -299,11 +299,17 @@ class ChaosRun:
             killed = next((e["t"] for e in self.log if e["event"] == "kill-robot" and e["target"] == p["target"]
                            and p["t"] < e["t"] < (cont or float("inf"))), None)
             end = killed or cont
-            left = next((m["t"] for m in members if m["robot"] == p["target"] and not m["joined"] and m["t"] > p["t"]),
-                        None)
-            rejoin = next((m["t"] for m in members if m["robot"] == p["target"] and m["joined"] and end
-                           and m["t"] > end), None)
-            pauses.append({"robot": p["target"], "absent_after": left and round(left - p["t"], 3),
+            mine = [m for m in members if m["robot"] == p["target"]]
+            before = [m for m in mine if m["t"] <= p["t"]]
+            already_absent = bool(before) and not before[-1]["joined"]  # paused before it was back in the world
+            # the pause's own leave: within a lease of its end at the latest (then its links speak again), not the
+            # robot's next leave, which in a soak came 48.9 s later
+            latest = (end if end is not None else float("inf")) + self.lease
+            left = None if already_absent else next(
+                (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
+            rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)
+            pauses.append({"robot": p["target"], "absent_after": 0.0 if already_absent else
+                           (left and round(left - p["t"], 3)), "already_absent": already_absent,
                            "back_after_continue": rejoin and end and round(rejoin - end, 3),
                            "ended_by": "kill" if killed else "continue",
                            "paused_seconds": end and round(end - p["t"], 3), "lease_seconds": self.lease})

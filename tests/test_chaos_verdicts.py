@@ -255,3 +255,21 @@ def test_a_pause_whose_sigcont_came_after_the_rejoin_counts_only_up_to_the_rejoi
            {"event": "continue", "target": "r03", "t": 20.0}]
     members = [{"robot": "r03", "joined": False, "t": 10.1}, {"robot": "r03", "joined": True, "t": 12.0}]
     assert kill_back_seconds(log, members) == [1.0]
+
+
+def test_a_pause_of_a_robot_not_yet_back_says_so_and_not_its_next_leave(tmp_path: Path) -> None:
+    """Seen in a soak: r03, killed at 30 s, was paused at 30.2 s before its new process had joined; its
+    `absent_after` read 48.9 s, the time to its next leave, long after the pause. A pause's own leave comes
+    within a lease of its end; a robot already absent is absent at once, and back when it joins after the end."""
+    run = ChaosRun(tmp_path, [], [], lease=2.0)
+    run.log = [{"event": "pause", "target": "r03", "t": 30.2}, {"event": "continue", "target": "r03", "t": 40.2},
+               {"event": "pause", "target": "r04", "t": 50.0}, {"event": "continue", "target": "r04", "t": 51.0}]
+    members = [{"robot": "r03", "joined": True, "t": 1.0}, {"robot": "r03", "joined": False, "t": 30.1},
+               {"robot": "r03", "joined": True, "t": 40.5}, {"robot": "r03", "joined": False, "t": 79.1},
+               {"robot": "r04", "joined": True, "t": 1.0}, {"robot": "r04", "joined": False, "t": 70.0}]
+    late_joiner, short = run._pause_checks(members)
+    assert late_joiner["already_absent"] and late_joiner["absent_after"] == 0.0
+    assert late_joiner["back_after_continue"] == 0.3
+    assert not short["already_absent"] and short["absent_after"] is None  # its leave at 70 s is another story
+    ok, _ = verdicts(_facts(pauses=[late_joiner, short]), DEADLINE, BACK_WITHIN)
+    assert ok["paused_robots_back"]
