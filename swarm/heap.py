@@ -18,6 +18,8 @@ import ctypes
 import os
 from collections.abc import Callable
 
+from swarm.supervisor import rss_mb
+
 TRIM_EVERY = 10.0  # seconds; a late robot's join is over within about 10-20 s of its start
 
 
@@ -34,16 +36,6 @@ def _find_malloc_trim() -> Callable[[int], int] | None:
 
 
 _MALLOC_TRIM = _find_malloc_trim()
-_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
-
-
-def resident_mb() -> float | None:
-    """This process's resident memory in MB (Linux), None where /proc has no statm."""
-    try:
-        with open("/proc/self/statm", "rb") as f:
-            return int(f.read().split()[1]) * _PAGE / 2**20
-    except (OSError, IndexError, ValueError):
-        return None
 
 
 def can_trim() -> bool:
@@ -55,9 +47,9 @@ def trim() -> float | None:
     C library cannot. The call releases the GIL (ctypes), so Python threads carry on meanwhile."""
     if _MALLOC_TRIM is None:
         return None
-    before = resident_mb()
+    before = rss_mb(os.getpid())
     _MALLOC_TRIM(0)
-    after = resident_mb()
+    after = rss_mb(os.getpid())
     return max(0.0, before - after) if before is not None and after is not None else 0.0
 
 

@@ -295,8 +295,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self._turn.release()
 
     def _count_trimmed(self, freed_mb: float) -> None:
-        with self._counting:
-            self.counters["heap_trimmed_kb"] += round(freed_mb * 1024)
+        self._count("heap_trimmed_kb", round(freed_mb * 1024))
 
     async def _watch_world(self) -> None:
         """Stop when there has been no world and no frame for `world_timeout` seconds; the meetings'
@@ -382,6 +381,6 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
             self.rejects.reject(kind)
             self.counters["rejected"] += 1
 
-    def _count(self, counter: str) -> None:
+    def _count(self, counter: str, by: int = 1) -> None:
         with self._counting:
-            self.counters[counter] += 1
+            self.counters[counter] += by
