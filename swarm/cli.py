@@ -67,6 +67,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.launcher import LaunchError, Network, run_swarm
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
+    from swarm.run_end import LARGE_MESH, departures_note
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
     from swarm.zenoh_config import check_zenoh_flags, child_zenoh_flags, endpoint_parts
@@ -82,7 +83,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(f"--ids: {exc}") from None
     flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
-    if spec.robots >= 50 and not args.router and args.only == "all" and not args.connect:
+    if spec.robots >= LARGE_MESH and not args.router and args.only == "all" and not args.connect:
         print(f"note: {spec.robots} robot processes in a peer mesh need {spec.robots * (spec.robots + 1) // 2} links; "
               "--router is faster and lighter for large swarms", file=sys.stderr)
     if args.only == "robots" and not args.connect and not args.config and not args.cfg:
@@ -136,13 +137,16 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"`swarm report {out}` draws the pictures", file=sys.stderr)
         return 130
     draw_report(out)
+    note = departures_note(summary, 0 if args.router or args.connect else spec.robots)
     if summary.get("robots_reporting", spec.robots) < spec.robots:  # a world part, its robots' folders elsewhere
         print(summary_line({**summary, "species": None}, out))
         print(f"note: {summary.get('robots_reporting')} of {spec.robots} robots' folders are here: copy robots/<id>/ "
               "from their hosts and `swarm merge` for the species and lineage (a robot of another kind writes "
               "none)", file=sys.stderr)
-        return 0
-    print(summary_line(summary, out))
+    else:
+        print(summary_line(summary, out))
+    if note:
+        print(note, file=sys.stderr)
     return 0
 
 

@@ -8,6 +8,7 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, Supervisor
@@ -135,3 +136,39 @@ def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
         why = f"see {out / 'logs'}/"
     print(f"swarm: error: {len(failed)} of {len(codes)} robots of this part failed: {shown}; {why}", file=sys.stderr)
     return 2 if kinds == {RUN_MISMATCH} else 1
+
+
+LARGE_MESH = 50  # robots in one host's peer mesh from which swarm run suggests --router (swarm.cli)
+
+
+def seed_departures(summary: dict[str, Any]) -> list[str]:
+    """What can have made a finished lockstep run depart from its seed's trace, the one `swarm sim` gives (empty:
+    nothing did). A genome query with no answer leaves a meeting without that peer's state, an act missed at its
+    deadline moves a robot with no turn, a robot that left is parked, and a robot restarted alone resumes from its
+    last save while the world went on; each changes the trace unless what it left out changed nothing. A real-time
+    run is never its seed's, and a world's own restart (the robots return to its checkpoint) keeps the trace."""
+    if summary.get("mode") != "lockstep":
+        return []
+    counters = summary.get("world_counters") or {}
+    robot_restarts = sum(s.get("restarts", 0) for rid, s in (summary.get("supervision") or {}).items()
+                         if rid != "world")
+    found = [("genome queries with no answer", summary.get("genome_queries_failed", 0)),
+             ("acts missed at the deadline", counters.get("acts_missing", 0)),
+             ("robots that left before the end", counters.get("robots_left", 0)),
+             ("acts lost with a robot that left", counters.get("acts_lost_robot_left", 0)),
+             ("robot restarts from a save", robot_restarts)]
+    return [f"{what}: {n}" for what, n in found if n]
+
+
+def departures_note(summary: dict[str, Any], mesh_robots: int) -> str | None:
+    """One line for the end of `swarm run` when the run departed from its seed (see seed_departures); in a large
+    peer mesh on one host, also how to avoid it."""
+    found = seed_departures(summary)
+    if not found:
+        return None
+    line = (f"note: this run may not give its seed's trace (the one `swarm sim` gives): {'; '.join(found)} "
+            "(summary.json counts them)")
+    if summary.get("genome_queries_failed", 0) and mesh_robots >= LARGE_MESH:
+        line += (f"; a peer mesh of {mesh_robots} robots on one host loses queries on links Zenoh stops reading "
+                 "(docs/deploy.md, \"A large mesh on one host\"): --router does not")
+    return line

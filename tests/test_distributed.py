@@ -42,6 +42,7 @@ def test_run_equals_sim_over_21_processes(tmp_path: Path) -> None:
     made, served = s_run["genome_queries_made"], s_run["genome_queries_served"]
     assert sum(made.values()) > 0 and sum(made.values()) == sum(served.values())
     assert s_run["genome_queries_failed"] == 0
+    assert b"may not give its seed's trace" not in run.stderr  # nothing left out: no note says otherwise
     assert set(s_run["world_received"]) == {"act", "alive"}
     assert all(code == 0 for code in s_run["robot_exit_codes"].values())
     pids = json.loads((tmp_path / "run" / "processes.json").read_text())["pids"]
@@ -63,6 +64,9 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path: 
     assert s["world_counters"]["robots_left"] == 1
     assert s["tick_wait_max_ms"] <= deadline * 1000 + 250  # 250 ms: scheduling slack on a loaded 2-core box
     assert s["robot_exit_codes"]["r05"] == -signal.SIGKILL
+    # the run went on without r05: the end says it is not the seed's, and why
+    assert "may not give its seed's trace" in (tmp_path / "run.log").read_text()
+    assert "robots that left before the end: 1" in (tmp_path / "run.log").read_text()
 
 
 def test_sigterm_stops_every_process_within_5_seconds(tmp_path: Path) -> None:

@@ -1,0 +1,54 @@
+"""The note at the end of `swarm run` when a lockstep run may not give its seed's trace (swarm.run_end)."""
+
+from typing import Any
+
+from swarm.run_end import LARGE_MESH, departures_note, seed_departures
+
+CLEAN_COUNTERS = {"acts_missing": 0, "robots_left": 0, "acts_lost_robot_left": 0, "acts_late": 0}
+
+
+def summary(**changes: Any) -> dict[str, Any]:
+    """A finished 3-robot lockstep run's summary, as swarm.merge writes it, with `changes` on top."""
+    s: dict[str, Any] = {"mode": "lockstep", "genome_queries_failed": 0, "world_counters": dict(CLEAN_COUNTERS),
+                         "supervision": {rid: {"restarts": 0, "dead": False} for rid in ("world", "r0", "r1", "r2")}}
+    for key, value in changes.items():
+        if key in CLEAN_COUNTERS:
+            s["world_counters"][key] = value
+        else:
+            s[key] = value
+    return s
+
+
+def test_a_run_with_nothing_left_out_has_no_note() -> None:
+    assert seed_departures(summary()) == []
+    assert departures_note(summary(), mesh_robots=100) is None
+    # a late act is taken before the deadline, and the world's own restarts keep the trace
+    world_restarted = summary(acts_late=4)
+    world_restarted["supervision"]["world"]["restarts"] = 2
+    assert departures_note(world_restarted, mesh_robots=3) is None
+
+
+def test_each_departure_is_named_with_its_count() -> None:
+    s = summary(genome_queries_failed=14, acts_missing=5, robots_left=1, acts_lost_robot_left=2)
+    s["supervision"]["r1"]["restarts"] = 3
+    assert seed_departures(s) == ["genome queries with no answer: 14", "acts missed at the deadline: 5",
+                                  "robots that left before the end: 1", "acts lost with a robot that left: 2",
+                                  "robot restarts from a save: 3"]
+    for only in ({"genome_queries_failed": 1}, {"acts_missing": 1}, {"robots_left": 1}, {"acts_lost_robot_left": 1}):
+        assert len(seed_departures(summary(**only))) == 1, only
+
+
+def test_a_real_time_run_has_no_note() -> None:
+    """It is never its seed's: its acts are taken as they come, so the note would say nothing."""
+    assert departures_note(summary(mode="realtime", acts_missing=50, genome_queries_failed=3), 100) is None
+
+
+def test_a_large_mesh_with_failed_queries_is_pointed_to_the_router() -> None:
+    s = summary(genome_queries_failed=69)
+    note = departures_note(s, mesh_robots=LARGE_MESH)
+    assert note is not None and note.startswith("note: this run may not give its seed's trace")
+    assert "genome queries with no answer: 69" in note and "--router" in note and "docs/deploy.md" in note
+    small = departures_note(s, mesh_robots=LARGE_MESH - 1)  # and a router's swarm is given as 0
+    assert small is not None and "--router" not in small
+    # acts missed alone are not what a router cures
+    assert "--router" not in (departures_note(summary(acts_missing=3), mesh_robots=100) or "")
