@@ -188,6 +188,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         genome_queries_failed=sum(c.get("queries_failed", 0) for c in counters.values()),
         genome_queries_retried=sum(c.get("queries_retried", 0) for c in counters.values()),
         genome_peers_answered={rid: info.get("peers_answered", {}) for rid, (_, info) in robots.items()},
+        genome_peers_unanswered={rid: info["peers_unanswered"] for rid, (_, info) in robots.items()
+                                 if info.get("peers_unanswered")},
         robot_rejected=sum(c.get("rejected", 0) for c in counters.values()),
         # returns to a state kept at a world checkpoint, as a restarted world replayed (docs/fault-tolerance.md)
         robot_rollbacks=sum(info.get("rollbacks", 0) for _, info in robots.values()),

@@ -28,6 +28,7 @@ class PeerExchange:
     genes: int
     counters: dict[str, int]
     peers_answered: dict[str, int]
+    peers_unanswered: dict[str, int]  # the peers whose state did not come, by count: which pairs a mesh lost
     history: dict[int, tuple[np.ndarray, float | None, str]]
     at_checkpoints: dict[int, tuple[np.ndarray, float | None, str]]
     _public: threading.Lock
@@ -94,6 +95,7 @@ class PeerExchange:
         for peer, state in zip(meeting.peers, meeting.answers, strict=True):
             if state is None:
                 self._count("queries_failed")
+                self.peers_unanswered[peer] = self.peers_unanswered.get(peer, 0) + 1
             else:
                 self.peers_answered[peer] = self.peers_answered.get(peer, 0) + 1
         self._act(meeting.frame, meeting.answers)

@@ -51,7 +51,8 @@ class RobotFiles:
             return
         with self._counting:
             node = {"robot": self.rid, "last_tick": self.last_tick, "counters": dict(self.counters),
-                    "peers_answered": dict(self.peers_answered), "rejected": dict(self.rejects),
+                    "peers_answered": dict(self.peers_answered), "peers_unanswered": dict(self.peers_unanswered),
+                    "rejected": dict(self.rejects),
                     "resumes": self.resumes, "rollbacks": self.rollbacks, "run": self.cfg.run_id, "life": self.life}
         self.slots.save({**self._brain_state(), "node": np.array(json.dumps(node))})
         self.saves += 1
@@ -187,6 +188,7 @@ class RobotFiles:
         self.last_tick = node["last_tick"]
         self.counters.update(node["counters"])
         self.peers_answered.update(node["peers_answered"])
+        self.peers_unanswered.update(node.get("peers_unanswered", {}))  # none in a save of an earlier version
         self.rejects.update(node["rejected"])
         self.resumes = node["resumes"] + 1
         self.rollbacks = node.get("rollbacks", 0)
@@ -238,7 +240,8 @@ class RobotFiles:
             return
         self.cfg.state_dir.mkdir(parents=True, exist_ok=True)
         out = {"robot": self.rid, "last_tick": self.last_tick, "counters": self.counters,
-               "peers_answered": self.peers_answered, "rejected": dict(self.rejects),
+               "peers_answered": self.peers_answered, "peers_unanswered": self.peers_unanswered,
+               "rejected": dict(self.rejects),
                "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),

@@ -75,6 +75,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
                          "queries_failed": 0, "queries_retried": 0, "queries_missing": 0, "queries_unserved": 0,
                          "rejected": 0, "status_puts_failed": 0, "heap_trimmed_kb": 0}
         self.peers_answered: dict[str, int] = {}
+        self.peers_unanswered: dict[str, int] = {}
         self.rejects = wire.Rejects()
         self.stopping = threading.Event()  # set by the loop, read by receive threads
         self._failure: BaseException | None = None  # raised by run(): a frame handler failed on a receive thread

@@ -157,7 +157,12 @@ def seed_departures(summary: dict[str, Any]) -> list[str]:
              ("robots that left before the end", counters.get("robots_left", 0)),
              ("acts lost with a robot that left", counters.get("acts_lost_robot_left", 0)),
              ("robot restarts from a save", robot_restarts)]
-    return [f"{what}: {n}" for what, n in found if n]
+    lines = [f"{what}: {n}" for what, n in found if n]
+    pairs = sorted(((n, asker, peer) for asker, peers in (summary.get("genome_peers_unanswered") or {}).items()
+                    for peer, n in peers.items()), key=lambda p: (-p[0], p[1], p[2]))
+    if pairs and summary.get("genome_queries_failed", 0):  # which pairs: a mesh loses a few, tick after tick
+        lines[0] += " (most: " + ", ".join(f"{asker} asking {peer} {n}" for n, asker, peer in pairs[:3]) + ")"
+    return lines
 
 
 def departures_note(summary: dict[str, Any], mesh_robots: int) -> str | None:

@@ -150,6 +150,7 @@ def test_a_genome_reply_naming_another_robot_is_rejected_and_the_query_fails(cle
     node = meet_r01(clean, impostor)
     assert node.rejects["public"] == 1
     assert node.counters["queries_failed"] == 1 and node.peers_answered.get("r01", 0) == 0
+    assert node.peers_unanswered == {"r01": 1}  # which peer, for a run's summary (genome_peers_unanswered)
 
 
 def test_an_error_reply_is_not_retried_and_the_query_fails(clean: Scenario) -> None:

@@ -1,8 +1,18 @@
-"""The note at the end of `swarm run` when a lockstep run may not give its seed's trace (swarm.run_end)."""
+"""The note at the end of `swarm run` when a lockstep run may not give its seed's trace (swarm.run_end), and the
+unanswered peers it names (a robot's peers_unanswered)."""
 
+import json
+from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from swarm.brain import Body, Brains
+from swarm.params import BrainParams
+from swarm.robot_service import RobotConfig, RobotNode
 from swarm.run_end import LARGE_MESH, departures_note, seed_departures
+from swarm.transport import MemoryBus, MemoryTransport
+from worldsim.scenario import load_scenario
 
 CLEAN_COUNTERS = {"acts_missing": 0, "robots_left": 0, "acts_lost_robot_left": 0, "acts_late": 0}
 
@@ -52,3 +62,44 @@ def test_a_large_mesh_with_failed_queries_is_pointed_to_the_router() -> None:
     assert small is not None and "--router" not in small
     # acts missed alone are not what a router cures
     assert "--router" not in (departures_note(summary(acts_missing=3), mesh_robots=100) or "")
+
+
+def test_the_pairs_that_lost_most_queries_are_named() -> None:
+    s = summary(genome_queries_failed=30, acts_missing=2,
+                genome_peers_unanswered={"r83": {"r86": 12, "r09": 1}, "r86": {"r83": 11}, "r01": {"r02": 2},
+                                         "r02": {"r01": 2}})
+    first, second = seed_departures(s)
+    assert first == "genome queries with no answer: 30 (most: r83 asking r86 12, r86 asking r83 11, r01 asking r02 2)"
+    assert second == "acts missed at the deadline: 2"
+
+
+def test_a_robots_unanswered_peers_survive_its_restart_and_reach_its_robot_json(tmp_path: Path) -> None:
+    """A robot restarted mid-run carries its counts on, as it does peers_answered; a save of an earlier
+    version, which has none, resumes with none."""
+    clean = load_scenario("clean")
+    body = Body.of(clean.with_overrides(robots=1))
+
+    def node() -> RobotNode:
+        return RobotNode(MemoryTransport(MemoryBus()), Brains([0], BrainParams(), body, 1),
+                         RobotConfig(rid="r00", state_dir=tmp_path, resume=True, run_id="run-a"))
+
+    saved = node()
+    saved.last_tick, saved.peers_unanswered = 99, {"r03": 4}
+    saved.persist()
+    resumed = node()
+    resumed._resume()
+    assert resumed.resumes == 1 and resumed.peers_unanswered == {"r03": 4}
+    resumed.controls = resumed.frames  # run() makes the control inbox; robot.json reads only its `dropped`
+    resumed.save_summary()
+    assert json.loads((tmp_path / "robot.json").read_text())["peers_unanswered"] == {"r03": 4}
+
+    older = node()
+    older.last_tick = 99
+    older.persist()
+    state = older.slots.load()
+    record = json.loads(str(state["node"]))
+    del record["peers_unanswered"]  # as an earlier version saved it
+    older.slots.save({**state, "node": np.array(json.dumps(record))})
+    again = node()
+    again._resume()
+    assert again.resumes == 1 and again.peers_unanswered == {}
