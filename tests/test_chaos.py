@@ -51,6 +51,10 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path: Path) -> None:
     assert pause["absent_after"] <= lease_ms / 1000 + 0.5, detail  # 0.5 s: the lease's own check interval
     assert pause["back_after_continue"] <= 1.0, detail
     assert report["final_tick"] > report["ticks_run"] > 0  # the restarted world carried on from its checkpoint
+    # every unanswered query is named by its peer, across the robots' kills and restarts
+    summary = json.loads((tmp_path / "chaos" / "summary.json").read_text())
+    unanswered = sum(n for peers in summary["genome_peers_unanswered"].values() for n in peers.values())
+    assert unanswered == summary["genome_queries_failed"], summary["genome_peers_unanswered"]
 
 
 def _chaos(out: Path, *run_args: str) -> subprocess.CompletedProcess:

@@ -41,7 +41,7 @@ def test_run_equals_sim_over_21_processes(tmp_path: Path) -> None:
     # genomes went robot to robot: every query made was served by a peer, and the world saw none
     made, served = s_run["genome_queries_made"], s_run["genome_queries_served"]
     assert sum(made.values()) > 0 and sum(made.values()) == sum(served.values())
-    assert s_run["genome_queries_failed"] == 0
+    assert s_run["genome_queries_failed"] == 0 and s_run["genome_peers_unanswered"] == {}
     assert b"may not give its seed's trace" not in run.stderr  # nothing left out: no note says otherwise
     assert set(s_run["world_received"]) == {"act", "alive"}
     assert all(code == 0 for code in s_run["robot_exit_codes"].values())
