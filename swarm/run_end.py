@@ -152,17 +152,16 @@ def seed_departures(summary: dict[str, Any]) -> list[str]:
     counters = summary.get("world_counters") or {}
     robot_restarts = sum(s.get("restarts", 0) for rid, s in (summary.get("supervision") or {}).items()
                          if rid != "world")
-    found = [("genome queries with no answer", summary.get("genome_queries_failed", 0)),
-             ("acts missed at the deadline", counters.get("acts_missing", 0)),
-             ("robots that left before the end", counters.get("robots_left", 0)),
-             ("acts lost with a robot that left", counters.get("acts_lost_robot_left", 0)),
-             ("robot restarts from a save", robot_restarts)]
-    lines = [f"{what}: {n}" for what, n in found if n]
-    pairs = sorted(((n, asker, peer) for asker, peers in (summary.get("genome_peers_unanswered") or {}).items()
-                    for peer, n in peers.items()), key=lambda p: (-p[0], p[1], p[2]))
-    if pairs and summary.get("genome_queries_failed", 0):  # which pairs: a mesh loses a few, tick after tick
-        lines[0] += " (most: " + ", ".join(f"{asker} asking {peer} {n}" for n, asker, peer in pairs[:3]) + ")"
-    return lines
+    failed = summary.get("genome_queries_failed", 0)
+    pairs = sorted((-n, asker, peer) for asker, peers in (summary.get("genome_peers_unanswered") or {}).items()
+                   for peer, n in peers.items())  # which pairs: a mesh loses a few, tick after tick
+    most = f" (most: {', '.join(f'{asker} asking {peer} {-n}' for n, asker, peer in pairs[:3])})" if pairs else ""
+    found = [("genome queries with no answer", failed, most),
+             ("acts missed at the deadline", counters.get("acts_missing", 0), ""),
+             ("robots that left before the end", counters.get("robots_left", 0), ""),
+             ("acts lost with a robot that left", counters.get("acts_lost_robot_left", 0), ""),
+             ("robot restarts from a save", robot_restarts, "")]
+    return [f"{what}: {n}{extra}" for what, n, extra in found if n]
 
 
 def departures_note(summary: dict[str, Any], mesh_robots: int) -> str | None:
