@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from swarm import wire
-from swarm.endpoints import accepts_tcp, free_port
+from swarm.endpoints import Network, accepts_tcp, free_port
 from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime
@@ -205,10 +205,12 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
             while not accepts_tcp([endpoint], 0.2) and time.monotonic() < listening_by:
                 time.sleep(0.02)
             world_net = ["--mode", "client", "-e", endpoint]
-        else:
-            world_net = ["-l", endpoint]
-        robot_net = ["--mode", "client", "-e", endpoint] if router else ["-e", endpoint]
+        else:  # as `swarm run`'s own mesh: each robot dials the world and the robots before it, none by gossip
+            net = Network(world_listen=(endpoint,)).resolved()
+            mesh = net.own_mesh(robots)
+            world_net = net.world_flags(own_mesh=True)
         for i in range(robots):
+            robot_net = ["--mode", "client", "-e", endpoint] if router else net.robot_flags(mesh, i)
             sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), "--work", work,
                                 *robot_net], env={**os.environ, "TMPDIR": str(scratch)})
         if real_world:

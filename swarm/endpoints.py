@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 FIRST_CHOSEN_PORT = 20000  # free_port draws from here up to the ephemeral range (clear of the usual 7447)
+GOSSIP_WITHOUT_DIALS = "scouting/gossip/autoconnect:{peer: [], router: []}"  # a robot of the launcher's own mesh
 
 
 class LaunchError(RuntimeError):
@@ -25,17 +26,29 @@ def free_port() -> int:
     a port the kernel hands out itself (to the robots' `:0` listeners, to every outgoing connection)
     could be taken in the second before the world binds it; one below is taken only by a bind that
     names it."""
+    return free_ports(1)[0]
+
+
+def free_ports(count: int, taken: frozenset[int] = frozenset()) -> list[int]:
+    """`count` distinct ports free now, none of them in `taken`, drawn as free_port draws one."""
     low = _ephemeral_low()
     rng = random.SystemRandom()
-    for _ in range(64):
-        port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 else 0
+    ports: list[int] = []
+    for _ in range(64 + 2 * count):
+        if len(ports) == count:
+            break
+        port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 + count else 0
+        if port in taken or port in ports:
+            continue
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
                 continue
-            return s.getsockname()[1]
-    raise LaunchError("no free TCP port on 127.0.0.1 for the world; give it one with -l tcp/127.0.0.1:PORT")
+            ports.append(s.getsockname()[1])
+    if len(ports) < count:
+        raise LaunchError(f"no {count} free TCP ports on 127.0.0.1; give the world one with -l tcp/127.0.0.1:PORT")
+    return ports
 
 
 def _ephemeral_low() -> int:
@@ -106,15 +119,47 @@ class Network:
         mode = ["--mode", "client"] if self.router else []  # else --mode client is in zenoh_flags already
         return [*mode, *[f for e in self.connect for f in ("--connect", e)], *self.zenoh_flags]
 
-    def world_flags(self) -> list[str]:
+    def world_flags(self, own_mesh: bool = False) -> list[str]:
+        """The world's flags; with the robots' `own_mesh`, it dials none of them by gossip either (they dial it),
+        so that a world and a robot are linked once."""
         if self.client:
             return self._client_flags()
-        return [*[f for e in self.world_listen for f in ("--listen", e)], *self.zenoh_flags]
+        dials = ["--cfg", GOSSIP_WITHOUT_DIALS] if own_mesh else []
+        return [*[f for e in self.world_listen for f in ("--listen", e)], *self.zenoh_flags, *dials]
 
-    def robot_flags(self) -> list[str]:
+    def robot_flags(self, mesh: tuple[int, ...] = (), index: int = 0) -> list[str]:
+        """Robot `index`'s flags; in a mesh of its own (`mesh`, from own_mesh), it listens on its port, dials the
+        robots before it, and dials no peer it learns of by gossip (it still gossips its own address: observers
+        learn the robots from the world's gossip)."""
         if self.client:
             return self._client_flags()
-        return [*[f for e in self.connect for f in ("--connect", e)], "--listen", self.robot_listen, *self.zenoh_flags]
+        world = [f for e in self.connect for f in ("--connect", e)]
+        if not mesh:
+            return [*world, "--listen", self.robot_listen, *self.zenoh_flags]
+        scheme = self.robot_listen.partition("/")[0]
+        before = [f for port in mesh[:index] for f in ("--connect", f"{scheme}/127.0.0.1:{port}")]
+        return [*world, *before, "--listen", f"{scheme}/127.0.0.1:{mesh[index]}", *self.zenoh_flags,
+                "--cfg", GOSSIP_WITHOUT_DIALS]
+
+    def own_mesh(self, robots: int) -> tuple[int, ...]:
+        """A port for each of a whole swarm's robots on this host, when they mesh on loopback by the launcher's
+        flags alone (no router, no --mode client, no config file), else (): their mesh is then made by gossip.
+
+        By gossip, each robot dials every robot each of its peers tells it of: in a 100-robot mesh a late
+        robot started some 8,600 such dials, peaked at about 100 MB, and in 4 of 9 runs a few of its links
+        were never read on one side, so their genome queries went unanswered and the run forked from its
+        seed's trace (docs/deploy.md, "A large mesh on one host"). Each robot dialling the ones before it, on
+        ports given here, links every pair once, with no such dials; a robot still gossips, so that the world
+        can tell observers where the robots listen. Robots of a swarm started in parts
+        (hosts, or `--only robots` beside robots of another codebase) still find each other by gossip."""
+        from swarm.zenoh_config import endpoint_parts
+
+        scheme, host, port = endpoint_parts(self.robot_listen)
+        chosen = {"-c", "--config", "--multicast-scouting"} & set(self.zenoh_flags)  # the user's discovery
+        if self.client or chosen or (host, port) != ("127.0.0.1", "0") or scheme not in ("tcp", "tls"):
+            return ()
+        taken = frozenset(address[1] for address in map(tcp_address, self.connect) if address is not None)
+        return tuple(free_ports(robots, taken))
 
 
 def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) -> bool | None:

@@ -163,14 +163,15 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
                                                      *net.router_flags(), *net.identity("router")),
                                death_signal=PARENT_GONE)
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
+        mesh = net.own_mesh(len(part.ids)) if only == "all" else ()  # a part's robots find the others by gossip
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(), *net.identity("world"), *world_flags)
+                               "--quiet", *net.world_flags(bool(mesh)), *net.identity("world"), *world_flags)
             world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
-        for rid in part.ids:
+        for index, rid in enumerate(part.ids):
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(), *net.identity(rid),
-                               *robot_flags)
+                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh, index),
+                               *net.identity(rid), *robot_flags)
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid)),
                                     death_signal=PARENT_GONE))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child

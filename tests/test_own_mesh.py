@@ -1,0 +1,93 @@
+"""A whole swarm on one host meshes by the launcher's flags, not by gossip: each robot listens on a port of
+its own and dials the robots before it, so every pair is linked once (swarm.endpoints.Network.own_mesh)."""
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+from procs import read_json, running, ticks_done, wait_for
+
+from swarm.endpoints import GOSSIP_WITHOUT_DIALS, Network, free_ports
+from swarm.zenoh_config import add_zenoh_arguments, config_from_args
+
+STARTED = 60  # s until a process of the run is (re)started: interpreters importing numpy and zenoh on 2 cores
+TICKING = 120  # s until 50 ticks are done: 7 processes starting on 2 cores (~5 s idle)
+LINKED = 20  # s until the links are up: a dial retried every 2 s at most, and a 10 s lease for the dead one's
+
+
+def dialled(flags: list[str]) -> list[str]:
+    return [flags[i + 1] for i, f in enumerate(flags) if f == "--connect"]
+
+
+def test_each_robot_listens_on_its_own_port_and_dials_the_robots_before_it() -> None:
+    net = Network(world_listen=("tcp/127.0.0.1:7447",)).resolved()
+    mesh = net.own_mesh(5)
+    assert len(set(mesh)) == 5 and 7447 not in mesh
+    links = set()
+    for index, port in enumerate(mesh):
+        flags = net.robot_flags(mesh, index)
+        assert flags[flags.index("--listen") + 1] == f"tcp/127.0.0.1:{port}"
+        assert dialled(flags) == ["tcp/127.0.0.1:7447", *(f"tcp/127.0.0.1:{p}" for p in mesh[:index])]
+        assert flags[-2:] == ["--cfg", GOSSIP_WITHOUT_DIALS]  # after the user's --cfg: it wins
+        links |= {frozenset((port, int(e.rpartition(":")[2]))) for e in dialled(flags)[1:]}
+    assert len(links) == 5 * 4 // 2  # every pair once
+    assert net.world_flags(True)[-2:] == ["--cfg", GOSSIP_WITHOUT_DIALS]  # the robots dial the world: once a pair
+    assert GOSSIP_WITHOUT_DIALS not in net.world_flags()
+
+
+def test_the_flags_give_a_robot_a_session_that_dials_no_peer_by_gossip() -> None:
+    net = Network(world_listen=("tcp/127.0.0.1:7447",)).resolved()
+    mesh = net.own_mesh(3)
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:0"])
+    conf = config_from_args(p.parse_args(net.robot_flags(mesh, 2)))
+    assert json.loads(conf.get_json("scouting/gossip/autoconnect")) == {"peer": [], "router": []}
+    assert json.loads(conf.get_json("listen/endpoints")) == [f"tcp/127.0.0.1:{mesh[2]}"]
+    assert len(json.loads(conf.get_json("connect/endpoints"))) == 3  # the world and the two robots before it
+
+
+@pytest.mark.parametrize("net", [
+    Network(router=True), Network(zenoh_flags=("--mode", "client")), Network(zenoh_flags=("--config", "z.json5")),
+    Network(zenoh_flags=("--multicast-scouting",)), Network(robot_listen="tcp/10.0.0.5:0"),
+    Network(robot_listen="tcp/127.0.0.1:7500")])
+def test_robots_the_user_networks_find_each_other_by_gossip_as_before(net: Network) -> None:
+    net = net.resolved()
+    assert net.own_mesh(4) == ()
+    flags = net.robot_flags(net.own_mesh(4), 0)
+    assert GOSSIP_WITHOUT_DIALS not in flags
+
+
+def test_free_ports_are_distinct_and_leave_out_the_ones_taken() -> None:
+    first = free_ports(200)
+    assert len(set(first)) == 200
+    again = free_ports(50, frozenset(first))
+    assert len(set(again)) == 50 and not set(again) & set(first)
+
+
+def established(pid: int) -> int:
+    """How many established TCP connections process `pid` holds (`ss -p` names the process of each end)."""
+    out = subprocess.run(["ss", "-tnpH", "state", "established"], capture_output=True, text=True, timeout=10).stdout
+    return sum(f"pid={pid}," in line for line in out.splitlines())
+
+
+@pytest.mark.slow
+def test_a_robot_killed_in_a_mesh_of_its_own_is_linked_with_every_peer_again(tmp_path: Path) -> None:
+    """Every robot of a 6-robot run holds one link to the world and one to each other robot (and the world one to
+    each robot: neither dials a peer by gossip, which linked a world and a robot twice); a robot SIGKILLed
+    and restarted dials the robots before it again, and those after it dial it again (a configured endpoint is
+    retried, every 2 s at most), so it is linked with all of them again, as they are with it."""
+    out = tmp_path / "run"
+    with running("run", "--robots", "6", "--steps", "100000", "--out", str(out), "--quiet", log=tmp_path / "run.log"):
+        wait_for(lambda: ticks_done(out) >= 50, TICKING, "50 ticks")
+        pids = read_json(out / "processes.json")["pids"]
+        robots = [pids["world"], *(pids[f"r{i:02d}"] for i in range(6))]
+        wait_for(lambda: all(established(p) == 6 for p in robots), LINKED, "every robot linked with 6 others")
+        os.kill(pids["r03"], signal.SIGKILL)
+        again = wait_for(lambda: (p := read_json(out / "processes.json")["pids"]["r03"]) != pids["r03"] and p,
+                         STARTED, "r03 restarted")
+        robots[4] = again
+        wait_for(lambda: all(established(p) == 6 for p in robots), LINKED, "every robot linked again with 6 others")
