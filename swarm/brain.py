@@ -5,7 +5,7 @@ engine); every row is an independent robot with its own random stream, and no ro
 another row. A robot sees only its own sensor frame, its own reward and, through `judge`, the
 public state (genome, utility, individual) of a peer it met.
 
-Per tick, in this order (the lockstep tick of DESIGN.md section 4):
+Per tick, in this order (the lockstep tick: docs/algorithm.md, "The tick (lockstep)"):
 1. `judge` once per peer met, with that peer's public state as of the end of the previous tick:
    the candidate (the crossover of the two) replaces the embryo when the parents' mean utility,
    times affinity ** k, beats the embryo's pre-utility;

@@ -1,6 +1,6 @@
 """The embedded engine: the world and every robot's brain in one process, no network.
 
-It runs exactly the lockstep tick of the distributed runtime (DESIGN.md section 4): at tick t
+It runs exactly the lockstep tick of the distributed runtime (docs/protocol.md, "The lockstep tick"): at tick t
 every robot first judges the peers it met, as they were at the end of tick t-1, then steps its
 life and acts; then the world moves. Judging touches only the judge's embryo, and public state
 (genome, utility) changes only in `advance`, so reading peers before anyone advances is exactly
