@@ -45,7 +45,7 @@ BLOCK = zenoh.CongestionControl.BLOCK  # puts wait for room in Zenoh's queues ra
 
 UNKNOWN_ROBOTS = ("u0", "r9999", "zz_top")  # act keys of robots no swarm of ours has
 LIVE_TOKENS = 4  # bad tokens alive at once: each lives ~LIVE_TOKENS / rate seconds, long enough to be seen
-QUERY_WINDOW = 16  # bad genome queries in flight at once: far below a robot's query inbox of 256
+QUERY_WINDOW = 16  # bad genome queries in flight at once (a robot answers each on the receive thread it comes in on)
 QUERY_TIMEOUT = 5.0  # seconds; a robot answers a bad query with an error reply in milliseconds
 LINGER = 1.0  # seconds after the last payload before closing, so nothing in flight is cut off
 # seconds with no query at all on the fake queryables before the injector stops waiting for them: the

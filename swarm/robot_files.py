@@ -19,7 +19,7 @@ from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
-CHECKPOINT_STEM = "checkpoint"  # checkpoint-a.state and checkpoint-b.state: the states at the last two
+CHECKPOINT_STEM = "checkpoint"  # checkpoint-a.state and checkpoint-b.state: states at the last two world checkpoints
 CHECKPOINT_FILES = (f"{CHECKPOINT_STEM}-a.state", f"{CHECKPOINT_STEM}-b.state")
 KEPT_CHECKPOINTS = 2  # the world's newest checkpoint on disk is one of the last two it announced
 ROBOT_LOCK = ".robot.lock"  # held by the one robot process saving into a state folder

@@ -78,7 +78,8 @@ class World:
         return kernels.cell_of(float(p[0]), float(p[1]), self.width, self.height, self.free_index)
 
     def set_bodies(self, pos: np.ndarray, heading: np.ndarray) -> None:
-        """Put the bodies at given poses (tests, checkpoints) and sense again; cells are not cleaned."""
+        """Put the bodies at given poses (tests: a checkpoint restores them with `load_state`) and sense again;
+        cells are not cleaned."""
         self.pos[:] = pos
         self.heading[:] = heading
         self.cell[:] = [self._cell(p) for p in self.pos]
