@@ -32,8 +32,7 @@ KEPT = 2  # checkpoint states a robot keeps
 TICK = re.compile(r"-?[0-9]{1,18}")  # the genome selector's tick=<t>, ASCII digits only
 ROBOT_ID = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk that names a robot; anything else is a bad frame
 COUNTERS = ("frames", "late_frames", "acts", "queries_made", "queries_answered", "queries_failed", "queries_served",
-            "queries_missing", "rejected_sense", "rejected_control", "rejected_run", "rejected_genome_query",
-            "rejected_public")
+            "queries_missing", "rejected_sense", "rejected_control", "rejected_genome_query", "rejected_public")
 
 
 def pack(t: str, **fields: Any) -> bytes:

@@ -9,7 +9,7 @@ import io
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +86,6 @@ class RobotsView:
     tool: np.ndarray
     deaths: int
     embryo_updates: int
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def labels_of(robots: RobotsView, genomes: Genomes, two_task: bool) -> np.ndarray:
