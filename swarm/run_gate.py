@@ -147,7 +147,7 @@ class RunCheck:
             self._recheck_at = None
             self._ask_run(None)
 
-    def _check_run(self, reply: Reply, check: int, answers: dict[str, str | None]) -> None:
+    def _check_run(self, reply: Reply, check: int | None, answers: dict[str, str | None]) -> None:
         """One answer to the run check `check`. The first that names our run lets its frames through, and
         gives the world's status interval; an answer naming another run is kept for the check's end."""
         try:
@@ -168,7 +168,7 @@ class RunCheck:
             self.cfg.log_every = every
         self._let_by(check)
 
-    def _run_check_done(self, check: int, answers: dict[str, str | None]) -> None:
+    def _run_check_done(self, check: int | None, answers: dict[str, str | None]) -> None:
         """The check's end. With no answer of our run and one of another, the world runs another run (another
         seed, steps, scenario or brain), in which this robot's acts would be nonsense: it stops. One answer of
         another run beside one of ours is no reason to (anyone on the network can answer the `run` key), but

@@ -165,7 +165,7 @@ class WorldNode(WorldFiles, WorldMembership):
             self._all_in.clear()
 
     # ----------------------------------------------------------------- run
-    async def run(self) -> dict[str, Any]:
+    async def run(self) -> dict[str, Any] | None:
         loop = self._loop = asyncio.get_running_loop()
         self._all_in = asyncio.Event()
         k, t = self.keys, self.t
