@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from swarm import wire
-from swarm.endpoints import Network, accepts_tcp, free_port
+from swarm.endpoints import HeldPorts, Network, accepts_tcp, free_port
 from swarm.supervisor import Supervisor
 from swarm.transport import ThreadInbox
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args, tune_runtime
@@ -196,6 +196,7 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
     here = os.path.abspath(__file__)
     scratch = Path(os.environ.get("TMPDIR", "/tmp")) / f"bare-{port}"
     sup = Supervisor(logs=scratch / "logs")
+    mesh = HeldPorts()
     try:
         if router:  # as `swarm run --router`: the router listens, everyone else dials it
             sup.spawn("router", [sys.executable, "-m", "swarm.cli", "router", "--listen", endpoint])
@@ -210,7 +211,7 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
             mesh = net.own_mesh(robots)
             world_net = net.world_flags(own_mesh=True)
         for i in range(robots):
-            robot_net = ["--mode", "client", "-e", endpoint] if router else net.robot_flags(mesh, i)
+            robot_net = ["--mode", "client", "-e", endpoint] if router else net.robot_flags(mesh.ports, i)
             sup.spawn(f"r{i}", [sys.executable, here, "robot", "--id", wire.robot_id(i, robots), "--work", work,
                                 *robot_net], env={**os.environ, "TMPDIR": str(scratch)})
         if real_world:
@@ -225,6 +226,7 @@ def measure(robots: int, ticks: int, router: bool = False, work: str = "none", r
         figures = json.loads(out.stdout.strip().splitlines()[-1])
     finally:
         sup.stop_all()
+        mesh.close()
     shutil.rmtree(scratch, ignore_errors=True)  # kept only when the run failed
     return figures
 

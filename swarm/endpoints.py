@@ -31,24 +31,48 @@ def free_port() -> int:
 
 def free_ports(count: int, taken: frozenset[int] = frozenset()) -> list[int]:
     """`count` distinct ports free now, none of them in `taken`, drawn as free_port draws one."""
-    low = _ephemeral_low()
-    rng = random.SystemRandom()
-    ports: list[int] = []
-    for _ in range(64 + 2 * count):
-        if len(ports) == count:
-            break
-        port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 + count else 0
-        if port in taken or port in ports:
-            continue
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    held = HeldPorts(count, taken)
+    held.close()
+    return list(held.ports)
+
+
+class HeldPorts:
+    """`count` distinct ports below the ephemeral range (none of `taken`), bound here and held until close().
+
+    A whole swarm's robots bind theirs one by one over some seconds as they start; meanwhile another
+    launcher drawing its own could take one. Its draw binds plainly, and a plain bind fails on a port bound
+    here; a robot's own listener still binds its port, since the socket held allows reuse (set after the
+    plain bind that found the port free) and never listens, and Zenoh's listeners ask for reuse too."""
+
+    def __init__(self, count: int = 0, taken: frozenset[int] = frozenset()) -> None:
+        low = _ephemeral_low()
+        rng = random.SystemRandom()
+        self._sockets: list[socket.socket] = []
+        ports: list[int] = []
+        for _ in range(64 + 2 * count):
+            if len(ports) == count:
+                break
+            port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 + count else 0
+            if port in taken or port in ports:
+                continue
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
+                s.close()
                 continue
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self._sockets.append(s)
             ports.append(s.getsockname()[1])
-    if len(ports) < count:
-        raise LaunchError(f"no {count} free TCP ports on 127.0.0.1; give the world one with -l tcp/127.0.0.1:PORT")
-    return ports
+        self.ports = tuple(ports)
+        if len(ports) < count:
+            self.close()
+            raise LaunchError(f"no {count} free TCP ports on 127.0.0.1; give the world one with -l tcp/127.0.0.1:PORT")
+
+    def close(self) -> None:
+        for s in self._sockets:
+            s.close()
+        self._sockets.clear()
 
 
 def _ephemeral_low() -> int:
@@ -141,9 +165,10 @@ class Network:
         return [*world, *before, "--listen", f"{scheme}/127.0.0.1:{mesh[index]}", *self.zenoh_flags,
                 "--cfg", GOSSIP_WITHOUT_DIALS]
 
-    def own_mesh(self, robots: int) -> tuple[int, ...]:
-        """A port for each of a whole swarm's robots on this host, when they mesh on loopback by the launcher's
-        flags alone (no router, no --mode client, no config file), else (): their mesh is then made by gossip.
+    def own_mesh(self, robots: int) -> HeldPorts:
+        """A port for each of a whole swarm's robots on this host, held till the caller closes them, when they
+        mesh on loopback by the launcher's flags alone (no router, no --mode client, no config file), else
+        none: their mesh is then made by gossip.
 
         By gossip, each robot dials every robot each of its peers tells it of: in a 100-robot mesh a late
         robot started some 8,600 such dials, peaked at about 100 MB, and in 4 of 9 runs a few of its links
@@ -157,9 +182,9 @@ class Network:
         scheme, host, port = endpoint_parts(self.robot_listen)
         chosen = {"-c", "--config", "--multicast-scouting"} & set(self.zenoh_flags)  # the user's discovery
         if self.client or chosen or (host, port) != ("127.0.0.1", "0") or scheme not in ("tcp", "tls"):
-            return ()
+            return HeldPorts()
         taken = frozenset(address[1] for address in map(tcp_address, self.connect) if address is not None)
-        return tuple(free_ports(robots, taken))
+        return HeldPorts(robots, taken)
 
 
 def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) -> bool | None:

@@ -22,7 +22,7 @@ from typing import Any
 
 from swarm import wire
 from swarm.births_log import BIRTHS_LOG
-from swarm.endpoints import LaunchError, Network, accepts_tcp
+from swarm.endpoints import HeldPorts, LaunchError, Network, accepts_tcp
 from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
@@ -157,20 +157,22 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
     world_hung = False  # the world wrote its results but did not exit, and was stopped
     failure: LaunchError | None = None  # every robot gone for good, some failed: the run's error, after the merge
+    mesh = HeldPorts()  # the robots' own ports, held to the end: a restarted robot listens on its own again
     try:
         if net.router:
             router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
                                                      *net.router_flags(), *net.identity("router")),
                                death_signal=PARENT_GONE)
             _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
-        mesh = net.own_mesh(len(part.ids)) if only == "all" else ()  # a part's robots find the others by gossip
+        if only == "all":  # a part's robots find the others by gossip
+            mesh = net.own_mesh(len(part.ids))
         if part.runs_world:
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(bool(mesh)), *net.identity("world"), *world_flags)
+                               "--quiet", *net.world_flags(bool(mesh.ports)), *net.identity("world"), *world_flags)
             world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
         for index, rid in enumerate(part.ids):
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh, index),
+                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh.ports, index),
                                *net.identity(rid), *robot_flags)
             robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid)),
                                     death_signal=PARENT_GONE))
@@ -211,6 +213,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             signal.signal(s, signal.SIG_IGN)
         # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
         sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
+        mesh.close()
         write_pids()
         for s, handler in previous.items():
             signal.signal(s, handler)

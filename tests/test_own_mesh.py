@@ -5,13 +5,15 @@ import argparse
 import json
 import os
 import signal
+import socket
 import subprocess
 from pathlib import Path
 
 import pytest
+import zenoh
 from procs import read_json, running, ticks_done, wait_for
 
-from swarm.endpoints import GOSSIP_WITHOUT_DIALS, Network, free_ports
+from swarm.endpoints import GOSSIP_WITHOUT_DIALS, HeldPorts, Network, free_ports
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args
 
 STARTED = 60  # s until a process of the run is (re)started: interpreters importing numpy and zenoh on 2 cores
@@ -25,7 +27,9 @@ def dialled(flags: list[str]) -> list[str]:
 
 def test_each_robot_listens_on_its_own_port_and_dials_the_robots_before_it() -> None:
     net = Network(world_listen=("tcp/127.0.0.1:7447",)).resolved()
-    mesh = net.own_mesh(5)
+    held = net.own_mesh(5)
+    held.close()
+    mesh = held.ports
     assert len(set(mesh)) == 5 and 7447 not in mesh
     links = set()
     for index, port in enumerate(mesh):
@@ -41,7 +45,9 @@ def test_each_robot_listens_on_its_own_port_and_dials_the_robots_before_it() -> 
 
 def test_the_flags_give_a_robot_a_session_that_dials_no_peer_by_gossip() -> None:
     net = Network(world_listen=("tcp/127.0.0.1:7447",)).resolved()
-    mesh = net.own_mesh(3)
+    held = net.own_mesh(3)
+    held.close()
+    mesh = held.ports
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:0"])
     conf = config_from_args(p.parse_args(net.robot_flags(mesh, 2)))
@@ -56,8 +62,8 @@ def test_the_flags_give_a_robot_a_session_that_dials_no_peer_by_gossip() -> None
     Network(robot_listen="tcp/127.0.0.1:7500")])
 def test_robots_the_user_networks_find_each_other_by_gossip_as_before(net: Network) -> None:
     net = net.resolved()
-    assert net.own_mesh(4) == ()
-    flags = net.robot_flags(net.own_mesh(4), 0)
+    assert net.own_mesh(4).ports == ()
+    flags = net.robot_flags(net.own_mesh(4).ports, 0)
     assert GOSSIP_WITHOUT_DIALS not in flags
 
 
@@ -66,6 +72,26 @@ def test_free_ports_are_distinct_and_leave_out_the_ones_taken() -> None:
     assert len(set(first)) == 200
     again = free_ports(50, frozenset(first))
     assert len(set(again)) == 50 and not set(again) & set(first)
+
+
+def test_held_ports_keep_other_launchers_off_and_let_a_robot_listen(tmp_path: Path) -> None:
+    """Another launcher's draw binds plainly, and fails on a port held here; a Zenoh session still listens on
+    it (its listener asks for reuse, and the held socket never listens), and takes a connection there."""
+    held = HeldPorts(2)
+    port = held.ports[0]
+    with socket.socket() as other, pytest.raises(OSError):
+        other.bind(("127.0.0.1", port))
+    assert not set(held.ports) & set(free_ports(300))
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    session = zenoh.open(config_from_args(p.parse_args(["-l", f"tcp/127.0.0.1:{port}"])))
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=5).close()
+    finally:
+        session.close()
+        held.close()
+    with socket.socket() as again:
+        again.bind(("127.0.0.1", port))  # free once closed
 
 
 def established(pid: int) -> int:
