@@ -67,7 +67,10 @@ class HeldPorts:
         self.ports = tuple(ports)
         if len(ports) < count:
             self.close()
-            raise LaunchError(f"no {count} free TCP ports on 127.0.0.1; give the world one with -l tcp/127.0.0.1:PORT")
+            if count == 1:
+                raise LaunchError("no free TCP port on 127.0.0.1 for the world; give it one with -l tcp/127.0.0.1:PORT")
+            raise LaunchError(f"no {count} free TCP ports on 127.0.0.1 from {FIRST_CHOSEN_PORT} to {low} for the "
+                              "robots' own; free some, or give --robot-listen tcp/localhost:0 (a mesh by gossip)")
 
     def close(self) -> None:
         for s in self._sockets:

@@ -13,7 +13,7 @@ import pytest
 import zenoh
 from procs import read_json, running, ticks_done, wait_for
 
-from swarm.endpoints import GOSSIP_WITHOUT_DIALS, HeldPorts, Network, free_ports
+from swarm.endpoints import GOSSIP_WITHOUT_DIALS, HeldPorts, LaunchError, Network, free_port, free_ports
 from swarm.zenoh_config import add_zenoh_arguments, config_from_args
 
 STARTED = 60  # s until a process of the run is (re)started: interpreters importing numpy and zenoh on 2 cores
@@ -117,3 +117,14 @@ def test_a_robot_killed_in_a_mesh_of_its_own_is_linked_with_every_peer_again(tmp
                          STARTED, "r03 restarted")
         robots[4] = again
         wait_for(lambda: all(established(p) == 6 for p in robots), LINKED, "every robot linked again with 6 others")
+
+
+def test_no_free_ports_for_the_robots_is_one_line_that_says_how_to_do_without(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(*args: object) -> None:
+        raise OSError("in use")
+
+    monkeypatch.setattr(socket.socket, "bind", refuse)
+    with pytest.raises(LaunchError, match=r"no 5 free TCP ports .* --robot-listen tcp/localhost:0"):
+        HeldPorts(5)
+    with pytest.raises(LaunchError, match="for the world; give it one with -l"):
+        free_port()
