@@ -52,13 +52,20 @@ class HeldPorts:
         for _ in range(64 + 2 * count):
             if len(ports) == count:
                 break
+            # below the ephemeral range; a host whose range starts lower gets the kernel's, checked once bound
             port = rng.randrange(FIRST_CHOSEN_PORT, low) if low > FIRST_CHOSEN_PORT + 64 + count else 0
-            if port in taken or port in ports:
-                continue
-            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            except OSError as exc:
+                self.close()
+                raise LaunchError(f"cannot open a socket to draw a port ({exc.strerror}): for {count} robot "
+                                  "processes, raise the limit of open files (ulimit -n)") from None
             try:
                 s.bind(("127.0.0.1", port))
             except OSError:
+                s.close()
+                continue
+            if s.getsockname()[1] in taken or s.getsockname()[1] in ports:
                 s.close()
                 continue
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -76,6 +83,13 @@ class HeldPorts:
         for s in self._sockets:
             s.close()
         self._sockets.clear()
+
+    def __enter__(self) -> HeldPorts:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 
 def _ephemeral_low() -> int:
@@ -96,9 +110,11 @@ class Network:
     router: bool = False  # a Zenoh router on world_listen, the world and every robot its clients
     tls_dir: Path | None = None  # mutual TLS: DIR/ca.pem and DIR/<process name>/{cert,key}.pem
 
-    def resolved(self) -> Network:
+    def resolved(self, world_port: int | None = None) -> Network:
+        """The endpoints made definite: with no -l, the world listens on loopback on `world_port` (a port the
+        caller holds) or a free one drawn here."""
         scheme = "tls" if self.tls_dir else "tcp"
-        listen = self.world_listen or (f"{scheme}/127.0.0.1:{free_port()}",)
+        listen = self.world_listen or (f"{scheme}/127.0.0.1:{world_port or free_port()}",)
         connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
         robot_listen = self.robot_listen.replace("tcp/", "tls/", 1) if self.tls_dir else self.robot_listen
         return Network(listen, connect, robot_listen, self.zenoh_flags, self.router, self.tls_dir)
@@ -170,8 +186,8 @@ class Network:
 
     def own_mesh(self, robots: int) -> HeldPorts:
         """A port for each of a whole swarm's robots on this host, held till the caller closes them, when they
-        mesh on loopback by the launcher's flags alone (no router, no --mode client, no config file), else
-        none: their mesh is then made by gossip.
+        mesh on loopback by the launcher's flags alone (no router, no --mode client, no config file, no --cfg of
+        listen or connect endpoints), else none: their mesh is then made by gossip.
 
         By gossip, each robot dials every robot each of its peers tells it of: in a 100-robot mesh a late
         robot started some 8,600 such dials, peaked at about 100 MB, and in 4 of 9 runs a few of its links
@@ -183,11 +199,14 @@ class Network:
         from swarm.zenoh_config import endpoint_parts
 
         scheme, host, port = endpoint_parts(self.robot_listen)
-        chosen = {"-c", "--config", "--multicast-scouting"} & set(self.zenoh_flags)  # the user's discovery
+        flags = self.zenoh_flags
+        items = [b for a, b in zip(flags, flags[1:], strict=False) if a == "--cfg"]
+        chosen = {"-c", "--config", "--multicast-scouting"} & set(flags) or any(  # the user's own discovery
+            item.startswith(("listen/", "connect/endpoints")) for item in items)
         if self.client or chosen or (host, port) != ("127.0.0.1", "0") or scheme not in ("tcp", "tls"):
             return HeldPorts()
-        taken = frozenset(address[1] for address in map(tcp_address, self.connect) if address is not None)
-        return HeldPorts(robots, taken)
+        world = map(tcp_address, (*self.connect, *self.world_listen))
+        return HeldPorts(robots, frozenset(address[1] for address in world if address is not None))
 
 
 def accepts_tcp(endpoints: list[str] | tuple[str, ...], timeout: float = 1.0) -> bool | None:

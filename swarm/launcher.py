@@ -80,24 +80,27 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
         raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
     all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     part = Part(only, (robot_ids or all_ids) if only != "world" else [])
-    net = (net or Network()).resolved()
-    names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
-    if missing := net.missing_identities(names):
-        raise LaunchError(f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make them "
-                          "with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
-    policy = policy or RestartPolicy()
-    out.mkdir(parents=True, exist_ok=True)
-    what = f"swarm run{'' if only == 'all' else ' --only ' + only}"
-    with ExitStack() as held:
-        # before anything is cleared, and to the end of the merge: the world's lock and each robot's are
-        # taken here and handed to the children (a restart too), so no other writer gets in between
-        held.enter_context(hold_folder(out, f".run-{part.name}.lock", what))
-        locks = {"world": held.enter_context(hold_folder(out, WORLD_LOCK, what))} if part.runs_world else {}
-        for rid in part.ids:
-            (out / "robots" / rid).mkdir(parents=True, exist_ok=True)
-            locks[rid] = held.enter_context(hold_folder(out / "robots" / rid, ROBOT_LOCK, what))
-        return _run_part(spec, out, swarm, world_flags or [], robot_flags or [], progress, part, all_ids, net,
-                         policy, resume, locks)
+    net = net or Network()
+    # held to the run's end, as the robots' own: another launcher's draw must not take the world's port
+    with HeldPorts(0 if net.world_listen else 1) as world_port:
+        net = net.resolved(world_port.ports[0] if world_port.ports else None)
+        names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
+        if missing := net.missing_identities(names):
+            raise LaunchError(f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make "
+                              "them with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
+        policy = policy or RestartPolicy()
+        out.mkdir(parents=True, exist_ok=True)
+        what = f"swarm run{'' if only == 'all' else ' --only ' + only}"
+        with ExitStack() as held:
+            # before anything is cleared, and to the end of the merge: the world's lock and each robot's are
+            # taken here and handed to the children (a restart too), so no other writer gets in between
+            held.enter_context(hold_folder(out, f".run-{part.name}.lock", what))
+            locks = {"world": held.enter_context(hold_folder(out, WORLD_LOCK, what))} if part.runs_world else {}
+            for rid in part.ids:
+                (out / "robots" / rid).mkdir(parents=True, exist_ok=True)
+                locks[rid] = held.enter_context(hold_folder(out / "robots" / rid, ROBOT_LOCK, what))
+            return _run_part(spec, out, swarm, world_flags or [], robot_flags or [], progress, part, all_ids, net,
+                             policy, resume, locks)
 
 
 def _handing_over(fd: int | None) -> dict[str, Any]:
@@ -212,8 +215,10 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
         for s in previous:  # a second Ctrl-C must not cut the stop short and leave robots running
             signal.signal(s, signal.SIG_IGN)
         # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
-        sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
-        mesh.close()
+        try:
+            sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
+        finally:
+            mesh.close()
         write_pids()
         for s, handler in previous.items():
             signal.signal(s, handler)

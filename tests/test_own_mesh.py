@@ -59,7 +59,9 @@ def test_the_flags_give_a_robot_a_session_that_dials_no_peer_by_gossip() -> None
 @pytest.mark.parametrize("net", [
     Network(router=True), Network(zenoh_flags=("--mode", "client")), Network(zenoh_flags=("--config", "z.json5")),
     Network(zenoh_flags=("--multicast-scouting",)), Network(robot_listen="tcp/10.0.0.5:0"),
-    Network(robot_listen="tcp/127.0.0.1:7500")])
+    Network(robot_listen="tcp/127.0.0.1:7500"),
+    Network(zenoh_flags=("--cfg", 'listen/endpoints:["tcp/127.0.0.1:7600"]')),
+    Network(zenoh_flags=("--cfg", 'connect/endpoints:["tcp/127.0.0.1:7601"]'))])
 def test_robots_the_user_networks_find_each_other_by_gossip_as_before(net: Network) -> None:
     net = net.resolved()
     assert net.own_mesh(4).ports == ()
@@ -128,3 +130,33 @@ def test_no_free_ports_for_the_robots_is_one_line_that_says_how_to_do_without(mo
         HeldPorts(5)
     with pytest.raises(LaunchError, match="for the world; give it one with -l"):
         free_port()
+
+
+def test_the_robots_ports_leave_out_every_port_of_the_world(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The world's listen port and the one robots dial (another, behind a forwarding, say) are both the world's."""
+    listen, dialled = free_ports(2)
+    draws = iter([listen, dialled, listen, *free_ports(3, frozenset((listen, dialled)))])
+
+    class Scripted:
+        def randrange(self, low: int, high: int) -> int:
+            return next(draws)
+
+    monkeypatch.setattr("swarm.endpoints.random.SystemRandom", Scripted)
+    net = Network(world_listen=(f"tcp/127.0.0.1:{listen}",), connect=(f"tcp/127.0.0.1:{dialled}",)).resolved()
+    with net.own_mesh(3) as held:
+        assert len(held.ports) == 3 and not {listen, dialled} & set(held.ports)
+
+
+def test_a_world_port_held_by_the_caller_is_the_one_the_world_listens_on() -> None:
+    with HeldPorts(1) as held:
+        net = Network().resolved(held.ports[0])
+        assert net.world_listen == (f"tcp/127.0.0.1:{held.ports[0]}",) and net.connect == net.world_listen
+
+
+def test_too_many_open_files_to_draw_ports_is_one_line_that_names_the_limit(monkeypatch: pytest.MonkeyPatch) -> None:
+    def no_more(*args: object, **kwargs: object) -> None:
+        raise OSError(24, "Too many open files")
+
+    monkeypatch.setattr("swarm.endpoints.socket.socket", no_more)
+    with pytest.raises(LaunchError, match=r"Too many open files.*ulimit -n"):
+        HeldPorts(40)
