@@ -34,6 +34,9 @@ WORLD_DEFAULT = "tcp/127.0.0.1:7447"  # where `swarm world` listens by default
 # sends a frame every --observe-every (10) ticks, about 0.1 s; even 10 lockstep ticks that each wait the 2 s
 # --deadline for lagging robots take 20 s. A world still waiting for its robots sends none: --seconds waits longer
 ONCE_WAIT = 30.0
+# seconds --once waits, after the first world frame, for a report from each live robot (its row): a robot reports
+# every --log-every ticks (100), 5 s at --tick-hz 20; a lockstep run's come within a fraction of a second
+ONCE_ROWS_WAIT = 8.0
 # seconds watch waits for a starting run's processes file: a --router run spawns its processes once the router
 # listens, which `swarm run` waits up to 10 s for (it takes ~0.5 s), and spawning 21 processes takes about a second
 START_WAIT = 20.0
@@ -149,6 +152,14 @@ class Watcher:
             self.history.append((frame.tick, frame.total_dirt))
             del self.history[:-200]
 
+    def all_reported(self) -> bool:
+        """Whether every robot live in the last world frame has a report here (its row in the view)."""
+        with self.lock:
+            if self.world is None:
+                return False
+            live = [rid for rid, a in zip(self.world.robots, self.world.active.tolist(), strict=True) if a]
+            return all(rid in self.robots for rid in live)
+
     def _on_robot(self, key: str, payload: bytes) -> None:
         try:
             status = wire.decode_status(payload)
@@ -243,7 +254,8 @@ def no_frame_line(args: Any, within: float | None = None) -> str:
 
 def watch(args: Any) -> int:
     """Refresh the view until stopped, --seconds pass or the run ends; with --once, print the first view of the
-    world, or one line and exit status 1 if none comes within --seconds (default ONCE_WAIT)."""
+    world once every live robot has reported (or ONCE_ROWS_WAIT after its first frame), or one line and exit
+    status 1 if no frame comes within --seconds (default ONCE_WAIT)."""
     from swarm.zenoh_config import config_from_args, tune_runtime
     from swarm.zenoh_transport import ZenohTransport
 
@@ -256,6 +268,7 @@ def watch(args: Any) -> int:
     limit = args.seconds or (ONCE_WAIT if args.once else None)
     end = started + limit if limit else None
     hinted = False
+    first_frame: float | None = None  # when --once first saw the world: it then waits for the robots' rows
     try:
         while True:
             time.sleep(args.interval)
@@ -266,8 +279,11 @@ def watch(args: Any) -> int:
             else:  # the world's last frame may never come: a watch started late, or a frame lost
                 finished = finished_tick(folder) if folder is not None else None
             if world is not None and args.once:
-                print(view)
-                return 0
+                first_frame = now if first_frame is None else first_frame
+                if watcher.all_reported() or now - first_frame > ONCE_ROWS_WAIT or (end and now > end):
+                    print(view)
+                    return 0
+                continue
             if not args.once:
                 if world is not None and now - watcher.last_frame > HINT_AFTER:
                     view += f"\nlast world frame {now - watcher.last_frame:.0f} s ago"

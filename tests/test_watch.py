@@ -195,3 +195,39 @@ def test_watch_keeps_reports_only_of_the_worlds_robots_each_on_its_own_key() -> 
     view = watcher.render()
     assert "r0000" in view and "(52 payloads dropped" in view.splitlines()[0]
     watcher.close()
+
+
+def test_a_view_has_every_live_robot_once_each_has_reported_and_a_parked_one_is_not_waited_for() -> None:
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    keys = wire.Keys("default")
+    assert not watcher.all_reported()  # no world frame yet
+    frame = wire.WorldFrame(tick=10, steps=100, total_dirt=5.0, cells=4, width=2, height=2,
+                            robots=["r00", "r01", "r02"], pos=np.array([[0.5, 0.5], [1.5, 1.5], [0.5, 1.5]]),
+                            active=np.array([True, True, False]))
+    world.put(keys.observe_world, wire.encode_world(frame))
+    for rid, reported in [("r00", False), ("r01", True)]:  # r02 is parked: it reports nothing
+        assert watcher.all_reported() is False
+        status = wire.Status(robot=rid, tick=9, utility=1.0, energy=300.0, generation=1, tool=1, deaths=0,
+                             embryo_updates=0, genome=np.zeros(88))
+        world.put(keys.observe_robot(rid), wire.encode_status(status))
+        assert watcher.all_reported() is reported
+    watcher.close()
+
+
+@pytest.mark.slow
+def test_watch_once_on_a_real_time_run_shows_every_robot_s_row(tmp_path: Path) -> None:
+    """A robot reports every --log-every ticks (100: 5 s at 20 Hz), so the first world frame came with no robot
+    rows; --once now waits for them."""
+    from procs import read_json, running, wait_for
+
+    out = tmp_path / "rt"
+    with running("run", "--robots", "3", "--steps", "100000", "--tick-hz", "20", "--out", str(out), "--quiet",
+                 log=tmp_path / "run.log"):
+        wait_for(lambda: read_json(out / "processes.json"), QUICK, "processes.json")
+        wait_for(lambda: (out / "robots" / "r02" / "status.jsonl").exists(), QUICK, "the robots' first rows")
+        time.sleep(1.0)  # s: past a report, so that the next comes up to 5 s after the watch starts
+        r = watch("--run", str(out), "--once", "--interval", "0.2")
+    assert r.returncode == 0, r.stderr
+    rows = [line.split()[0] for line in r.stdout.splitlines() if line[:1] == "r" and line.split()[0][1:].isdigit()]
+    assert rows == ["r00", "r01", "r02"]
