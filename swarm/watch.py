@@ -281,7 +281,7 @@ def watch(args: Any) -> int:
             if world is not None and args.once:
                 first_frame = now if first_frame is None else first_frame
                 if watcher.all_reported() or now - first_frame > ONCE_ROWS_WAIT or (end and now > end):
-                    print(view)
+                    print(watcher.render())  # drawn again: a report may have come after `view` was drawn
                     return 0
                 continue
             if not args.once:
