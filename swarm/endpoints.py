@@ -65,12 +65,13 @@ class HeldPorts:
             except OSError:
                 s.close()
                 continue
-            if s.getsockname()[1] in taken or s.getsockname()[1] in ports:
+            bound = s.getsockname()[1]
+            if bound in taken or bound in ports:
                 s.close()
                 continue
             s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._sockets.append(s)
-            ports.append(s.getsockname()[1])
+            ports.append(bound)
         self.ports = tuple(ports)
         if len(ports) < count:
             self.close()
@@ -89,7 +90,6 @@ class HeldPorts:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
 
 
 def _ephemeral_low() -> int:

@@ -273,18 +273,19 @@ def watch(args: Any) -> int:
         while True:
             time.sleep(args.interval)
             now = time.monotonic()
-            view, world = watcher.render(), watcher.world
+            world = watcher.world
+            if world is not None and args.once:
+                first_frame = now if first_frame is None else first_frame
+                if watcher.all_reported() or now - first_frame > ONCE_ROWS_WAIT or (end and now > end):
+                    print(watcher.render())  # drawn once every robot has reported, not before
+                    return 0
+                continue
             if world is not None and world.tick >= world.steps:
                 finished = world.tick
             else:  # the world's last frame may never come: a watch started late, or a frame lost
                 finished = finished_tick(folder) if folder is not None else None
-            if world is not None and args.once:
-                first_frame = now if first_frame is None else first_frame
-                if watcher.all_reported() or now - first_frame > ONCE_ROWS_WAIT or (end and now > end):
-                    print(watcher.render())  # drawn again: a report may have come after `view` was drawn
-                    return 0
-                continue
             if not args.once:
+                view = watcher.render()
                 if world is not None and now - watcher.last_frame > HINT_AFTER:
                     view += f"\nlast world frame {now - watcher.last_frame:.0f} s ago"
                 print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)
