@@ -41,6 +41,7 @@ from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
 PARTS = ("all", "world", "robots")
+WORLD_LISTEN_WAIT = 10.0  # s for a whole swarm's world to listen before its robots start (it takes ~0.5 alone)
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for the final states of robots elsewhere sharing its folder
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
@@ -173,6 +174,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
                                "--quiet", *net.world_flags(bool(mesh.ports)), *net.identity("world"), *world_flags)
             world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
+            if only == "all" and not net.router:
+                # its robots start once it listens: a hundred interpreters starting beside it on two cores kept it
+                # from listening for over 30 s, and robots that saw no world for 30 s gave up (one that exits is
+                # its supervisor's to restart, one that is slow its robots' to wait for)
+                _until_listening(world, net.connect, WORLD_LISTEN_WAIT)
         for index, rid in enumerate(part.ids):
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh.ports, index),
@@ -267,17 +273,23 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> int:
     return log_every_of(config) or spec.log_every
 
 
-def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:
-    """Until a TCP connection to one of `endpoints` (tcp/ or tls/, host:port) is accepted. A router that
-    exits first is an error; one that is slow is left to its clients' restarts."""
+def _until_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> bool:
+    """Whether a TCP connection to one of `endpoints` (tcp/ or tls/, host:port) was accepted (or there is no
+    such endpoint to try) before `child` exited or `timeout` passed."""
     end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if child.proc.poll() is not None:
-            raise LaunchError(f"the {child.name} exited with status {child.proc.returncode} before it listened"
-                              f"{last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
-        if accepts_tcp(endpoints, 0.2) is not False:  # listening, or no tcp/tls endpoint to try
-            return
+    while time.monotonic() < end and child.proc.poll() is None:
+        if accepts_tcp(endpoints, 0.2) is not False:
+            return True
         time.sleep(0.02)
+    return False
+
+
+def _wait_listening(child: Child, endpoints: tuple[str, ...], timeout: float) -> None:
+    """Until `child` listens on `endpoints`. A router that exits first is an error; one that is slow is left to
+    its clients' restarts."""
+    if not _until_listening(child, endpoints, timeout) and child.proc.poll() is not None:
+        raise LaunchError(f"the {child.name} exited with status {child.proc.returncode} before it listened"
+                          f"{last_error(child.log)}; see {child.log}", status=max(child.proc.returncode, 1))
 
 
 def _note_saved_robots(out: Path, ids: list[str], run_id: str) -> None:

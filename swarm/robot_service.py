@@ -39,6 +39,7 @@ from swarm.transport import Inbox, ThreadInbox, Transport
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
 WORLD_LOST = 3  # exit status of a robot that gave up waiting for a world (not 0: the run did not end)
 RUN_MISMATCH = 4  # exit status of a robot whose world runs another run (another seed, steps, scenario, brain or code)
+LINK_POLL = 0.02  # seconds between two looks at the session's links while it waits for them
 
 
 @dataclass
@@ -51,6 +52,10 @@ class RobotConfig:
     # seconds a genome query may take before the peer is skipped for this meeting (and counted as
     # failed): well under the world's deadline, so one unreachable peer never stalls the tick
     query_timeout: float = 0.5
+    # seconds to wait for a link to every endpoint dialled before declaring itself: resumed (a peer may be gone
+    # for good), and fresh (the others are starting too; a world never seen is given up on after world_timeout)
+    link_wait: float = 5.0
+    first_link_wait: float = 60.0
     persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
     resume: bool = False  # carry on from the brain saved in state_dir when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a saved brain of another run is not resumed
@@ -138,11 +143,13 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         if self.last_tick == -1:  # the start is a checkpoint too: a world restarted before its first one
             self.save_checkpoint(-1)  # starts over at tick 0, and robots past it go back here with it
         self._warm_up()
-        # the token goes last: once peers see it, every subscription of ours is up
-        self._handles.append(t.token(k.alive_robot(self.rid)))
         tasks = [asyncio.create_task(self._watch_control()),
-                 asyncio.create_task(self._watch_world()),
+                 asyncio.create_task(self._watch_world()),  # a world never seen is given up on while we wait
                  asyncio.create_task(heap.keep_trimmed(on_trim=self._count_trimmed))]
+        await self._wait_linked()
+        if not self.stopping.is_set():
+            # the token goes last: once peers see it, every subscription of ours is up, and every link we dial
+            self._handles.append(t.token(k.alive_robot(self.rid)))
         self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
         frames_done = loop.create_future()
         thread = threading.Thread(target=self._frames_thread, args=(loop, frames_done), name=f"{self.rid}-frames",
@@ -186,6 +193,23 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
                             frame.collision, frame.zone, frame.reward)
         wire.decode_act(wire.encode_act(wire.Act(self.rid, 0, 0.0, 1)))
         wire.decode_public(wire.encode_public(wire.PublicState(self.rid, 0, genome, 0.5, name)), self.genes)
+
+    async def _wait_linked(self) -> None:
+        """Until linked with every endpoint dialled (the world, the robots before it in the launcher's mesh), or
+        stopped: a peer met at the first tick over a link still opening leaves its genome query unanswered
+        (under load, Zenoh's session opens before all its dials are through), and the run forks. A fresh robot
+        waits for peers still starting (the run waits for its token); one resumed mid-run not long for one gone."""
+        loop = asyncio.get_running_loop()
+        wait = self.cfg.link_wait if self.cfg.resume else self.cfg.first_link_wait
+        end = loop.time() + wait
+        missing = self.t.unlinked()
+        while missing and not self.stopping.is_set() and loop.time() < end:
+            await asyncio.sleep(LINK_POLL)
+            missing = self.t.unlinked()
+        if missing and not self.stopping.is_set():
+            more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
+            print(f"{self.rid}: no link to {', '.join(missing[:3])}{more} after {wait:g} s; "
+                  "joining without it (Zenoh dials it again)", file=sys.stderr, flush=True)
 
     def stop(self) -> None:
         """Stop after the frame in hand (from the loop, or a signal handler on it)."""

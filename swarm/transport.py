@@ -86,6 +86,10 @@ class Transport(ABC):
     @abstractmethod
     def token(self, key: str) -> Closeable: ...
 
+    def unlinked(self) -> list[str]:
+        """The endpoints this session dials and holds no link to yet (none in memory: every party is there)."""
+        return []
+
     @abstractmethod
     def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
         """Calls back (key, True) for every token alive now and appearing later, (key, False) when one goes."""

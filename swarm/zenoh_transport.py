@@ -9,10 +9,12 @@ that must come over a link (README, "Where the tick's work runs").
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable
 from typing import Any
 
+from swarm.links import DialTargets
 from swarm.transport import AliveCallback, Closeable, Query, QueryCallback, Reply, SampleCallback, Transport
 from swarm.zenoh_config import ZenohConfigError, zenoh_message
 
@@ -44,6 +46,14 @@ class _ZenohQuery(Query):
 
     def finish(self) -> None:
         self.query.drop()
+
+
+def _dial_endpoints(config: Any) -> list[str]:
+    """The endpoints a config dials (a list, or one for each mode: this session's)."""
+    endpoints = json.loads(config.get_json("connect/endpoints"))
+    if isinstance(endpoints, dict):
+        endpoints = endpoints.get(json.loads(config.get_json("mode")) or "peer", [])
+    return [str(e) for e in endpoints or []]
 
 
 def open_session(config: Any) -> Any:
@@ -78,6 +88,7 @@ class ZenohTransport(Transport):
 
         self.zenoh = zenoh
         self.session = open_session(config)
+        self._dialled = DialTargets(_dial_endpoints(config))
         # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
         # queryable on a robot's genome key could silently replace the real reply with its own.
         self._every_reply = zenoh.ConsolidationMode.NONE
@@ -132,6 +143,11 @@ class ZenohTransport(Transport):
 
     def token(self, key: str) -> Closeable:
         return _Handle(self.session.liveliness().declare_token(key))
+
+    def unlinked(self) -> list[str]:
+        if not self._dialled.endpoints:
+            return []
+        return self._dialled.unlinked(str(link.dst) for link in self.session.info.links())
 
     def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
         put = self.zenoh.SampleKind.PUT

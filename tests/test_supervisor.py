@@ -372,3 +372,32 @@ def test_robots_gone_while_the_world_writes_its_results_is_waited_for_not_stoppe
             assert run_end.supervise_until_done(sup, world, [robot], tmp_path, None, None) == expected
         finally:
             sup.stop_all()
+
+
+def test_a_whole_swarms_robots_wait_for_their_world_to_listen_but_not_for_one_that_exits_or_is_slow(
+        tmp_path: Path) -> None:
+    """`swarm run` starts the robots once the world listens (a hundred interpreters starting beside it kept it
+    from listening for 30 s, and its robots gave up on it); a world that exits is its supervisor's to restart,
+    and one that is slow its robots' to wait for: neither is an error."""
+    import time
+
+    from swarm.endpoints import free_port
+    from swarm.launcher import _until_listening
+
+    port = free_port()
+    sup = Supervisor(tmp_path / "logs", RestartPolicy())
+    late = sup.spawn("world", [sys.executable, "-c",  # listens 0.5 s after it starts: long past a first try
+                               "import socket, time; time.sleep(0.5); s = socket.socket(); "
+                               f"s.bind(('127.0.0.1', {port})); s.listen(); time.sleep(60)"])
+    failing = sup.spawn("world2", [sys.executable, "-c", "raise SystemExit(1)"])
+    silent = sup.spawn("world3", [sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert _until_listening(late, (f"tcp/127.0.0.1:{port}",), 30.0)  # 30: an interpreter's start on a busy host
+        begun = time.monotonic()
+        assert not _until_listening(failing, ("tcp/127.0.0.1:1",), 30.0)
+        assert time.monotonic() - begun < 20.0  # at its exit (an interpreter's start), not after the 30 s
+        begun = time.monotonic()
+        assert not _until_listening(silent, (f"tcp/127.0.0.1:{free_port()}",), 1.0)
+        assert time.monotonic() - begun >= 1.0
+    finally:
+        sup.stop_all()

@@ -1,0 +1,45 @@
+"""Which of the endpoints a process dials it holds no link to yet: a robot declares itself only once it
+is linked with every endpoint it dials (or after a while), since a peer it meets at the run's first tick
+over a link still being opened leaves that meeting's genome query unanswered, and the run forks.
+
+Zenoh reports a link by the address it reached (`tcp/127.0.0.1:7447`), a dialled endpoint by what was
+given (`tcp/localhost:7447#iface=lo`): they are compared by protocol, port and resolved address.
+"""
+
+from __future__ import annotations
+
+import socket
+from collections.abc import Iterable
+
+from swarm.zenoh_config import endpoint_parts
+
+
+def _addresses(protocol: str, host: str, port: str) -> frozenset[str]:
+    """Every address its host resolves to, and the host as written (all a name that resolves to none has)."""
+    if not port.isdigit():  # a unix socket's path, say
+        return frozenset({host})
+    try:
+        infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError):
+        return frozenset({host})
+    return frozenset({host, *(str(info[4][0]) for info in infos)})
+
+
+def _parts(locator: str) -> tuple[str, str, str]:
+    protocol, host, port = endpoint_parts(locator)
+    return protocol.lower(), host, port
+
+
+class DialTargets:
+    """The endpoints a session dials, resolved once, against the links it holds."""
+
+    def __init__(self, endpoints: Iterable[str]):
+        self.endpoints = list(endpoints)
+        self._wanted = [(e, _parts(e)) for e in self.endpoints]
+        self._resolved = {e: _addresses(*parts) for e, parts in self._wanted}
+
+    def unlinked(self, link_destinations: Iterable[str]) -> list[str]:
+        """The endpoints no link reaches, in the order given."""
+        reached = [_parts(d) for d in link_destinations]
+        return [e for e, (protocol, _, port) in self._wanted
+                if not any(got[0] == protocol and got[2] == port and got[1] in self._resolved[e] for got in reached)]
