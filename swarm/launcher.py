@@ -42,6 +42,7 @@ from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_L
 
 PARTS = ("all", "world", "robots")
 WORLD_LISTEN_WAIT = 10.0  # s for a whole swarm's world to listen before its robots start (it takes ~0.5 alone)
+MESH_LINK_WAIT = 60.0  # s a robot of the launcher's mesh waits, at its start, for its links to the ones before it
 ROUTER_LISTEN_WAIT = 10.0  # s for a --router run's router to listen before its clients start (it takes ~0.5)
 ROBOT_REPORT_WAIT = 10.0  # seconds the world's part waits for the final states of robots elsewhere sharing its folder
 WORLD_STOP_FIRST = 1.5  # s the world has alone to end its tick and leave on Ctrl-C (its lockstep wait is ms, its
@@ -179,12 +180,15 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
                 # from listening for over 30 s, and robots that saw no world for 30 s gave up (one that exits is
                 # its supervisor's to restart, one that is slow its robots' to wait for)
                 _until_listening(world, net.connect, WORLD_LISTEN_WAIT)
+        # at a mesh's start a robot waits for the robots before it, still starting too (the run waits for its token);
+        # restarted mid-run, it waits its default second (a peer it dials may be paused or gone)
+        mesh_start = ["--link-wait", str(MESH_LINK_WAIT)] if mesh.ports else []
         for index, rid in enumerate(part.ids):
             argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
                                "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh.ports, index),
                                *net.identity(rid), *robot_flags)
-            robots.append(sup.spawn(rid, argv + first, argv + ["--resume"], **_handing_over(locks.get(rid)),
-                                    death_signal=PARENT_GONE))
+            robots.append(sup.spawn(rid, argv + first + mesh_start, argv + ["--resume"],
+                                    **_handing_over(locks.get(rid)), death_signal=PARENT_GONE))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
         ended = supervise_until_done(sup, world, robots, out, spec, progress)

@@ -20,7 +20,7 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from swarm.argtypes import non_negative_int, positive_float, positive_int, swarm_name
+from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, swarm_name
 from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
@@ -147,7 +147,7 @@ def robot_main(args: argparse.Namespace) -> int:
         prepare_out(args.state_dir, "--state-dir")
     brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
-                      world_timeout=args.world_timeout, query_timeout=args.query_timeout,
+                      world_timeout=args.world_timeout, query_timeout=args.query_timeout, link_wait=args.link_wait,
                       persist_every=args.persist_every, resume=args.resume, run_id=spec.run_id,
                       steps=spec.steps)
     nodes: list[RobotNode] = []
@@ -252,6 +252,9 @@ def add_robot_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for a peer's genome before skipping that meeting")
     p.add_argument("--world-timeout", type=positive_float, default=30.0,
                    help="exit after this many seconds with no frame and no world")
+    p.add_argument("--link-wait", type=non_negative_float, default=1.0,
+                   help="seconds to wait, before joining, for a link to every endpoint dialled (-e) (default 1; "
+                   "swarm run gives a whole mesh's robots 60 at its start)")
     p.add_argument("--persist-every", type=non_negative_int, default=50,
                    help="ticks between saves of the whole brain state in --state-dir (and at every birth; 0: none)")
     p.add_argument("--resume", action="store_true",

@@ -52,10 +52,9 @@ class RobotConfig:
     # seconds a genome query may take before the peer is skipped for this meeting (and counted as
     # failed): well under the world's deadline, so one unreachable peer never stalls the tick
     query_timeout: float = 0.5
-    # seconds to wait for a link to every endpoint dialled before declaring itself: resumed (a peer may be gone
-    # for good), and fresh (the others are starting too; a world never seen is given up on after world_timeout)
-    link_wait: float = 5.0
-    first_link_wait: float = 60.0
+    # seconds to wait for a link to every endpoint dialled before declaring itself: short for a robot restarted
+    # mid-run (a peer may be paused or gone), long at a whole mesh's start (swarm run's --link-wait)
+    link_wait: float = 1.0
     persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
     resume: bool = False  # carry on from the brain saved in state_dir when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a saved brain of another run is not resumed
@@ -197,18 +196,17 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
     async def _wait_linked(self) -> None:
         """Until linked with every endpoint dialled (the world, the robots before it in the launcher's mesh), or
         stopped: a peer met at the first tick over a link still opening leaves its genome query unanswered
-        (under load, Zenoh's session opens before all its dials are through), and the run forks. A fresh robot
-        waits for peers still starting (the run waits for its token); one resumed mid-run not long for one gone."""
+        (under load, Zenoh's session opens before all its dials are through), and the run forks. A world never
+        seen is given up on all the same (_watch_world runs meanwhile)."""
         loop = asyncio.get_running_loop()
-        wait = self.cfg.link_wait if self.cfg.resume else self.cfg.first_link_wait
-        end = loop.time() + wait
+        end = loop.time() + self.cfg.link_wait
         missing = self.t.unlinked()
         while missing and not self.stopping.is_set() and loop.time() < end:
             await asyncio.sleep(LINK_POLL)
             missing = self.t.unlinked()
         if missing and not self.stopping.is_set():
             more = f" and {len(missing) - 3} more" if len(missing) > 3 else ""
-            print(f"{self.rid}: no link to {', '.join(missing[:3])}{more} after {wait:g} s; "
+            print(f"{self.rid}: no link to {', '.join(missing[:3])}{more} after {self.cfg.link_wait:g} s; "
                   "joining without it (Zenoh dials it again)", file=sys.stderr, flush=True)
 
     def stop(self) -> None:

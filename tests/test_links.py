@@ -96,7 +96,7 @@ def tokens(bus: MemoryBus) -> list[str]:
 def test_a_robot_declares_itself_only_once_it_is_linked_with_what_it_dials(clean: Scenario) -> None:
     bus = MemoryBus()
     transport = Unlinked(bus, ["tcp/127.0.0.1:7447"])
-    node = robot(clean, transport)
+    node = robot(clean, transport, link_wait=60.0)
 
     async def go() -> tuple[list[str], list[str]]:
         task = asyncio.create_task(node.run())
@@ -114,22 +114,25 @@ def test_a_robot_declares_itself_only_once_it_is_linked_with_what_it_dials(clean
     assert KEYS.alive_robot("r00") in after
 
 
-def test_a_resumed_robot_joins_without_a_link_that_does_not_come_and_says_so(
-        clean: Scenario, tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_robot_joins_without_a_link_that_does_not_come_and_says_so(
+        clean: Scenario, capsys: pytest.CaptureFixture[str]) -> None:
     bus = MemoryBus()
     transport = Unlinked(bus, ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449",
                                "tcp/127.0.0.1:7450"])
-    node = robot(clean, transport, resume=True, state_dir=tmp_path, link_wait=0.3, first_link_wait=60.0)
+    node = robot(clean, transport, link_wait=0.3)
 
-    async def go() -> list[str]:
+    async def go() -> tuple[list[str], list[str]]:
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(1.0)  # the 0.3 s a resumed robot waits, and time to spare on a loaded machine
+        await asyncio.sleep(0.15)  # half the wait
+        waiting = tokens(bus)
+        await asyncio.sleep(1.0)  # the rest of the 0.3 s, and time to spare on a loaded machine
         joined = tokens(bus)
         node.stop()
         await asyncio.wait_for(task, WAIT)
-        return joined
+        return waiting, joined
 
-    assert KEYS.alive_robot("r00") in asyncio.run(go())
+    waiting, joined = asyncio.run(go())
+    assert KEYS.alive_robot("r00") not in waiting and KEYS.alive_robot("r00") in joined
     err = capsys.readouterr().err
     assert ("r00: no link to tcp/127.0.0.1:7447, tcp/127.0.0.1:7448, tcp/127.0.0.1:7449 and 1 more after 0.3 s"
             in err)
@@ -137,11 +140,11 @@ def test_a_resumed_robot_joins_without_a_link_that_does_not_come_and_says_so(
 
 def test_a_robot_stopped_while_it_waits_for_its_links_ends_without_declaring_itself(clean: Scenario) -> None:
     bus = MemoryBus()
-    node = robot(clean, Unlinked(bus, ["tcp/127.0.0.1:7447"]))
+    node = robot(clean, Unlinked(bus, ["tcp/127.0.0.1:7447"]), link_wait=60.0)
 
     async def go() -> list[str]:
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.3)  # well into the wait (60 s for a fresh robot)
+        await asyncio.sleep(0.3)  # well into the wait (60 s)
         waiting = tokens(bus)
         node.stop()
         await asyncio.wait_for(task, WAIT)  # the stop ends the wait, not its 60 s
@@ -152,11 +155,12 @@ def test_a_robot_stopped_while_it_waits_for_its_links_ends_without_declaring_its
 
 
 def test_a_robot_that_never_sees_a_world_gives_up_while_it_waits_for_its_link(clean: Scenario) -> None:
-    """A fresh robot waits up to a minute for its links, but a world it never sees is given up on after
-    --world-timeout all the same (1 s here; the watch looks every 0.25 s)."""
+    """A robot of a mesh starting waits up to a minute for its links, but a world it never sees is given up on
+    after --world-timeout all the same (1 s here; the watch looks every 0.25 s)."""
     bus = MemoryBus()
     brains = Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1)
-    node = RobotNode(Unlinked(bus, ["tcp/127.0.0.1:7447"]), brains, RobotConfig(rid="r00", world_timeout=1))
+    node = RobotNode(Unlinked(bus, ["tcp/127.0.0.1:7447"]), brains,
+                     RobotConfig(rid="r00", world_timeout=1, link_wait=60.0))
 
     async def go() -> None:
         await asyncio.wait_for(node.run(), WAIT)

@@ -114,11 +114,21 @@ def test_a_robot_killed_in_a_mesh_of_its_own_is_linked_with_every_peer_again(tmp
         pids = read_json(out / "processes.json")["pids"]
         robots = [pids["world"], *(pids[f"r{i:02d}"] for i in range(6))]
         wait_for(lambda: all(established(p) == 6 for p in robots), LINKED, "every robot linked with 6 others")
+        # at the mesh's start a robot waits long for its links (the ones before it are starting too), restarted
+        # only its default second (a peer it dials may be paused or gone)
+        assert link_wait(pids["r03"]) == "60.0"
         os.kill(pids["r03"], signal.SIGKILL)
         again = wait_for(lambda: (p := read_json(out / "processes.json")["pids"]["r03"]) != pids["r03"] and p,
                          STARTED, "r03 restarted")
+        assert link_wait(again) is None
         robots[4] = again
         wait_for(lambda: all(established(p) == 6 for p in robots), LINKED, "every robot linked again with 6 others")
+
+
+def link_wait(pid: int) -> str | None:
+    """The --link-wait a process was started with, from its command line."""
+    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    return argv[argv.index("--link-wait") + 1] if "--link-wait" in argv else None
 
 
 def test_no_free_ports_for_the_robots_is_one_line_that_says_how_to_do_without(monkeypatch: pytest.MonkeyPatch) -> None:
