@@ -8,6 +8,7 @@ given (`tcp/localhost:7447#iface=lo`): they are compared by protocol, port and r
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 from collections.abc import Iterable
 
@@ -22,7 +23,20 @@ def _addresses(protocol: str, host: str, port: str) -> frozenset[str]:
         infos = socket.getaddrinfo(host, int(port), type=socket.SOCK_STREAM)
     except (OSError, UnicodeError):
         return frozenset({host})
-    return frozenset({host, *(str(info[4][0]) for info in infos)})
+    addresses = {host, *(str(info[4][0]) for info in infos)}
+    if any(_unspecified(a) for a in addresses):  # a dial to 0.0.0.0 or :: reaches this host: Zenoh reports it
+        addresses |= LOOPBACK  # by its loopback address (tcp/127.0.0.1:7447, tcp/[::1]:7447)
+    return frozenset(addresses)
+
+
+LOOPBACK = frozenset({"127.0.0.1", "::1"})
+
+
+def _unspecified(address: str) -> bool:
+    try:
+        return ipaddress.ip_address(address).is_unspecified
+    except ValueError:
+        return False
 
 
 def _parts(locator: str) -> tuple[str, str, str]:

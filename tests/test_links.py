@@ -167,3 +167,11 @@ def test_a_robot_that_never_sees_a_world_gives_up_while_it_waits_for_its_link(cl
 
     asyncio.run(go())
     assert node.gave_up
+
+
+def test_an_endpoint_of_the_unspecified_address_is_reached_by_a_link_to_loopback() -> None:
+    """A dial to tcp/0.0.0.0 or tcp/[::] reaches this host, and Zenoh reports the link by its loopback address:
+    `swarm run -l tcp/[::]:PORT` gives its robots that endpoint, and each waited its 60 s in vain."""
+    dialled = DialTargets(["tcp/0.0.0.0:7447", "tcp/[::]:7448"])
+    assert dialled.unlinked(["tcp/127.0.0.1:7447", "tcp/[::1]:7448"]) == []
+    assert dialled.unlinked(["tcp/127.0.0.1:7446", "tcp/[::1]:7449"]) == dialled.endpoints
