@@ -179,6 +179,9 @@ class Network:
         world = [f for e in self.connect for f in ("--connect", e)]
         if not mesh:
             return [*world, "--listen", self.robot_listen, *self.zenoh_flags]
+        # the world once, on its first endpoint: on this host it listens on all of them, and a second link to it
+        # is refused (Zenoh: one link a peer), so a robot would wait its --link-wait for it in vain
+        world = world[:2]
         scheme = self.robot_listen.partition("/")[0]
         before = [f for port in mesh[:index] for f in ("--connect", f"{scheme}/127.0.0.1:{port}")]
         return [*world, *before, "--listen", f"{scheme}/127.0.0.1:{mesh[index]}", *self.zenoh_flags,

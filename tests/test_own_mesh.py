@@ -170,3 +170,14 @@ def test_too_many_open_files_to_draw_ports_is_one_line_that_names_the_limit(monk
     monkeypatch.setattr("swarm.endpoints.socket.socket", no_more)
     with pytest.raises(LaunchError, match=r"Too many open files.*ulimit -n"):
         HeldPorts(40)
+
+
+def test_a_robot_of_the_mesh_dials_a_world_of_several_endpoints_once() -> None:
+    """A second link to the same world is refused (one link a peer), and a robot waits for every endpoint it
+    dials: with `-l A -l B` every robot of the mesh waited its 60 s at the start for B."""
+    net = Network(world_listen=("tcp/127.0.0.1:7447", "tcp/[::1]:7448")).resolved()
+    held = net.own_mesh(3)
+    held.close()
+    assert dialled(net.robot_flags(held.ports, 2)) == ["tcp/127.0.0.1:7447",
+                                                        *(f"tcp/127.0.0.1:{p}" for p in held.ports[:2])]
+    assert dialled(net.robot_flags()) == ["tcp/127.0.0.1:7447", "tcp/[::1]:7448"]  # by gossip: as given
