@@ -89,6 +89,7 @@ class ZenohTransport(Transport):
         self.zenoh = zenoh
         self.session = open_session(config)
         self._dialled = DialTargets(_dial_endpoints(config))
+        self._client = json.loads(config.get_json("mode")) == "client"  # linked to one router of those it dials
         # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
         # queryable on a robot's genome key could silently replace the real reply with its own.
         self._every_reply = zenoh.ConsolidationMode.NONE
@@ -147,7 +148,8 @@ class ZenohTransport(Transport):
     def unlinked(self) -> list[str]:
         if not self._dialled.endpoints:
             return []
-        return self._dialled.unlinked(str(link.dst) for link in self.session.info.links())
+        missing = self._dialled.unlinked(str(link.dst) for link in self.session.info.links())
+        return [] if self._client and len(missing) < len(self._dialled.endpoints) else missing
 
     def liveliness(self, key_expr: str, callback: AliveCallback) -> Closeable:
         put = self.zenoh.SampleKind.PUT

@@ -175,3 +175,30 @@ def test_an_endpoint_of_the_unspecified_address_is_reached_by_a_link_to_loopback
     dialled = DialTargets(["tcp/0.0.0.0:7447", "tcp/[::]:7448"])
     assert dialled.unlinked(["tcp/127.0.0.1:7447", "tcp/[::1]:7448"]) == []
     assert dialled.unlinked(["tcp/127.0.0.1:7446", "tcp/[::1]:7449"]) == dialled.endpoints
+
+
+def test_a_zenoh_client_is_linked_once_it_holds_a_link_to_one_of_the_routers_it_dials() -> None:
+    """A client opens one session, to the first router it reaches: the others are never linked, and a robot
+    given two routers (-e A -e B --mode client) waited its --link-wait and said it had no link to B."""
+    from swarm.zenoh_transport import ZenohTransport
+    zenoh = pytest.importorskip("zenoh")
+
+    def config(mode: str, key: str, endpoints: list[str]) -> zenoh.Config:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5(key, json.dumps(endpoints))
+        return conf
+
+    ports = [free_port(), free_port()]
+    routers = [ZenohTransport(config("router", "listen/endpoints", [f"tcp/127.0.0.1:{p}"])) for p in ports]
+    client = ZenohTransport(config("client", "connect/endpoints", [f"tcp/127.0.0.1:{p}" for p in ports]))
+    try:
+        end = time.monotonic() + 10.0
+        while client.unlinked() and time.monotonic() < end:
+            time.sleep(0.05)
+        assert client.unlinked() == [] and len(list(client.session.info.links())) == 1
+    finally:
+        client.close()
+        for r in routers:
+            r.close()
