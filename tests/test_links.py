@@ -12,7 +12,7 @@ import pytest
 
 from swarm import wire
 from swarm.brain import Body, Brains
-from swarm.endpoints import free_port
+from swarm.endpoints import free_port, free_ports
 from swarm.links import DialTargets
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
@@ -190,7 +190,7 @@ def test_a_zenoh_client_is_linked_once_it_holds_a_link_to_one_of_the_routers_it_
         conf.insert_json5(key, json.dumps(endpoints))
         return conf
 
-    ports = [free_port(), free_port()]
+    ports = free_ports(2)
     routers = [ZenohTransport(config("router", "listen/endpoints", [f"tcp/127.0.0.1:{p}"])) for p in ports]
     client = ZenohTransport(config("client", "connect/endpoints", [f"tcp/127.0.0.1:{p}" for p in ports]))
     try:
