@@ -39,7 +39,7 @@ import numpy as np
 
 from swarm.births_log import births_count
 from swarm.chaos_schedule import Fault
-from swarm.chaos_verdicts import end_membership, kill_back_seconds, membership, verdicts
+from swarm.chaos_verdicts import LEASE_CHECKS, end_membership, kill_back_seconds, membership, verdicts
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
@@ -293,6 +293,7 @@ class ChaosRun:
         or after the kill that ended the pause sooner (the SIGCONT then reaches no process: the robot's
         restarted process may well be back before it)."""
         pauses = []
+        stopping = next((e["t"] for e in self.log if e["event"] == "stopping"), float("inf"))
         for p in (e for e in self.log if e["event"] == "pause"):
             cont = next((e["t"] for e in self.log if e["event"] == "continue" and e["target"] == p["target"]
                          and e["t"] > p["t"]), None)
@@ -302,9 +303,14 @@ class ChaosRun:
             mine = [m for m in members if m["robot"] == p["target"]]
             before = [m for m in mine if m["t"] <= p["t"]]
             already_absent = bool(before) and not before[-1]["joined"]  # paused before it was back in the world
-            # the pause's own leave: within a lease of its end at the latest (then its links speak again), not the
-            # robot's next leave, which in a soak came 48.9 s later
-            latest = (end if end is not None else float("inf")) + self.lease
+            # the pause's own leave: within a lease of its end at the latest (then its links speak again), and
+            # within a lease of its start and the lease's own checks (its last word was at the start or before:
+            # seen 2.0 s after a 2 s lease's pause), not the robot's next leave (in a soak, 48.9 s later), nor one
+            # from its next kill or the harness's own stop (a 6 s pause of a 10 s lease "left" 10.2 s after its
+            # start, at the harness's stop, and was failed for not being back)
+            latest = min((end if end is not None else float("inf")) + self.lease, p["t"] + self.lease + LEASE_CHECKS,
+                         stopping, *(e["t"] for e in self.log if e["event"] == "kill-robot"
+                                     and e["target"] == p["target"] and e["t"] > p["t"]))
             left = None if already_absent else next(
                 (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
             rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 SLACK_MS = 250.0  # scheduling slack on a loaded 2-core machine, on top of the world's deadline
+LEASE_CHECKS = 2.0  # s past a lease a silent peer may still be taken for alive (the lease's own checks)
 STOPPED_FROM_OUTSIDE = 130  # `swarm run`'s status when its world was stopped by another process: the harness's stop
 
 
@@ -20,7 +21,8 @@ def _pause_ok(p: dict[str, Any], back_within: float) -> bool:
     """Marked absent and back within `back_within` of SIGCONT; or never absent, which only a pause
     shorter than the lease (plus 2 s for the lease's own checks) may be."""
     if p["absent_after"] is None:
-        return p.get("paused_seconds") is not None and p["paused_seconds"] <= p.get("lease_seconds", 10.0) + 2.0
+        paused = p.get("paused_seconds")
+        return paused is not None and paused <= p.get("lease_seconds", 10.0) + LEASE_CHECKS
     return p["back_after_continue"] is not None and p["back_after_continue"] <= back_within
 
 

@@ -273,3 +273,24 @@ def test_a_pause_of_a_robot_not_yet_back_says_so_and_not_its_next_leave(tmp_path
     assert not short["already_absent"] and short["absent_after"] is None  # its leave at 70 s is another story
     ok, _ = verdicts(_facts(pauses=[late_joiner, short]), DEADLINE, BACK_WITHIN)
     assert ok["paused_robots_back"]
+
+
+def test_a_short_pause_is_not_blamed_for_a_leave_from_a_later_kill_or_the_harnesss_stop(tmp_path: Path) -> None:
+    """Seen in an audit (pauses of 6 s, a lease of 10 s): r00 paused at 50.0-56.0 s "left" at 60.2 s, when the
+    harness stopped the swarm, and r02 paused at 10.0-16.0 s "left" at 23.8 s, when it was killed; each was then
+    failed for not being back within 5 s of its SIGCONT. A pause's own leave comes within a lease of its start
+    (and the lease's checks): neither was the pause's, and a pause shorter than the lease is no failure."""
+    run = ChaosRun(tmp_path, [], [], lease=10.0)
+    run.log = [{"event": "pause", "target": "r02", "t": 10.0}, {"event": "continue", "target": "r02", "t": 16.0},
+               {"event": "kill-robot", "target": "r02", "t": 19.8},
+               {"event": "pause", "target": "r00", "t": 50.0}, {"event": "continue", "target": "r00", "t": 56.0},
+               {"event": "pause", "target": "r05", "t": 30.0}, {"event": "continue", "target": "r05", "t": 45.0},
+               {"event": "stopping", "t": 60.1}]
+    members = [{"robot": "r02", "joined": False, "t": 19.85}, {"robot": "r02", "joined": True, "t": 21.0},
+               {"robot": "r05", "joined": False, "t": 40.1}, {"robot": "r05", "joined": True, "t": 45.1},
+               {"robot": "r00", "joined": False, "t": 60.2}]
+    killed_later, stopped, long_pause = run._pause_checks(members)  # in the order of the pauses
+    assert killed_later["absent_after"] is None and stopped["absent_after"] is None
+    assert long_pause["absent_after"] == 10.1 and long_pause["back_after_continue"] == 0.1  # a pause's own, still
+    ok, _ = verdicts(_facts(pauses=[killed_later, long_pause, stopped]), DEADLINE, BACK_WITHIN)
+    assert ok["paused_robots_back"]
