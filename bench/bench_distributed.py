@@ -43,7 +43,8 @@ def measure_full(robots: int, ticks: int, seed: int = 1, router: bool = False) -
             "robot_rss_mb_mean": s["robot_rss_mb_mean"], "world_rss_mb": s["world_rss_mb"],
             "tick_wait_p50_ms": s["tick_wait_p50_ms"], "tick_wait_p99_ms": s["tick_wait_p99_ms"],
             "acts_missing": s["world_counters"]["acts_missing"], "queries_failed": s["genome_queries_failed"],
-            "queries_made": sum(s["genome_queries_made"].values())}
+            "queries_made": sum(s["genome_queries_made"].values()),
+            "peers_unanswered": s.get("genome_peers_unanswered") or {}}
 
 
 def main() -> int:
@@ -86,6 +87,10 @@ def main() -> int:
                   f"{row['ratio']:>6.2f} {spread:>11} {row['tick_wait_p50_ms']:>7.2f} {row['tick_wait_p99_ms']:>7.2f} "
                   f"{row['robot_rss_mb_max']:>12.1f} / {row['robot_rss_mb_mean']:<9.1f} {row['world_rss_mb']:>9.1f} "
                   f"{row['queries_failed']:>6} / {row['queries_made']:<6}", flush=True)
+            unanswered = [f["peers_unanswered"] for f in runs if f["peers_unanswered"]]
+            if unanswered:  # which pairs: the run's folder, with its logs, is gone by now
+                print(f"  (genome queries unanswered, by asker and peer, in each run that had any: {unanswered})",
+                      flush=True)
             if given_up[topology]:
                 print(f"  (the bare harness gave up on {given_up[topology]} ticks after {DEADLINE:.0f} s: a frame "
                       "or act was lost)", flush=True)
