@@ -39,7 +39,7 @@ import numpy as np
 
 from swarm.births_log import births_count
 from swarm.chaos_schedule import Fault
-from swarm.chaos_verdicts import LEASE_CHECKS, end_membership, kill_back_seconds, membership, verdicts
+from swarm.chaos_verdicts import end_membership, kill_back_seconds, membership, pause_checks, verdicts
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
@@ -276,7 +276,8 @@ class ChaosRun:
             "ended_early": early and {"after_seconds": early.get("after_seconds"), "status": early["status"],
                                       "duration": self.duration},
             "kills": len(kills), "kills_with_saved_state": sum(1 for k in kills if k["saved"]),
-            "back_seconds": back, "pauses": self._pause_checks(members), "genomes_checked": len(genomes),
+            "back_seconds": back, "pauses": pause_checks(self.log, members, self.lease),
+            "genomes_checked": len(genomes),
             "genomes_lost": [g for g in genomes if not g["same"]],
             "births_checked": sum(n for n, _ in lineage.values()),
             "lineage_problems": {rid: problems for rid, (_, problems) in lineage.items() if problems},
@@ -287,39 +288,6 @@ class ChaosRun:
         report["ok"], report["skipped"] = verdicts(report, self.deadline, self.back_within)
         report["passed"] = bool(report["ok"]) and all(report["ok"].values())
         return report
-
-    def _pause_checks(self, members: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """For each pause: how soon the world marked the robot absent, and how soon it was back after SIGCONT,
-        or after the kill that ended the pause sooner (the SIGCONT then reaches no process: the robot's
-        restarted process may well be back before it)."""
-        pauses = []
-        stopping = next((e["t"] for e in self.log if e["event"] == "stopping"), float("inf"))
-        for p in (e for e in self.log if e["event"] == "pause"):
-            cont = next((e["t"] for e in self.log if e["event"] == "continue" and e["target"] == p["target"]
-                         and e["t"] > p["t"]), None)
-            killed = next((e["t"] for e in self.log if e["event"] == "kill-robot" and e["target"] == p["target"]
-                           and p["t"] < e["t"] < (cont or float("inf"))), None)
-            end = killed or cont
-            mine = [m for m in members if m["robot"] == p["target"]]
-            before = [m for m in mine if m["t"] <= p["t"]]
-            already_absent = bool(before) and not before[-1]["joined"]  # paused before it was back in the world
-            # the pause's own leave: within a lease of its end at the latest (then its links speak again), and
-            # within a lease of its start and the lease's own checks (its last word was at the start or before:
-            # seen 2.0 s after a 2 s lease's pause), not the robot's next leave (in a soak, 48.9 s later), nor one
-            # from its next kill or the harness's own stop (a 6 s pause of a 10 s lease "left" 10.2 s after its
-            # start, at the harness's stop, and was failed for not being back)
-            latest = min((end if end is not None else float("inf")) + self.lease, p["t"] + self.lease + LEASE_CHECKS,
-                         stopping, *(e["t"] for e in self.log if e["event"] == "kill-robot"
-                                     and e["target"] == p["target"] and e["t"] > p["t"]))
-            left = None if already_absent else next(
-                (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
-            rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)
-            pauses.append({"robot": p["target"], "absent_after": 0.0 if already_absent else
-                           (left and round(left - p["t"], 3)), "already_absent": already_absent,
-                           "back_after_continue": rejoin and end and round(rejoin - end, 3),
-                           "ended_by": "kill" if killed else "continue",
-                           "paused_seconds": end and round(end - p["t"], 3), "lease_seconds": self.lease})
-        return pauses
 
     def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""

@@ -98,6 +98,40 @@ def membership(events: list[dict[str, Any]], before: float = float("inf")) -> di
     return {m["robot"]: m["joined"] for m in events if m["t"] < before}
 
 
+def pause_checks(log: list[dict[str, Any]], members: list[dict[str, Any]], lease: float) -> list[dict[str, Any]]:
+    """For each pause: how soon the world marked the robot absent, and how soon it was back after SIGCONT,
+    or after the kill that ended the pause sooner (the SIGCONT then reaches no process: the robot's
+    restarted process may well be back before it)."""
+    pauses = []
+    stopping = next((e["t"] for e in log if e["event"] == "stopping"), float("inf"))
+    for p in (e for e in log if e["event"] == "pause"):
+        cont = next((e["t"] for e in log if e["event"] == "continue" and e["target"] == p["target"]
+                     and e["t"] > p["t"]), None)
+        killed = next((e["t"] for e in log if e["event"] == "kill-robot" and e["target"] == p["target"]
+                       and p["t"] < e["t"] < (cont or float("inf"))), None)
+        end = killed or cont
+        mine = [m for m in members if m["robot"] == p["target"]]
+        before = [m for m in mine if m["t"] <= p["t"]]
+        already_absent = bool(before) and not before[-1]["joined"]  # paused before it was back in the world
+        # the pause's own leave: within a lease of its end at the latest (then its links speak again), and
+        # within a lease of its start and the lease's own checks (its last word was at the start or before:
+        # seen 2.0 s after a 2 s lease's pause), not the robot's next leave (in a soak, 48.9 s later), nor one
+        # from its next kill or the harness's own stop (a 6 s pause of a 10 s lease "left" 10.2 s after its
+        # start, at the harness's stop, and was failed for not being back)
+        latest = min((end if end is not None else float("inf")) + lease, p["t"] + lease + LEASE_CHECKS,
+                     stopping, *(e["t"] for e in log if e["event"] == "kill-robot"
+                                 and e["target"] == p["target"] and e["t"] > p["t"]))
+        left = None if already_absent else next(
+            (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
+        rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)
+        pauses.append({"robot": p["target"], "absent_after": 0.0 if already_absent else
+                       (left and round(left - p["t"], 3)), "already_absent": already_absent,
+                       "back_after_continue": rejoin and end and round(rejoin - end, 3),
+                       "ended_by": "kill" if killed else "continue",
+                       "paused_seconds": end and round(end - p["t"], 3), "lease_seconds": lease})
+    return pauses
+
+
 def kill_back_seconds(log: list[dict[str, Any]], members: list[dict[str, Any]]) -> list[float | None]:
     """For each robot kill: seconds until the world next took the robot in, less the time its restarted process
     spent paused by a later fault of the schedule before that (a soak paused r15's new process 1 s after the

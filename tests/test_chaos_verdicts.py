@@ -12,7 +12,7 @@ import pytest
 
 from swarm.chaos import ChaosRun
 from swarm.chaos_schedule import Fault, ScheduleError, make_schedule
-from swarm.chaos_verdicts import SLACK_MS, end_membership, kill_back_seconds, verdict_lines, verdicts
+from swarm.chaos_verdicts import SLACK_MS, end_membership, kill_back_seconds, pause_checks, verdict_lines, verdicts
 from swarm.cli import main
 
 ROBOTS = ["r00", "r01", "r02"]
@@ -167,18 +167,18 @@ def test_mostly_on_time_is_skipped_in_real_time_where_ticks_run_on_the_clock() -
     assert "mostly_on_time" in skipped and "mostly_on_time" not in ok
 
 
-def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont(tmp_path: Path) -> None:
+def test_a_robot_killed_while_paused_is_back_from_its_kill_not_from_the_sigcont() -> None:
     """Seen in a soak: r05 paused at 42 s, killed at 50 s (its restarted process rejoined 0.8 s later),
     and SIGCONT at 57 s reached no process. Measured from the SIGCONT, "back" waited for the next join
     (the world's restart at 65 s) and failed paused_robots_back."""
-    run = ChaosRun(tmp_path, [], [], lease=2.0)
-    run.log = [{"event": "pause", "target": "r05", "t": 42.0}, {"event": "kill-robot", "target": "r05", "t": 50.0},
+    lease = 2.0
+    log = [{"event": "pause", "target": "r05", "t": 42.0}, {"event": "kill-robot", "target": "r05", "t": 50.0},
                {"event": "continue", "target": "r05", "t": 57.0},
                {"event": "pause", "target": "r12", "t": 80.0}, {"event": "continue", "target": "r12", "t": 95.0}]
     members = [{"robot": "r05", "joined": False, "t": 44.0}, {"robot": "r05", "joined": True, "t": 50.8},
                {"robot": "r05", "joined": True, "t": 65.5}, {"robot": "r12", "joined": False, "t": 82.0},
                {"robot": "r12", "joined": True, "t": 95.1}]
-    killed, continued = run._pause_checks(members)
+    killed, continued = pause_checks(log, members, lease)
     assert killed["ended_by"] == "kill" and killed["back_after_continue"] == 0.8 and killed["paused_seconds"] == 8.0
     assert continued["ended_by"] == "continue" and continued["back_after_continue"] == 0.1
     ok, _ = verdicts(_facts(pauses=[killed, continued]), DEADLINE, BACK_WITHIN)
@@ -257,17 +257,17 @@ def test_a_pause_whose_sigcont_came_after_the_rejoin_counts_only_up_to_the_rejoi
     assert kill_back_seconds(log, members) == [1.0]
 
 
-def test_a_pause_of_a_robot_not_yet_back_says_so_and_not_its_next_leave(tmp_path: Path) -> None:
+def test_a_pause_of_a_robot_not_yet_back_says_so_and_not_its_next_leave() -> None:
     """Seen in a soak: r03, killed at 30 s, was paused at 30.2 s before its new process had joined; its
     `absent_after` read 48.9 s, the time to its next leave, long after the pause. A pause's own leave comes
     within a lease of its end; a robot already absent is absent at once, and back when it joins after the end."""
-    run = ChaosRun(tmp_path, [], [], lease=2.0)
-    run.log = [{"event": "pause", "target": "r03", "t": 30.2}, {"event": "continue", "target": "r03", "t": 40.2},
+    lease = 2.0
+    log = [{"event": "pause", "target": "r03", "t": 30.2}, {"event": "continue", "target": "r03", "t": 40.2},
                {"event": "pause", "target": "r04", "t": 50.0}, {"event": "continue", "target": "r04", "t": 51.0}]
     members = [{"robot": "r03", "joined": True, "t": 1.0}, {"robot": "r03", "joined": False, "t": 30.1},
                {"robot": "r03", "joined": True, "t": 40.5}, {"robot": "r03", "joined": False, "t": 79.1},
                {"robot": "r04", "joined": True, "t": 1.0}, {"robot": "r04", "joined": False, "t": 70.0}]
-    late_joiner, short = run._pause_checks(members)
+    late_joiner, short = pause_checks(log, members, lease)
     assert late_joiner["already_absent"] and late_joiner["absent_after"] == 0.0
     assert late_joiner["back_after_continue"] == 0.3
     assert not short["already_absent"] and short["absent_after"] is None  # its leave at 70 s is another story
@@ -275,13 +275,13 @@ def test_a_pause_of_a_robot_not_yet_back_says_so_and_not_its_next_leave(tmp_path
     assert ok["paused_robots_back"]
 
 
-def test_a_short_pause_is_not_blamed_for_a_leave_from_a_later_kill_or_the_harnesss_stop(tmp_path: Path) -> None:
+def test_a_short_pause_is_not_blamed_for_a_leave_from_a_later_kill_or_the_harnesss_stop() -> None:
     """Seen in an audit (pauses of 6 s, a lease of 10 s): r00 paused at 50.0-56.0 s "left" at 60.2 s, when the
     harness stopped the swarm, and r02 paused at 10.0-16.0 s "left" at 23.8 s, when it was killed; each was then
     failed for not being back within 5 s of its SIGCONT. A pause's own leave comes within a lease of its start
     (and the lease's checks): neither was the pause's, and a pause shorter than the lease is no failure."""
-    run = ChaosRun(tmp_path, [], [], lease=10.0)
-    run.log = [{"event": "pause", "target": "r02", "t": 10.0}, {"event": "continue", "target": "r02", "t": 16.0},
+    lease = 10.0
+    log = [{"event": "pause", "target": "r02", "t": 10.0}, {"event": "continue", "target": "r02", "t": 16.0},
                {"event": "kill-robot", "target": "r02", "t": 19.8},
                {"event": "pause", "target": "r00", "t": 50.0}, {"event": "continue", "target": "r00", "t": 56.0},
                {"event": "pause", "target": "r05", "t": 30.0}, {"event": "continue", "target": "r05", "t": 45.0},
@@ -289,7 +289,7 @@ def test_a_short_pause_is_not_blamed_for_a_leave_from_a_later_kill_or_the_harnes
     members = [{"robot": "r02", "joined": False, "t": 19.85}, {"robot": "r02", "joined": True, "t": 21.0},
                {"robot": "r05", "joined": False, "t": 40.1}, {"robot": "r05", "joined": True, "t": 45.1},
                {"robot": "r00", "joined": False, "t": 60.2}]
-    killed_later, stopped, long_pause = run._pause_checks(members)  # in the order of the pauses
+    killed_later, stopped, long_pause = pause_checks(log, members, lease)  # in the order of the pauses
     assert killed_later["absent_after"] is None and stopped["absent_after"] is None
     assert long_pause["absent_after"] == 10.1 and long_pause["back_after_continue"] == 0.1  # a pause's own, still
     ok, _ = verdicts(_facts(pauses=[killed_later, long_pause, stopped]), DEADLINE, BACK_WITHIN)
