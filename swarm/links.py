@@ -14,8 +14,10 @@ from collections.abc import Iterable
 
 from swarm.zenoh_config import endpoint_parts
 
+LOOPBACK = frozenset({"127.0.0.1", "::1"})  # what Zenoh reports a link dialled to 0.0.0.0 or :: by
 
-def _addresses(protocol: str, host: str, port: str) -> frozenset[str]:
+
+def _addresses(host: str, port: str) -> frozenset[str]:
     """Every address its host resolves to, and the host as written (all a name that resolves to none has)."""
     if not port.isdigit():  # a unix socket's path, say
         return frozenset({host})
@@ -27,9 +29,6 @@ def _addresses(protocol: str, host: str, port: str) -> frozenset[str]:
     if any(_unspecified(a) for a in addresses):  # a dial to 0.0.0.0 or :: reaches this host: Zenoh reports it
         addresses |= LOOPBACK  # by its loopback address (tcp/127.0.0.1:7447, tcp/[::1]:7447)
     return frozenset(addresses)
-
-
-LOOPBACK = frozenset({"127.0.0.1", "::1"})
 
 
 def _unspecified(address: str) -> bool:
@@ -50,7 +49,7 @@ class DialTargets:
     def __init__(self, endpoints: Iterable[str]):
         self.endpoints = list(endpoints)
         self._wanted = [(e, _parts(e)) for e in self.endpoints]
-        self._resolved = {e: _addresses(*parts) for e, parts in self._wanted}
+        self._resolved = {e: _addresses(host, port) for e, (_, host, port) in self._wanted}
 
     def unlinked(self, link_destinations: Iterable[str]) -> list[str]:
         """The endpoints no link reaches, in the order given."""
