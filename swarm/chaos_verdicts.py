@@ -107,8 +107,9 @@ def pause_checks(log: list[dict[str, Any]], members: list[dict[str, Any]], lease
     for p in (e for e in log if e["event"] == "pause"):
         cont = next((e["t"] for e in log if e["event"] == "continue" and e["target"] == p["target"]
                      and e["t"] > p["t"]), None)
-        killed = next((e["t"] for e in log if e["event"] == "kill-robot" and e["target"] == p["target"]
-                       and p["t"] < e["t"] < (cont or float("inf"))), None)
+        next_kill = next((e["t"] for e in log if e["event"] == "kill-robot" and e["target"] == p["target"]
+                          and e["t"] > p["t"]), float("inf"))
+        killed = next_kill if next_kill < (cont or float("inf")) else None  # the kill ended the pause
         end = killed or cont
         mine = [m for m in members if m["robot"] == p["target"]]
         before = [m for m in mine if m["t"] <= p["t"]]
@@ -119,8 +120,7 @@ def pause_checks(log: list[dict[str, Any]], members: list[dict[str, Any]], lease
         # from its next kill or the harness's own stop (a 6 s pause of a 10 s lease "left" 10.2 s after its
         # start, at the harness's stop, and was failed for not being back)
         latest = min((end if end is not None else float("inf")) + lease, p["t"] + lease + LEASE_CHECKS,
-                     stopping, *(e["t"] for e in log if e["event"] == "kill-robot"
-                                 and e["target"] == p["target"] and e["t"] > p["t"]))
+                     stopping, next_kill)
         left = None if already_absent else next(
             (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
         rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)

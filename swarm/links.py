@@ -48,11 +48,12 @@ class DialTargets:
 
     def __init__(self, endpoints: Iterable[str]):
         self.endpoints = list(endpoints)
-        self._wanted = [(e, _parts(e)) for e in self.endpoints]
-        self._resolved = {e: _addresses(host, port) for e, (_, host, port) in self._wanted}
+        self._wanted = [(e, protocol, port, _addresses(host, port))
+                        for e, (protocol, host, port) in ((e, _parts(e)) for e in self.endpoints)]
 
     def unlinked(self, link_destinations: Iterable[str]) -> list[str]:
         """The endpoints no link reaches, in the order given."""
         reached = [_parts(d) for d in link_destinations]
-        return [e for e, (protocol, _, port) in self._wanted
-                if not any(got[0] == protocol and got[2] == port and got[1] in self._resolved[e] for got in reached)]
+        return [e for e, protocol, port, addresses in self._wanted
+                if not any(got_protocol == protocol and got_port == port and got_host in addresses
+                           for got_protocol, got_host, got_port in reached)]

@@ -48,11 +48,11 @@ class _ZenohQuery(Query):
         self.query.drop()
 
 
-def _dial_endpoints(config: Any) -> list[str]:
+def _dial_endpoints(config: Any, mode: str) -> list[str]:
     """The endpoints a config dials (a list, or one for each mode: this session's)."""
     endpoints = json.loads(config.get_json("connect/endpoints"))
     if isinstance(endpoints, dict):
-        endpoints = endpoints.get(json.loads(config.get_json("mode")) or "peer", [])
+        endpoints = endpoints.get(mode, [])
     return [str(e) for e in endpoints or []]
 
 
@@ -88,8 +88,9 @@ class ZenohTransport(Transport):
 
         self.zenoh = zenoh
         self.session = open_session(config)
-        self._dialled = DialTargets(_dial_endpoints(config))
-        self._client = json.loads(config.get_json("mode")) == "client"  # linked to one router of those it dials
+        mode = json.loads(config.get_json("mode")) or "peer"
+        self._dialled = DialTargets(_dial_endpoints(config, mode))
+        self._client = mode == "client"  # linked to one router of those it dials
         # Every reply, not Zenoh's default consolidation (one reply per key): with that, any second
         # queryable on a robot's genome key could silently replace the real reply with its own.
         self._every_reply = zenoh.ConsolidationMode.NONE
