@@ -25,6 +25,8 @@ from pathlib import Path
 
 GRACE_SECONDS = 3.0  # SIGTERM to SIGKILL; together with the poll interval, every child is gone within 5 s
 PR_SET_PDEATHSIG = 1
+PROC = Path("/proc")  # where a process's arguments and state are read (a test scripts its own)
+EXEC_SETTLE_SECONDS = 0.5  # a process mid-exec has its arguments within ~1 ms here, far less than this
 # The parent-death signal of the processes the world needs to end its tick (robots, the router): with SIGTERM,
 # a killed launcher stopped them in the same instant as the world, which then lost the acts of the tick in hand,
 # and a resumed run was another run. On it they stop once the world has (swarm.processes, ORPHAN_GRACE at most).
@@ -228,14 +230,29 @@ def run_pids(folder: Path) -> dict[str, int]:
 def _run_folders(pid: int) -> set[Path]:
     """The run folders a swarm process's flags name (see RUN_FOLDER_OF); none for another program."""
     try:
-        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-        cwd = Path(os.readlink(f"/proc/{pid}/cwd"))
+        argv = _command_line(pid).split(b"\0")
+        cwd = Path(os.readlink(PROC / str(pid) / "cwd"))
     except OSError:
         return set()
     if b"swarm.cli" not in argv:
         return set()
     return {RUN_FOLDER_OF[flag]((cwd / os.fsdecode(value)).resolve())
             for flag, value in zip(argv, argv[1:], strict=False) if flag in RUN_FOLDER_OF and value}
+
+
+def _command_line(pid: int) -> bytes:
+    """/proc/<pid>/cmdline, waited for while a process is between its exec and its new arguments: the kernel
+    closes the exec's close-on-exec pipe (where Popen returns) before it sets them, so a process just
+    spawned reads as empty, up to a few ms on a loaded machine (190 of 300 spawns here read so at once).
+    A zombie or a kernel thread stays empty, and is not waited for."""
+    proc = PROC / str(pid)
+    deadline = time.monotonic() + EXEC_SETTLE_SECONDS
+    while not (argv := (proc / "cmdline").read_bytes()) and time.monotonic() < deadline:
+        state, ppid = (proc / "stat").read_text().rpartition(")")[2].split()[:2]
+        if state in "ZX" or pid == 2 or ppid == "2":  # a zombie, kthreadd or a kernel thread
+            break
+        time.sleep(0.002)
+    return argv
 
 
 def last_error(log: Path) -> str:
