@@ -126,8 +126,10 @@ def test_a_robot_killed_in_a_mesh_of_its_own_is_linked_with_every_peer_again(tmp
 
 
 def link_wait(pid: int) -> str | None:
-    """The --link-wait a process was started with, from its command line."""
-    argv = Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    """The --link-wait a process was started with, from its command line (waited for: a process just
+    restarted reads empty until its exec has set its arguments, which would pass for 'none')."""
+    cmdline = Path(f"/proc/{pid}/cmdline")
+    argv = wait_for(lambda: (raw := cmdline.read_bytes()) and raw.decode().split("\0"), STARTED, f"{pid}'s arguments")
     return argv[argv.index("--link-wait") + 1] if "--link-wait" in argv else None
 
 
