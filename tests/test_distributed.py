@@ -316,11 +316,11 @@ def test_a_robot_process_never_loads_numba(tmp_path: Path) -> None:
     brain (its warm-up) and opened its session."""
     with running("robot", "--id", "r00", "--robots", "2", "--state-dir", str(tmp_path), "--world-timeout", "30",
                  "-l", "tcp/127.0.0.1:0", log=tmp_path / "robot.log") as proc:
-        maps = Path(f"/proc/{proc.pid}/maps")
-        # the token is declared after the warm-up step: zenoh's library is mapped well before, so wait a second more
-        wait_for(lambda: "zenoh" in maps.read_text(), STARTED, "the robot's Zenoh session")
-        time.sleep(1.0)
-        mapped = maps.read_text()
+        # its first status row is written once it has stepped its brain (the warm-up) and waited for its links, about
+        # 1.5 s after zenoh's library is mapped: a fixed second after that mapping missed what the robot loads later
+        # (a numba import for that first row passed so)
+        wait_for(lambda: (tmp_path / "status.jsonl").exists(), STARTED, "the robot's first status row")
+        mapped = Path(f"/proc/{proc.pid}/maps").read_text()
         assert proc.poll() is None, (tmp_path / "robot.log").read_text()
     assert "numpy" in mapped and "numba" not in mapped and "llvmlite" not in mapped
 
