@@ -9,8 +9,8 @@ import threading
 import time
 
 import zenoh
-from procs import free_port
 
+from swarm.endpoints import free_ports
 from swarm.zenoh_transport import ZenohTransport
 
 KEY = "asico/q/robot/r01/genome"
@@ -30,7 +30,7 @@ def peer(listen: int, *connect: int) -> zenoh.Config:
 def test_a_queryable_declared_complete_on_a_peers_key_does_not_hide_the_real_one() -> None:
     """Zenoh's default target, BEST_MATCHING, asks only the nearest queryable declared `complete` when
     there is one: an impostor declaring one so on a robot's genome key took every query."""
-    p_real, p_asker, p_fake = free_port(), free_port(), free_port()
+    p_real, p_asker, p_fake = free_ports(3)  # distinct: three draws of free_port() could give one port twice
     real = zenoh.open(peer(p_real))
     asker = ZenohTransport(peer(p_asker, p_real))
     fake = zenoh.open(peer(p_fake, p_real, p_asker))
