@@ -39,6 +39,9 @@ STOP_SIGNALS = (signal.SIGINT, *TERMINAL_SIGNALS)  # a node's: Ctrl-C too (stop_
 # s a robot or router outlives its killed launcher at most (PARENT_GONE): the world, stopped in the same instant,
 # first ends the tick in hand (waiting up to --deadline, 2 s, for a robot that is gone) and writes its results
 ORPHAN_GRACE = 10.0
+# s an orphaned router sees no world before it stops: one query that came back empty (its 0.5 s timeout on a
+# loaded machine) would stop it while its world still ends the tick in hand, and the robots miss that end
+WORLD_ABSENT_FOR = 1.0
 
 
 def spec_from_args(args: argparse.Namespace) -> RunSpec:
@@ -196,9 +199,10 @@ def router_main(args: argparse.Namespace) -> int:
         listen = json.loads(conf.get_json("listen/endpoints"))  # as the session got them: flags, or the config file
         print(json.dumps({"router": str(info.zid()), "listen": listen}), flush=True)
         last = time.monotonic()
+        world = Absence(WORLD_ABSENT_FOR)
         while not stop["now"] and time.monotonic() < stop["at"]:
             time.sleep(0.1)
-            if stop["at"] != float("inf") and not _a_world_is_alive(session):
+            if stop["at"] != float("inf") and world.gone(_a_world_is_alive(session), time.monotonic()):
                 break  # its launcher is gone and so is the world: the robots have had its end, or lost it
             if args.status_every and time.monotonic() - last >= args.status_every:
                 last = time.monotonic()
@@ -207,6 +211,21 @@ def router_main(args: argparse.Namespace) -> int:
     finally:
         close_session(session)
     return 0
+
+
+class Absence:
+    """Whether something looked for has been missing for `needed` seconds on end: one look that missed it
+    (a query timed out on a loaded machine) is not its absence."""
+
+    def __init__(self, needed: float):
+        self.needed, self.since = needed, None
+
+    def gone(self, seen: bool, now: float) -> bool:
+        if seen:
+            self.since = None
+            return False
+        self.since = now if self.since is None else self.since
+        return now - self.since >= self.needed
 
 
 def _a_world_is_alive(session: Any) -> bool:

@@ -145,6 +145,20 @@ def start_router(tmp_path: Path, endpoint: str) -> subprocess.Popen:
     return router
 
 
+def test_an_orphaned_router_stops_after_a_second_with_no_world_not_at_one_look_that_missed_it() -> None:
+    """One liveliness query that came back empty (its 0.5 s timeout, on a loaded machine) stopped an orphaned
+    router while its world still ended the tick in hand; a world seen again starts the count over."""
+    from swarm.processes import WORLD_ABSENT_FOR, Absence
+
+    world = Absence(WORLD_ABSENT_FOR)
+    assert not world.gone(True, 100.0)
+    assert not world.gone(False, 100.1)  # one look missed it
+    assert not world.gone(False, 100.1 + WORLD_ABSENT_FOR - 0.01)
+    assert not world.gone(True, 101.2)  # seen again
+    assert not world.gone(False, 101.3)
+    assert world.gone(False, 101.3 + WORLD_ABSENT_FOR)
+
+
 def test_a_router_whose_launcher_died_serves_until_the_world_is_gone(tmp_path: Path) -> None:
     """The world and its robots still need the router to end the tick in hand (PARENT_GONE, its parent-death
     signal under `swarm run`): it serves on while a world's token is alive, and stops once none is, not after
