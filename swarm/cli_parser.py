@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
                       quiet_help="no effect: a robot draws no progress bar (accepted: deploy/'s unit passes it)")
     add_process_arguments(p)
     add_robot_arguments(p)
-    from swarm.watch import ONCE_ROWS_WAIT, ONCE_WAIT, WORLD_DEFAULT
+    from swarm.watch import ONCE_ROWS_WAIT, ONCE_WAIT, ROWS_MARGIN, WORLD_DEFAULT
 
     add_zenoh_arguments(p, connect_default=f"{WORLD_DEFAULT}, where swarm world listens by default")
 
@@ -124,8 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=positive_float,
                    help=f"stop after this long (with --once: give up, default {ONCE_WAIT:.0f})")
     p.add_argument("--once", action="store_true", help="print one view once the world is seen and every live robot "
-                   f"has reported (at most {ONCE_ROWS_WAIT:.0f} s more), then exit (status 1 if the world is not seen "
-                   "within --seconds)")
+                   f"has reported (at most {ONCE_ROWS_WAIT:.0f} s more, or a slower real-time run's report period and "
+                   f"{ROWS_MARGIN:.0f} s by its config.json; --seconds bounds it), then exit (status 1 if the world is "
+                   "not seen within --seconds)")
     add_zenoh_arguments(p, dials_every_peer=True)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
     add_run_arguments(p, out_default="runs/sweep-<scenario>-<policy>-affinity-<on|off>[-r<robots>][-n<steps>]"

@@ -37,6 +37,9 @@ ONCE_WAIT = 30.0
 # seconds --once waits, after the first world frame, for a report from each live robot (its row): a robot reports
 # every --log-every ticks (100), 5 s at --tick-hz 20; a lockstep run's come within a fraction of a second
 ONCE_ROWS_WAIT = 8.0
+# seconds past one report period that --once waits for a real-time run's rows, when its config gives the period
+# (--log-every ticks at --tick-hz: 20 s at 5 Hz): a report's way through a loaded machine, as 8 s is for 20 Hz
+ROWS_MARGIN = 3.0
 # seconds watch waits for a starting run's processes file: a --router run spawns its processes once the router
 # listens, which `swarm run` waits up to 10 s for (it takes ~0.5 s), and spawning 21 processes takes about a second
 START_WAIT = 20.0
@@ -52,6 +55,21 @@ def run_endpoint(folder: Path) -> tuple[str, str, str | None] | None:
         except (OSError, ValueError, KeyError, TypeError):
             continue
     return None
+
+
+def rows_wait(folder: Path | None) -> float:
+    """Seconds --once waits after the first world frame for every robot's row: ONCE_ROWS_WAIT, or a report
+    period and ROWS_MARGIN when the config of the run in `folder` says it is a slower real-time run."""
+    from swarm.runconfig import log_every_of
+
+    try:
+        config = json.loads((folder / "config.json").read_text()) if folder is not None else None
+    except (OSError, ValueError):  # not written yet, or not a run's: the default
+        config = None
+    every, hz = log_every_of(config), config.get("tick_hz") if isinstance(config, dict) else None
+    if every is None or isinstance(hz, bool) or not isinstance(hz, int | float) or not hz > 0:
+        return ONCE_ROWS_WAIT  # lockstep (no tick_hz), or a config this cannot read
+    return max(ONCE_ROWS_WAIT, every / hz + ROWS_MARGIN)
 
 
 def run_layout(folder: Path) -> GenomeLayout | None:
@@ -254,7 +272,7 @@ def no_frame_line(args: Any, within: float | None = None) -> str:
 
 def watch(args: Any) -> int:
     """Refresh the view until stopped, --seconds pass or the run ends; with --once, print the first view of the
-    world once every live robot has reported (or ONCE_ROWS_WAIT after its first frame), or one line and exit
+    world once every live robot has reported (or rows_wait after its first frame), or one line and exit
     status 1 if no frame comes within --seconds (default ONCE_WAIT)."""
     from swarm.zenoh_config import config_from_args, tune_runtime
     from swarm.zenoh_transport import ZenohTransport
@@ -269,6 +287,7 @@ def watch(args: Any) -> int:
     end = started + limit if limit else None
     hinted = False
     first_frame: float | None = None  # when --once first saw the world: it then waits for the robots' rows
+    wait_rows = rows_wait(folder) if args.once else ONCE_ROWS_WAIT
     try:
         while True:
             time.sleep(args.interval)
@@ -276,7 +295,9 @@ def watch(args: Any) -> int:
             world = watcher.world
             if world is not None and args.once:
                 first_frame = now if first_frame is None else first_frame
-                if watcher.all_reported() or now - first_frame > ONCE_ROWS_WAIT or (end and now > end):
+                # the rows' wait is --seconds' if given, not the first frame's default limit
+                out_of_time = args.seconds and end and now > end
+                if watcher.all_reported() or now - first_frame > wait_rows or out_of_time:
                     print(watcher.render())  # drawn once every robot has reported, not before
                     return 0
                 continue

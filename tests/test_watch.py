@@ -231,3 +231,23 @@ def test_watch_once_on_a_real_time_run_shows_every_robot_s_row(tmp_path: Path) -
     assert r.returncode == 0, r.stderr
     rows = [line.split()[0] for line in r.stdout.splitlines() if line[:1] == "r" and line.split()[0][1:].isdigit()]
     assert rows == ["r00", "r01", "r02"]
+
+
+def test_once_waits_a_slower_real_time_runs_report_period_for_its_rows(tmp_path: Path) -> None:
+    """A robot reports every --log-every ticks: 20 s at 5 Hz, so --once's 8 s showed a 5 Hz run with no robot
+    rows. The run's config gives the period; lockstep, 20 Hz, and a config not there or not a run's keep 8 s."""
+    from swarm.watch import ONCE_ROWS_WAIT, ROWS_MARGIN, rows_wait
+
+    def config(**keys: object) -> Path:
+        (tmp_path / "config.json").write_text(json.dumps({"log_every": 100, **keys}))
+        return tmp_path
+
+    assert rows_wait(config(tick_hz=5.0)) == 100 / 5.0 + ROWS_MARGIN
+    assert rows_wait(config(tick_hz=2, log_every=10)) == ONCE_ROWS_WAIT  # 5 s: the floor
+    assert rows_wait(config(tick_hz=20.0)) == ONCE_ROWS_WAIT
+    for lockstep_or_bad in ({"tick_hz": None}, {"tick_hz": 0}, {"tick_hz": True}, {"tick_hz": "5"},
+                            {"tick_hz": 5.0, "log_every": -1}):
+        assert rows_wait(config(**lockstep_or_bad)) == ONCE_ROWS_WAIT, lockstep_or_bad
+    (tmp_path / "config.json").write_text("[1, 2")
+    assert rows_wait(tmp_path) == ONCE_ROWS_WAIT
+    assert rows_wait(tmp_path / "none") == ONCE_ROWS_WAIT and rows_wait(None) == ONCE_ROWS_WAIT
