@@ -249,7 +249,7 @@ def _command_line(pid: int) -> bytes:
     deadline = time.monotonic() + EXEC_SETTLE_SECONDS
     while not (argv := (proc / "cmdline").read_bytes()) and time.monotonic() < deadline:
         state, ppid = (proc / "stat").read_text().rpartition(")")[2].split()[:2]
-        if state in "ZX" or pid == 2 or ppid == "2":  # a zombie, kthreadd or a kernel thread
+        if state in ("Z", "X") or pid == 2 or ppid == "2":  # a zombie, kthreadd or a kernel thread
             break
         time.sleep(0.002)
     return argv

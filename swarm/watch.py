@@ -287,14 +287,15 @@ def watch(args: Any) -> int:
     end = started + limit if limit else None
     hinted = False
     first_frame: float | None = None  # when --once first saw the world: it then waits for the robots' rows
-    wait_rows = rows_wait(folder) if args.once else ONCE_ROWS_WAIT
+    wait_rows = ONCE_ROWS_WAIT
     try:
         while True:
             time.sleep(args.interval)
             now = time.monotonic()
             world = watcher.world
             if world is not None and args.once:
-                first_frame = now if first_frame is None else first_frame
+                if first_frame is None:  # read now: a world writes its config.json before its first frame
+                    first_frame, wait_rows = now, rows_wait(folder)
                 # the rows' wait is --seconds' if given, not the first frame's default limit
                 out_of_time = args.seconds and end and now > end
                 if watcher.all_reported() or now - first_frame > wait_rows or out_of_time:
