@@ -145,6 +145,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     write_json_atomic(run_config, spec.to_config("distributed", swarm=swarm))
     first = ["--resume"] if resume else []  # a restart always resumes
     started = time.perf_counter()
+    began = time.time()  # a summary.json of this run's world is written after this; a stale one before
     sup = Supervisor(out / "logs", policy)
     pids_file = out / ("processes.json" if only == "all" else f"processes-{part.name}.json")
     write_pids = lambda: write_json_atomic(pids_file, {  # noqa: E731
@@ -191,7 +192,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
                                     **_handing_over(locks.get(rid)), death_signal=PARENT_GONE))
         sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
         write_pids()
-        ended = supervise_until_done(sup, world, robots, out, spec, progress)
+        ended = supervise_until_done(sup, world, robots, out, spec, progress, began)
         world_hung = ended == WORLD_HUNG
         if ended == ROBOTS_GONE:
             end_progress(progress)

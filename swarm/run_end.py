@@ -28,12 +28,12 @@ ROBOTS_GONE = "robots gone"  # every robot left for good; the world, still runni
 
 
 def supervise_until_done(sup: Supervisor, world: Child | None, robots: list[Child], out: Path, spec: RunSpec,
-                          progress: Callable[[int, int], None] | None) -> str:
+                          progress: Callable[[int, int], None] | None, began: float) -> str:
     """Poll until the world is done (or, for a robots-only part, every robot is); says how it ended.
     WORLD_HUNG: a world's Zenoh session's close can hang under a heavy load (a hundred processes that
     cannot all link), and the run is over. ROBOTS_GONE: the world would hold its clock for a robot to
-    come back, forever; the caller stops it."""
-    began = time.time()
+    come back, forever; the caller stops it. `began`: the wall-clock time before the world was spawned,
+    so results it wrote before this call (a launcher slow to get here) are this run's, an older run's not."""
     last_sample = 0.0
     finished: float | None = None  # when the world's DONE file appeared while it was still running
     gone: float | None = None  # since when every robot has been gone for good, the world still stepping
