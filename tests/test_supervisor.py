@@ -9,13 +9,23 @@ import pytest
 
 from swarm.supervisor import RestartPolicy, Supervisor
 
-# seconds to poll for: the children exit at once and the first restart comes after 0.2 s (the backoff)
-POLL_SECONDS = 3.0
+# s at most until every child's fate is decided: its restarts (0.2 + 0.4 s of backoff) and three interpreter
+# starts, ~0.7 s idle. A ceiling, not a duration: a fixed 3 s of polling ran out on a loaded machine whose
+# starts took ~1 s each, before the last restart was seen
+DECIDED = 30.0
 
 
 def _supervise(sup: Supervisor, seconds: float) -> None:
     end = time.monotonic() + seconds
     while time.monotonic() < end:
+        sup.supervise()
+        time.sleep(0.05)
+
+
+def _supervise_until_decided(sup: Supervisor) -> None:
+    """Until every child is done (exited 0, dead, or failed with no restart pending), DECIDED at most."""
+    end = time.monotonic() + DECIDED
+    while not all(c.done for c in sup.children) and time.monotonic() < end:
         sup.supervise()
         time.sleep(0.05)
 
@@ -26,7 +36,7 @@ def test_a_failing_child_is_restarted_but_a_final_status_is_not(tmp_path: Path) 
     other_run = sup.spawn("other-run", [sys.executable, "-c", "raise SystemExit(4)"])
     damaged = sup.spawn("world", [sys.executable, "-c", "raise SystemExit(5)"])
     try:
-        _supervise(sup, POLL_SECONDS)
+        _supervise_until_decided(sup)
     finally:
         sup.stop_all()
     assert len(failing.restarts) == 2 and failing.dead  # its budget of restarts, then dead
@@ -89,7 +99,11 @@ def test_restarts_back_off_and_only_recent_ones_count_against_the_budget(tmp_pat
     sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=0.3, backoff=0.2, backoff_max=0.4))
     child = sup.spawn("flaky", [sys.executable, "-c", "raise SystemExit(1)"])
     try:
-        _supervise(sup, 3.0)  # 3 s: room for two restarts even if a loaded machine takes 1 s to start each
+        _supervise(sup, 3.0)  # 3 s of restarts in which it must never be given up
+        end = time.monotonic() + DECIDED  # and on, until its second restart (an interpreter's start: ~1 s loaded)
+        while len(child.restarts) < 2 and time.monotonic() < end:
+            sup.supervise()
+            time.sleep(0.05)
         gaps = [b - a for a, b in zip(child.restarts, child.restarts[1:], strict=False)]
         assert len(child.restarts) >= 2 and all(g >= 0.4 for g in gaps)  # never sooner than the backoff
         assert not child.dead
@@ -239,7 +253,7 @@ def test_status_2_is_restarted_since_a_robot_may_have_tried_its_router_too_early
     sup = Supervisor(tmp_path / "logs", RestartPolicy(max_restarts=2, window=60.0))
     child = sup.spawn("r00", [sys.executable, "-c", "raise SystemExit(2)"])
     try:
-        _supervise(sup, POLL_SECONDS)
+        _supervise_until_decided(sup)
     finally:
         sup.stop_all()
     assert len(child.restarts) == 2 and child.exits[:2] == [2, 2]
@@ -312,7 +326,7 @@ def test_a_child_keeps_its_parent_death_signal_across_restarts(tmp_path: Path) -
     robot = sup.spawn("r00", [sys.executable, "-c", says], death_signal=PARENT_GONE)
     world = sup.spawn("world", [sys.executable, "-c", says])
     try:
-        _supervise(sup, POLL_SECONDS)
+        _supervise_until_decided(sup)
     finally:
         sup.stop_all()
     assert len(robot.restarts) == 1 and len(world.restarts) == 1
