@@ -193,14 +193,16 @@ def test_a_robot_stops_after_the_frame_in_hand_even_with_frames_still_coming(cle
     a SIGCONT backlog): the frames that come after it must not push the stop out of the bounded inbox."""
     import threading
 
-    node, world, _ = slow_lone_robot(clean, 0.2)  # 0.2 s in hand: all 20 frames below arrive meanwhile
+    node, world, in_hand = slow_lone_robot(clean, 0.2)  # 0.2 s in hand: all 20 frames below arrive meanwhile
     keys = wire.Keys("default")
 
     async def go() -> None:
         task = asyncio.create_task(node.run())
         await asyncio.sleep(2 * SETTLE)
         threading.Thread(target=world.put, args=(keys.sense("r00"), sense_frame(0))).start()
-        await asyncio.sleep(SETTLE)
+        # the frame in hand, waited for: a fixed SETTLE was no wait for a thread descheduled on a loaded machine,
+        # whose frame then came after the stop and was rightly dropped (5 s: only a hang reaches it)
+        await asyncio.get_running_loop().run_in_executor(None, in_hand.wait, 5)
         node.stop()
         for t in range(1, 21):
             world.put(keys.sense("r00"), sense_frame(t))
