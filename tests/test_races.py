@@ -27,7 +27,9 @@ from worldsim.world import World
 KEYS = wire.Keys("default")
 WAIT = 5.0  # s at most for a thread to get where the test waits for it: only a hang hits it
 BLOCKED = 0.2  # s the loop's thread is given to finish where a lock may rightly hold it
-ENDS = 1.0  # s for a cancelled check to end: it ends on the loop's next turn, well under 1 ms
+# s for a cancelled check to end: it ends on the loop's next turn, well under 1 ms; only a lost cancel reaches
+# this. At 1 s a test process descheduled for a second at the check's start (a loaded machine) could too
+ENDS = 5.0
 
 
 def robot(clean: Scenario, cls: type[RobotNode] = RobotNode, run_id: str = "") -> RobotNode:
