@@ -52,7 +52,9 @@ def test_a_robot_that_leaves_is_parked_and_the_world_carries_on(clean: Scenario,
     assert summary["ticks_run"] == 200
     assert not world.world.active[1] and world.counters["robots_left"] == 1
     assert world.counters["acts_missing"] <= 1  # at most the tick it vanished in
-    assert max(world.tick_wait) < DEADLINE + 0.2  # never past one deadline (+0.2 s of scheduling)
+    # never two deadlines: one, and up to 0.5 s of this process descheduled mid-tick (a loaded machine; at 0.2 s,
+    # one such pause in any of the 200 ticks failed it), where a deadline not kept waits the lease or for ever
+    assert max(world.tick_wait) < 2 * DEADLINE
 
 
 def test_bad_payloads_are_counted_and_dropped(clean: Scenario, tmp_path: Path) -> None:
