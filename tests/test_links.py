@@ -119,13 +119,17 @@ def test_a_robot_joins_without_a_link_that_does_not_come_and_says_so(
     bus = MemoryBus()
     transport = Unlinked(bus, ["tcp/127.0.0.1:7447", "tcp/127.0.0.1:7448", "tcp/127.0.0.1:7449",
                                "tcp/127.0.0.1:7450"])
-    node = robot(clean, transport, link_wait=0.3)
+    # 2 s: a look 0.15 s in is well within it even for a test process descheduled for over a second (a loaded
+    # machine); with 0.3 s, one paused 0.2 s at that look saw the robot joined already
+    node = robot(clean, transport, link_wait=2.0)
 
     async def go() -> tuple[list[str], list[str]]:
         task = asyncio.create_task(node.run())
-        await asyncio.sleep(0.15)  # half the wait
+        await asyncio.sleep(0.15)  # s: early in the wait
         waiting = tokens(bus)
-        await asyncio.sleep(1.0)  # the rest of the 0.3 s, and time to spare on a loaded machine
+        end = asyncio.get_running_loop().time() + 2.0 + WAIT  # the wait, then WAIT for the token
+        while KEYS.alive_robot("r00") not in tokens(bus) and asyncio.get_running_loop().time() < end:
+            await asyncio.sleep(0.05)  # s between looks at the bus
         joined = tokens(bus)
         node.stop()
         await asyncio.wait_for(task, WAIT)
@@ -134,7 +138,7 @@ def test_a_robot_joins_without_a_link_that_does_not_come_and_says_so(
     waiting, joined = asyncio.run(go())
     assert KEYS.alive_robot("r00") not in waiting and KEYS.alive_robot("r00") in joined
     err = capsys.readouterr().err
-    assert ("r00: no link to tcp/127.0.0.1:7447, tcp/127.0.0.1:7448, tcp/127.0.0.1:7449 and 1 more after 0.3 s"
+    assert ("r00: no link to tcp/127.0.0.1:7447, tcp/127.0.0.1:7448, tcp/127.0.0.1:7449 and 1 more after 2 s"
             in err)
 
 
