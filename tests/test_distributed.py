@@ -147,9 +147,15 @@ CLIENT = textwrap.dedent('''
             time.sleep(0.05)
         frame = frames[0]
         replies = []
-        for reply in session.get(f"asico/{swarm}/robot/r02/genome", timeout=5):
-            if reply.ok is not None:
-                replies.append(msgpack.unpackb(reply.ok.payload.to_bytes()))
+        # the first frame comes over the link to the world; r02's queryable only once a link to r02 is up too, and
+        # a query with no route yet ends at once with no reply: asked again, for up to 30 s (a loaded machine)
+        end = time.time() + 30
+        while not replies and time.time() < end:
+            for reply in session.get(f"asico/{swarm}/robot/r02/genome", timeout=5):
+                if reply.ok is not None:
+                    replies.append(msgpack.unpackb(reply.ok.payload.to_bytes()))
+            if not replies:
+                time.sleep(0.1)  # s between two tries: a link takes ~0.2 s to come up idle
         sub.undeclare()
     g = replies[0]["genome"]
     print(json.dumps({"v": frame["v"], "t": frame["t"], "tick": frame["tick"], "robots": len(frame["robots"]),
