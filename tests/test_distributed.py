@@ -62,9 +62,9 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path: 
     s = json.loads((out / "summary.json").read_text())
     assert s["ticks_run"] == 1500
     assert s["world_counters"]["robots_left"] == 1
-    # never two deadlines: one, and up to 1 s of the world descheduled mid-tick on a loaded 2-core box (250 ms of
-    # slack was one pause of the world in 1500 ticks), where a deadline not kept waits the lease or for ever
-    assert s["tick_wait_max_ms"] < 2 * deadline * 1000
+    # one deadline, and 500 ms of the world descheduled mid-tick on a loaded 2-core box (250 ms of slack was one
+    # pause of the world in 1500 ticks); a deadline waited twice, or not kept (the 10 s lease, or for ever), fails
+    assert s["tick_wait_max_ms"] <= deadline * 1000 + 500
     assert s["robot_exit_codes"]["r05"] == -signal.SIGKILL
     # the run went on without r05: the end says it is not the seed's, and why
     assert "may not give its seed's trace" in (tmp_path / "run.log").read_text()
