@@ -37,7 +37,7 @@ HELD = 3.0
 # its wait ran out in the pause, and the acts already in were counted missing (once in CI)
 PAUSED_PACE = ["--deadline", "30"]
 STOPPED = 30  # s for a router to close its session and exit once it stops (~0.1 s idle)
-TOKEN_SEEN = 1.0  # s for a client's liveliness token to reach its router over loopback (~10 ms idle)
+TOKEN_SEEN = 30  # s at most for a client's liveliness token to reach its router over loopback (~10 ms idle)
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +137,22 @@ sys.stdin.read()
 """
 
 
+def wait_for_world_token(endpoint: str) -> None:
+    """Until the router at `endpoint` answers for the world's token: a fixed second was all that had it there
+    before the router was orphaned, and a token later than the router's 1 s with no world stopped it."""
+    import zenoh
+
+    conf = json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                       "scouting": {"multicast": {"enabled": False}}})
+    with zenoh.open(zenoh.Config.from_json5(conf)) as session:
+        end = time.monotonic() + TOKEN_SEEN
+        while time.monotonic() < end:
+            if any(r.ok is not None for r in session.liveliness().get("asico/default/alive/world", timeout=1)):
+                return
+            time.sleep(0.05)  # s between two looks
+    raise AssertionError(f"the router never knew the world's token in {TOKEN_SEEN} s")
+
+
 def start_router(tmp_path: Path, endpoint: str) -> subprocess.Popen:
     with open(tmp_path / "router.log", "wb") as log:
         router = subprocess.Popen(swarm_cmd("router", "-l", endpoint), stdout=log, stderr=subprocess.STDOUT,
@@ -175,7 +191,7 @@ def test_a_router_whose_launcher_died_serves_until_the_world_is_gone(tmp_path: P
     alone: subprocess.Popen | None = None
     try:
         assert world.stdout is not None and world.stdout.readline().strip() == "ready"
-        time.sleep(TOKEN_SEEN)
+        wait_for_world_token(endpoint)
         router.send_signal(PARENT_GONE)
         time.sleep(HELD)
         assert router.poll() is None, "the router left while a world was there"
