@@ -142,15 +142,12 @@ def wait_for_world_token(endpoint: str) -> None:
     before the router was orphaned, and a token later than the router's 1 s with no world stopped it."""
     import zenoh
 
+    from swarm.processes import _a_world_is_alive  # the router's own look
+
     conf = json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
                        "scouting": {"multicast": {"enabled": False}}})
     with zenoh.open(zenoh.Config.from_json5(conf)) as session:
-        end = time.monotonic() + TOKEN_SEEN
-        while time.monotonic() < end:
-            if any(r.ok is not None for r in session.liveliness().get("asico/default/alive/world", timeout=1)):
-                return
-            time.sleep(0.05)  # s between two looks
-    raise AssertionError(f"the router never knew the world's token in {TOKEN_SEEN} s")
+        wait_for(lambda: _a_world_is_alive(session), TOKEN_SEEN, "the router to know the world's token")
 
 
 def start_router(tmp_path: Path, endpoint: str) -> subprocess.Popen:
