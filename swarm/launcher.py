@@ -249,7 +249,8 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     from swarm.merge import merge_run
 
     summary = merge_run(out, spec, all_ids)
-    summary.update(engine="distributed", world_rss_mb=world.rss_max or None, **report)
+    # no world when a resume was stopped before its world was spawned (an older summary.json is then merged)
+    summary.update(engine="distributed", world_rss_mb=(world.rss_max if world is not None else 0) or None, **report)
     write_json_atomic(out / "summary.json", summary)
     if failure is not None:
         raise failure
