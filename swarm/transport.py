@@ -206,7 +206,7 @@ class ThreadInbox:
         """Block until there is an item (True) or `timeout` passed (False); takes nothing, so a
         consumer can take it under a lock of its own with `pop`."""
         with self._ready:
-            return self._ready.wait_for(lambda: self.items, timeout)
+            return bool(self._ready.wait_for(lambda: self.items, timeout))  # not the live deque wait_for gives
 
     def pop(self) -> Any:
         """The oldest item, without waiting (IndexError when empty)."""

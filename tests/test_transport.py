@@ -5,7 +5,7 @@ import threading
 
 import pytest
 
-from swarm.transport import Inbox, key_matches
+from swarm.transport import Inbox, ThreadInbox, key_matches
 
 
 def test_a_full_inbox_drops_its_oldest_item_and_counts_it() -> None:
@@ -30,6 +30,17 @@ def test_an_inbox_hands_items_pushed_from_another_thread_to_a_waiting_get() -> N
         return got
 
     assert asyncio.run(scenario()) == ["a", "b"]
+
+
+def test_a_thread_inbox_wait_says_true_or_false_not_its_queue() -> None:
+    """wait() returned what Condition.wait_for gives, the inbox's own deque: a caller keeping the answer saw it
+    turn false once the item was taken (it is the queue), and `is True` / `is False` never held."""
+    inbox = ThreadInbox(maxsize=3)
+    assert inbox.wait(0.0) is False
+    inbox.push_threadsafe("frame")
+    ready = inbox.wait(0.0)
+    assert inbox.pop() == "frame"
+    assert ready is True
 
 
 @pytest.mark.parametrize("expr,key,matches", [
