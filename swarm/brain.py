@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -130,7 +130,8 @@ class Brains:
         self.memory = g.memory(genome)
         self.tool = g.tool(genome)
         self.affinity_k = g.affinity_exponent(genome).copy()
-        self._solo: tuple | None = None  # advance_one's copy of robot 0's controller, as Python floats
+        # advance_one's copy of robot 0's controller, as Python floats (rbf_turn_one's centres to bias)
+        self._solo: tuple[list[list[float]], list[float], list[float], list[float], float] | None = None
 
     def _decode_row(self, k: int) -> None:
         g, row = self.genomes, self.genome[k]
@@ -224,7 +225,7 @@ class Brains:
         out["births"] = np.frombuffer(births.encode(), dtype=np.uint8)
         return out
 
-    def load_state(self, state: dict[str, np.ndarray], births: Sequence[Birth] | None = None) -> None:
+    def load_state(self, state: dict[str, np.ndarray], births: Iterable[Birth] | None = None) -> None:
         """All or nothing: a state that does not fit this bank raises before any field of it changes.
         `births`: the lineage of a state saved without it (else the state's own)."""
         meta = json.loads(str(state["meta"]))

@@ -263,7 +263,7 @@ class ChaosRun:
         finished = early is not None and early["status"] == 0  # the run reached its last tick before the harness
         last_seen = end_membership(members, stopping, summary.get("final_tick"), ended_by_itself=finished)
         lineage = self._lineage_checks()
-        report = {
+        report: dict[str, Any] = {
             "swarm_status": status, "summary_written": bool(summary), "ticks_run": summary.get("ticks_run"),
             "final_tick": summary.get("final_tick"), "world_resumes": summary.get("world_resumes"),
             "robot_rollbacks": summary.get("robot_rollbacks"),

@@ -154,11 +154,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
         "pids": {c.name: c.proc.pid for c in sup.children}, "supervision": sup.report()})
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 
-    def interrupted(signum: int, frame: object) -> None:
+    def on_stop(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
     for s in previous:
-        signal.signal(s, interrupted)
+        signal.signal(s, on_stop)
     world, robots = None, []
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
     world_hung = False  # the world wrote its results but did not exit, and was stopped

@@ -153,7 +153,7 @@ def read_json(path: Path) -> Any:
         return None
 
 
-def write_atomic(path: Path, write: Callable[[BinaryIO], None]) -> None:
+def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """`write` fills a temporary file (per process: parts of a run may share a folder), which then
     replaces `path`; the file and its folder are fsynced."""
     path = Path(path)

@@ -218,7 +218,8 @@ class Absence:
     (a query timed out on a loaded machine) is not its absence."""
 
     def __init__(self, needed: float):
-        self.needed, self.since = needed, None
+        self.needed = needed
+        self.since: float | None = None
 
     def gone(self, seen: bool, now: float) -> bool:
         if seen:

@@ -44,6 +44,7 @@ class RobotFiles:
     checkpoint_slots: StateSlots | None  # its states at the world's last two checkpoints, likewise
     # tick -> public state after it, for the ticks of those two states: what peers of a world's replay ask for
     at_checkpoints: dict[int, tuple[np.ndarray, float | None, str]]
+    _status_genome: tuple[np.ndarray, int] | None  # the genome and generation of the last row that holds its genome
 
     def persist(self) -> None:
         """Save the whole brain state and this node's counters (see swarm.persist.StateSlots)."""

@@ -299,13 +299,13 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
     def _take(self, frame: wire.Sense) -> None:
         """Begin a frame, holding `_turn`; `_turn` is let go when the frame is done, here or later."""
         try:
-            frame = self._admit(frame)
-            if frame is None:
+            admitted = self._admit(frame)
+            if admitted is None:
                 self._turn.release()
-            elif frame.met:
-                self._ask_all(frame)
+            elif admitted.met:
+                self._ask_all(admitted)
             else:
-                self._act(frame, [])
+                self._act(admitted, [])
         except BaseException as exc:
             self._fail(exc)
 

@@ -93,6 +93,9 @@ class RunCheck:
     """A robot's side of the check, a part of `RobotNode` (swarm/robot_service.py), whose state it uses: the
     world's token coming and going, the query of its `run`, and what the answers decide."""
 
+    other_run: str | None  # the run id of a world that runs another run than ours, set by the node
+    _recheck_at: float | None  # time.monotonic() to ask again a run no world answered
+
     def _on_world_token(self, key: str, alive: bool, hop: Callable[..., Any]) -> None:
         """On the receive thread that brings the world's token: frames wait from here on (the world's
         first frame comes right behind its token), and the loop asks the world's run. A token whose key

@@ -9,7 +9,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 from swarm.argtypes import positive_int, seed
 from swarm.params import BrainParams, ParamsError
@@ -162,6 +162,12 @@ def fit_zone_switch(scenario: Scenario, steps: int) -> Scenario:
     return scenario.with_overrides(zone_switch_at=steps // 2) if scenario.zone_switch_at >= steps else scenario
 
 
+@overload
+def resolve_run(args: argparse.Namespace, suffix: str = "", find_out: Literal[True] = True
+                ) -> tuple[Scenario, BrainParams, int, Path]: ...
+@overload
+def resolve_run(args: argparse.Namespace, suffix: str = "", *, find_out: Literal[False]
+                ) -> tuple[Scenario, BrainParams, int, Path | None]: ...
 def resolve_run(args: argparse.Namespace, suffix: str = "", find_out: bool = True
                 ) -> tuple[Scenario, BrainParams, int, Path | None]:
     """Scenario, brain parameters, steps and output folder from the flags, with clear errors."""

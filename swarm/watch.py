@@ -303,7 +303,7 @@ def watch(args: Any) -> int:
                     return 0
                 continue
             if world is not None and world.tick >= world.steps:
-                finished = world.tick
+                finished: int | None = world.tick
             else:  # the world's last frame may never come: a watch started late, or a frame lost
                 finished = finished_tick(folder) if folder is not None else None
             if not args.once:

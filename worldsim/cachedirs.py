@@ -111,7 +111,7 @@ def prune_stale(folder: Path, now: float | None = None) -> list[Path]:
     STALE_AFTER_S and none holds: each edit of the kernels' sources leaves a folder of a few MB behind. A
     sibling in use (a long-running process, or a host not yet upgraded sharing the user's cache) is held."""
     now = time.time() if now is None else now
-    removed = []
+    removed: list[Path] = []
     try:
         siblings = list(folder.parent.iterdir())
     except OSError:

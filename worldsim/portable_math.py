@@ -168,7 +168,7 @@ def normal(rng: np.random.Generator, scale: float, size: int) -> np.ndarray:
     library's log1p. A birth's mutation makes 88; this costs about 3 us a pair."""
     pairs = (size + 1) // 2
     u = rng.random(2 * pairs).tolist()
-    out = []
+    out: list[float] = []
     for i in range(0, 2 * pairs, 2):
         radius = math.sqrt(-2.0 * log(1.0 - u[i]))  # 1 - u in (0, 1]: the log is finite
         s, c = sincos(TWO_PI * u[i + 1])
