@@ -250,7 +250,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
 
     summary = merge_run(out, spec, all_ids)
     # no world when a resume was stopped before its world was spawned (an older summary.json is then merged)
-    summary.update(engine="distributed", world_rss_mb=(world.rss_max if world is not None else 0) or None, **report)
+    summary.update(engine="distributed", world_rss_mb=(world.rss_max or None) if world is not None else None, **report)
     write_json_atomic(out / "summary.json", summary)
     if failure is not None:
         raise failure
