@@ -13,6 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from swarm import wire
+from swarm.births_log import BirthsLog
 from swarm.genome import GenomeLayout, Genomes
 from swarm.persist import StateError, save_npz_atomic
 from swarm.recorder import (
@@ -34,8 +35,9 @@ from swarm.stats import METRIC_COLUMNS
 
 class RobotRecord(NamedTuple):
     rows: dict[int, dict[str, Any]]  # status rows by tick, each with its genome
-    info: dict[str, Any]  # its robot.json ({} when it wrote none)
+    info: dict[str, Any]  # its robot.json, or its last save's report when that is later ({} when it has neither)
     skipped: int  # status lines that are no row (cut short by a crash, or damaged) or lost their genome's row
+    from_save: bool = False  # `info` is its last save's: it was killed after its last robot.json, or before one
 
 
 ROW_NUMBERS = ("energy", "generation", "tool", "deaths", "embryo_updates")
@@ -94,7 +96,47 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
         if info.get("robot") != folder.name or not isinstance(info.get("counters"), dict):
             raise ValueError(f"{folder / 'robot.json'} is not robot {folder.name}'s (it names no such robot, or "
                              "has no counters)")
+    saved = saved_report(folder)
+    if saved is not None and _later_than(saved, info):
+        return RobotRecord(rows, saved, skipped, from_save=True)
     return RobotRecord(rows, info, skipped)
+
+
+def saved_report(folder: Path) -> dict[str, Any] | None:
+    """What robot.json would say, from the robot's last saved brain and its births.log: a robot writes robot.json
+    only on its way out, so one killed (SIGKILL, a power loss, a host gone) and not restarted left none, or an
+    earlier life's. Every birth is saved when it happens, so the lineage is whole; the counters are those of the
+    last save (--persist-every ticks before the kill at most). None when no save names this robot, or its
+    lineage cannot be read."""
+    slots, log = brain_slots(folder), BirthsLog(folder)
+    if not slots.exists():
+        return None
+    try:
+        state = slots.load()
+        node = json.loads(str(state["node"]))
+        if not isinstance(node, dict) or node.get("robot") != folder.name or not isinstance(node.get("counters"),
+                                                                                            dict):
+            return None
+        found = log.read(state, [])  # None: a save of a version that kept no births.log, which this one resumes
+        if found is None:
+            return None
+    except (StateError, KeyError, ValueError, TypeError, AttributeError):
+        return None
+    finally:
+        slots.close()
+        log.close()
+    return {**{k: node[k] for k in ("robot", "last_tick", "counters", "peers_answered", "peers_unanswered",
+                                    "rejected", "resumes", "rollbacks", "run") if k in node},
+            "births": [[b.tick, b.generation, *b.parents] for b in found[0]], "state_seq": slots.sequence}
+
+
+def _later_than(saved: dict[str, Any], info: dict[str, Any]) -> bool:
+    """Whether a save came after the robot.json `info` was written (no robot.json: it did)."""
+    if not info:
+        return True
+    if isinstance(info.get("state_seq"), int):  # the save it was written with
+        return saved["state_seq"] > info["state_seq"]
+    return saved.get("last_tick", -1) > info.get("last_tick", -1)  # a robot.json of an earlier version
 
 
 def run_of(folder: Path, info: dict[str, Any]) -> str | None:
@@ -130,6 +172,10 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         robots[rid] = ({}, {})
     # of this run's robots (another run's rows, of another genome length maybe, are left out whole)
     skipped = {rid: record.skipped for rid, record in records.items() if record.skipped and rid not in other_run}
+    from_save = sorted(rid for rid, record in records.items() if record.from_save and rid not in other_run)
+    for rid in from_save:
+        print(f"note: robots/{rid} has no robot.json of its last run (it was killed?): its lineage and counters are "
+              f"those of its last save (tick {records[rid].info.get('last_tick')})", file=sys.stderr)
     for rid, lines in skipped.items():
         print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
               "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
@@ -195,6 +241,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         robot_rollbacks=sum(info.get("rollbacks", 0) for _, info in robots.values()),
         robots_of_another_run=other_run,
         robot_status_lines_left_out=skipped,
+        robots_reported_by_their_save=from_save,
     )
     write_json_atomic(out / "summary.json", summary)
     return summary

@@ -229,6 +229,12 @@ class StateSlots:
     def exists(self) -> bool:
         return any(p.exists() for p in self.paths)
 
+    @property
+    def sequence(self) -> int | None:
+        """The sequence number of the newest record this object loaded or saved (None before either): it
+        goes on across processes, so a report that names it tells whether a later save came after it."""
+        return self._newest[0] if self._newest is not None else None
+
     def load(self) -> dict[str, np.ndarray]:
         """The newest valid record; StateError when there is none (no file, or every file damaged)."""
         records, problems = self._scan()

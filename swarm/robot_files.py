@@ -246,7 +246,10 @@ class RobotFiles:
                "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
                "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
-               "resumes": self.resumes, "rollbacks": self.rollbacks, "saves": self.saves, "run": self.cfg.run_id}
+               "resumes": self.resumes, "rollbacks": self.rollbacks, "saves": self.saves, "run": self.cfg.run_id,
+               # the saved brain this report goes with: a merge that finds a later save (this robot killed in a
+               # later life) takes that save's lineage and counters instead (swarm.merge.read_robot)
+               "state_seq": self.slots.sequence if self.slots is not None else None}
         text = json.dumps(out, indent=1).encode()
         write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))
 

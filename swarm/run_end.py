@@ -89,8 +89,9 @@ def robots_gone(robots: list[Child]) -> tuple[str, bool]:
 
 def wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
     """Up to `timeout` for the robot.json of each robot whose folder is in `out`: a robot of this host (or of
-    one sharing the folder) makes it when it starts. One with no folder here writes its report elsewhere, or
-    none (a robot of another codebase, docs/protocol.md), and is not waited for."""
+    one sharing the folder) writes it on its way out (one killed and not restarted writes none, and the merge
+    takes its last save's report). One with no folder here writes its report elsewhere, or none (a robot of
+    another codebase, docs/protocol.md), and is not waited for."""
     folders = [out / "robots" / rid for rid in ids]
     expected = [f / "robot.json" for f in folders if f.is_dir()]
     end = time.monotonic() + timeout
