@@ -199,8 +199,12 @@ class WorldNode(WorldFiles, WorldMembership):
             else:
                 await self._lockstep(first)
             elapsed = time.perf_counter() - started
-            if self.cfg.checkpoint_every and self.cfg.out is not None and self.world.tick < self.cfg.steps:
-                with self._acts:  # stopped early (SIGTERM, a reboot): a --resume carries on from this very tick
+            # stopped early (SIGTERM, a reboot): a --resume carries on from this very tick. Not when no tick ran: a
+            # world stopped while it waited for its robots would record the few there then as the run's, and its
+            # resume would wait for those alone and start without the others (another run); the checkpoint it
+            # resumed from, or none (a start from tick 0, waiting for every robot), is the run as it was
+            if self.cfg.checkpoint_every and self.cfg.out is not None and first < self.world.tick < self.cfg.steps:
+                with self._acts:
                     self._checkpoint()
             try:  # the results and the end mark first: a world that dies here is done, not replayed to robots gone
                 return self._finish(elapsed)
