@@ -157,6 +157,11 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     def on_stop(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
+    stops_later: list[int] = []  # a stop signal during the stop or the merge, which it must not cut short
+
+    def stop_later(signum: int, frame: object) -> None:
+        stops_later.append(signum)
+
     for s in previous:
         signal.signal(s, on_stop)
     world, robots = None, []
@@ -223,16 +228,31 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        for s in previous:  # a second Ctrl-C must not cut the stop short and leave robots running
-            signal.signal(s, signal.SIG_IGN)
+        # a second Ctrl-C must not cut the stop short and leave robots running, nor the merge after it (a SIGTERM
+        # then killed the launcher outright, a Ctrl-C skipped the merge: summary.json was the world's alone)
+        for s in previous:
+            signal.signal(s, stop_later)
         # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
         try:
             sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
         finally:
             mesh.close()
         write_pids()
+    try:
+        summary = _merge_part(spec, out, part, all_ids, sup, world, robots, started, interrupted, world_hung,
+                              failure)
+    finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+    if stops_later and not interrupted:  # a run that ended by itself, stopped during its merge: merged, then stopped
+        raise KeyboardInterrupt
+    return summary
+
+
+def _merge_part(spec: RunSpec, out: Path, part: Part, all_ids: list[str], sup: Supervisor, world: Child | None,
+                robots: list[Child], started: float, interrupted: bool, world_hung: bool,
+                failure: LaunchError | None) -> dict[str, Any]:
+    """The part's report, and for the world's part the merge of what its processes wrote into summary.json."""
     rss = [c.rss_max for c in robots if c.rss_max > 0]
     report = dict(processes=len(sup.children), wall_seconds_total=time.perf_counter() - started,
                   robot_exit_codes={c.name: c.proc.returncode for c in robots},
