@@ -133,9 +133,17 @@ def _save_dirt_plot(plt: Any, fig: Any, ax: Any, title: str, path: Path) -> Path
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _save_figure(fig: Any, path: Path, dpi: int) -> None:
+    """A picture written whole or not at all: a Ctrl-C (or SIGTERM) while swarm run, sim or report drew left a
+    truncated PNG, which no viewer opens and nothing redrew."""
+    from swarm.persist import write_atomic
+
+    write_atomic(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi))
 
 
 def plot_arena(folder: Path, which: str) -> Path:
@@ -174,7 +182,7 @@ def plot_arena(folder: Path, which: str) -> Path:
     ax.set_yticks([])
     fig.tight_layout()
     path = folder / f"arena_{which}.png"
-    fig.savefig(path, dpi=100)
+    _save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path
 

@@ -16,7 +16,7 @@ from swarm.cli import main
 from swarm.params import BrainParams
 from swarm.report import draw_report
 from swarm.sweep import sweep
-from worldsim.scenario import load_scenario
+from worldsim.scenario import Scenario, load_scenario
 
 STEPS = 120  # enough for a metrics row or two (one a 100 ticks), short enough to take a fraction of a second
 
@@ -142,3 +142,36 @@ def test_a_two_zone_arena_without_its_robots_tools_is_drawn(run_dir: Path, capsy
         (run_dir / f"arena_{which}.png").unlink()
     assert main(["report", str(run_dir)]) == 0, capsys.readouterr().err
     assert (run_dir / "arena_start.png").exists() and (run_dir / "arena_end.png").exists()
+
+
+def test_a_picture_stopped_mid_write_leaves_no_truncated_png(tmp_path: Path, clean: Scenario,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """A Ctrl-C while swarm run drew its pictures (seen: `swarm run --router` stopped 3.5 s in left an
+    arena_start.png cut short, no IEND) left a PNG no viewer opens. The one drawn before stays whole now."""
+    import io
+
+    from matplotlib.figure import Figure
+
+    from swarm.engine import simulate
+
+    out = tmp_path / "run"
+    simulate(clean.with_overrides(robots=3), BrainParams(), 1, 30, out=out, log_every=10)
+    draw_report(out)
+    before = (out / "dirt.png").read_bytes()
+    real = Figure.savefig
+
+    def stopped_mid_write(self: Figure, target: object, **kwargs: object) -> None:
+        whole = io.BytesIO()
+        real(self, whole, **{"format": "png", **kwargs})
+        if isinstance(target, str | os.PathLike):
+            with open(target, "wb") as fh:
+                fh.write(whole.getvalue()[:1000])
+        else:
+            target.write(whole.getvalue()[:1000])  # type: ignore[attr-defined]
+        raise KeyboardInterrupt  # Ctrl-C, half way
+
+    monkeypatch.setattr(Figure, "savefig", stopped_mid_write)
+    with pytest.raises(KeyboardInterrupt):
+        draw_report(out)
+    assert (out / "dirt.png").read_bytes() == before  # the earlier drawing, whole
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
