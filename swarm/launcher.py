@@ -152,7 +152,9 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
         "endpoint": net.connect[0], "swarm": swarm, "part": part.name,
         "tls_dir": str(net.tls_dir.resolve()) if net.tls_dir else None,
         "pids": {c.name: c.proc.pid for c in sup.children}, "supervision": sup.report()})
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    # SIGHUP too (a closed terminal, an ssh session gone): by default it killed the launcher outright, and the
+    # run ended with no line and summary.json the world's own, not merged
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
     def on_stop(signum: int, frame: object) -> None:
         raise KeyboardInterrupt

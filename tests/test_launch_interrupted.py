@@ -81,3 +81,32 @@ def test_a_second_stop_during_the_merge_does_not_cut_it_short(
     written = json.loads((out / "summary.json").read_text())
     assert written["interrupted"] and written["engine"] == "distributed"
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handlers are back after the merge
+
+
+def test_a_sighup_stops_the_run_and_merges_what_it_wrote(
+        tmp_path: Path, clean: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A closed terminal's SIGHUP killed the launcher outright (its children stopped on their parent-death
+    signals, but nothing was merged and nothing said): it now stops the run as Ctrl-C does."""
+    scenario = clean.with_overrides(robots=2)
+    params = base_params(scenario)
+    spec = RunSpec(scenario, params, 1, 20, 10)
+    out = tmp_path / "run"
+    simulate(scenario, params, 1, 20, out=out, log_every=10)
+    write_json_atomic(out / "run_config.json", spec.to_config("distributed", swarm="stopped"))
+
+    def hung_up(self: Network, robots: int) -> None:
+        os.kill(os.getpid(), signal.SIGHUP)
+        time.sleep(0.05)  # the handler runs at the next bytecode
+
+    def killed(signum: int, frame: object) -> None:
+        raise KilledOutright
+
+    monkeypatch.setattr(Network, "own_mesh", hung_up)
+    old_hup = signal.signal(signal.SIGHUP, killed)  # stands for the default, which would end this test process
+    try:
+        summary = launcher.run_swarm(spec, out, swarm="stopped", resume=True)
+    except KilledOutright:
+        pytest.fail("SIGHUP killed the launcher outright")
+    finally:
+        signal.signal(signal.SIGHUP, old_hup)
+    assert summary["interrupted"] and json.loads((out / "summary.json").read_text())["interrupted"]
