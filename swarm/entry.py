@@ -14,3 +14,12 @@ def main() -> int:
     except KeyboardInterrupt:
         print("swarm: interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as exc:
+        # Python 3.11 turns an exception raised in a descriptor's __set_name__ into a RuntimeError: a Ctrl-C (or a
+        # stop signal a command turned into one) while a class body of a module being imported ran (numba's, as a
+        # sweep or sim loads it) came out as a traceback and status 1
+        stop = exc.__cause__
+        if not isinstance(stop, KeyboardInterrupt):
+            raise
+        print(f"swarm: {str(stop) or 'interrupted'}", file=sys.stderr)
+        return 128 + getattr(stop, "signum", 2)
