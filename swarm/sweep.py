@@ -54,21 +54,30 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def _ignore_sigint() -> None:
-    """Pool initializer: Ctrl-C reaches the whole process group, but only the parent should act on it."""
+    """Pool initializer: Ctrl-C (and a terminal's SIGHUP) reaches the whole process group, but only the parent
+    should act on it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGHUP, signal.SIG_IGN)
 
 
 def _start_pool(jobs: int) -> multiprocessing.pool.Pool:
-    """A spawn pool whose workers ignore SIGINT from birth (an ignored signal survives exec), and the
-    initializer for any worker the pool starts later."""
+    """A spawn pool whose workers ignore SIGINT and SIGHUP from birth (an ignored signal survives exec), and
+    the initializer for any worker the pool starts later. multiprocessing's resource tracker is started here
+    too, so that it is born ignoring SIGHUP (it ignores SIGINT and SIGTERM itself): a closed terminal's SIGHUP
+    to the whole group killed it, and its relaunch printed a KeyError traceback for each of the pool's
+    semaphores, while workers killed mid-picture left temporary files. The parent stops them itself."""
+    from multiprocessing import resource_tracker
+
     ctx = multiprocessing.get_context("spawn")
     in_main = threading.current_thread() is threading.main_thread()
-    old = signal.signal(signal.SIGINT, signal.SIG_IGN) if in_main else None
+    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGHUP)} if in_main else {}
     try:
+        resource_tracker.ensure_running()
         return ctx.Pool(jobs, initializer=_ignore_sigint)
     finally:
-        if old is not None:  # None: not started here, or a handler not set from Python
-            signal.signal(signal.SIGINT, old)
+        for sig, handler in old.items():
+            if handler is not None:  # None: not started here, or a handler not set from Python
+                signal.signal(sig, handler)
 
 
 def _one(job: tuple[Scenario, BrainParams, int, int, Path]) -> dict[str, Any]:

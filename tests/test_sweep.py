@@ -200,3 +200,14 @@ def test_a_run_started_in_a_used_folder_first_removes_the_earlier_runs_results(t
     rec._csv_file.close()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["config.json", "metrics.csv"]
     assert (tmp_path / "metrics.csv").read_text() != "an earlier run's"
+
+
+def test_a_hang_up_to_the_group_stops_the_sweep_without_a_traceback(tmp_path: Path) -> None:
+    """A closed terminal sends SIGHUP to the whole foreground group: it killed multiprocessing's resource
+    tracker too, whose relaunch printed a KeyError traceback for each of the pool's semaphores, and workers
+    killed mid-picture left their temporary files."""
+    status, output, left = _sweep_signalled(tmp_path, lambda pid: os.killpg(pid, signal.SIGHUP))
+    assert not left, f"still running after {GONE_TIMEOUT} s: {left}\n{output}"
+    assert status == 129
+    assert "Traceback" not in output and "resource_tracker" not in output, output
+    assert not list((tmp_path / "sweep").rglob("*.tmp"))
