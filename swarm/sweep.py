@@ -53,11 +53,17 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+HELD_WHILE_STARTING = {signal.SIGINT, signal.SIGHUP, signal.SIGTERM}  # by the parent, while its workers start
+
+
 def _ignore_sigint() -> None:
     """Pool initializer: Ctrl-C (and a terminal's SIGHUP) reaches the whole process group, but only the parent
     should act on it."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    # born with the parent's mask, which holds these while the pool starts: SIGTERM held, the pool's terminate
+    # would wait for ever for a worker that never gets it
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_WHILE_STARTING)
 
 
 def _start_pool(jobs: int) -> multiprocessing.pool.Pool:
@@ -65,19 +71,54 @@ def _start_pool(jobs: int) -> multiprocessing.pool.Pool:
     the initializer for any worker the pool starts later. multiprocessing's resource tracker is started here
     too, so that it is born ignoring SIGHUP (it ignores SIGINT and SIGTERM itself): a closed terminal's SIGHUP
     to the whole group killed it, and its relaunch printed a KeyError traceback for each of the pool's
-    semaphores, while workers killed mid-picture left temporary files. The parent stops them itself."""
+    semaphores, while workers killed mid-picture left temporary files. The parent stops them itself.
+
+    The parent ignores those signals only while the workers start, and blocks them (and SIGTERM) meanwhile: a
+    blocked signal is held, not dropped, even while ignored (Linux never ignores a blocked signal), so a Ctrl-C
+    in those milliseconds is acted on once the pool exists, which is then terminated. Ignored alone, it was
+    lost and the sweep ran to its end; a SIGTERM then came mid-start and left the workers begun."""
     from multiprocessing import resource_tracker
 
     ctx = multiprocessing.get_context("spawn")
-    in_main = threading.current_thread() is threading.main_thread()
-    old = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGHUP)} if in_main else {}
-    try:
+    if threading.current_thread() is not threading.main_thread():  # handlers and their signals: the main thread's
         resource_tracker.ensure_running()
         return ctx.Pool(jobs, initializer=_ignore_sigint)
-    finally:
-        for sig, handler in old.items():
-            if handler is not None:  # None: not started here, or a handler not set from Python
-                signal.signal(sig, handler)
+    held = HELD_WHILE_STARTING
+    signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    old: dict[int, Any] = {}
+    try:
+        old[signal.SIGHUP] = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        # the tracker blocks SIGINT and SIGTERM while it spawns, then unblocks them: one held since our block
+        # comes here, to the handlers (not yet ignored), and nothing is started but the tracker
+        resource_tracker.ensure_running()
+        signal.pthread_sigmask(signal.SIG_BLOCK, held)
+        old[signal.SIGINT] = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        pool = ctx.Pool(jobs, initializer=_ignore_sigint)
+    except BaseException:
+        _restore(old)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
+        raise
+    _restore(old)
+    try:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)  # a stop held meanwhile is raised here
+    except BaseException:
+        pool.terminate()
+        raise
+    return pool
+
+
+def _drop_partial_writes(out: Path, seeds: list[int]) -> None:
+    """The temporary files of workers terminated mid-write (swarm.persist.write_atomic's `.NAME.PID.tmp`): the
+    pool's SIGTERM gives them no time to remove their own. The sweep holds the folder, so they are its own."""
+    for s in seeds:
+        for tmp in (out / f"seed-{s}").glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
+
+
+def _restore(handlers: dict[int, Any]) -> None:
+    for sig, handler in handlers.items():
+        if handler is not None:  # None: a handler not set from Python
+            signal.signal(sig, handler)
 
 
 def _one(job: tuple[Scenario, BrainParams, int, int, Path]) -> dict[str, Any]:
@@ -169,8 +210,12 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
         if jobs <= 1:
             _collect(map(_one, work), rows, on_done)
         else:
-            with _start_pool(jobs) as pool:  # leaving the block (also by Ctrl-C or Stopped) terminates the workers
-                _collect(pool.imap(_one, work), rows, on_done)
+            try:
+                with _start_pool(jobs) as pool:  # leaving the block (also by Ctrl-C or Stopped) terminates the workers
+                    _collect(pool.imap(_one, work), rows, on_done)
+            except BaseException:
+                _drop_partial_writes(out, seeds)
+                raise
     with open(out / "sweep.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=TABLE_KEYS, extrasaction="ignore")
         w.writeheader()

@@ -3,6 +3,7 @@ parent's alone (no stray worker tracebacks)."""
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -14,7 +15,11 @@ import numpy as np
 import pytest
 from procs import swarm_cmd, wait_for
 
+from swarm import sweep as sweep_module
+from swarm.runargs import base_params
+from swarm.stop_signals import stop_signals_interrupt
 from swarm.sweep import parse_seeds
+from worldsim.scenario import Scenario
 
 # Long seeds: at ~13,000 steps/s a seed takes ~30 s (more under load), far longer than GONE_TIMEOUT, so
 # a worker that outlives its parent is still at its seed when the test looks; its folder appears at once.
@@ -211,3 +216,51 @@ def test_a_hang_up_to_the_group_stops_the_sweep_without_a_traceback(tmp_path: Pa
     assert status == 129
     assert "Traceback" not in output and "resource_tracker" not in output, output
     assert not list((tmp_path / "sweep").rglob("*.tmp"))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_a_stop_while_the_workers_start_stops_the_sweep_and_them(sig: signal.Signals,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """The parent ignores Ctrl-C and SIGHUP while its workers start, so that they are born ignoring them: a
+    Ctrl-C in those milliseconds was lost (the sweep ran to its end), and a SIGTERM there left the workers
+    begun. The signal comes here once the workers exist, before the pool is handed back."""
+    ctx = multiprocessing.get_context("spawn")
+    real_pool = ctx.Pool
+
+    def pool_then_signal(*args: object, **kwargs: object) -> multiprocessing.pool.Pool:
+        pool = real_pool(*args, **kwargs)
+        os.kill(os.getpid(), sig)
+        return pool
+
+    monkeypatch.setattr(ctx, "Pool", pool_then_signal)
+    started = None
+    with stop_signals_interrupt(), pytest.raises(KeyboardInterrupt):
+        started = sweep_module._start_pool(1)
+    if started is not None:  # the old code's: the stop was lost
+        started.terminate()
+    assert started is None
+    assert not multiprocessing.active_children()
+
+
+def test_a_stopped_sweep_leaves_no_temporary_file_of_a_worker_terminated_mid_write(
+        tmp_path: Path, clean: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pool terminates its workers with SIGTERM, which leaves a write in progress as its temporary file
+    (seen in a sweep stopped by a hang-up: seed-1/.config.json.PID.tmp). Here a worker's write is in progress
+    (its temporary file made) as the stop comes."""
+    ctx = multiprocessing.get_context("spawn")
+    real_pool = ctx.Pool
+    out = tmp_path / "sweep"
+
+    def pool_mid_write_then_stop(*args: object, **kwargs: object) -> multiprocessing.pool.Pool:
+        pool = real_pool(*args, **kwargs)
+        (out / "seed-2").mkdir(parents=True, exist_ok=True)
+        (out / "seed-2" / ".summary.json.4242.tmp").write_text("{")  # a worker's write, cut short
+        os.kill(os.getpid(), signal.SIGINT)
+        return pool
+
+    monkeypatch.setattr(ctx, "Pool", pool_mid_write_then_stop)
+    scenario = clean.with_overrides(robots=2)
+    with pytest.raises(KeyboardInterrupt):
+        sweep_module.sweep(scenario, base_params(scenario), [1, 2], 50, out, jobs=2)
+    assert not list(out.rglob("*.tmp"))
+    assert not multiprocessing.active_children()
