@@ -16,6 +16,7 @@ from swarm.cli_parser import build_parser, command_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, default_sweep_out, prepare_out, resolve_run
+from swarm.stop_signals import stop_signals_interrupt
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_config import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
@@ -40,7 +41,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     scenario, params, steps, out = resolve_run(args)
     prepare_out(out)
     bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
-    with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
+    with hold_folder(out, WORLD_LOCK, WORLD_WRITER), stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
         summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
         draw_report(out)
     print(summary_line(summary, out))
@@ -136,7 +137,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"swarm: interrupted at tick {summary.get('final_tick')}: summary.json covers the ticks that ran; "
               f"`swarm report {out}` draws the pictures", file=sys.stderr)
         return 130
-    draw_report(out)
+    with stop_signals_interrupt():  # the launcher's handlers are gone: a SIGTERM here killed it mid-picture
+        draw_report(out)
     note = departures_note(summary, 0 if args.router or args.connect else spec.robots)
     if summary.get("robots_reporting", spec.robots) < spec.robots:  # a world part, its robots' folders elsewhere
         print(summary_line({**summary, "species": None}, out))
@@ -211,13 +213,14 @@ def cmd_merge(args: argparse.Namespace) -> int:
     spec = load_run_config(config if config.exists() else out / "run_config.json")
     ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
-    try:
-        summary = merge_run(out, spec, ids)
-    except FileNotFoundError as exc:
-        raise UsageError(f"{out}: cannot merge, {exc.filename} is missing") from None
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise UsageError(f"{out}: cannot merge: {exc}") from None
-    draw_report(out)
+    with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C, each file written whole or not at all
+        try:
+            summary = merge_run(out, spec, ids)
+        except FileNotFoundError as exc:
+            raise UsageError(f"{out}: cannot merge, {exc.filename} is missing") from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise UsageError(f"{out}: cannot merge: {exc}") from None
+        draw_report(out)
     print(summary_line(summary, out))
     if summary["robots_of_another_run"]:
         other = summary["robots_of_another_run"]
@@ -327,7 +330,8 @@ def cmd_report(args: argparse.Namespace) -> int:
     if not args.folder.is_dir():
         raise UsageError(f"{args.folder} is not a folder")
     try:
-        paths = draw_report(args.folder)
+        with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C, a picture written whole or not at all
+            paths = draw_report(args.folder)
     except ReportError as exc:
         raise UsageError(str(exc)) from None
     for p in paths:

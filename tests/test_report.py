@@ -175,3 +175,29 @@ def test_a_picture_stopped_mid_write_leaves_no_truncated_png(tmp_path: Path, cle
         draw_report(out)
     assert (out / "dirt.png").read_bytes() == before  # the earlier drawing, whole
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*.tmp"))
+
+
+SIGTERM_MID_PICTURE = """
+import os, signal, sys
+import matplotlib.figure
+real = matplotlib.figure.Figure.savefig
+def savefig(self, fh, **kwargs):
+    fh.write(b"half a picture")
+    os.kill(os.getpid(), signal.SIGTERM)  # a service stop, a kill, while the picture is written
+    return real(self, fh, **kwargs)
+matplotlib.figure.Figure.savefig = savefig
+from swarm.cli import main
+sys.exit(main(["report", sys.argv[1]]))
+"""
+
+
+def test_a_sigterm_while_a_picture_is_drawn_is_one_line_and_leaves_no_temporary_file(run_dir: Path) -> None:
+    """With the default SIGTERM, `swarm report` (and `swarm run` drawing its pictures once its launcher has
+    given its handlers back) died by the signal with the picture's temporary file left beside it."""
+    for png in run_dir.glob("*.png"):
+        png.unlink()
+    done = subprocess.run([sys.executable, "-c", SIGTERM_MID_PICTURE, str(run_dir)], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 143, done.stderr
+    assert done.stderr.strip() == "swarm: stopped by SIGTERM", done.stderr
+    assert not list(run_dir.glob(".*.tmp")) and not list(run_dir.glob("*.png"))
