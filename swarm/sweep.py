@@ -56,51 +56,55 @@ def parse_seeds(text: str) -> list[int]:
 HELD_WHILE_STARTING = {signal.SIGINT, signal.SIGHUP, signal.SIGTERM}  # by the parent, while its workers start
 
 
-def _ignore_sigint() -> None:
-    """Pool initializer: Ctrl-C (and a terminal's SIGHUP) reaches the whole process group, but only the parent
-    should act on it."""
+def _worker_signals() -> None:
+    """Pool initializer: Ctrl-C and a terminal's SIGHUP reach the whole process group, but only the parent
+    should act on them (it stops the workers itself). A worker is born with the parent's mask, which holds
+    these while the pool starts; ignored first, what came meanwhile is dropped, then SIGTERM (the pool's
+    terminate) is let through: held, the terminate waited for ever."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGHUP, signal.SIG_IGN)
-    # born with the parent's mask, which holds these while the pool starts: SIGTERM held, the pool's terminate
-    # would wait for ever for a worker that never gets it
     signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_WHILE_STARTING)
 
 
 def _start_pool(jobs: int) -> multiprocessing.pool.Pool:
-    """A spawn pool whose workers ignore SIGINT and SIGHUP from birth (an ignored signal survives exec), and
-    the initializer for any worker the pool starts later. multiprocessing's resource tracker is started here
-    too, so that it is born ignoring SIGHUP (it ignores SIGINT and SIGTERM itself): a closed terminal's SIGHUP
-    to the whole group killed it, and its relaunch printed a KeyError traceback for each of the pool's
-    semaphores, while workers killed mid-picture left temporary files. The parent stops them itself.
+    """A spawn pool whose workers cannot be stopped by Ctrl-C or SIGHUP to the group, and a stop that comes
+    while they start acted on once they exist (the pool then terminated).
 
-    The parent ignores those signals only while the workers start, and blocks them (and SIGTERM) meanwhile: a
-    blocked signal is held, not dropped, even while ignored (Linux never ignores a blocked signal), so a Ctrl-C
-    in those milliseconds is acted on once the pool exists, which is then terminated. Ignored alone, it was
-    lost and the sweep ran to its end; a SIGTERM then came mid-start and left the workers begun."""
+    While the workers start, the parent's main thread blocks SIGINT, SIGHUP and SIGTERM (its children, and
+    the resource tracker, are born with that mask: a worker keeps them held until its initializer ignores
+    them), and a handler of its own notes any of them that another thread takes (numpy's OpenBLAS thread,
+    which blocks nothing). Once the pool exists the mask and handlers are put back and what was noted is
+    raised again, to the handlers it was meant for. Before, the parent ignored SIGINT meanwhile, so that
+    the workers were born ignoring it, and a Ctrl-C in those milliseconds was lost (the sweep ran to its
+    end); a SIGTERM came mid-start and left the workers begun. A closed terminal's SIGHUP to the whole group
+    killed the resource tracker, whose relaunch printed a KeyError traceback a semaphore: it is started here
+    too, with SIGHUP held (its own start lets SIGINT and SIGTERM through again, which are re-held)."""
     from multiprocessing import resource_tracker
 
     ctx = multiprocessing.get_context("spawn")
     if threading.current_thread() is not threading.main_thread():  # handlers and their signals: the main thread's
         resource_tracker.ensure_running()
-        return ctx.Pool(jobs, initializer=_ignore_sigint)
-    held = HELD_WHILE_STARTING
-    signal.pthread_sigmask(signal.SIG_BLOCK, held)
-    old: dict[int, Any] = {}
+        return ctx.Pool(jobs, initializer=_worker_signals)
+    came: list[int] = []
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_WHILE_STARTING)
+    old = {sig: signal.getsignal(sig) for sig in HELD_WHILE_STARTING}
+
+    def note(signum: int, _frame: object) -> None:
+        came.append(signum)
+
     try:
-        old[signal.SIGHUP] = signal.signal(signal.SIGHUP, signal.SIG_IGN)
-        # the tracker blocks SIGINT and SIGTERM while it spawns, then unblocks them: one held since our block
-        # comes here, to the handlers (not yet ignored), and nothing is started but the tracker
+        for sig, handler in old.items():
+            if handler is not None and handler is not signal.SIG_IGN:  # ignored stays so; None: not Python's
+                signal.signal(sig, note)
         resource_tracker.ensure_running()
-        signal.pthread_sigmask(signal.SIG_BLOCK, held)
-        old[signal.SIGINT] = signal.signal(signal.SIGINT, signal.SIG_IGN)
-        pool = ctx.Pool(jobs, initializer=_ignore_sigint)
-    except BaseException:
+        signal.pthread_sigmask(signal.SIG_BLOCK, HELD_WHILE_STARTING)
+        pool = ctx.Pool(jobs, initializer=_worker_signals)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)  # what the main thread held comes to `note` here
         _restore(old)
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)
-        raise
-    _restore(old)
     try:
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, held)  # a stop held meanwhile is raised here
+        for sig in dict.fromkeys(came):  # to the handler it was meant for: a stop raises, SIG_DFL ends us
+            signal.raise_signal(sig)
     except BaseException:
         pool.terminate()
         raise

@@ -7,6 +7,7 @@ import multiprocessing
 import os
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -218,28 +219,42 @@ def test_a_hang_up_to_the_group_stops_the_sweep_without_a_traceback(tmp_path: Pa
     assert not list((tmp_path / "sweep").rglob("*.tmp"))
 
 
+@pytest.mark.parametrize("when", ["as they start", "once they have"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
-def test_a_stop_while_the_workers_start_stops_the_sweep_and_them(sig: signal.Signals,
+def test_a_stop_while_the_workers_start_stops_the_sweep_and_them(sig: signal.Signals, when: str,
                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
-    """The parent ignores Ctrl-C and SIGHUP while its workers start, so that they are born ignoring them: a
-    Ctrl-C in those milliseconds was lost (the sweep ran to its end), and a SIGTERM there left the workers
-    begun. The signal comes here once the workers exist, before the pool is handed back."""
+    """A Ctrl-C while the workers started was lost (the parent ignored it, so that they were born ignoring
+    it: the sweep ran to its end), and a SIGTERM there left the workers begun. A thread that blocks nothing
+    is here, as numpy's OpenBLAS thread is in a sweep: the kernel gives it a signal the main thread holds."""
     ctx = multiprocessing.get_context("spawn")
     real_pool = ctx.Pool
 
-    def pool_then_signal(*args: object, **kwargs: object) -> multiprocessing.pool.Pool:
+    def pool_with_signal(*args: object, **kwargs: object) -> multiprocessing.pool.Pool:
+        if when == "as they start":
+            os.kill(os.getpid(), sig)
         pool = real_pool(*args, **kwargs)
-        os.kill(os.getpid(), sig)
+        if when == "once they have":
+            os.kill(os.getpid(), sig)
+            time.sleep(0.05)  # for the other thread to take it: microseconds
         return pool
 
-    monkeypatch.setattr(ctx, "Pool", pool_then_signal)
+    monkeypatch.setattr(ctx, "Pool", pool_with_signal)
+    idle = threading.Event()
+    bystander = threading.Thread(target=idle.wait, daemon=True)
+    bystander.start()
     started = None
-    with stop_signals_interrupt(), pytest.raises(KeyboardInterrupt):
-        started = sweep_module._start_pool(1)
-    if started is not None:  # the old code's: the stop was lost
-        started.terminate()
+    try:
+        with stop_signals_interrupt(), pytest.raises(KeyboardInterrupt):
+            started = sweep_module._start_pool(1)
+    finally:
+        idle.set()
+        bystander.join()
+        if started is not None:  # the old code's: the stop was lost
+            started.terminate()
     assert started is None
     assert not multiprocessing.active_children()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # and the handlers given back
+    assert not signal.pthread_sigmask(signal.SIG_BLOCK, [])
 
 
 def test_a_stopped_sweep_leaves_no_temporary_file_of_a_worker_terminated_mid_write(
