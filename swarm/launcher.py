@@ -37,6 +37,7 @@ from swarm.run_end import (
     wait_for_robot_reports,
 )
 from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of
+from swarm.stop_signals import Stopped
 from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
 
@@ -156,98 +157,100 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     # run ended with no line and summary.json the world's own, not merged
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
 
-    def on_stop(signum: int, frame: object) -> None:
-        raise KeyboardInterrupt
-
     stops_later: list[int] = []  # a stop signal during the stop or the merge, which it must not cut short
 
     def stop_later(signum: int, frame: object) -> None:
         stops_later.append(signum)
 
-    for s in previous:
-        signal.signal(s, on_stop)
+    def on_stop(signum: int, frame: object) -> None:
+        for s in previous:  # from here on, a second one must not cut the stop short
+            signal.signal(s, stop_later)
+        raise KeyboardInterrupt
+
     world, robots = None, []
     interrupted = False  # Ctrl-C or SIGTERM: the children are stopped, then what they wrote is still merged
     world_hung = False  # the world wrote its results but did not exit, and was stopped
     failure: LaunchError | None = None  # every robot gone for good, some failed: the run's error, after the merge
     mesh = HeldPorts()  # the robots' own ports, held to the end: a restarted robot listens on its own again
-    try:
-        if net.router:
-            router = sup.spawn("router", _python_cli("router", *[f for e in net.world_listen for f in ("--listen", e)],
-                                                     *net.router_flags(), *net.identity("router")),
-                               death_signal=PARENT_GONE)
-            _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
-        if only == "all":  # a part's robots find the others by gossip
-            mesh = net.own_mesh(len(part.ids))
-        if part.runs_world:
-            argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
-                               "--quiet", *net.world_flags(bool(mesh.ports)), *net.identity("world"), *world_flags)
-            world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
-            if only == "all" and not net.router:
-                # its robots start once it listens: a hundred interpreters starting beside it on two cores kept it
-                # from listening for over 30 s, and robots that saw no world for 30 s gave up (one that exits is
-                # its supervisor's to restart, one that is slow its robots' to wait for)
-                _until_listening(world, net.connect, WORLD_LISTEN_WAIT)
-        # at a mesh's start a robot waits for the robots before it, still starting too (the run waits for its token);
-        # restarted mid-run, it waits its default second (a peer it dials may be paused or gone)
-        mesh_start = ["--link-wait", str(MESH_LINK_WAIT)] if mesh.ports else []
-        for index, rid in enumerate(part.ids):
-            argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
-                               "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh.ports, index),
-                               *net.identity(rid), *robot_flags)
-            robots.append(sup.spawn(rid, argv + first + mesh_start, argv + ["--resume"],
-                                    **_handing_over(locks.get(rid)), death_signal=PARENT_GONE))
-        sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
-        write_pids()
-        ended = supervise_until_done(sup, world, robots, out, spec, progress, began)
-        world_hung = ended == WORLD_HUNG
-        if ended == ROBOTS_GONE:
-            end_progress(progress)
-            line, failed = robots_gone(robots)
-            if failed:  # raised once what the world wrote is merged, as for an interrupted run
-                failure = LaunchError(line, status=1)
-            else:
-                print(f"swarm: {line}", file=sys.stderr, flush=True)
-            raise KeyboardInterrupt
-        if world is not None and world.proc.returncode != 0 and not world_hung:
-            # the world's own one-line error says why (a full disk, say), and its status is the run's
-            raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
-                              f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
-        if world is not None and not world_hung and not (out / DONE).exists():
-            # the world left cleanly before its last tick: a signal from outside this run (an admin's kill, a
-            # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
-            written = read_json(out / "summary.json")
-            left_at = written.get("final_tick", ticks_done(out)) if isinstance(written, dict) else ticks_done(out)
-            end_progress(progress)
-            print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
-                  f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
-                  file=sys.stderr, flush=True)
-            raise KeyboardInterrupt
-        if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
-            sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
-        elif only == "world":
-            wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        # a second Ctrl-C must not cut the stop short and leave robots running, nor the merge after it (a SIGTERM
-        # then killed the launcher outright, a Ctrl-C skipped the merge: summary.json was the world's alone)
-        for s in previous:
-            signal.signal(s, stop_later)
-        # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
+    try:  # every way out gives the handlers back (a LaunchError, too, left them swallowing every stop)
         try:
-            sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
+            for s in previous:
+                signal.signal(s, on_stop)
+            if net.router:
+                flags = [f for e in net.world_listen for f in ("--listen", e)] + net.router_flags()
+                router = sup.spawn("router", _python_cli("router", *flags, *net.identity("router")),
+                                   death_signal=PARENT_GONE)
+                _wait_listening(router, net.connect, ROUTER_LISTEN_WAIT)  # its clients cannot open a session before
+            if only == "all":  # a part's robots find the others by gossip
+                mesh = net.own_mesh(len(part.ids))
+            if part.runs_world:
+                argv = _python_cli("world", "--run-config", str(run_config), "--out", str(out), "--swarm", swarm,
+                                   "--quiet", *net.world_flags(bool(mesh.ports)), *net.identity("world"), *world_flags)
+                world = sup.spawn("world", argv + first, argv + ["--resume"], **_handing_over(locks.get("world")))
+                if only == "all" and not net.router:
+                    # its robots start once it listens: a hundred interpreters starting beside it on two cores kept it
+                    # from listening for over 30 s, and robots that saw no world for 30 s gave up (one that exits is
+                    # its supervisor's to restart, one that is slow its robots' to wait for)
+                    _until_listening(world, net.connect, WORLD_LISTEN_WAIT)
+            # at a mesh's start a robot waits for the robots before it, still starting too (the run waits for its
+            # token); restarted mid-run, it waits its default second (a peer it dials may be paused or gone)
+            mesh_start = ["--link-wait", str(MESH_LINK_WAIT)] if mesh.ports else []
+            for index, rid in enumerate(part.ids):
+                argv = _python_cli("robot", "--id", rid, "--run-config", str(run_config), "--swarm", swarm,
+                                   "--state-dir", str(out / "robots" / rid), *net.robot_flags(mesh.ports, index),
+                                   *net.identity(rid), *robot_flags)
+                robots.append(sup.spawn(rid, argv + first + mesh_start, argv + ["--resume"],
+                                        **_handing_over(locks.get(rid)), death_signal=PARENT_GONE))
+            sup.on_change = write_pids  # from now on, after every restart: processes.json always lists every child
+            write_pids()
+            ended = supervise_until_done(sup, world, robots, out, spec, progress, began)
+            world_hung = ended == WORLD_HUNG
+            if ended == ROBOTS_GONE:
+                end_progress(progress)
+                line, failed = robots_gone(robots)
+                if failed:  # raised once what the world wrote is merged, as for an interrupted run
+                    failure = LaunchError(line, status=1)
+                else:
+                    print(f"swarm: {line}", file=sys.stderr, flush=True)
+                raise KeyboardInterrupt
+            if world is not None and world.proc.returncode != 0 and not world_hung:
+                # the world's own one-line error says why (a full disk, say), and its status is the run's
+                raise LaunchError(f"the world exited with status {world.proc.returncode}{last_error(world.log)}; "
+                                  f"see {world.log}", status=world.proc.returncode if world.proc.returncode > 0 else 1)
+            if world is not None and not world_hung and not (out / DONE).exists():
+                # the world left cleanly before its last tick: a signal from outside this run (an admin's kill, a
+                # service stop) ended it, and the run is not finished: said so, and merged as an interrupted one
+                written = read_json(out / "summary.json")
+                left_at = written.get("final_tick", ticks_done(out)) if isinstance(written, dict) else ticks_done(out)
+                end_progress(progress)
+                print(f"swarm: the world left at tick {left_at} of {spec.steps}, stopped from outside this "
+                      f"run (see {world.log}); `swarm run --resume` with the same flags carries the run on",
+                      file=sys.stderr, flush=True)
+                raise KeyboardInterrupt
+            if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
+                sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
+            elif only == "world":
+                wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
+        except KeyboardInterrupt:
+            interrupted = True
         finally:
-            mesh.close()
-        write_pids()
-    try:
+            # a second Ctrl-C must not cut the stop short and leave robots running, nor the merge after it (a SIGTERM
+            # then killed the launcher outright, a Ctrl-C skipped the merge: summary.json was the world's alone)
+            for s in previous:
+                signal.signal(s, stop_later)
+            # the world first: it finishes its tick and checkpoints, the robots then leave on its `end`
+            try:
+                sup.stop_all(first=world, first_grace=WORLD_STOP_FIRST)
+            finally:
+                mesh.close()
+            write_pids()
         summary = _merge_part(spec, out, part, all_ids, sup, world, robots, started, interrupted, world_hung,
                               failure)
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
     if stops_later and not interrupted:  # a run that ended by itself, stopped during its merge: merged, then stopped
-        raise KeyboardInterrupt
+        raise Stopped(stops_later[0]) if stops_later[0] != signal.SIGINT else KeyboardInterrupt
     return summary
 
 

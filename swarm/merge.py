@@ -96,18 +96,19 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
         if info.get("robot") != folder.name or not isinstance(info.get("counters"), dict):
             raise ValueError(f"{folder / 'robot.json'} is not robot {folder.name}'s (it names no such robot, or "
                              "has no counters)")
-    saved = saved_report(folder)
-    if saved is not None and _later_than(saved, info):
+    saved = saved_report(folder, info)
+    if saved is not None:
         return RobotRecord(rows, saved, skipped, from_save=True)
     return RobotRecord(rows, info, skipped)
 
 
-def saved_report(folder: Path) -> dict[str, Any] | None:
-    """What robot.json would say, from the robot's last saved brain and its births.log: a robot writes robot.json
-    only on its way out, so one killed (SIGKILL, a power loss, a host gone) and not restarted left none, or an
-    earlier life's. Every birth is saved when it happens, so the lineage is whole; the counters are those of the
-    last save (--persist-every ticks before the kill at most). None when no save names this robot, or its
-    lineage cannot be read."""
+def saved_report(folder: Path, info: dict[str, Any]) -> dict[str, Any] | None:
+    """What robot.json would say, from the robot's last saved brain and its births.log, when that save came after
+    the robot.json `info` ({} for none): a robot writes robot.json only on its way out, so one killed (SIGKILL, a
+    power loss, a host gone) and not restarted left none, or an earlier life's. Every birth is saved when it
+    happens, so the lineage is whole; the counters are those of the last save (--persist-every ticks before the
+    kill at most). None when robot.json is as new, when no save names this robot, or its lineage cannot be read
+    (the births.log, about 1 s at 100,000 births, is read only for a later save)."""
     slots, log = brain_slots(folder), BirthsLog(folder)
     if not slots.exists():
         return None
@@ -116,6 +117,8 @@ def saved_report(folder: Path) -> dict[str, Any] | None:
         node = json.loads(str(state["node"]))
         if not isinstance(node, dict) or node.get("robot") != folder.name or not isinstance(node.get("counters"),
                                                                                             dict):
+            return None
+        if not _later_than(slots.sequence, node, info):
             return None
         found = log.read(state, [])  # None: a save of a version that kept no births.log, which this one resumes
         if found is None:
@@ -130,13 +133,16 @@ def saved_report(folder: Path) -> dict[str, Any] | None:
             "births": [[b.tick, b.generation, *b.parents] for b in found[0]], "state_seq": slots.sequence}
 
 
-def _later_than(saved: dict[str, Any], info: dict[str, Any]) -> bool:
-    """Whether a save came after the robot.json `info` was written (no robot.json: it did)."""
+def _later_than(sequence: int | None, node: dict[str, Any], info: dict[str, Any]) -> bool:
+    """Whether the save of `sequence` (its report `node`) came after the robot.json `info` (none: it did). A
+    brain moved aside as damaged starts its sequence again: a later life's save then reads as older, and the
+    earlier life's robot.json is taken (as every robot.json was before this check)."""
     if not info:
         return True
-    if isinstance(info.get("state_seq"), int):  # the save it was written with
-        return saved["state_seq"] > info["state_seq"]
-    return saved.get("last_tick", -1) > info.get("last_tick", -1)  # a robot.json of an earlier version
+    if isinstance(info.get("state_seq"), int) and sequence is not None:  # the save it was written with
+        return sequence > info["state_seq"]
+    # a robot.json of an earlier version: by tick, which a world's replay can set back (its robot.json then wins)
+    return node.get("last_tick", -1) > info.get("last_tick", -1)
 
 
 def run_of(folder: Path, info: dict[str, Any]) -> str | None:
@@ -174,8 +180,8 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     skipped = {rid: record.skipped for rid, record in records.items() if record.skipped and rid not in other_run}
     from_save = sorted(rid for rid, record in records.items() if record.from_save and rid not in other_run)
     for rid in from_save:
-        print(f"note: robots/{rid} has no robot.json of its last run (it was killed?): its lineage and counters are "
-              f"those of its last save (tick {records[rid].info.get('last_tick')})", file=sys.stderr)
+        print(f"note: robots/{rid} has no robot.json of its last life (killed, or still running?): its lineage and "
+              f"counters are those of its last save (tick {records[rid].info.get('last_tick')})", file=sys.stderr)
     for rid, lines in skipped.items():
         print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
               "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)

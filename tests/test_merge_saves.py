@@ -62,7 +62,7 @@ def test_a_robot_killed_before_it_wrote_robot_json_keeps_its_lineage_and_counter
     assert [int(row["tick"]) for row in lineage] == [3, 7, 12]
     assert summary["genome_queries_made"]["r01"] == 6 and summary["robots_reporting"] == 1
     assert summary["robots_reported_by_their_save"] == ["r01"]
-    assert "robots/r01 has no robot.json of its last run" in err and "(tick 12)" in err
+    assert "robots/r01 has no robot.json of its last life" in err and "(tick 12)" in err
 
 
 def test_a_robot_killed_in_a_later_life_is_merged_from_its_last_save_not_an_earlier_robot_json(
