@@ -210,7 +210,9 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
     _prepare_folder(out, scenario, params, seeds, steps)
     work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
     rows: list[dict[str, Any]] = []
-    with stop_signals_interrupt():  # a sweep killed outright left its workers writing seed folders
+    # SIGTERM, SIGHUP as Ctrl-C: a sweep killed outright left its workers writing seed folders, and its own
+    # picture's temporary file
+    with stop_signals_interrupt():
         if jobs <= 1:
             _collect(map(_one, work), rows, on_done)
         else:
@@ -220,15 +222,16 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
             except BaseException:
                 _drop_partial_writes(out, seeds)
                 raise
-    with open(out / "sweep.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=TABLE_KEYS, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k)) for k in TABLE_KEYS})
-    agg = aggregate(rows)
-    agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds)
-    write_json_atomic(out / "sweep.json", agg)
-    from swarm.report import plot_sweep, sweep_title
+        with open(out / "sweep.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=TABLE_KEYS, extrasaction="ignore")
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k))
+                            for k in TABLE_KEYS})
+        agg = aggregate(rows)
+        agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds)
+        write_json_atomic(out / "sweep.json", agg)
+        from swarm.report import plot_sweep, sweep_title
 
-    plot_sweep(out, seeds, sweep_title(scenario.name, params.policy, params.affinity))
+        plot_sweep(out, seeds, sweep_title(scenario.name, params.policy, params.affinity))
     return agg
