@@ -4,6 +4,7 @@ the mean and spread of every number (sweep.json)."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import multiprocessing
@@ -17,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from swarm.params import BrainParams
+from swarm.persist import write_atomic
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.stats import MIN_TOOL_GROUP
 from swarm.stop_signals import stop_signals_interrupt
@@ -222,12 +224,12 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
             except BaseException:
                 _drop_partial_writes(out, seeds)
                 raise
-        with open(out / "sweep.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=TABLE_KEYS, extrasaction="ignore")
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k))
-                            for k in TABLE_KEYS})
+        table = io.StringIO(newline="")
+        w = csv.DictWriter(table, fieldnames=TABLE_KEYS, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k)) for k in TABLE_KEYS})
+        write_atomic(out / "sweep.csv", lambda fh: fh.write(table.getvalue().encode()))  # whole, or none
         agg = aggregate(rows)
         agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds)
         write_json_atomic(out / "sweep.json", agg)

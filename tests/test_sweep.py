@@ -279,3 +279,26 @@ def test_a_stopped_sweep_leaves_no_temporary_file_of_a_worker_terminated_mid_wri
         sweep_module.sweep(scenario, base_params(scenario), [1, 2], 50, out, jobs=2)
     assert not list(out.rglob("*.tmp"))
     assert not multiprocessing.active_children()
+
+
+def test_a_sweep_stopped_while_it_writes_its_table_leaves_none_half_written(
+        tmp_path: Path, clean: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
+    """sweep.csv was written in place: a stop after its first row left a table that looked whole."""
+    import csv
+
+    real_writerow, calls = csv.DictWriter.writerow, []
+
+    def stopped_at_the_second_row(self: csv.DictWriter, row: dict) -> object:
+        if list(self.fieldnames) == sweep_module.TABLE_KEYS:  # the sweep's table, not a seed's metrics.csv
+            calls.append(row)
+            if len(calls) == 3:  # its header, its first row, then the stop
+                raise KeyboardInterrupt
+        return real_writerow(self, row)
+
+    monkeypatch.setattr(csv.DictWriter, "writerow", stopped_at_the_second_row)
+    out = tmp_path / "sweep"
+    scenario = clean.with_overrides(robots=2)
+    with pytest.raises(KeyboardInterrupt):
+        sweep_module.sweep(scenario, base_params(scenario), [1, 2], 50, out, jobs=1)
+    assert len(calls) == 3 and not (out / "sweep.csv").exists()
+    assert not list(out.glob(".*.tmp"))
