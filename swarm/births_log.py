@@ -232,6 +232,11 @@ def _whole_lines(fd: int) -> int:
     return 0
 
 
+def report_rows(births: Sequence[Birth]) -> list[list[int]]:
+    """A lineage as robot.json's `births` has it, [tick, generation, *parents] a birth (swarm.merge reads it)."""
+    return [[b.tick, b.generation, *b.parents] for b in births]
+
+
 def births_count(state: dict[str, np.ndarray]) -> int:
     """How many births a robot's save holds or names, without the log."""
     if LINEAGE_KEY in state:

@@ -16,7 +16,7 @@ from swarm.cli_parser import build_parser, command_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
 from swarm.runargs import UsageError, default_sweep_out, prepare_out, resolve_run
-from swarm.stop_signals import stop_signals_interrupt
+from swarm.stop_signals import say_stopped, stop_signals_interrupt
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_config import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
@@ -405,8 +405,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm: error: {os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal a command turned into one (swarm.stop_signals.Stopped)
-        print(f"swarm: {str(exc) or 'interrupted'}", file=sys.stderr)
-        return 128 + getattr(exc, "signum", 2)
+        return say_stopped(exc)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,7 @@ fraction of a second) is one line and status 130, as it is once the command runs
 
 from __future__ import annotations
 
-import sys
+from swarm.stop_signals import say_stopped
 
 
 def main() -> int:
@@ -11,9 +11,8 @@ def main() -> int:
         from swarm.cli import main as run_command
 
         return run_command()  # which says what a command's own interrupt kept; this is before one runs
-    except KeyboardInterrupt:
-        print("swarm: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        return say_stopped(exc)
     except RuntimeError as exc:
         # Python 3.11 turns an exception raised in a descriptor's __set_name__ into a RuntimeError: a Ctrl-C (or a
         # stop signal a command turned into one) while a class body of a module being imported ran (numba's, as a
@@ -21,5 +20,4 @@ def main() -> int:
         stop = exc.__cause__
         if not isinstance(stop, KeyboardInterrupt):
             raise
-        print(f"swarm: {str(stop) or 'interrupted'}", file=sys.stderr)
-        return 128 + getattr(stop, "signum", 2)
+        return say_stopped(stop)

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from swarm import wire
-from swarm.births_log import BirthsLog
+from swarm.births_log import BirthsLog, report_rows
 from swarm.genome import GenomeLayout, Genomes
 from swarm.persist import StateError, save_npz_atomic
 from swarm.recorder import (
@@ -130,7 +130,7 @@ def saved_report(folder: Path, info: dict[str, Any]) -> dict[str, Any] | None:
         log.close()
     return {**{k: node[k] for k in ("robot", "last_tick", "counters", "peers_answered", "peers_unanswered",
                                     "rejected", "resumes", "rollbacks", "run") if k in node},
-            "births": [[b.tick, b.generation, *b.parents] for b in found[0]], "state_seq": slots.sequence}
+            "births": report_rows(found[0]), "state_seq": slots.sequence}
 
 
 def _later_than(sequence: int | None, node: dict[str, Any], info: dict[str, Any]) -> bool:

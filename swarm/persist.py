@@ -153,12 +153,21 @@ def read_json(path: Path) -> Any:
         return None
 
 
+PARTIAL_SUFFIX = ".tmp"  # write_atomic's temporary file, `.NAME.PID.tmp`, beside the file it replaces
+
+
+def partial_writes(folder: Path) -> list[Path]:
+    """write_atomic's temporary files in `folder`: a process killed mid-write (SIGKILL, a pool's SIGTERM) had
+    no time to remove its own."""
+    return sorted(folder.glob(f".*{PARTIAL_SUFFIX}"))
+
+
 def write_atomic(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """`write` fills a temporary file (per process: parts of a run may share a folder), which then
     replaces `path`; the file and its folder are fsynced."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}{PARTIAL_SUFFIX}")
     try:
         with open(tmp, "wb") as fh:
             write(fh)

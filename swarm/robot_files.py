@@ -14,7 +14,7 @@ from typing import BinaryIO
 import numpy as np
 
 from swarm import wire
-from swarm.births_log import LINEAGE_KEY, BirthsLog
+from swarm.births_log import LINEAGE_KEY, BirthsLog, report_rows
 from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
@@ -245,7 +245,7 @@ class RobotFiles:
                "rejected": dict(self.rejects),
                "inbox_dropped": {"frames": self.frames.dropped,
                                  "controls": self.controls.dropped},
-               "births": [[b.tick, b.generation, *b.parents] for b in self.brains.births], "pid": os.getpid(),
+               "births": report_rows(self.brains.births), "pid": os.getpid(),
                "resumes": self.resumes, "rollbacks": self.rollbacks, "saves": self.saves, "run": self.cfg.run_id,
                # the saved brain this report goes with: a merge that finds a later save (this robot killed in a
                # later life) takes that save's lineage and counters instead (swarm.merge.read_robot)

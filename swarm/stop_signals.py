@@ -6,6 +6,7 @@ chaos's swarm, in a session of its own, for ever)."""
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,6 +21,12 @@ class Stopped(KeyboardInterrupt):
     def __init__(self, signum: int) -> None:
         super().__init__(f"stopped by {signal.Signals(signum).name}")
         self.signum = signum
+
+
+def say_stopped(stop: KeyboardInterrupt) -> int:
+    """The one line a stop ends a command with (Ctrl-C, or Stopped), and its exit status: 128 + the signal."""
+    print(f"swarm: {str(stop) or 'interrupted'}", file=sys.stderr)
+    return 128 + getattr(stop, "signum", signal.SIGINT)
 
 
 def _raise_stopped(signum: int, _frame: Any) -> None:

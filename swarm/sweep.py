@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from swarm.params import BrainParams
-from swarm.persist import write_atomic
+from swarm.persist import partial_writes, write_atomic
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.stats import MIN_TOOL_GROUP
 from swarm.stop_signals import stop_signals_interrupt
@@ -114,10 +114,10 @@ def _start_pool(jobs: int) -> multiprocessing.pool.Pool:
 
 
 def _drop_partial_writes(out: Path, seeds: list[int]) -> None:
-    """The temporary files of workers terminated mid-write (swarm.persist.write_atomic's `.NAME.PID.tmp`): the
-    pool's SIGTERM gives them no time to remove their own. The sweep holds the folder, so they are its own."""
+    """The temporary files of workers the pool's SIGTERM ended mid-write: the sweep holds the folder, so they
+    are its own."""
     for s in seeds:
-        for tmp in (out / f"seed-{s}").glob(".*.tmp"):
+        for tmp in partial_writes(out / f"seed-{s}"):
             tmp.unlink(missing_ok=True)
 
 
