@@ -31,6 +31,7 @@ from swarm.run_end import (
     ROBOTS_GONE,
     WORLD_HUNG,
     end_progress,
+    present_at_end,
     robots_gone,
     supervise_until_done,
     ticks_done,
@@ -230,7 +231,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
             if only == "all":  # the robots got `control end`: give them a moment to write their state and leave
                 sup.wait_all(5.0, among=robots)  # not the router: it never leaves by itself
             elif only == "world":
-                wait_for_robot_reports(out, all_ids, ROBOT_REPORT_WAIT)
+                wait_for_robot_reports(out, present_at_end(out, all_ids), ROBOT_REPORT_WAIT)
         except KeyboardInterrupt:
             interrupted = True
         finally:

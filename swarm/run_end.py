@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from swarm.persist import read_json
 from swarm.runconfig import RunSpec
 from swarm.supervisor import Child, Supervisor
 from swarm.world_files import DONE
@@ -97,6 +98,19 @@ def wait_for_robot_reports(out: Path, ids: list[str], timeout: float) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end and not all(path.exists() for path in expected):
         time.sleep(0.1)
+
+
+def present_at_end(out: Path, ids: list[str]) -> list[str]:
+    """Those of `ids` whose live token the world held at its end (its summary.json's `robots_present_at_end`):
+    only they get its `end` and write robot.json on their way out. One gone before the end (killed for good,
+    its host lost, paused past the lease) writes none soon, and waiting for it held the merge up to
+    ROBOT_REPORT_WAIT for nothing. All of `ids` when the summary does not say (a world of an older version)."""
+    written = read_json(out / "summary.json")
+    present = written.get("robots_present_at_end") if isinstance(written, dict) else None
+    if not isinstance(present, list):
+        return list(ids)
+    there = {rid for rid in present if isinstance(rid, str)}
+    return [rid for rid in ids if rid in there]
 
 
 def end_progress(progress: Callable[[int, int], None] | None) -> None:

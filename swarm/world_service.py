@@ -348,6 +348,8 @@ class WorldNode(WorldFiles, WorldMembership):
                                  "final_tick": self.world.tick,
                                  "world_checkpoints": self.checkpoints,
                                  "world_checkpoint_max_ms": self.checkpoint_max_seconds * 1e3,
+                                 # a robots part's robot.json is waited for only from these (swarm.run_end)
+                                 "robots_present_at_end": [self.ids[i] for i in sorted(self.present)],
                                  "robots_reporting": 0}  # until swarm merge (or swarm run's own) adds the robots
         extra.update(_milliseconds("tick_wait", self.tick_wait))
         if self.lateness:

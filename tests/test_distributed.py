@@ -66,6 +66,8 @@ def test_a_robot_killed_mid_run_stalls_the_world_at_most_one_deadline(tmp_path: 
     # pause of the world in 1500 ticks); a deadline waited twice, or not kept (the 10 s lease, or for ever), fails
     assert s["tick_wait_max_ms"] <= deadline * 1000 + 500
     assert s["robot_exit_codes"]["r05"] == -signal.SIGKILL
+    # the world's part of a split run waits for robot.json only from these: one killed for good writes none
+    assert s["robots_present_at_end"] == [f"r{i:02d}" for i in range(8) if i != 5]
     # the run went on without r05: the end says it is not the seed's, and why
     assert "may not give its seed's trace" in (tmp_path / "run.log").read_text()
     assert "robots that left before the end: 1" in (tmp_path / "run.log").read_text()

@@ -23,7 +23,7 @@ import pytest
 import zenoh
 from procs import free_port, read_json, running, ticks_done, wait_for
 
-from swarm.run_end import wait_for_robot_reports
+from swarm.run_end import present_at_end, wait_for_robot_reports
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "foreign_robot.py"
 ALLOWED = {"__future__", "argparse", "collections", "hashlib", "json", "math", "queue", "random", "re", "sys",
@@ -112,6 +112,17 @@ def test_the_worlds_part_does_not_wait_for_the_report_of_a_robot_with_no_folder_
     begun = time.monotonic()
     wait_for_robot_reports(tmp_path, ["r00", "r01"], timeout=1.0)  # s: short, since it is waited out in full
     assert time.monotonic() - begun >= 1.0
+
+
+def test_the_worlds_part_waits_only_for_robots_the_world_held_at_its_end(tmp_path: Path) -> None:
+    """A robot of this folder killed for good (past its restart budget, its host lost) writes no robot.json:
+    the world's part waited its whole ROBOT_REPORT_WAIT (10 s) for it, at the end of every such run."""
+    ids = ["r00", "r01", "r02"]
+    assert present_at_end(tmp_path, ids) == ids  # no summary: a world of an older version, all are waited for
+    (tmp_path / "summary.json").write_text(json.dumps({"robots_present_at_end": ["r02", "r00", 7]}))
+    assert present_at_end(tmp_path, ids) == ["r00", "r02"]
+    (tmp_path / "summary.json").write_text(json.dumps({"robots_present_at_end": "r01"}))  # not a list: all
+    assert present_at_end(tmp_path, ids) == ids
 
 
 def _example() -> ModuleType:
