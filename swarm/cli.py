@@ -408,5 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         return say_stopped(exc)
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # `python -m swarm.cli`: through the entry point, as `swarm` and `python -m swarm` are
+    from swarm.entry import main as entry
+
+    sys.exit(entry())

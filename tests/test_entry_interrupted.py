@@ -1,6 +1,7 @@
 """The `swarm` entry point (swarm.entry:main) turns a stop while a command's modules load into one line."""
 
 import signal
+import subprocess
 import sys
 
 import pytest
@@ -43,3 +44,12 @@ def test_another_runtime_error_is_not_taken_for_a_stop(monkeypatch: pytest.Monke
     monkeypatch.setattr(swarm.cli, "main", fails)
     with pytest.raises(RuntimeError, match="a bug"):
         entry.main()
+
+
+def test_python_dash_m_swarm_cli_goes_through_the_entry_point() -> None:
+    """`python -m swarm.cli` called cli.main itself, without the entry point's handling of a stop while modules
+    load (a traceback and status 1 where `swarm` says one line)."""
+    probe = ("import runpy, sys, swarm.entry; swarm.entry.main = lambda: print('through the entry') or 7; "
+             "sys.argv = ['swarm', '--version']; runpy.run_module('swarm.cli', run_name='__main__')")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stdout.strip()) == (7, "through the entry"), done.stderr
