@@ -40,6 +40,10 @@ class RobotRecord(NamedTuple):
     from_save: bool = False  # `info` is its last save's: it was killed after its last robot.json, or before one
 
 
+class ForeignFolder(ValueError):
+    """A robot folder that holds another robot's saves."""
+
+
 ROW_NUMBERS = ("energy", "generation", "tool", "deaths", "embryo_updates")
 
 
@@ -107,22 +111,27 @@ def saved_report(folder: Path, info: dict[str, Any]) -> dict[str, Any] | None:
     the robot.json `info` ({} for none): a robot writes robot.json only on its way out, so one killed (SIGKILL, a
     power loss, a host gone) and not restarted left none, or an earlier life's. Every birth is saved when it
     happens, so the lineage is whole; the counters are those of the last save (--persist-every ticks before the
-    kill at most). None when robot.json is as new, when no save names this robot, or its lineage cannot be read
-    (the births.log, about 1 s at 100,000 births, is read only for a later save)."""
+    kill at most). None when robot.json is as new, when there is no save, or its lineage cannot be read (the
+    births.log, about 1 s at 100,000 births, is read only for a later save); ForeignFolder (a ValueError) when
+    the save is another robot's, whose rows would be counted twice."""
     slots, log = brain_slots(folder), BirthsLog(folder)
     if not slots.exists():
         return None
     try:
         state = slots.load()
         node = json.loads(str(state["node"]))
-        if not isinstance(node, dict) or node.get("robot") != folder.name or not isinstance(node.get("counters"),
-                                                                                            dict):
+        if not isinstance(node, dict) or not isinstance(node.get("counters"), dict):
             return None
+        if node.get("robot") != folder.name:  # a robot never saves into another's folder: a copy under its name
+            raise ForeignFolder(f"{folder} holds the saved brain of robot {node.get('robot')}, not {folder.name}'s "
+                                "(a folder copied in under another robot's name?)")
         if not _later_than(slots.sequence, node, info):
             return None
         found = log.read(state, [])  # None: a save of a version that kept no births.log, which this one resumes
         if found is None:
             return None
+    except ForeignFolder:
+        raise
     except (StateError, KeyError, ValueError, TypeError, AttributeError):
         return None
     finally:

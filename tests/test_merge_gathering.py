@@ -1,0 +1,73 @@
+"""`swarm merge` of robot folders gathered by hand (docs/deploy.md §5): the mistakes of a copy are said in one line,
+never merged into silently wrong numbers."""
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from swarm.brain import Body, Brains
+from swarm.cli import main
+from swarm.params import BrainParams
+from swarm.robot_service import RobotConfig, RobotNode
+from swarm.transport import MemoryBus, MemoryTransport, ThreadInbox
+from worldsim.scenario import load_scenario
+
+IDS = ("r00", "r01", "r02")
+
+
+@pytest.fixture(scope="module")
+def gathered(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A world's folder of a finished 3-robot, 20-tick run (a sim's, marked as a world's) with its three robot
+    folders copied in whole: each robot reported at ticks 10 and 20, saved, and wrote robot.json."""
+    out = tmp_path_factory.mktemp("gathered")
+    r = subprocess.run([sys.executable, "-m", "swarm.cli", "sim", "--steps", "20", "--robots", "3", "--log-every",
+                        "10", "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    config = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**config, "engine": "distributed"}))
+    summary = json.loads((out / "summary.json").read_text())
+    (out / "summary.json").write_text(json.dumps({**summary, "final_tick": 20, "robots_present_at_end": list(IDS)}))
+    body = Body.of(load_scenario("clean").with_overrides(robots=3))
+    for i, rid in enumerate(IDS):
+        node = RobotNode(MemoryTransport(MemoryBus()), Brains([i], BrainParams(), body, 7),
+                         RobotConfig(rid=rid, state_dir=out / "robots" / rid, run_id=config["run_id"], log_every=10))
+        node.controls = ThreadInbox()
+        for tick in (9, 19):
+            node.last_tick = tick
+            node.publish_status(final=tick == 19)
+        node.persist()
+        node.save_summary()
+    return out
+
+
+def _copy(gathered: Path, tmp_path: Path) -> Path:
+    shutil.copytree(gathered, tmp_path / "run")
+    return tmp_path / "run"
+
+
+def _merge(out: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, str, dict]:
+    status = main(["merge", str(out)])
+    return status, capsys.readouterr().err, json.loads((out / "summary.json").read_text())
+
+
+def test_a_whole_gathering_merges_with_no_note(gathered: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    status, err, summary = _merge(_copy(gathered, tmp_path), capsys)
+    assert status == 0 and "note:" not in err and summary["robots_reporting"] == 3
+
+
+def test_a_killed_robots_folder_copied_under_another_robots_name_is_refused(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """r00's folder, with no robot.json (killed), copied in as r02's: its rows were counted twice (r00's and as
+    r02's: species sizes [2, 1] of a 3-robot run), and r02's own left out, without a word."""
+    out = _copy(gathered, tmp_path)
+    shutil.rmtree(out / "robots" / "r02")
+    shutil.copytree(out / "robots" / "r00", out / "robots" / "r02")
+    (out / "robots" / "r02" / "robot.json").unlink()
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "robots/r02" in err and "r00" in err and err.count("\n") == 1 and "Traceback" not in err
