@@ -191,6 +191,11 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     for rid in from_save:
         print(f"note: robots/{rid} has no robot.json of its last life (killed, or still running?): its lineage and "
               f"counters are those of its last save (tick {records[rid].info.get('last_tick')})", file=sys.stderr)
+    # rows but no report: a folder copied in part (robot.json not yet, its saves or births.log missing or cut)
+    unreported = sorted(rid for rid, r in records.items() if r.rows and not r.info and rid not in other_run)
+    for rid in unreported:
+        print(f"note: robots/{rid} has status rows but no robot.json and no save that can be read (copied in "
+              "part?): its lineage and counters are left out", file=sys.stderr)
     for rid, lines in skipped.items():
         print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
               "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
@@ -257,6 +262,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         robots_of_another_run=other_run,
         robot_status_lines_left_out=skipped,
         robots_reported_by_their_save=from_save,
+        robots_unreported=unreported,
     )
     write_json_atomic(out / "summary.json", summary)
     return summary

@@ -71,3 +71,18 @@ def test_a_killed_robots_folder_copied_under_another_robots_name_is_refused(
     assert main(["merge", str(out)]) == 2
     err = capsys.readouterr().err
     assert "robots/r02" in err and "r00" in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_a_robot_with_rows_but_no_report_is_named(gathered: Path, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    """A half-copied folder: status.jsonl there, robot.json not yet, its saves missing (or its births.log cut):
+    its lineage and counters were left out of lineage.csv and the summary without a note."""
+    out = _copy(gathered, tmp_path)
+    folder = out / "robots" / "r01"
+    (folder / "robot.json").unlink()
+    for save in folder.glob("brain-*.state"):
+        save.unlink()
+    status, err, summary = _merge(out, capsys)
+    assert status == 0 and summary["robots_reporting"] == 2
+    assert "note: robots/r01" in err and "lineage" in err
+    assert summary["robots_unreported"] == ["r01"]
