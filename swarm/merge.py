@@ -173,6 +173,19 @@ def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
         deaths=sum(r["deaths"] for r in rows), embryo_updates=sum(r["embryo_updates"] for r in rows))
 
 
+def _behind_the_world(summary: dict[str, Any], robots: dict[str, tuple[dict[int, Any], Any]],
+                      log_every: int) -> dict[str, int]:
+    """The robots the world held at its end whose last status row is a report period or more before that end (a
+    robot there writes one every `log_every` ticks and at its end), by the tick of that row: their folder was
+    copied before the robot ended, or before a --resume carried the run on, or in part. {} for a summary that
+    does not say (a world of an earlier version)."""
+    final, present = summary.get("final_tick"), summary.get("robots_present_at_end")
+    if not isinstance(final, int) or not isinstance(present, list):
+        return {}
+    return {rid: max(rows) for rid, (rows, _) in robots.items() if rid in present and rows
+            and max(rows) + log_every <= final}
+
+
 def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     """The robots' folders of this run (a folder whose robot.json names another run id is left out, and
     listed in the summary's `robots_of_another_run`) merged into the world's summary and metrics."""
@@ -200,6 +213,11 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
               "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
     summary = json.loads((out / "summary.json").read_text())
+    behind = _behind_the_world(summary, robots, spec.log_every)
+    for rid, tick in behind.items():
+        print(f"note: robots/{rid}/status.jsonl stops at tick {tick}, but the world ran to tick "
+              f"{summary['final_tick']} with it there (copied before its robot ended, or before a --resume carried "
+              "the run on?): its end is left out of the species; copy it again and merge again", file=sys.stderr)
 
     def at(tick: int) -> list[dict[str, Any]]:
         return [rows[tick] for rows, _ in robots.values() if tick in rows]
@@ -223,7 +241,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
 
     # species at the start and the end, into the arena pictures' data
     first = [min(rows.items())[1] for rows, _ in robots.values() if rows]
-    last = [max(rows.items())[1] for rows, _ in robots.values() if rows]
+    last = [max(rows.items())[1] for rid, (rows, _) in robots.items() if rows and rid not in behind]
     for which, rows in (("start", first), ("end", last)):
         path = out / f"arena_{which}.npz"
         if path.exists() and len(rows) == len(ids):
@@ -263,6 +281,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
         robot_status_lines_left_out=skipped,
         robots_reported_by_their_save=from_save,
         robots_unreported=unreported,
+        robots_behind_the_world=behind,
     )
     write_json_atomic(out / "summary.json", summary)
     return summary

@@ -86,3 +86,18 @@ def test_a_robot_with_rows_but_no_report_is_named(gathered: Path, tmp_path: Path
     assert status == 0 and summary["robots_reporting"] == 2
     assert "note: robots/r01" in err and "lineage" in err
     assert summary["robots_unreported"] == ["r01"]
+
+
+def test_a_robot_folder_that_stops_before_the_worlds_end_is_named_and_left_out_of_the_end(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A status.jsonl copied in part (or a folder copied before the run ended, or before a --resume carried the run
+    on): its last row is of tick 10 while the world ran to 20 with the robot there. Its state at tick 10 was taken
+    for its end, in the species and genomes_end.npz, without a word."""
+    out = _copy(gathered, tmp_path)
+    path = out / "robots" / "r01" / "status.jsonl"
+    path.write_text(path.read_text().splitlines(keepends=True)[0])
+    status, err, summary = _merge(out, capsys)
+    assert status == 0 and "note: robots/r01" in err and "tick 10" in err and "20" in err
+    assert summary["robots_behind_the_world"] == {"r01": 10}
+    assert sum(summary["species_sizes"]) == 2  # the end of the two robots whose rows reach it
+    assert not (out / "genomes_end.npz").exists()
