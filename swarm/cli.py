@@ -193,7 +193,7 @@ def cmd_chaos(args: argparse.Namespace) -> int:
 def cmd_merge(args: argparse.Namespace) -> int:
     from swarm import wire
     from swarm.merge import merge_run
-    from swarm.report import draw_report
+    from swarm.report import ReportError, draw_report
     from swarm.runconfig import load_run_config
 
     out = args.folder
@@ -213,6 +213,8 @@ def cmd_merge(args: argparse.Namespace) -> int:
     spec = load_run_config(config if config.exists() else out / "run_config.json")
     ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
+    if not (out / "trace.npy").exists():  # before anything is written: the pictures are drawn from it
+        raise UsageError(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
     with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C, each file written whole or not at all
         try:
             summary = merge_run(out, spec, ids)
@@ -220,7 +222,10 @@ def cmd_merge(args: argparse.Namespace) -> int:
             raise UsageError(f"{out}: cannot merge, {exc.filename} is missing") from None
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UsageError(f"{out}: cannot merge: {exc}") from None
-        draw_report(out)
+        try:
+            draw_report(out)
+        except ReportError as exc:
+            raise UsageError(f"{out}: merged, but the pictures cannot be drawn: {exc}") from None
     print(summary_line(summary, out))
     if summary["robots_of_another_run"]:
         other = summary["robots_of_another_run"]

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import sys
+import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -173,6 +174,17 @@ def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:
         deaths=sum(r["deaths"] for r in rows), embryo_updates=sum(r["embryo_updates"] for r in rows))
 
 
+def _read_summary(path: Path) -> dict[str, Any]:
+    """The world's summary.json; ValueError naming it when it is damaged."""
+    try:
+        summary = json.loads(path.read_text())
+    except ValueError as exc:  # FileNotFoundError goes on: cmd_merge says the file is missing
+        raise ValueError(f"{path} is damaged ({exc})") from None
+    if not isinstance(summary, dict) or "scenario" not in summary:
+        raise ValueError(f"{path} is damaged (not a run's summary)")
+    return summary
+
+
 def _behind_the_world(summary: dict[str, Any], robots: dict[str, tuple[dict[int, Any], Any]],
                       log_every: int) -> dict[str, int]:
     """The robots the world held at its end whose last status row is a report period or more before that end (a
@@ -212,7 +224,7 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     for rid, lines in skipped.items():
         print(f"note: robots/{rid}/status.jsonl: {lines} line(s) left out, cut short by a crash or damaged (or the "
               "row with their genome was): metrics.csv lacks the robot's state there", file=sys.stderr)
-    summary = json.loads((out / "summary.json").read_text())
+    summary = _read_summary(out / "summary.json")
     behind = _behind_the_world(summary, robots, spec.log_every)
     for rid, tick in behind.items():
         print(f"note: robots/{rid}/status.jsonl stops at tick {tick}, but the world ran to tick "
@@ -245,7 +257,10 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     for which, rows in (("start", first), ("end", last)):
         path = out / f"arena_{which}.npz"
         if path.exists() and len(rows) == len(ids):
-            snap = dict(np.load(path))
+            try:
+                snap = dict(np.load(path, allow_pickle=False))
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+                raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc})") from None
             view = _view(rows, genes)
             snap["species"], snap["tool"] = labels_of(view, genomes, two_task), view.tool
             save_npz_atomic(path, snap, compressed=True)

@@ -101,3 +101,30 @@ def test_a_robot_folder_that_stops_before_the_worlds_end_is_named_and_left_out_o
     assert summary["robots_behind_the_world"] == {"r01": 10}
     assert sum(summary["species_sizes"]) == 2  # the end of the two robots whose rows reach it
     assert not (out / "genomes_end.npz").exists()
+
+
+def test_merge_says_in_one_line_what_is_wrong_with_the_worlds_files(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Were tracebacks: no trace.npy, or one cut short (ReportError), a damaged arena_end.npz, a summary.json that
+    is no object."""
+    out = _copy(gathered, tmp_path)
+    trace = (out / "trace.npy").read_bytes()
+    (out / "trace.npy").unlink()
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "trace.npy is missing" in err and err.count("\n") == 1
+    (out / "trace.npy").write_bytes(trace[:100])  # cut short: the pictures cannot be drawn
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "trace.npy is damaged" in err and err.count("\n") == 1
+    (out / "trace.npy").write_bytes(trace)
+    arena = (out / "arena_end.npz").read_bytes()
+    (out / "arena_end.npz").write_bytes(arena[:200])
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "arena_end.npz is damaged" in err and err.count("\n") == 1
+    (out / "arena_end.npz").write_bytes(arena)
+    (out / "summary.json").write_text("[]")
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "summary.json" in err and err.count("\n") == 1
