@@ -215,7 +215,9 @@ def cmd_merge(args: argparse.Namespace) -> int:
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
     if not (out / "trace.npy").exists():  # before anything is written: the pictures are drawn from it
         raise UsageError(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
-    with stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C, each file written whole or not at all
+    # the world's lock: a world part still running (it holds the lock to the end of its own merge) or a second
+    # merge would write summary.json and metrics.csv beside this one; SIGTERM, SIGHUP: as Ctrl-C, each file whole
+    with hold_folder(out, WORLD_LOCK, "swarm merge"), stop_signals_interrupt():
         try:
             summary = merge_run(out, spec, ids)
         except FileNotFoundError as exc:

@@ -128,3 +128,19 @@ def test_merge_says_in_one_line_what_is_wrong_with_the_worlds_files(
     assert main(["merge", str(out)]) == 2
     err = capsys.readouterr().err
     assert "summary.json" in err and err.count("\n") == 1
+
+
+def test_merge_refuses_a_folder_whose_world_part_is_still_running(gathered: Path, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """The world's part holds .world.lock to the end of its own merge (it waits up to 10 s for robot.json
+    first, its summary.json written): a `swarm merge` then wrote summary.json beside it."""
+    from swarm.persist import hold_folder
+    from swarm.world_files import WORLD_LOCK
+
+    out = _copy(gathered, tmp_path)
+    before = (out / "summary.json").read_text()
+    with hold_folder(out, WORLD_LOCK, "swarm run --only world"):
+        assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "in use by" in err and "swarm run --only world" in err
+    assert (out / "summary.json").read_text() == before
