@@ -231,10 +231,12 @@ def cmd_merge(args: argparse.Namespace) -> int:
     print(summary_line(summary, out))
     if summary["robots_of_another_run"]:
         other = summary["robots_of_another_run"]
-        print(f"note: left out {len(other)} robot folders of another run ({', '.join(other[:5])}): their robot.json "
-              "names another run id (seed, steps, scenario or brain)", file=sys.stderr)
+        print(f"note: left out {len(other)} robot folders of another run ({', '.join(other[:5])}"
+              f"{'...' if len(other) > 5 else ''}): their robot.json "
+              "or saved brain names another run id (seed, steps, scenario or brain)", file=sys.stderr)
     if missing:
-        print(f"note: no folder yet for {len(missing)} robots ({', '.join(missing[:5])}...): copy robots/<id>/ "
+        print(f"note: no folder yet for {len(missing)} robots ({', '.join(missing[:5])}"
+              f"{'...' if len(missing) > 5 else ''}): copy robots/<id>/ "
               "from their hosts and merge again", file=sys.stderr)
     return 0
 

@@ -144,3 +144,12 @@ def test_merge_refuses_a_folder_whose_world_part_is_still_running(gathered: Path
     err = capsys.readouterr().err
     assert "in use by" in err and "swarm run --only world" in err
     assert (out / "summary.json").read_text() == before
+
+
+def test_the_note_of_missing_folders_lists_them_without_an_ellipsis_when_it_lists_all(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """'no folder yet for 1 robots (r02...)' read as if more were missing than it listed."""
+    out = _copy(gathered, tmp_path)
+    shutil.rmtree(out / "robots" / "r02")
+    status, err, _ = _merge(out, capsys)
+    assert status == 0 and "no folder yet for 1 robots (r02):" in err
