@@ -26,6 +26,7 @@ MAX_SMALL = 64 * 1024  # sense, act, public state, status, control
 MAX_LARGE = 4 * 1024 * 1024  # world observation frames (every body's pose)
 MAX_ARRAY_ITEMS = 1_000_000
 ROBOT_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}\Z")  # \Z: "$" would also take a trailing newline
+ROBOT_LEAVES = ("sense", "act", "genome")  # the keys under robot/<id>/ (Keys.sense, act, genome)
 QUERY_TICK = re.compile(r"^-?[0-9]{1,18}\Z")  # ASCII digits only: str.isdigit() also takes '²' and '١'
 SWARM_NAME = ROBOT_ID
 ALLOWED_DTYPES = {"<f8", "<i8", "|b1", "<f4", "<i4"}
@@ -120,12 +121,15 @@ class Keys:
     def robot_of(self, key: str) -> str:
         """The robot id in a key such as asico/<swarm>/robot/<id>/act or .../alive/robot/<id>.
 
-        Read after this swarm's root, so a swarm named `robot` or a key of another swarm is not misread."""
+        Read after this swarm's root, so a swarm named `robot` or a key of another swarm is not misread. Only
+        those keys themselves: a token on a key that merely intersects one (`alive/robot/r01/**`, `*/robot/r01`),
+        which Zenoh hands a subscriber of `alive/robot/*` with that key, is no robot's."""
         prefix = self.root + "/"
         parts = key[len(prefix):].split("/") if key.startswith(prefix) else []
-        for i, part in enumerate(parts[:2]):  # robot/<id>/..., alive/robot/<id>, observe/robot/<id>
-            if part == "robot" and i + 1 < len(parts) and ROBOT_ID.match(parts[i + 1]):
-                return parts[i + 1]
+        if len(parts) == 3 and parts[0] == "robot" and parts[2] in ROBOT_LEAVES and ROBOT_ID.match(parts[1]):
+            return parts[1]
+        if len(parts) == 3 and parts[0] in ("alive", "observe") and parts[1] == "robot" and ROBOT_ID.match(parts[2]):
+            return parts[2]
         raise WireError(f"no robot id in key {key[:100]!r}")
 
 

@@ -110,6 +110,22 @@ def test_a_bad_robot_token_is_rejected_once_when_it_appears_not_again_when_it_va
     assert not world.present
 
 
+def test_a_token_whose_key_only_intersects_a_robots_is_no_robots(clean: Scenario) -> None:
+    """Zenoh hands the world's `alive/robot/*` a token on any key that intersects it, with that key: a stray's
+    `alive/robot/r01/**` made the world wait 2 s a tick for an r01 that was not there, and its end parked the
+    real r01 (a user's audit). Only the key `alive/robot/<id>` itself is robot <id>'s."""
+    world = world_node(clean, robots=2)
+    keys = ["asico/default/alive/robot/r01/**", "asico/default/*/robot/r01", "asico/default/**/robot/r00",
+            "asico/default/alive/robot/r00/x"]
+    for key in keys:
+        world._on_alive(key, True)
+    assert not world.present and world.counters["robots_joined"] == 0 and world.rejects["alive"] == len(keys)
+    world._on_alive(KEYS.alive_robot("r01"), True)
+    for key in keys:  # nor does its end part a robot that is there
+        world._on_alive(key, False)
+    assert world.present == {1} and world.counters["robots_left"] == 0
+
+
 # ----------------------------------------------------------------- a robot's genome queries
 def robot_node(clean: Scenario, bus: MemoryBus) -> RobotNode:
     # query_timeout 0.5 s: how long a retried query could go on asking; an answered one ends at once
