@@ -159,8 +159,9 @@ LARGE_MESH = 50  # robots in one host's peer mesh from which swarm run suggests 
 def seed_departures(summary: dict[str, Any]) -> list[str]:
     """What can have made a finished lockstep run depart from its seed's trace, the one `swarm sim` gives (empty:
     nothing did). A genome query with no answer leaves a meeting without that peer's state, an act missed at its
-    deadline moves a robot with no turn, a robot that left is parked, and a robot restarted alone resumes from its
-    last save while the world went on; each changes the trace unless what it left out changed nothing. A real-time
+    deadline moves a robot with no turn, a robot that left is parked, a robot restarted alone resumes from its
+    last save while the world went on, and two processes as one robot act for it in turn; each changes the trace
+    unless what it left out changed nothing. A real-time
     run is never its seed's, and a world's own restart (the robots return to its checkpoint) keeps the trace."""
     if summary.get("mode") != "lockstep":
         return []
@@ -175,7 +176,10 @@ def seed_departures(summary: dict[str, Any]) -> list[str]:
              ("acts missed at the deadline", counters.get("acts_missing", 0), ""),
              ("robots that left before the end", counters.get("robots_left", 0), ""),
              ("acts lost with a robot that left", counters.get("acts_lost_robot_left", 0), ""),
-             ("robot restarts from a save", robot_restarts, "")]
+             ("robot restarts from a save", robot_restarts, ""),
+             # the world takes the first act of a tick, whichever process's (identical copies change nothing)
+             ("acts of one robot for one tick that came twice (two processes as one robot?)",
+              counters.get("acts_duplicate", 0), "")]
     return [f"{what}: {n}{extra}" for what, n, extra in found if n]
 
 

@@ -48,6 +48,16 @@ def test_each_departure_is_named_with_its_count() -> None:
         assert len(seed_departures(summary(**only))) == 1, only
 
 
+def test_two_processes_as_one_robot_are_a_departure() -> None:
+    """A second `swarm robot --id r00` started mid-run (a user's audit: 4 robots, seed 1, 20000 ticks) had the
+    world take whichever r00's act came first, 17,337 ticks of them twice, and end with another trace than
+    `swarm sim`'s; the world's log said so once at tick 1619, and `swarm run --only world` ended with no note."""
+    s = summary()
+    s["world_counters"]["acts_duplicate"] = 17337
+    assert seed_departures(s) == ["acts of one robot for one tick that came twice (two processes as one robot?): "
+                                  "17337"]
+
+
 def test_a_real_time_run_has_no_note() -> None:
     """It is never its seed's: its acts are taken as they come, so the note would say nothing."""
     assert departures_note(summary(mode="realtime", acts_missing=50, genome_queries_failed=3), 100) is None
