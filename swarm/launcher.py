@@ -21,12 +21,11 @@ from pathlib import Path
 from typing import Any
 
 from swarm import wire
-from swarm.births_log import BIRTHS_LOG
 from swarm.endpoints import HeldPorts, LaunchError, Network, accepts_tcp
 from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
-from swarm.robot_files import BRAIN_FILES, CHECKPOINT_FILES, ROBOT_LOCK
+from swarm.robot_files import ROBOT_LOCK, RUN_FILES
 from swarm.run_end import (
     ROBOTS_GONE,
     WORLD_HUNG,
@@ -139,8 +138,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
         if only == "robots":  # robots of this very run, started afresh beside a world that may be running it
             _note_saved_robots(out, part.ids, spec.run_id)
         for rid in part.ids:  # a fresh run: robots must not resume an older run's state
-            # brain.npz: of an older version
-            for stale in (*BRAIN_FILES, *CHECKPOINT_FILES, BIRTHS_LOG, "brain.npz", "status.jsonl", "robot.json"):
+            for stale in RUN_FILES:
                 (out / "robots" / rid / stale).unlink(missing_ok=True)
     if part.runs_world:
         _drop_other_runs_robots(out, all_ids)

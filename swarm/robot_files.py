@@ -14,7 +14,7 @@ from typing import BinaryIO
 import numpy as np
 
 from swarm import wire
-from swarm.births_log import LINEAGE_KEY, BirthsLog, report_rows
+from swarm.births_log import BIRTHS_LOG, LINEAGE_KEY, BirthsLog, report_rows
 from swarm.persist import StateError, StateSlots, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
@@ -23,6 +23,9 @@ CHECKPOINT_STEM = "checkpoint"  # checkpoint-a.state and checkpoint-b.state: sta
 CHECKPOINT_FILES = (f"{CHECKPOINT_STEM}-a.state", f"{CHECKPOINT_STEM}-b.state")
 KEPT_CHECKPOINTS = 2  # the world's newest checkpoint on disk is one of the last two it announced
 ROBOT_LOCK = ".robot.lock"  # held by the one robot process saving into a state folder
+# what a robot's life in a run leaves in its state folder (brain.npz: of an older version), all of which a fresh
+# start of a run clears: rows or a robot.json of another run left there were merged into this run's results
+RUN_FILES = (*BRAIN_FILES, *CHECKPOINT_FILES, BIRTHS_LOG, "brain.npz", "status.jsonl", "robot.json")
 
 
 def brain_slots(folder: Path) -> StateSlots:
@@ -144,6 +147,25 @@ class RobotFiles:
               file=sys.stderr, flush=True)
         return True
 
+    def leave_other_runs_folder(self) -> None:
+        """Before this process writes into its state folder: when what is there is another run's (its save, or
+        robot.json, names another run id), remove it, as a fresh `swarm run` clears its robots' folders. Else its
+        status rows of ticks this run's robot never reports, and its robot.json, were merged as this run's."""
+        folder = self.cfg.state_dir
+        if folder is None or self.slots is None or self.checkpoint_slots is None or self.births_log is None:
+            return
+        theirs = _run_of_folder(self.slots)
+        if theirs is None or theirs == self.cfg.run_id:
+            return
+        print(f"{self.rid}: {folder} holds the state of another run (run id {theirs}, this one {self.cfg.run_id}: "
+              "another seed, steps, scenario, brain or code version); removing its files there, and starting afresh",
+              file=sys.stderr, flush=True)
+        self.slots.remove()
+        self.checkpoint_slots.remove()
+        self.births_log.close()
+        for name in RUN_FILES:
+            (folder / name).unlink(missing_ok=True)
+
     def _resume(self) -> None:
         slots = self.slots
         if slots is None:
@@ -252,6 +274,22 @@ class RobotFiles:
                "state_seq": self.slots.sequence if self.slots is not None else None}
         text = json.dumps(out, indent=1).encode()
         write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))
+
+
+def _run_of_folder(slots: StateSlots) -> str | None:
+    """The run id a robot's state folder names: its saved brain's, else its robot.json's; None when neither says
+    (nothing there, a save too damaged to read, or one of a version that named no run)."""
+    try:
+        node = json.loads(str(slots.load()["node"]))
+        if isinstance(node, dict) and isinstance(node.get("run"), str):
+            return node["run"]
+    except (StateError, KeyError, ValueError, TypeError):
+        pass
+    try:
+        info = json.loads((slots.folder / "robot.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return info.get("run") if isinstance(info, dict) and isinstance(info.get("run"), str) else None
 
 
 def _ends_a_line(fh: BinaryIO) -> bool:

@@ -124,6 +124,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         self.controls = Inbox(loop, maxsize=16)
+        self.leave_other_runs_folder()
         if self.cfg.resume:
             self._resume()
             if self.cfg.steps is not None and self.last_tick >= self.cfg.steps - 1:
