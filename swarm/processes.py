@@ -95,6 +95,7 @@ async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namesp
 
 def world_main(args: argparse.Namespace) -> int:
     tune_runtime()
+    from swarm.world_membership import OtherWorld
     from swarm.world_service import WorldConfig, WorldNode
     from worldsim.world import World
 
@@ -110,7 +111,8 @@ def world_main(args: argparse.Namespace) -> int:
     cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,
                       start_timeout=args.start_timeout, observe_every=args.observe_every,
                       log_every=spec.log_every, out=out, config=config, checkpoint_every=args.checkpoint_every,
-                      resume=args.resume, run_id=spec.run_id)
+                      resume=args.resume, run_id=spec.run_id,
+                      other_world_wait=(args.lease_ms or 10_000) / 1000 + 1.0)  # a lease (Zenoh's 10 s), and a second
 
     def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
@@ -123,6 +125,9 @@ def world_main(args: argparse.Namespace) -> int:
         except Unresumable as exc:  # its own status: a supervisor or unit must not restart it in a loop
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
             return UNRESUMABLE
+        except OtherWorld as exc:  # restarted like any failure: the other world may go away
+            print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
+            return 2
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]
         print(json.dumps({k: summary.get(k) for k in keys}))

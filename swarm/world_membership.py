@@ -17,6 +17,12 @@ log = logging.getLogger("swarm.world")
 WAIT_SAID_EVERY = 5.0  # s between the log's lines on the robots a starting world still waits for
 RECONCILE_SECONDS = 0.5  # how often the world checks the liveliness stream against a liveliness query
 OTHER_WORLDS_KEPT = 8  # other worlds a world names and keeps: tokens past these are counted as rejected
+OTHER_WORLD_LOOK = 0.5  # s between looks, by a liveliness query, at the other worlds a world about to start waits out
+
+
+class OtherWorld(RuntimeError):
+    """Another world of this swarm is on the network, and has outlasted a lease, as this world is about to start
+    its run: a user's mistake (`swarm world` or `swarm run` exits with status 2)."""
 
 
 class WorldMembership:
@@ -68,7 +74,8 @@ class WorldMembership:
                 self.counters["other_worlds_seen"] += 1
         if first:
             log.error("another world of swarm %r is on the network (its token %s): two worlds split the robots "
-                      "between them, and neither run is its seed's; give each run its own --swarm (a world of this "
+                      "between them, and neither run is its seed's, so a world that has not started its run refuses "
+                      "to once that token has outlasted a lease; give each run its own --swarm (a world of this "
                       "swarm that died without closing its links, as on a power loss, keeps its token until its "
                       "lease runs out)", self.keys.swarm, key)
 
@@ -122,6 +129,36 @@ class WorldMembership:
             log.warning("starting without %d robots: %s", len(missing), ", ".join(missing[:10]))
         for i in range(self.n):
             self.world.set_active(i, i in self.present)
+
+    async def _refuse_beside_another_world(self) -> None:
+        """Before the run starts (or resumes): another world of this swarm on the network would split the robots
+        with this one (both stepped them; one finished, and the other held its clock for good, in a user's
+        audit). Its token is waited out for `other_world_wait` (a world that died without closing its links keeps
+        it until its lease runs out); then OtherWorld. A world already running when another comes says so
+        (_on_world_instance) and carries on: the newcomer refuses."""
+        end = time.monotonic() + self.cfg.other_world_wait
+        others = await self._other_worlds_now()
+        while others and not self.stopping.is_set():
+            if time.monotonic() >= end:
+                raise OtherWorld(f"another world of swarm {self.keys.swarm!r} is on the network (its token "
+                                 f"{others[0]}), for {self.cfg.other_world_wait:.0f} s: two worlds would split "
+                                 "the robots between them; stop it, or give each run its own --swarm")
+            await asyncio.sleep(OTHER_WORLD_LOOK)
+            others = await self._other_worlds_now()
+
+    async def _other_worlds_now(self) -> list[str]:
+        """The tokens of other worlds of this swarm alive now, by a liveliness query (the stream's events may come
+        after the robots' tokens that start the run; a query that fails finds none)."""
+        loop, done, seen = asyncio.get_running_loop(), asyncio.Event(), []
+        try:
+            self.t.alive_now(self.keys.alive_world_instances, RECONCILE_SECONDS, seen.append,
+                             lambda: loop.call_soon_threadsafe(done.set))
+            async with asyncio.timeout(RECONCILE_SECONDS * 4):  # not wait_for (see _reconcile_membership)
+                await done.wait()
+        except Exception:
+            return []
+        own = self.keys.alive_world_instance(self.instance)
+        return sorted(k for k in set(seen) if k != own and self.keys.world_instance_of(k) is not None)
 
     def _sync_active(self) -> None:
         w = self.world

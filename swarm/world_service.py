@@ -51,6 +51,7 @@ class WorldConfig:
     checkpoint_min_seconds: float = 1.0  # and at most one a second: a fast run does not spend its time on them
     resume: bool = False  # carry on from out/world_checkpoint.npz when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a checkpoint of another run is not resumed
+    other_world_wait: float = 11.0  # s another world of the swarm may stay before this one refuses to start: a lease
 
 
 class WorldNode(WorldFiles, WorldMembership):
@@ -187,6 +188,7 @@ class WorldNode(WorldFiles, WorldMembership):
                 t.put(k.control, wire.encode_control(wire.Control("end", self.cfg.steps)))
                 return None
             await self._wait_for_robots()
+            await self._refuse_beside_another_world()
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,
                                      self.genomes)
             self.recorder.begin(self.empty_robots)
