@@ -138,7 +138,7 @@ def robot_main(args: argparse.Namespace) -> int:
     tune_runtime()
     from swarm import wire
     from swarm.brain import Body, Brains
-    from swarm.robot_service import RUN_MISMATCH, WORLD_LOST, RobotConfig, RobotNode
+    from swarm.robot_service import RUN_MISMATCH, WORLD_LOST, IdTaken, RobotConfig, RobotNode
 
     spec = spec_from_args(args)
     try:
@@ -157,7 +157,7 @@ def robot_main(args: argparse.Namespace) -> int:
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
                       world_timeout=args.world_timeout, query_timeout=args.query_timeout, link_wait=args.link_wait,
                       persist_every=args.persist_every, resume=args.resume, run_id=spec.run_id,
-                      steps=spec.steps)
+                      steps=spec.steps, id_wait=(args.lease_ms or 10_000) / 1000 + 1.0)  # a lease, and a second
     nodes: list[RobotNode] = []
 
     def factory(transport: Transport) -> RobotNode:
@@ -166,7 +166,11 @@ def robot_main(args: argparse.Namespace) -> int:
 
     held = hold_folder(args.state_dir, ROBOT_LOCK, "robot process") if args.state_dir is not None else nullcontext()
     with held:
-        asyncio.run(_serve(factory, args, stops_with_world=True))
+        try:
+            asyncio.run(_serve(factory, args, stops_with_world=True))
+        except IdTaken as exc:  # restarted like any failure: the other process may go away
+            print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
+            return 2
     if nodes and nodes[0].other_run:
         return RUN_MISMATCH
     if nodes and nodes[0].gave_up:

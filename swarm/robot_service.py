@@ -33,7 +33,7 @@ from swarm.brain import Brains
 from swarm.meetings import Meeting
 from swarm.peers import PeerExchange
 from swarm.robot_files import RobotFiles, brain_slots, checkpoint_slots
-from swarm.run_gate import RECHECK_FIRST, RunCheck, RunGate
+from swarm.run_gate import RECHECK_FIRST, IdTaken, RunCheck, RunGate
 from swarm.transport import Inbox, ThreadInbox, Transport
 
 PUBLIC_HISTORY = 4  # ticks of public state kept to answer peers that lag a little
@@ -58,6 +58,7 @@ class RobotConfig:
     persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
     resume: bool = False  # carry on from the brain saved in state_dir when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a saved brain of another run is not resumed
+    id_wait: float = 11.0  # s the world may have a robot of this id before this one refuses to join: a lease
     steps: int | None = None  # the run's length: a robot resumed past its last tick has nothing to do
 
 
@@ -134,7 +135,6 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         k, t = self.keys, self.t
         self._put_act = t.publisher(k.act(self.rid))
         self._handles += [
-            t.subscribe(k.sense(self.rid), self._on_sense),
             t.subscribe(k.control, lambda key, payload: self.controls.push_threadsafe(payload)),
             t.queryable(k.genome(self.rid), self._serve_query),
             t.liveliness(k.alive_world, lambda key, alive: self._on_world_token(key, alive, loop.call_soon_threadsafe)),
@@ -147,9 +147,17 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
                  asyncio.create_task(self._watch_world()),  # a world never seen is given up on while we wait
                  asyncio.create_task(heap.keep_trimmed(on_trim=self._count_trimmed))]
         await self._wait_linked()
+        try:
+            await self.wait_for_own_id()  # and no frame before: one would be a frame of the other process's
+        except IdTaken:
+            self.stop()
+            await asyncio.gather(*(task for task in tasks if task.cancel()), return_exceptions=True)
+            for h in reversed(self._handles):
+                h.close()
+            raise
         if not self.stopping.is_set():
             # the token goes last: once peers see it, every subscription of ours is up, and every link we dial
-            self._handles.append(t.token(k.alive_robot(self.rid)))
+            self._handles += [t.subscribe(k.sense(self.rid), self._on_sense), t.token(k.alive_robot(self.rid))]
         self._append_status(self.status(), resumed=self.resumes > 0)  # tick 0: the initial genome
         frames_done = loop.create_future()
         thread = threading.Thread(target=self._frames_thread, args=(loop, frames_done), name=f"{self.rid}-frames",

@@ -10,6 +10,7 @@ the answer comes on one. The answer also gives the world's status interval, whic
 
 from __future__ import annotations
 
+import asyncio
 import json
 import sys
 import threading
@@ -26,6 +27,12 @@ from swarm.transport import Reply
 # stays open meanwhile; an answer of another run stops the robot then, as it would have at the first check
 RECHECK_FIRST = 5.0
 RECHECK_MAX = 60.0  # a world that never answers `run` (one of another codebase may not) is asked once a minute
+ID_LOOK = 0.5  # s between askings of the world whether it has a robot of this one's id (and, first, for its token)
+
+
+class IdTaken(RuntimeError):
+    """The world has had a robot of this robot's id for a lease before this process declared itself: another
+    process runs as it (`swarm robot` exits with status 2)."""
 
 
 class RunGate:
@@ -95,6 +102,53 @@ class RunCheck:
 
     other_run: str | None  # the run id of a world that runs another run than ours, set by the node
     _recheck_at: float | None  # time.monotonic() to ask again a run no world answered
+
+    async def wait_for_own_id(self) -> None:
+        """Before this robot declares itself: IdTaken once its world has had a robot of its id for `id_wait` s.
+        Two processes as one robot act for it in turn, and the world takes whichever act comes first (a second
+        `swarm robot --id r00` started mid-run forked the run, in a user's audit); Zenoh reports a token's key
+        once, however many processes declare it, so only the asker can tell. One that died without closing its
+        links keeps its token until its lease runs out: that long is waited. No world, or one that does not say
+        (of another codebase, or of an earlier version): nothing to wait for."""
+        if not self.cfg.run_id:  # no run to check against (the in-memory tests' robots)
+            return
+        loop = asyncio.get_running_loop()
+        look, end, said = loop.time() + ID_LOOK, loop.time() + self.cfg.id_wait, False
+        while not self.world_alive and not self.stopping.is_set() and loop.time() < look:
+            await asyncio.sleep(0.02)  # the world's token comes right behind the link to it, if there is a world
+        while self.world_alive and not self.stopping.is_set() and await self._world_has_me():
+            if loop.time() >= end:
+                raise IdTaken(f"robot {self.rid} is in swarm {self.keys.swarm!r} already: its world has had it for "
+                              f"{self.cfg.id_wait:.0f} s before this process declared itself, so another process "
+                              f"runs as {self.rid} (on this host or another); stop that one, or give this one its "
+                              "own --id")
+            if not said:
+                said = True
+                print(f"{self.rid}: the world has a robot {self.rid} already; waiting up to {self.cfg.id_wait:.0f} "
+                      "s for it to go (one that died without closing its links keeps its token until its lease "
+                      "runs out)", file=sys.stderr, flush=True)
+            await asyncio.sleep(ID_LOOK)
+
+    async def _world_has_me(self) -> bool:
+        """Whether a world of this robot's run says it has a robot of its id (a failed query: it does not)."""
+        loop, done, found = asyncio.get_running_loop(), asyncio.Event(), []
+
+        def on_reply(reply: Reply) -> None:
+            try:
+                run = wire.decode_run(reply.ok) if reply.ok is not None else None
+            except wire.WireError:
+                return
+            if run is not None and run.run_id == self.cfg.run_id and run.present:
+                found.append(run)
+
+        try:
+            self.t.query(self.keys.run_asking_for(self.rid), self.cfg.query_timeout * 4, on_reply,
+                         lambda: loop.call_soon_threadsafe(done.set))
+            async with asyncio.timeout(self.cfg.query_timeout * 4 + 1.0):  # a query whose end never comes
+                await done.wait()
+        except Exception:
+            return False
+        return bool(found)
 
     def _on_world_token(self, key: str, alive: bool, hop: Callable[..., Any]) -> None:
         """On the receive thread that brings the world's token: frames wait from here on (the world's

@@ -118,6 +118,11 @@ class Keys:
     def run(self) -> str:
         return f"{self.root}/run"
 
+    def run_asking_for(self, robot: str) -> str:
+        """The `run` selector of a robot about to declare itself: the world's answer also says whether it has a
+        robot of that id already (RunInfo.present)."""
+        return f"{self.run}?robot={robot}"
+
     def robot_of(self, key: str) -> str:
         """The robot id in a key such as asico/<swarm>/robot/<id>/act or .../alive/robot/<id>.
 
@@ -506,15 +511,29 @@ class RunInfo:
 
     run_id: str
     config: str  # the run's config.json, as JSON text
+    present: bool | None = None  # asked with `robot=<id>`: whether the world has a robot of that id (its token)
 
 
 def encode_run(m: RunInfo) -> bytes:
-    return _pack({"t": "run", "run_id": m.run_id, "config": m.config})
+    extra = {} if m.present is None else {"present": m.present}
+    return _pack({"t": "run", "run_id": m.run_id, "config": m.config, **extra})
 
 
 def decode_run(raw: bytes) -> RunInfo:
     o, w = _unpack(raw, MAX_SMALL, "run"), "run"
-    return RunInfo(run_id=_get(o, "run_id", str, w), config=_get(o, "config", str, w))
+    return RunInfo(run_id=_get(o, "run_id", str, w), config=_get(o, "config", str, w),
+                   present=_get(o, "present", bool, w) if o.get("present") is not None else None)
+
+
+def parse_query_robot(parameters: str) -> str | None:
+    """The `robot=<id>` parameter of a `run` query's selector (Keys.run_asking_for), if it names a robot id."""
+    if len(parameters) > 256:
+        return None
+    for part in parameters.split(";") if parameters else []:
+        name, _, value = part.partition("=")
+        if name == "robot":
+            return value if ROBOT_ID.match(value) else None
+    return None
 
 
 def parse_query_tick(parameters: str) -> int | None:

@@ -19,7 +19,7 @@ import logging
 import threading
 import time
 from array import array
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -87,7 +87,8 @@ class WorldNode(WorldFiles, WorldMembership):
         self.lateness = array("d")
         self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), the first MISSING_KEPT, for diagnosis
         self.stopping = asyncio.Event()
-        self._run_reply = wire.encode_run(wire.RunInfo(cfg.run_id, json.dumps(cfg.config)))  # the same every time
+        self._run_info = wire.RunInfo(cfg.run_id, json.dumps(cfg.config))
+        self._run_reply = wire.encode_run(self._run_info)  # the same every time, but to a robot asking for itself
         self.resumes = 0  # how many times this run's world was restarted from a checkpoint
         self._leaves: dict[int, int] = {}  # leave events per robot, which the membership check must not undo
         self.checkpoints = 0
@@ -332,9 +333,13 @@ class WorldNode(WorldFiles, WorldMembership):
         self._observe(wire.encode_world(frame))
 
     def _serve_run(self, q: Query) -> None:
-        """Which run this world is running (on a receive thread): robots check it against their own."""
+        """Which run this world is running (on a receive thread): robots check it against their own. Asked with
+        `robot=<id>` (a robot about to declare itself), also whether the world has a robot of that id already."""
         try:
-            q.reply(q.key, self._run_reply)
+            rid = wire.parse_query_robot(q.parameters)
+            i = self.index.get(rid) if rid is not None else None
+            q.reply(q.key, self._run_reply if i is None else
+                    wire.encode_run(replace(self._run_info, present=i in self.present)))
         except Exception:  # the asker gave up meanwhile
             pass
         finally:

@@ -80,6 +80,9 @@ def test_robots_refuse_a_foreign_world_that_serves_another_run(tmp_path: Path) -
     assert codes == [4] * ROBOTS, [(tmp_path / f"r{i:02d}.log").read_text()[-2000:] for i in range(ROBOTS)]
     assert all("runs another run" in (tmp_path / f"r{i:02d}.log").read_text() for i in range(ROBOTS))
     counters = json.loads(out[out.index("{"):])
-    # the world ends for want of robots within a few ticks (2 in the CI run with 3 acts)
-    assert status == 1 and counters["robots_left"] == ROBOTS and counters["ticks"] <= 3, out[-3000:]
+    # the world ends for want of robots within a few ticks (2 in the CI run with 3 acts). A robot mostly ends its
+    # run check before it would declare itself (it first asks the world whether it has a robot of its id), so the
+    # world sees some of them come and go, or none
+    assert status == 1 and counters["robots_left"] == counters["robots_joined"] <= ROBOTS, out[-3000:]
+    assert counters["ticks"] <= 3, out[-3000:]
     assert counters["acts"] == 0, out[-3000:]

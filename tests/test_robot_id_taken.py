@@ -1,0 +1,92 @@
+"""A second process started as a robot the world already has (`swarm robot --id r00` on a second host, say): it
+asks the world, before it declares itself, and refuses once the other has outlasted a lease, instead of acting
+for r00 beside it (docs/protocol.md, the `run` reply's `present`)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from memnodes import DEADLINE, SETTLE, START
+
+from swarm import wire
+from swarm.brain import Body, Brains
+from swarm.genome import GenomeLayout, Genomes
+from swarm.params import BrainParams
+from swarm.robot_service import IdTaken, RobotConfig, RobotNode
+from swarm.runconfig import RunSpec
+from swarm.transport import MemoryBus, MemoryTransport
+from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
+from worldsim.world import World
+
+KEYS = wire.Keys("default")
+STEPS = 100_000  # ticks: more than a test lets run (it stops the world), so the world steps r00 all along
+WAIT = 0.3  # s the newcomer waits for the other r00 to go: stands for the lease, which the in-memory bus has none of
+LIMIT = 20.0  # s for a whole test: the run, or the wait and the refusal; only a hang hits it
+
+
+def spec(clean: Scenario) -> RunSpec:
+    return RunSpec(clean.with_overrides(robots=1), BrainParams(), 1, STEPS)
+
+
+def world(clean: Scenario, bus: MemoryBus) -> WorldNode:
+    s = spec(clean)
+    return WorldNode(MemoryTransport(bus), World(s.scenario, 1),
+                     WorldConfig(steps=STEPS, deadline=DEADLINE, start_timeout=START, config=s.to_config("memory"),
+                                 run_id=s.run_id), Genomes(GenomeLayout()))
+
+
+def r00(clean: Scenario, bus: MemoryBus) -> RobotNode:
+    s = spec(clean)
+    return RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(s.scenario), 1),
+                     RobotConfig(rid="r00", run_id=s.run_id, steps=STEPS, id_wait=WAIT, world_timeout=2))
+
+
+def test_a_second_process_as_a_robot_the_world_has_refuses_and_never_acts(clean: Scenario) -> None:
+    """A user's audit: a second `swarm robot --id r00` started mid-run (4 robots, seed 1) acted beside the first,
+    the world took whichever act came first (17,337 ticks of 20,000 twice), and the trace was not the seed's."""
+    bus = MemoryBus()
+    w, first, second = world(clean, bus), r00(clean, bus), r00(clean, bus)
+    acts: list[bytes] = []
+
+    async def go() -> None:
+        tasks = [asyncio.create_task(w.run()), asyncio.create_task(first.run())]
+        while w.world.tick < 5:
+            await asyncio.sleep(SETTLE)
+        second_put = second.t.put
+        second.t.put = lambda key, payload: (acts.append(payload) if key.endswith("/act") else None,  # type: ignore
+                                             second_put(key, payload))
+        with pytest.raises(IdTaken, match="robot r00 is in swarm 'default' already"):
+            await asyncio.wait_for(second.run(), LIMIT)
+        w.stop()  # and r00 with the world's end
+        await asyncio.wait_for(asyncio.gather(*tasks), LIMIT)
+
+    asyncio.run(asyncio.wait_for(go(), LIMIT))
+    assert acts == [] and second.counters["frames"] == 0
+    assert w.counters["acts_duplicate"] == 0 and w.world.tick > 5
+
+
+def test_a_robot_whose_other_self_goes_within_the_wait_joins(clean: Scenario) -> None:
+    """One that died without closing its links (a power loss) keeps its token until its lease runs out: a robot
+    started in its place waits that long, then joins."""
+    bus = MemoryBus()
+    w, second = world(clean, bus), r00(clean, bus)
+    gone = MemoryTransport(bus)
+    gone.token(KEYS.alive_robot("r00"))
+    second.cfg.id_wait = LIMIT
+
+    async def go() -> None:
+        task = asyncio.create_task(w.run())
+        while not w.present:
+            await asyncio.sleep(SETTLE)
+        joined = asyncio.create_task(second.run())
+        await asyncio.sleep(WAIT)
+        gone.close()  # its lease ran out: the world parks it, and the second one declares itself
+        while second.counters["frames"] < 10:
+            await asyncio.sleep(SETTLE)
+        w.stop()
+        await asyncio.wait_for(asyncio.gather(task, joined), LIMIT)
+
+    asyncio.run(asyncio.wait_for(go(), LIMIT))
+    assert second.counters["frames"] >= 10
