@@ -87,6 +87,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
         self.world_alive = False
         self._handles: list[Any] = []
         self.gave_up = False  # no world and no frame for world_timeout seconds
+        self.worlds_of_other_swarms: list[str] = []  # the swarms whose worlds it saw then (RunCheck)
         self.other_run: str | None = None  # the run id of a world that runs another run than ours
         self._recheck_at: float | None = None  # time.monotonic() to ask again a run no world answered (RunCheck)
         self._recheck_wait = RECHECK_FIRST
@@ -349,6 +350,7 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
                 last_frames, quiet_since = self.counters["frames"], now
             elif now - quiet_since > self.cfg.world_timeout:
                 self.gave_up = True  # the process exits with WORLD_LOST: a supervisor restarts it
+                await self.look_for_other_swarms()
                 self.stop()
                 return
 

@@ -145,7 +145,8 @@ def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
         why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
                "and brain flags (the world part's run_config.json has them), and the same version of this code")
     elif kinds == {WORLD_LOST}:
-        why = ("they found no world within --world-timeout: is the world part up, and does -e reach it from this "
+        why = ("they found no world within --world-timeout: is the world part up, with the same --swarm (their logs "
+               "name the swarms whose worlds they saw), and does -e reach it from this "
                "host? (with --tls-dir: does this host's certificate name its address?)")
     else:
         why = f"see {out / 'logs'}/"

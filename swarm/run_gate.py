@@ -150,6 +150,27 @@ class RunCheck:
             return False
         return bool(found)
 
+    async def look_for_other_swarms(self) -> None:
+        """On giving up for want of a world: worlds of other swarms on the network, said in the log. A robot given
+        another --swarm than its world's, dialling that very world, said only that it found none."""
+        loop, done, keys = asyncio.get_running_loop(), asyncio.Event(), []
+        try:
+            self.t.alive_now(wire.ANY_WORLD_ALIVE, self.cfg.query_timeout, keys.append,
+                             lambda: loop.call_soon_threadsafe(done.set))
+            async with asyncio.timeout(self.cfg.query_timeout * 4):
+                await done.wait()
+        except Exception:  # a failed look leaves the plain line
+            return
+        prefix = f"{wire.PREFIX}/"
+        self.worlds_of_other_swarms = sorted({k[len(prefix):].partition("/")[0] for k in keys if k.startswith(prefix)}
+                                             - {self.keys.swarm, "*"})
+        if self.worlds_of_other_swarms:
+            others = self.worlds_of_other_swarms
+            named = (f"a world of swarm {others[0]!r} is" if len(others) == 1 else
+                     f"worlds of swarms {', '.join(repr(s) for s in others[:5])} are")
+            print(f"{self.rid}: {named} on the network, none of swarm {self.keys.swarm!r} "
+                  "(this robot's --swarm): give every part of a run the same --swarm", file=sys.stderr, flush=True)
+
     def _on_world_token(self, key: str, alive: bool, hop: Callable[..., Any]) -> None:
         """On the receive thread that brings the world's token: frames wait from here on (the world's
         first frame comes right behind its token), and the loop asks the world's run. A token whose key

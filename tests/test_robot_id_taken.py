@@ -90,3 +90,17 @@ def test_a_robot_whose_other_self_goes_within_the_wait_joins(clean: Scenario) ->
 
     asyncio.run(asyncio.wait_for(go(), LIMIT))
     assert second.counters["frames"] >= 10
+
+
+def test_a_robot_that_finds_no_world_of_its_swarm_names_the_worlds_of_others(
+        clean: Scenario, capsys: pytest.CaptureFixture[str]) -> None:
+    """A robot given another --swarm than its world's (a user's audit: --swarm wrong beside a world of --swarm
+    right, the robot dialling it) said only `no world for 8 s`, and its robots part asked whether the world was
+    up and -e reached it: both were."""
+    bus = MemoryBus()
+    MemoryTransport(bus).token(wire.Keys("right").alive_world)
+    node = RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1),
+                     RobotConfig(rid="r00", swarm="wrong", world_timeout=0.4))  # s: soon given up, in memory
+    asyncio.run(asyncio.wait_for(node.run(), LIMIT))
+    assert node.gave_up and node.worlds_of_other_swarms == ["right"]
+    assert "a world of swarm 'right' is on the network, none of swarm 'wrong'" in capsys.readouterr().err
