@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
@@ -113,3 +114,20 @@ def test_a_robots_unanswered_peers_survive_its_restart_and_reach_its_robot_json(
     again = node()
     again._resume()
     assert again.resumes == 1 and again.peers_unanswered == {}
+
+
+def test_a_world_alone_ends_with_the_note_swarm_run_ends_with(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A `swarm world` restarted with another seed while robots of the old run were there (a user's audit) started
+    its tick 0 with them: they left at once (status 4, another run), and the run was not its seed's. `swarm run`
+    ends such a run with a note; the world alone, run by hand on its host, printed its summary line and nothing."""
+    from swarm import processes
+    from swarm.cli_parser import build_parser
+
+    async def served(factory: object, args: object, stops_with_world: bool = False) -> dict[str, object]:
+        return {"mode": "lockstep", "ticks_run": 20, "world_counters": {"robots_left": 3, "acts_lost_robot_left": 3}}
+
+    monkeypatch.setattr(processes, "_serve", served)
+    args = build_parser().parse_args(["world", "--robots", "3", "--steps", "20", "--out", str(tmp_path / "w")])
+    assert processes.world_main(args) == 0
+    assert "note: this run may not give its seed's trace" in capsys.readouterr().err
