@@ -39,7 +39,14 @@ import numpy as np
 
 from swarm.births_log import births_count
 from swarm.chaos_schedule import Fault
-from swarm.chaos_verdicts import end_membership, kill_back_seconds, membership, pause_checks, verdicts
+from swarm.chaos_verdicts import (
+    end_membership,
+    kill_back_seconds,
+    membership,
+    missing_at_end,
+    pause_checks,
+    verdicts,
+)
 from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
@@ -71,6 +78,7 @@ class ChaosRun:
     applied: int = 0  # faults carried out: fewer than scheduled when the swarm run ended first
     duration: float = 0.0  # seconds of faults asked for (set by run)
     settings: dict[str, Any] = field(default_factory=dict)  # the chaos seed and flags, kept in the report
+    robots: list[str] = field(default_factory=list)  # the swarm's robots (none given: those processes.json lists)
 
     def _event(self, **event: Any) -> dict[str, Any]:
         event.setdefault("t", time.time())
@@ -160,7 +168,7 @@ class ChaosRun:
         end = time.monotonic() + self.back_within
         while time.monotonic() < end and proc.poll() is None:
             present = membership(_read_jsonl(self.out / MEMBERSHIP))
-            if present and all(present.values()):
+            if present and not missing_at_end(present, self.robots):
                 return
             time.sleep(0.1)
 
@@ -283,11 +291,15 @@ class ChaosRun:
             "lineage_problems": {rid: problems for rid, (_, problems) in lineage.items() if problems},
             "exit_seconds": exits, "members_seen": len(last_seen),
             "mode": summary.get("mode"), "tick_wait_p50_ms": summary.get("tick_wait_p50_ms"),
-            "missing_at_end": sorted(r for r, here in last_seen.items() if not here),
+            "missing_at_end": missing_at_end(last_seen, self.robots or self._listed_robots()),
         }
         report["ok"], report["skipped"] = verdicts(report, self.deadline, self.back_within)
         report["passed"] = bool(report["ok"]) and all(report["ok"].values())
         return report
+
+    def _listed_robots(self) -> list[str]:
+        """The robots this run's processes.json names, alive or not."""
+        return [name for name in (read_json(self.out / "processes.json") or {}).get("pids", {}) if name != "world"]
 
     def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
         """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""

@@ -93,6 +93,12 @@ def end_membership(members: list[dict[str, Any]], stopping: float, final_tick: i
     return membership(members, before=cutoff)
 
 
+def missing_at_end(last_seen: dict[str, bool], robots: list[str]) -> list[str]:
+    """The robots that were not members when the run ended: those that left and were not back, and those the
+    world never took in at all (a robot that never started, or was marked dead before it linked)."""
+    return sorted({r for r, here in last_seen.items() if not here} | (set(robots) - set(last_seen)))
+
+
 def membership(events: list[dict[str, Any]], before: float = float("inf")) -> dict[str, bool]:
     """Whether each robot was a member after the last join or leave logged before `before`."""
     return {m["robot"]: m["joined"] for m in events if m["t"] < before}

@@ -178,7 +178,8 @@ def cmd_chaos(args: argparse.Namespace) -> int:
                 "kill_world_at": list(kill_world_at), "back_within": args.back_within, "run_args": run_args}
     try:
         report = ChaosRun(out, run_args, schedule, back_within=args.back_within, deadline=probe.deadline,
-                          lease=probe.lease_ms / 1000 if probe.lease_ms else 10.0, settings=settings).run(args.duration)
+                          lease=probe.lease_ms / 1000 if probe.lease_ms else 10.0, settings=settings,
+                          robots=ids).run(args.duration)
     except SwarmDidNotStart as exc:  # a usage error of its swarm (2), or a full disk (1): the swarm's own status
         print(f"swarm: error: {exc}", file=sys.stderr)
         return exc.status

@@ -37,7 +37,7 @@ def test_kills_a_pause_and_a_world_kill_lose_nothing(tmp_path: Path) -> None:
     swarm = ["--robots", "6", "--steps", "1000000", "--seed", "4", "--deadline", str(deadline),
              "--lease-ms", str(lease_ms)]
     run = ChaosRun(tmp_path / "chaos", swarm, sorted(schedule, key=lambda f: f.at), deadline=deadline,
-                   lease=lease_ms / 1000)
+                   lease=lease_ms / 1000, robots=ROBOTS)
     report = run.run(50)
     detail = json.dumps({k: report[k] for k in ("back_seconds", "pauses", "exit_seconds", "tick_wait_max_ms",
                                                 "genomes_lost", "lineage_problems", "missing_at_end",
