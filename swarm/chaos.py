@@ -11,6 +11,7 @@ how long each process takes to exit) and checks, from the run's own files:
 - the world never waited longer than its action deadline for one tick (lockstep), and most ticks
   did not wait it out (a world that waits a deadline every tick never stalls past one);
 - each killed robot was back (its liveliness token seen by the world) within `back_within` seconds;
+- a killed world came back from the checkpoint it had on disk when it was killed, not from tick 0;
 - 0 genomes lost: a restarted robot resumed with exactly the genome it had last saved;
 - every robot's lineage is unbroken (generations 1, 2, 3... each born of the one before);
 - a paused robot that was marked absent (its lease ran out) was back within `back_within` seconds
@@ -31,6 +32,7 @@ import signal
 import subprocess
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -51,7 +53,7 @@ from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
 from swarm.supervisor import die_with_parent, kill_run_leftovers, last_error, run_pids
-from swarm.world_files import MEMBERSHIP, WORLD_LOCK
+from swarm.world_files import CHECKPOINT, MEMBERSHIP, WORLD_LOCK
 
 
 class Network(Protocol):
@@ -233,8 +235,9 @@ class ChaosRun:
 
     def _saved(self, target: str) -> dict[str, Any] | None:
         """The brain state a killed robot saved last: what it must resume with."""
-        if target == "world":
-            return None
+        if target == "world":  # the checkpoint it must come back from (None: it starts over, as it must)
+            tick = world_checkpoint_tick(self.out)
+            return None if tick is None else {"checkpoint_tick": tick}
         try:
             state = brain_slots(self.out / "robots" / target).load()
         except StateError:
@@ -283,6 +286,9 @@ class ChaosRun:
             "faults_on_no_process": sum(1 for e in self.log if e.get("why") == NOT_RUNNING),
             "ended_early": early and {"after_seconds": early.get("after_seconds"), "status": early["status"],
                                       "duration": self.duration},
+            # the tick of the checkpoint on disk at each world kill (None: before its first)
+            "world_kills_at": [(e.get("saved") or {}).get("checkpoint_tick") for e in self.log
+                               if e["event"] == "kill-world"],
             "kills": len(kills), "kills_with_saved_state": sum(1 for k in kills if k["saved"]),
             "back_seconds": back, "pauses": pause_checks(self.log, members, self.lease),
             "genomes_checked": len(genomes),
@@ -329,6 +335,15 @@ class ChaosRun:
                     issues.append(f"generation {generation} (tick {tick}) was carried by {mother}")
             problems[folder.name] = (len(births), issues)
         return problems
+
+
+def world_checkpoint_tick(out: Path) -> int | None:
+    """The tick of the world checkpoint in `out` (None: none, or unreadable): a killed world resumes from it."""
+    try:
+        with np.load(out / CHECKPOINT) as state:  # one small array of it
+            return int(state["world.scalars"][0])
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, IndexError):
+        return None
 
 
 def genome_sha(genome: np.ndarray) -> str:

@@ -33,6 +33,23 @@ def on_time_skip(r: dict[str, Any]) -> str | None:
     return None if r.get("tick_wait_p50_ms") is not None else "no lockstep tick ran"
 
 
+def world_resume_skip(r: dict[str, Any]) -> str | None:
+    """Why `world_resumed` has nothing to judge: no world kill, or none after its first checkpoint."""
+    kills = r.get("world_kills_at") or []
+    if not kills:
+        return "the world was not killed"
+    return None if any(t is not None for t in kills) else "the world was killed before its first checkpoint"
+
+
+def _world_resumed(r: dict[str, Any]) -> bool:
+    """A killed world came back from its checkpoint, not from tick 0: its last process began at the checkpoint
+    the last kill left, or later (final_tick less the ticks that process ran)."""
+    if r.get("final_tick") is None or r.get("ticks_run") is None:
+        return False
+    began = r["final_tick"] - r["ticks_run"]
+    return (r.get("world_resumes") or 0) >= 1 and began >= max(t for t in r["world_kills_at"] if t is not None)
+
+
 def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[dict[str, bool], dict[str, str]]:
     """Each check's verdict from a report's facts: (checks run -> passed, checks skipped -> why). A check
     with nothing to look at is skipped, so `ok` never stands for "nothing happened"."""
@@ -49,6 +66,7 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
         ("mostly_on_time", on_time_skip(r), lambda: r["tick_wait_p50_ms"] <= deadline * 1000 / 2),
         ("killed_robots_back", None if r["kills"] else "no robot was killed",
          lambda: all(b is not None and b <= back_within for b in r["back_seconds"])),
+        ("world_resumed", world_resume_skip(r), lambda: _world_resumed(r)),
         ("paused_robots_back", None if r.get("pauses") else "no robot was paused",
          lambda: all(_pause_ok(p, back_within) for p in r["pauses"])),
         ("no_genome_lost", None if r["kills_with_saved_state"] else

@@ -28,22 +28,24 @@ def _facts(**changes: Any) -> dict[str, Any]:
              "missing_at_end": [],
              "pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 0.02, "paused_seconds": 15.0,
                          "lease_seconds": 2.0}],
-             "mode": "lockstep", "tick_wait_p50_ms": 4.0}
+             "mode": "lockstep", "tick_wait_p50_ms": 4.0,
+             "world_kills_at": [2600], "world_resumes": 1, "ticks_run": 2400}  # its last process began at 2600
     facts.update(changes)
     return facts
 
 
 def test_a_run_that_did_everything_passes_every_check() -> None:
     ok, skipped = verdicts(_facts(), DEADLINE, BACK_WITHIN)
-    assert not skipped and all(ok.values()) and len(ok) == 10
+    assert not skipped and all(ok.values()) and len(ok) == 11
 
 
 def test_checks_with_nothing_to_check_are_skipped_not_passed() -> None:
     ok, skipped = verdicts(_facts(kills=0, kills_with_saved_state=0, back_seconds=[], genomes_checked=0,
-                                  births_checked=0, faults_scheduled=0, faults_applied=0, pauses=[]),
+                                  births_checked=0, faults_scheduled=0, faults_applied=0, pauses=[],
+                                  world_kills_at=[]),
                            DEADLINE, BACK_WITHIN)
     assert skipped == {"schedule_carried_out": "no faults were scheduled", "killed_robots_back": "no robot was killed",
-                       "paused_robots_back": "no robot was paused",
+                       "paused_robots_back": "no robot was paused", "world_resumed": "the world was not killed",
                        "no_genome_lost": "no robot was killed", "lineage_unbroken": "no robot was born yet"}
     assert not set(skipped) & set(ok)
 
@@ -71,6 +73,8 @@ def test_failures_still_fail() -> None:
     ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": None, "back_after_continue": None,
                                         "paused_seconds": 15.0, "lease_seconds": 2.0}]}),  # never noticed
     ("killed_robots_back", {"back_seconds": [1.1, BACK_WITHIN + 0.5]}),
+    ("world_resumed", {"world_resumes": 0, "ticks_run": 5000}),  # started over at tick 0
+    ("world_resumed", {"ticks_run": 2500}),  # came back from a checkpoint before the one it was killed at
     ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": None}]}),
     ("paused_robots_back", {"pauses": [{"robot": "r02", "absent_after": 2.1, "back_after_continue": 9.0}]}),
     ("no_genome_lost", {"genomes_checked": 1}),
@@ -139,7 +143,7 @@ def test_check_of_a_run_that_ended_at_its_last_tick(tmp_path: Path) -> None:
     assert (report["faults_applied"], report["faults_scheduled"]) == (0, 2)
     assert report["ok"]["every_robot_there_at_the_end"] and report["missing_at_end"] == []
     assert set(report["skipped"]) == {"mostly_on_time", "killed_robots_back", "paused_robots_back", "no_genome_lost",
-                                      "lineage_unbroken", "exits_within_2s"}
+                                      "lineage_unbroken", "exits_within_2s", "world_resumed"}
     assert not report["passed"]
 
 
