@@ -13,7 +13,8 @@ how long each process takes to exit) and checks, from the run's own files:
 - each killed robot was back (its liveliness token seen by the world) within `back_within` seconds;
 - a killed world came back from the checkpoint it had on disk when it was killed, not from tick 0;
 - 0 genomes lost: a restarted robot resumed with exactly the genome it had last saved;
-- every robot's lineage is unbroken (generations 1, 2, 3... each born of the one before);
+- every robot's lineage in the run's lineage.csv is unbroken (generations 1, 2, 3... each born of the one
+  before) and holds every birth a killed robot had saved;
 - a paused robot that was marked absent (its lease ran out) was back within `back_within` seconds
   of SIGCONT; the run completed.
 
@@ -25,25 +26,31 @@ passed; a swarm run that ends by itself before the schedule is carried out says 
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 import signal
 import subprocess
 import sys
 import time
-import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-import numpy as np
-
 from swarm.births_log import births_count
+from swarm.chaos_facts import (
+    genome_checks,
+    genome_sha,
+    last_birth,
+    read_jsonl,
+    read_lineage,
+    world_checkpoint_tick,
+)
 from swarm.chaos_schedule import Fault
 from swarm.chaos_verdicts import (
     end_membership,
+    kept_births,
     kill_back_seconds,
+    lineage_problems,
     membership,
     missing_at_end,
     pause_checks,
@@ -53,7 +60,7 @@ from swarm.persist import StateError, hold_folder, read_json
 from swarm.robot_files import ROBOT_LOCK, brain_slots
 from swarm.stop_signals import STOP_SIGNALS, stop_signals_interrupt
 from swarm.supervisor import die_with_parent, kill_run_leftovers, last_error, run_pids
-from swarm.world_files import CHECKPOINT, MEMBERSHIP, WORLD_LOCK
+from swarm.world_files import MEMBERSHIP, WORLD_LOCK
 
 
 class Network(Protocol):
@@ -169,7 +176,7 @@ class ChaosRun:
         """Give robots killed near the end their `back_within` to return before the harness stops them."""
         end = time.monotonic() + self.back_within
         while time.monotonic() < end and proc.poll() is None:
-            present = membership(_read_jsonl(self.out / MEMBERSHIP))
+            present = membership(read_jsonl(self.out / MEMBERSHIP))
             if present and not missing_at_end(present, self.robots):
                 return
             time.sleep(0.1)
@@ -238,12 +245,13 @@ class ChaosRun:
         if target == "world":  # the checkpoint it must come back from (None: it starts over, as it must)
             tick = world_checkpoint_tick(self.out)
             return None if tick is None else {"checkpoint_tick": tick}
+        folder = self.out / "robots" / target
         try:
-            state = brain_slots(self.out / "robots" / target).load()
+            state = brain_slots(folder).load()
         except StateError:
             return None
         return {"genome_sha256": genome_sha(state["genome"][0]), "generation": int(state["generation"][0]),
-                "births": births_count(state)}
+                "births": births_count(state), "last_birth": last_birth(folder, state)}
 
     def _stop_all(self, proc: subprocess.Popen) -> dict[str, float | None]:
         """SIGTERM every robot, then the world; seconds each took to exit (None: still there after 10 s)."""
@@ -265,15 +273,16 @@ class ChaosRun:
     # ----------------------------------------------------------------- checks
     def check(self, exits: dict[str, float | None], status: int | None) -> dict[str, Any]:
         summary = read_json(self.out / "summary.json") or {}
-        members = _read_jsonl(self.out / MEMBERSHIP)
+        members = read_jsonl(self.out / MEMBERSHIP)
         kills = [e for e in self.log if e["event"] == "kill-robot"]
         back = kill_back_seconds(self.log, members)  # running time: a pause of its new process is the pause's check
-        genomes = self._genome_checks(kills)
+        genomes = genome_checks(self.out, kills)
         early = next((e for e in self.log if e["event"] == "swarm exited early"), None)
         stopping = next((e["t"] for e in self.log if e["event"] == "stopping"), float("inf"))
         finished = early is not None and early["status"] == 0  # the run reached its last tick before the harness
         last_seen = end_membership(members, stopping, summary.get("final_tick"), ended_by_itself=finished)
-        lineage = self._lineage_checks()
+        lineage = read_lineage(self.out)
+        kept = kept_births(self.log)
         report: dict[str, Any] = {
             "swarm_status": status, "summary_written": bool(summary), "ticks_run": summary.get("ticks_run"),
             "final_tick": summary.get("final_tick"), "world_resumes": summary.get("world_resumes"),
@@ -293,8 +302,9 @@ class ChaosRun:
             "back_seconds": back, "pauses": pause_checks(self.log, members, self.lease),
             "genomes_checked": len(genomes),
             "genomes_lost": [g for g in genomes if not g["same"]],
-            "births_checked": sum(n for n, _ in lineage.values()),
-            "lineage_problems": {rid: problems for rid, (_, problems) in lineage.items() if problems},
+            "births_checked": sum(len(b) for b in lineage.values()),
+            "births_kept_at_kills": sum(k["births"] for k in kept.values()),
+            "lineage_problems": lineage_problems(lineage, kept, self.robots or self._listed_robots()),
             "exit_seconds": exits, "members_seen": len(last_seen),
             "mode": summary.get("mode"), "tick_wait_p50_ms": summary.get("tick_wait_p50_ms"),
             "missing_at_end": missing_at_end(last_seen, self.robots or self._listed_robots()),
@@ -306,48 +316,6 @@ class ChaosRun:
     def _listed_robots(self) -> list[str]:
         """The robots this run's processes.json names, alive or not."""
         return [name for name in (read_json(self.out / "processes.json") or {}).get("pids", {}) if name != "world"]
-
-    def _genome_checks(self, kills: list[dict[str, Any]]) -> list[dict[str, Any]]:
-        """The k-th kill of a robot against the k-th time it resumed (status.jsonl rows marked resumed)."""
-        out = []
-        for rid in sorted({k["target"] for k in kills}):
-            resumed = [r for r in _read_jsonl(self.out / "robots" / rid / "status.jsonl") if r.get("resumed")]
-            mine = [k for k in kills if k["target"] == rid and k["saved"]]
-            for n, k in enumerate(mine):
-                row = resumed[n] if n < len(resumed) else None
-                got = genome_sha(np.array(row["genome"])) if row else None
-                out.append({"robot": rid, "kill_t": k["t"], "saved": k["saved"]["genome_sha256"], "resumed": got,
-                            "same": got == k["saved"]["genome_sha256"]})
-        return out
-
-    def _lineage_checks(self) -> dict[str, tuple[int, list[str]]]:
-        """Each robot's number of births and the problems in their order."""
-        problems: dict[str, tuple[int, list[str]]] = {}
-        for folder in sorted((self.out / "robots").glob("*")):
-            info = read_json(folder / "robot.json") or {}
-            index = int(folder.name.removeprefix("r"))
-            issues = []
-            births = info.get("births", [])
-            for n, (tick, generation, mother, _father) in enumerate(births, start=1):
-                if generation != n:
-                    issues.append(f"birth {n} has generation {generation}")
-                if mother != f"r{index}.{generation - 1}":
-                    issues.append(f"generation {generation} (tick {tick}) was carried by {mother}")
-            problems[folder.name] = (len(births), issues)
-        return problems
-
-
-def world_checkpoint_tick(out: Path) -> int | None:
-    """The tick of the world checkpoint in `out` (None: none, or unreadable): a killed world resumes from it."""
-    try:
-        with np.load(out / CHECKPOINT) as state:  # one small array of it
-            return int(state["world.scalars"][0])
-    except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, IndexError):
-        return None
-
-
-def genome_sha(genome: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(genome, dtype="<f8").tobytes()).hexdigest()
 
 
 class SwarmDidNotStart(Exception):
@@ -395,17 +363,3 @@ def _wait_gone(pid: int, timeout: float) -> bool:
             return True
         time.sleep(0.01)
     return False
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    try:
-        lines = path.read_text().splitlines()
-    except OSError:
-        return []
-    out = []
-    for line in lines:
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return out

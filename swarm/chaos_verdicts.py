@@ -72,7 +72,7 @@ def verdicts(r: dict[str, Any], deadline: float, back_within: float) -> tuple[di
         ("no_genome_lost", None if r["kills_with_saved_state"] else
          ("no killed robot had saved its brain yet" if r["kills"] else "no robot was killed"),
          lambda: not r["genomes_lost"] and r["genomes_checked"] == r["kills_with_saved_state"]),
-        ("lineage_unbroken", None if r["births_checked"] else "no robot was born yet",
+        ("lineage_unbroken", None if r["births_checked"] or r.get("births_kept_at_kills") else "no robot was born yet",
          lambda: not r["lineage_problems"]),
         ("every_robot_there_at_the_end", None, lambda: r["members_seen"] > 0 and not r["missing_at_end"]),
         ("exits_within_2s", "the swarm had exited by itself before the harness stopped it" if early else
@@ -174,3 +174,41 @@ def kill_back_seconds(log: list[dict[str, Any]], members: list[dict[str, Any]]) 
             paused += min(cont, join) - p["t"]
         back.append(round(join - killed - paused, 3))
     return back
+
+
+def kept_births(log: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """For each robot killed after the last world kill: what it had saved at the last such kill (how many births,
+    and its last birth's [tick, generation]), which the run's lineage must still hold at the end (its resumed
+    brain carries them on). A kill before a world kill is left out: its robot may go back with the world to a
+    checkpoint before some of those births, to live them again."""
+    last_world_kill = max((e["t"] for e in log if e["event"] == "kill-world"), default=float("-inf"))
+    return {k["target"]: k["saved"] for k in log
+            if k["event"] == "kill-robot" and k.get("saved") and k["t"] > last_world_kill}
+
+
+def lineage_problems(lineage: dict[int, list[tuple[int, int, str]]], kept: dict[str, dict[str, Any]],
+                     robots: list[str]) -> dict[str, list[str]]:
+    """What is wrong with each robot's line in the run's lineage.csv (robot index -> (tick, generation, mother)
+    of its births in order): births run generation 1, 2, 3..., each carried by the individual before, and it
+    holds the births the robot had saved when it was killed (`kept`): as many, the last of them at its tick (a
+    robot that started afresh has a line of its own, that runs 1, 2, 3... too). At most 5 problems a robot."""
+    ids = {int(rid.removeprefix("r")): rid for rid in [*robots, *kept]}
+    problems: dict[str, list[str]] = {}
+    for index in sorted(set(lineage) | set(ids)):
+        rid, births = ids.get(index, f"r{index}"), lineage.get(index, [])
+        issues = []
+        for n, (tick, generation, mother) in enumerate(births, start=1):
+            if generation != n:
+                issues.append(f"birth {n} has generation {generation}")
+            if mother != f"r{index}.{generation - 1}":
+                issues.append(f"generation {generation} (tick {tick}) was carried by {mother}")
+        saved = kept.get(rid)
+        if saved and len(births) < saved["births"]:
+            issues.append(f"{saved['births']} births saved before it was killed, {len(births)} in lineage.csv")
+        elif saved and saved.get("last_birth") and list(births[saved["births"] - 1][:2]) != saved["last_birth"]:
+            tick, generation = saved["last_birth"]
+            issues.append(f"its generation {generation} of tick {tick}, saved before it was killed, is not in "
+                          "lineage.csv")
+        if issues:
+            problems[rid] = issues[:5] + ([f"and {len(issues) - 5} more"] if len(issues) > 5 else [])
+    return problems

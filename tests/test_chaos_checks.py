@@ -82,3 +82,81 @@ def test_the_world_kill_records_the_checkpoint_it_must_resume_from(tmp_path: Pat
     assert world_checkpoint_tick(tmp_path) is None
     np.savez(tmp_path / "world_checkpoint.npz", **{"world.scalars": np.array([2600, 7])})
     assert world_checkpoint_tick(tmp_path) == 2600
+
+
+def _births(robot: int, ticks: list[int]) -> list[tuple[int, int, int, str, str]]:
+    return [(t, robot, g, f"r{robot}.{g - 1}", f"r{robot}.{g - 1}") for g, t in enumerate(ticks, start=1)]
+
+
+def _kill(t: float, target: str, births: int, last_tick: int | None = None) -> dict[str, Any]:
+    last = None if last_tick is None else [last_tick, births]
+    return {"event": "kill-robot", "target": target, "t": t,
+            "saved": {"genome_sha256": "x", "generation": births, "births": births, "last_birth": last}}
+
+
+def test_a_lineage_lost_at_a_kill_fails_lineage_unbroken(tmp_path: Path) -> None:
+    """A real run whose r03 lost a births.log line between its kill and its restart: r03 started afresh, its 11
+    births before the kill gone from robot.json and lineage.csv, and lineage_unbroken passed (its fresh lineage
+    runs 1, 2, 3... too). Every birth a killed robot had saved is in the run's lineage at the end."""
+    # r02 had 4 births, the last at tick 140, when it was killed; afresh, it was born 5 times after
+    lineage = _births(0, [10, 20, 30]) + _births(1, [15, 25]) + _births(2, [160, 170, 180, 190, 200])
+    _write_run(tmp_path, _joins(ROBOTS), lineage=lineage)
+    run = ChaosRun(tmp_path, [], [], robots=ROBOTS)
+    run.log = _log(_kill(150.0, "r02", 4, last_tick=140))
+    report = run.check(dict.fromkeys([*ROBOTS, "world"], 0.1), 130)
+    assert report["births_checked"] == 10
+    assert report["lineage_problems"] == {"r02": ["its generation 4 of tick 140, saved before it was killed, is "
+                                                  "not in lineage.csv"]}
+    assert report["ok"]["lineage_unbroken"] is False
+    run.log = _log(_kill(150.0, "r02", 6))  # and fewer births than it had saved
+    assert run.check({}, 130)["lineage_problems"]["r02"] == ["6 births saved before it was killed, 5 in lineage.csv"]
+
+
+def test_a_killed_robot_that_carried_its_lineage_on_passes(tmp_path: Path) -> None:
+    _write_run(tmp_path, _joins(ROBOTS), lineage=_births(2, [100, 140, 160]))
+    run = ChaosRun(tmp_path, [], [], robots=ROBOTS)
+    run.log = _log(_kill(150.0, "r02", 2, last_tick=140))
+    report = run.check({}, 130)
+    assert report["lineage_problems"] == {} and report["ok"]["lineage_unbroken"] is True
+
+
+def test_the_kill_records_the_last_birth_its_robot_saved(tmp_path: Path, clean: Any) -> None:
+    from swarm.births_log import BirthsLog
+    from swarm.brain import Body, Brains
+    from swarm.chaos_facts import last_birth
+    from swarm.lineage import Birth
+    from swarm.params import BrainParams
+
+    bank = Brains([0], BrainParams(), Body.of(clean.with_overrides(robots=1)), 1)
+    births = [Birth(t, 0, g, (f"r0.{g - 1}", f"r0.{g - 1}")) for g, t in enumerate([30, 70, 90], start=1)]
+    log = BirthsLog(tmp_path)
+    state = {**bank.state(lineage=False), "lineage": log.mark(births)}
+    log.close()
+    assert last_birth(tmp_path, state) == [90, 3]
+    (tmp_path / "births.log").unlink()
+    assert last_birth(tmp_path, state) is None
+
+
+def test_a_hole_in_the_runs_lineage_csv_fails_lineage_unbroken(tmp_path: Path) -> None:
+    """The check read each robot's robot.json, not the lineage the run hands over: a lineage.csv that lost a row
+    (its generation 2) passed."""
+    lineage = _births(0, [10, 20, 30])
+    del lineage[1]
+    _write_run(tmp_path, _joins(ROBOTS), lineage=lineage)
+    run = ChaosRun(tmp_path, [], [], robots=ROBOTS)
+    run.log = _log()
+    report = run.check({}, 130)
+    assert report["lineage_problems"] == {"r00": ["birth 2 has generation 3"]}
+    assert report["ok"]["lineage_unbroken"] is False
+
+
+def test_births_a_world_kill_took_back_are_no_loss(tmp_path: Path) -> None:
+    """A robot killed before a world kill may return, with the world, to a checkpoint before some of its saved
+    births: those are lived again, or not yet when the harness stops the run. Only kills after the last world
+    kill are held to their saved births."""
+    _write_run(tmp_path, _joins(ROBOTS), {"final_tick": 900, "ticks_run": 300, "world_resumes": 1},
+               lineage=_births(1, [15, 25]))
+    run = ChaosRun(tmp_path, [], [], robots=ROBOTS)
+    run.log = _log(_kill(150.0, "r01", 3), _kill_world(151.0, 600))
+    report = run.check({}, 130)
+    assert report["lineage_problems"] == {} and report["ok"]["lineage_unbroken"] is True
