@@ -120,10 +120,13 @@ class ChaosRun:
                                 "--quiet"]
         began = time.time()
         gone = functools.partial(die_with_parent, signal.SIGTERM, os.getpid())  # a killed harness's swarm stops too
-        with open(self.out / "chaos_swarm.log", "wb") as fh:  # its own session: Ctrl-C is the harness's to pass on
-            proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=gone)
-        pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
-        with stop_signals_interrupt():  # SIGTERM or SIGHUP unwind like Ctrl-C, the clean-up below still under it
+        # SIGTERM or SIGHUP unwind like Ctrl-C from before the swarm starts until its report is written (the clean-up
+        # below still under it): the checks after the swarm's stop were outside, and a stop there killed the harness
+        with stop_signals_interrupt():
+            with open(self.out / "chaos_swarm.log", "wb") as fh:  # its own session: Ctrl-C is the harness's to pass on
+                proc = subprocess.Popen(argv, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                        preexec_fn=gone)
+            pending: list[tuple[float, str, Fault]] = [(f.at, "begin", f) for f in self.schedule]
             try:
                 self._wait_started(proc, began)
                 t0 = time.monotonic()
@@ -150,8 +153,8 @@ class ChaosRun:
                     os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait(5)
                 kill_run_leftovers(self.out)  # the swarm's children, each in a session of its own
-        report = {"settings": self.settings, **self.check(exits, proc.returncode)}
-        (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
+            report = {"settings": self.settings, **self.check(exits, proc.returncode)}
+            (self.out / "chaos_report.json").write_text(json.dumps(report, indent=1, default=str))
         return report
 
     def _interrupted(self, proc: subprocess.Popen) -> None:

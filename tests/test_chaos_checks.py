@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from swarm.chaos import ChaosRun
 
@@ -160,3 +161,64 @@ def test_births_a_world_kill_took_back_are_no_loss(tmp_path: Path) -> None:
     run.log = _log(_kill(150.0, "r01", 3), _kill_world(151.0, 600))
     report = run.check({}, 130)
     assert report["lineage_problems"] == {} and report["ok"]["lineage_unbroken"] is True
+
+
+FAKE_SWARM = """
+import json, os, signal, sys, time
+out = sys.argv[sys.argv.index("--out") + 1]
+signal.signal(signal.SIGTERM, lambda *_: sys.exit(130))
+open(os.path.join(out, "metrics.csv"), "w").write("tick\\n")
+json.dump({"pids": {"world": os.getpid()}}, open(os.path.join(out, "processes.json"), "w"))
+while True:
+    time.sleep(0.1)
+"""
+
+SLOW_CHECKS = """
+import sys, time
+import swarm.chaos
+from swarm.cli import main
+
+class SlowChecks(swarm.chaos.ChaosRun):  # its swarm a stand-in (one 'world' that exits on SIGTERM)
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.command = [sys.executable, "-c", FAKE, "swarm.cli", "--out", str(self.out)]
+
+    def check(self, *args):
+        (self.out / "checking").touch()
+        time.sleep(60)  # s: far longer than the test waits; the signal lands in here
+        return super().check(*args)
+
+swarm.chaos.ChaosRun = SlowChecks
+sys.exit(main(["chaos", "--duration", "1", "--kill-every", "0", "--back-within", "0.5", "--out", OUT, "--",
+               "--robots", "3"]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_stop_while_the_harness_checks_is_one_line_and_its_status(tmp_path: Path, sig: str) -> None:
+    """The stop handlers covered the faults and the swarm's stop, not the checks after them: a SIGTERM or SIGHUP
+    then killed the harness outright, with no line and no status of its own (-15)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "chaos"
+    code = f"FAKE = {FAKE_SWARM!r}\nOUT = {str(out)!r}\n{SLOW_CHECKS}"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)})
+    try:
+        for _ in range(600):  # 60 s at most for the harness to start, run 1 s of no faults and stop its stand-in
+            if (out / "checking").exists() or proc.poll() is not None:
+                break
+            time.sleep(0.1)
+        assert (out / "checking").exists(), proc.communicate(timeout=10)
+        proc.send_signal(getattr(signal, sig))
+        _, err = proc.communicate(timeout=20)  # s: the harness has nothing left to stop; it ends at once
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 128 + getattr(signal, sig), (proc.returncode, err)
+    assert err.strip().splitlines() == [f"swarm: stopped by {sig}"], err
