@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 from swarm.params import ParamsError
 
+MAX_FAULTS = 100_000  # a day's soak with a robot killed every second is 86,400
+
 
 class ScheduleError(ParamsError):
     """Chaos settings that cannot be carried out (a ParamsError, so the CLI prints it as one line)."""
@@ -30,6 +32,7 @@ def make_schedule(seed: int, duration: float, robots: list[str], kill_every: flo
                   loss: float = 0.1, loss_seconds: float = 10.0) -> list[Fault]:
     """The faults of one chaos run, from its seed alone."""
     _check_world_kills(kill_world_at, duration)
+    _check_size(duration, (kill_every, pause_every, *((partition_every, loss_every) if hosts else ())))
     rng = random.Random(seed)
     faults: list[Fault] = []
 
@@ -56,3 +59,12 @@ def _check_world_kills(kill_world_at: tuple[float, ...], duration: float) -> Non
     if late:
         raise ScheduleError(f"--kill-world-at {late[0]:g} is not within the {duration:g} s of --duration: "
                             "that world kill would never happen")
+
+
+def _check_size(duration: float, periods: tuple[float, ...]) -> None:
+    """A schedule of more than MAX_FAULTS faults is refused before it is drawn: `--duration 1e300` drew faults for
+    ever (at 1e300 s, t + 10 is t), its memory growing, and a microsecond's period the same."""
+    faults = sum(duration / p for p in periods if p > 0)  # about as many as each `every` draws; inf at worst
+    if faults > MAX_FAULTS:
+        raise ScheduleError(f"the schedule would hold {faults:.3g} faults over the {duration:g} s of --duration (at "
+                            f"most {MAX_FAULTS:,}): give longer --kill-every or --pause-every, or a shorter --duration")

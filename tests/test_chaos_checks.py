@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from swarm.chaos import ChaosRun
+from swarm.chaos_schedule import ScheduleError, make_schedule
 
 ROBOTS = ["r00", "r01", "r02"]
 
@@ -222,3 +223,13 @@ def test_a_stop_while_the_harness_checks_is_one_line_and_its_status(tmp_path: Pa
             proc.wait(10)
     assert proc.returncode == 128 + getattr(signal, sig), (proc.returncode, err)
     assert err.strip().splitlines() == [f"swarm: stopped by {sig}"], err
+
+
+def test_a_schedule_of_absurd_size_is_refused_before_it_is_drawn() -> None:
+    """`--duration 1e300` (or a --kill-every of a microsecond) drew faults for ever, its memory growing, with no
+    word: at 1e300 s, t += 10 no longer moves t."""
+    with pytest.raises(ScheduleError, match="faults"):
+        make_schedule(1, 1e300, ROBOTS, kill_every=10.0)
+    with pytest.raises(ScheduleError, match="faults"):
+        make_schedule(1, 120.0, ROBOTS, pause_every=1e-6)
+    assert len(make_schedule(1, 120.0, ROBOTS, kill_every=10.0)) == 11
