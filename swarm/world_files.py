@@ -94,12 +94,24 @@ class WorldFiles:
         began = time.perf_counter()
         node = {"counters": self.counters, "received_by_kind": self.received_by_kind, "rejects": dict(self.rejects),
                 "missing_ticks": self.missing_ticks, "resumes": self.resumes, "run": self.cfg.run_id,
-                "other_worlds": sorted(self._other_worlds)}
+                "other_worlds": sorted(self._other_worlds), "longest_ms": self._longest()}
         state = {**self.world.state(), **self.recorder.checkpoint_state(), "node.turn": self.turn,
                  "node.tool": self.tool, "node.act_tick": self.act_tick, "node.meta": np.array(json.dumps(node))}
         save_npz_atomic(self.checkpoint_path, state)
         self.checkpoints += 1
         self.checkpoint_max_seconds = max(self.checkpoint_max_seconds, time.perf_counter() - began)
+
+    def _longest(self) -> dict[str, float]:
+        """The longest tick wait and lateness (ms) of the run so far: carried across the world's restarts by its
+        checkpoints, so a stall before a world kill is not forgotten (the ticks after the last checkpoint
+        before it are, and lived again). Each timing is read once: a checkpoint costs the same at any tick."""
+        for name, seconds in (("tick_wait", self.tick_wait), ("lateness", self.lateness)):
+            seen = self._longest_seen.get(name, 0)
+            if len(seconds) > seen:
+                newest = float(np.frombuffer(seconds, dtype=np.float64)[seen:].max()) * 1e3
+                self.longest_ms[name] = max(self.longest_ms.get(name, 0.0), newest)
+                self._longest_seen[name] = len(seconds)
+        return dict(self.longest_ms)
 
     def _resume(self) -> int:
         """Load the last checkpoint, if any; returns the index of the first tick still to run."""
@@ -128,6 +140,7 @@ class WorldFiles:
         self.rejects.update(node["rejects"])
         self.missing_ticks = [tuple(m) for m in node["missing_ticks"]]
         self.resumes = node["resumes"] + 1
+        self.longest_ms.update(node.get("longest_ms", {}))  # none in a checkpoint of an earlier version
         self._other_worlds.update(node.get("other_worlds", []))  # each counted and said once a run
         self.turn[:], self.tool[:], self.act_tick[:] = state["node.turn"], state["node.tool"], state["node.act_tick"]
         self._sync_active()

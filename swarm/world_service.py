@@ -85,6 +85,8 @@ class WorldNode(WorldFiles, WorldMembership):
         # a day's real-time run at 20 Hz made 55 MB)
         self.tick_wait = array("d")
         self.lateness = array("d")
+        self.longest_ms: dict[str, float] = {}  # the longest tick_wait and lateness of the run, across restarts
+        self._longest_seen: dict[str, int] = {}  # how many of each this process has taken into longest_ms
         self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), the first MISSING_KEPT, for diagnosis
         self.stopping = asyncio.Event()
         self._run_info = wire.RunInfo(cfg.run_id, json.dumps(cfg.config))
@@ -359,6 +361,7 @@ class WorldNode(WorldFiles, WorldMembership):
                                  "robots_present_at_end": [self.ids[i] for i in sorted(self.present)],
                                  "robots_reporting": 0}  # until swarm merge (or swarm run's own) adds the robots
         extra.update(_milliseconds("tick_wait", self.tick_wait))
+        extra.update({f"{name}_max_ms": ms for name, ms in self._longest().items()})  # the run's, not this process's
         if self.lateness:
             extra.update(_milliseconds("lateness", self.lateness), tick_hz=self.cfg.tick_hz,
                          # acts_missing counts from the run's start (a resumed world carries it on): so does the tick

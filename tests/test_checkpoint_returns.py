@@ -293,3 +293,26 @@ def test_a_robots_state_at_a_checkpoint_is_on_disk_before_its_act_goes_out(tmp_p
     node._turn.acquire()  # as the frame thread holds it: _act lets it go
     node._act(wire.Sense("r00", 49, 1.5, 1.5, 0.0, (0, 0, 0, 0), 0.0, False, 0, 0.0, [], checkpoint=True), [])
     assert on_disk_when_sent == [[49]]
+
+
+def test_the_longest_tick_wait_outlives_a_world_restart(run: tuple[Scenario, RunSpec, str], tmp_path: Path) -> None:
+    """summary.json's tick_wait_max_ms was of the world's last process: a stall before a world kill was forgotten,
+    and `swarm chaos`'s never_stalled passed a run whose world had waited 1.6 s for a tick (an audit SIGSTOPped the
+    world 5 times for 1.6 s, then SIGKILLed it: 55.7 ms; without the kill, 1620 ms). Here a 5 s wait is written
+    into the first world's waits before its checkpoint of tick 200, and it crashes at tick 230."""
+    scenario, spec, _ = run
+    bus = MemoryBus()
+    robots = robot_nodes(bus, scenario, spec, tmp_path, resume=False)
+
+    async def go() -> dict[str, Any]:
+        robot_tasks = [asyncio.create_task(r.run()) for r in robots]
+        first = world_node(bus, scenario, spec, tmp_path / "world", resume=False)
+        at_tick(first, 150, lambda: first.tick_wait.append(5.0))  # s: far past any wait of the in-memory swarm
+        await crash_at(first, CRASH_AT)
+        summary = await asyncio.wait_for(world_node(bus, scenario, spec, tmp_path / "world", resume=True).run(), 60)
+        await asyncio.gather(*robot_tasks, return_exceptions=True)
+        return summary
+
+    summary = asyncio.run(go())
+    assert summary["world_resumes"] == 1 and summary["ticks_run"] < STEPS
+    assert summary["tick_wait_max_ms"] >= 5000.0, summary["tick_wait_max_ms"]
