@@ -44,8 +44,17 @@ def make_schedule(seed: int, duration: float, robots: list[str], kill_every: flo
                 t += period
 
     every(kill_every, lambda t: Fault(round(t, 3), "kill-robot", rng.choice(robots)))
-    every(pause_every, lambda t: Fault(round(t + rng.uniform(1.0, 3.0), 3), "pause-robot", rng.choice(robots),
-                                       pause_seconds))  # a little off the kill grid: one fault never hides another
+    paused: list[Fault] = []
+
+    def pause(t: float) -> Fault:
+        at = round(t + rng.uniform(1.0, 3.0), 3)  # a little off the kill grid: one fault never hides another
+        # a robot not paused then (while there is one): the SIGCONT of an earlier pause would end a later one early
+        paused[:] = [p for p in paused if p.at + p.seconds > at]
+        free = [r for r in robots if r not in {p.target for p in paused}] or robots
+        paused.append(Fault(at, "pause-robot", rng.choice(free), pause_seconds))
+        return paused[-1]
+
+    every(pause_every, pause)
     faults += [Fault(float(t), "kill-world", "world") for t in kill_world_at]
     if hosts:
         every(partition_every, lambda t: Fault(round(t, 3), "partition-host", rng.choice(hosts), partition_seconds))

@@ -233,3 +233,23 @@ def test_a_schedule_of_absurd_size_is_refused_before_it_is_drawn() -> None:
     with pytest.raises(ScheduleError, match="faults"):
         make_schedule(1, 120.0, ROBOTS, pause_every=1e-6)
     assert len(make_schedule(1, 120.0, ROBOTS, kill_every=10.0)) == 11
+
+
+def test_no_robot_is_paused_twice_at_once() -> None:
+    """Pauses longer than their period overlap, and two of them could fall on one robot: that is no second pause.
+    Its SIGSTOP found the robot stopped already, the first pause's SIGCONT woke it in the middle of the second,
+    and the checks paired both with that SIGCONT (the second's 15 s judged as the 5 s up to it). A pause goes to a
+    robot not paused then, while there is one."""
+    schedule = make_schedule(3, 300.0, ["r00", "r01"], pause_every=10.0, pause_seconds=15.0)
+    pauses = [f for f in schedule if f.kind == "pause-robot"]
+    assert len(pauses) == 29
+    for a in pauses:
+        assert not [b for b in pauses if b is not a and b.target == a.target and a.at <= b.at < a.at + a.seconds]
+
+
+def test_pauses_that_never_overlap_are_drawn_as_before() -> None:
+    """The seed's schedule is unchanged where no two pauses overlap (the README's soak, seed 1)."""
+    robots = [f"r{i:02d}" for i in range(20)]
+    pauses = [(f.at, f.target) for f in make_schedule(1, 120.0, robots, kill_every=10.0, pause_every=40.0,
+                                                      kill_world_at=(65.0,)) if f.kind == "pause-robot"]
+    assert pauses == [(41.976, "r12"), (81.866, "r00")]  # drawn by the code before this change
