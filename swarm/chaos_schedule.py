@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 from swarm.params import ParamsError
 
+PAUSE_LATE = 3.0  # s: a pause begins up to this long after its slot (off the kill grid)
 MAX_FAULTS = 100_000  # a day's soak with a robot killed every second is 86,400
 
 
@@ -36,18 +37,22 @@ def make_schedule(seed: int, duration: float, robots: list[str], kill_every: flo
     rng = random.Random(seed)
     faults: list[Fault] = []
 
-    def every(period: float, make: Callable[[float], Fault]) -> None:
+    def every(period: float, make: Callable[[float], Fault | None]) -> None:
         if period > 0:
             t = period
             while t < duration:
-                faults.append(make(t))
+                fault = make(t)
+                if fault is not None:
+                    faults.append(fault)
                 t += period
 
     every(kill_every, lambda t: Fault(round(t, 3), "kill-robot", rng.choice(robots)))
     paused: list[Fault] = []
 
-    def pause(t: float) -> Fault:
-        at = round(t + rng.uniform(1.0, 3.0), 3)  # a little off the kill grid: one fault never hides another
+    def pause(t: float) -> Fault | None:
+        if t + PAUSE_LATE + pause_seconds > duration:  # it could outlast the faults: not drawn (nor its numbers)
+            return None
+        at = round(t + rng.uniform(1.0, PAUSE_LATE), 3)  # a little off the kill grid: one fault never hides another
         # a robot not paused then (while there is one): the SIGCONT of an earlier pause would end a later one early
         paused[:] = [p for p in paused if p.at + p.seconds > at]
         free = [r for r in robots if r not in {p.target for p in paused}] or robots
@@ -55,6 +60,11 @@ def make_schedule(seed: int, duration: float, robots: list[str], kill_every: flo
         return paused[-1]
 
     every(pause_every, pause)
+    if pause_every > 0 and not paused and pause_every < duration:
+        end = pause_every + PAUSE_LATE + pause_seconds
+        raise ScheduleError(f"--pause-seconds {pause_seconds:g} does not fit in the {duration:g} s of --duration: the "
+                            f"first pause, {pause_every:g} s in, could last until {end:g} s; give a longer --duration "
+                            "or shorter pauses")
     faults += [Fault(float(t), "kill-world", "world") for t in kill_world_at]
     if hosts:
         every(partition_every, lambda t: Fault(round(t, 3), "partition-host", rng.choice(hosts), partition_seconds))

@@ -242,7 +242,7 @@ def test_no_robot_is_paused_twice_at_once() -> None:
     robot not paused then, while there is one."""
     schedule = make_schedule(3, 300.0, ["r00", "r01"], pause_every=10.0, pause_seconds=15.0)
     pauses = [f for f in schedule if f.kind == "pause-robot"]
-    assert len(pauses) == 29
+    assert len(pauses) == 28  # at 10, 20... 280 s: the one of 290 s could outlast the 300 s
     for a in pauses:
         assert not [b for b in pauses if b is not a and b.target == a.target and a.at <= b.at < a.at + a.seconds]
 
@@ -253,3 +253,14 @@ def test_pauses_that_never_overlap_are_drawn_as_before() -> None:
     pauses = [(f.at, f.target) for f in make_schedule(1, 120.0, robots, kill_every=10.0, pause_every=40.0,
                                                       kill_world_at=(65.0,)) if f.kind == "pause-robot"]
     assert pauses == [(41.976, "r12"), (81.866, "r00")]  # drawn by the code before this change
+
+
+def test_a_pause_that_would_outlast_the_duration_is_refused() -> None:
+    """`--duration 40 --pause-every 20 --pause-seconds 1e9` was carried out: the harness waited for the pause's end,
+    its robot SIGSTOPped for 30 years. A pause is drawn only where it ends within --duration, whatever its draw (up
+    to 3 s late), and a schedule where none does is refused, as a world kill past the duration is."""
+    with pytest.raises(ScheduleError, match="--pause-seconds 1e"):
+        make_schedule(1, 40.0, ROBOTS, pause_every=20.0, pause_seconds=1e9)
+    with pytest.raises(ScheduleError, match="58 s"):  # the pause drawn after 40 s ends by 40 + 3 + 15
+        make_schedule(1, 50.0, ROBOTS, pause_every=40.0, pause_seconds=15.0)
+    assert len(make_schedule(1, 58.0, ROBOTS, pause_every=40.0, pause_seconds=15.0)) == 1
