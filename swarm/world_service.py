@@ -361,11 +361,12 @@ class WorldNode(WorldFiles, WorldMembership):
                                  "robots_present_at_end": [self.ids[i] for i in sorted(self.present)],
                                  "robots_reporting": 0}  # until swarm merge (or swarm run's own) adds the robots
         extra.update(_milliseconds("tick_wait", self.tick_wait))
-        extra.update({f"{name}_max_ms": ms for name, ms in self._longest().items()})  # the run's, not this process's
         if self.lateness:
             extra.update(_milliseconds("lateness", self.lateness), tick_hz=self.cfg.tick_hz,
                          # acts_missing counts from the run's start (a resumed world carries it on): so does the tick
                          missing_fraction=self.counters["acts_missing"] / max(1, self.world.tick * self.n))
+        # last, over _milliseconds' own: the run's longest, not this process's
+        extra.update({f"{name}_max_ms": ms for name, ms in self._longest().items()})
         summary = self.recorder.finish(self.empty_robots, extra)
         if self.cfg.out is not None and self.world.tick >= self.cfg.steps:
             write_json_atomic(self.cfg.out / DONE, {"run": self.cfg.run_id, "final_tick": self.world.tick})
