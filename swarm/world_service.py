@@ -136,13 +136,16 @@ class WorldNode(WorldFiles, WorldMembership):
                             "then the run is no longer its seed's; stop one of them", self.ids[i], act.tick,
                             self.ids[i])
             return
+        # in time: awaited, for the tick in hand, not given up on yet (its missing acts are counted once it is: one
+        # that came after that, before the step, was counted in both) and of a robot that did not leave meanwhile
+        in_time = act.tick == self.world.tick == self._waiting_tick and i in self.pending
         if act.tick > self.act_tick[i]:
             self.act_tick[i] = act.tick
             # real time steps with each robot's newest act; lockstep takes an act for its own tick only: one that
             # came after its deadline steered the robot on the next tick, where the docs have it keep its heading
-            if act.tick == self.world.tick or self.cfg.tick_hz:
+            if in_time or self.cfg.tick_hz:
                 self.turn[i], self.tool[i] = act.turn, act.tool
-        if act.tick == self.world.tick:
+        if in_time:
             self.counters["acts"] += 1
             self._settle(i)
         else:
@@ -318,11 +321,12 @@ class WorldNode(WorldFiles, WorldMembership):
             due += period
             await asyncio.sleep(max(0.0, due - loop.time()))
             self.lateness.append(max(0.0, loop.time() - due))
-            with self._acts:
+            with self._acts:  # given up on: an act that comes now is late (see _on_act)
+                self._waiting_tick = -1
                 missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
-            if missed:
-                self.counters["acts_missing"] += missed
-                self._note_missing(tick, missed)
+                if missed:
+                    self.counters["acts_missing"] += missed
+                    self._note_missing(tick, missed)
             self._advance(index, checkpoint)
 
     def _publish_observation(self) -> None:

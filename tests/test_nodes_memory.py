@@ -268,6 +268,8 @@ def test_a_second_act_of_one_robot_for_one_tick_is_counted_apart_and_not_taken(
     world = WorldNode(MemoryTransport(MemoryBus()), World(clean.with_overrides(robots=2), 1), WorldConfig(steps=10),
                       Genomes(GenomeLayout()))
     key = world.keys.act("r00")
+    world._all_in = asyncio.Event()  # as run() sets it, and tick 0 awaited as it sends its frames
+    world._await_acts(0, [0, 1])
     world._on_act(key, wire.encode_act(wire.Act("r00", 0, 0.25, 1)))
     world._on_act(key, wire.encode_act(wire.Act("r00", 0, 0.25, 1)))  # a copy
     world._on_act(key, wire.encode_act(wire.Act("r00", 0, -0.5, 2)))  # another act of the same tick

@@ -1,0 +1,78 @@
+"""The world's real-time mode (--tick-hz) over the in-memory transport: how it counts acts, how it keeps its
+clock, and how it stops (docs/protocol.md, "The lockstep tick" and the world's counters)."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from collections.abc import Callable
+
+import pytest
+from memnodes import START
+
+from swarm import wire
+from swarm.genome import GenomeLayout, Genomes
+from swarm.params import BrainParams
+from swarm.runconfig import RunSpec
+from swarm.transport import MemoryBus, MemoryTransport
+from swarm.world_service import WorldConfig, WorldNode
+from worldsim.scenario import Scenario
+from worldsim.world import World
+
+KEYS = wire.Keys("default")
+# s a whole in-memory run of a few ticks may take at most: only a hang comes near it on a loaded 2-core machine
+WAIT = 20.0
+# s a thread's act may take to get in: it is in within a millisecond unless the world holds the acts' lock, which
+# it does for a step alone (well under 0.1 s); a longer wait would only slow the test where the act is held back
+ACT_IN = 0.5
+
+
+def world_node(clean: Scenario, robots: int, steps: int, bus: MemoryBus, tick_hz: float | None,
+               deadline: float = 0.05) -> WorldNode:
+    scenario = clean.with_overrides(robots=robots)
+    spec = RunSpec(scenario, BrainParams(), 1, steps)
+    return WorldNode(MemoryTransport(bus), World(scenario, 1),
+                     WorldConfig(steps=steps, deadline=deadline, tick_hz=tick_hz, start_timeout=START,
+                                 config=spec.to_config("memory")), Genomes(GenomeLayout()))
+
+
+def act(robot: str, tick: int, turn: float = 0.0) -> bytes:
+    return wire.encode_act(wire.Act(robot, tick, turn, 1))
+
+
+def before_advance(world: WorldNode, hook: Callable[[int], None]) -> None:
+    """Call `hook(index)` as the world goes to step tick `index`, once its acts were counted."""
+    real = world._advance
+
+    def advance(index: int, checkpoint: bool) -> None:
+        hook(index)
+        real(index, checkpoint)
+
+    world._advance = advance
+
+
+@pytest.mark.parametrize("tick_hz", [None, 50.0], ids=["lockstep", "realtime"])
+def test_an_act_that_comes_as_its_tick_is_given_up_on_is_counted_once(clean: Scenario,
+                                                                        tick_hz: float | None) -> None:
+    """r00 never answers on its own; its act of tick 1 comes from another thread (a receive thread) once the world
+    has counted that tick's missing acts and before it steps. It was counted in acts as well as in acts_missing
+    (a 50-robot run at 20 Hz had acts + acts_missing 75 more than frames_sent): each frame a live robot was sent is
+    one act, one missing act, or one act lost with a robot that left."""
+    bus = MemoryBus()
+    # 50 Hz, and a 50 ms deadline: r00 never answers, so each tick is given up on soon
+    world = world_node(clean, robots=1, steps=3, bus=bus, tick_hz=tick_hz)
+    robot = MemoryTransport(bus)
+
+    def late_act(index: int) -> None:
+        if index == 1:
+            sender = threading.Thread(target=robot.put, args=(KEYS.act("r00"), act("r00", 1, 0.3)))
+            sender.start()
+            sender.join(ACT_IN)
+
+    before_advance(world, late_act)
+    robot.token(KEYS.alive_robot("r00"))
+    asyncio.run(asyncio.wait_for(world.run(), WAIT))
+    c = world.counters
+    assert c["frames_sent"] == 3
+    assert c["acts"] + c["acts_missing"] + c["acts_lost_robot_left"] == c["frames_sent"], c
+    assert c["acts_missing"] == 3 and c["acts_late"] == 1
