@@ -319,7 +319,11 @@ class WorldNode(WorldFiles, WorldMembership):
             checkpoint = self._checkpoint_due(index)
             self._send_frames(checkpoint)
             due += period
-            await asyncio.sleep(max(0.0, due - loop.time()))
+            try:  # a stop ends the tick in hand at once: at a slow --tick-hz the world outslept the launcher's grace
+                async with asyncio.timeout_at(due):
+                    await self.stopping.wait()
+            except TimeoutError:
+                pass
             self.lateness.append(max(0.0, loop.time() - due))
             with self._acts:  # given up on: an act that comes now is late (see _on_act)
                 self._waiting_tick = -1

@@ -76,3 +76,30 @@ def test_an_act_that_comes_as_its_tick_is_given_up_on_is_counted_once(clean: Sce
     assert c["frames_sent"] == 3
     assert c["acts"] + c["acts_missing"] + c["acts_lost_robot_left"] == c["frames_sent"], c
     assert c["acts_missing"] == 3 and c["acts_late"] == 1
+
+
+def test_a_stop_during_a_slow_real_time_tick_ends_that_tick_at_once(clean: Scenario) -> None:
+    """At --tick-hz 0.1 the world slept out its 10 s tick before it saw a Ctrl-C: `swarm run` gives it 1.5 s
+    (WORLD_STOP_FIRST) and its robots 3 s more, then SIGKILLs it, and the run was left with no summary.json and
+    no checkpoint of the tick it stopped at. It ends the tick in hand (r00 has acted on it) and stops."""
+    bus = MemoryBus()
+    world = world_node(clean, robots=1, steps=5, bus=bus, tick_hz=0.1)  # 10 s a tick: far past STOPS_WITHIN
+    robot = MemoryTransport(bus)
+    robot.subscribe(KEYS.sense("r00"),
+                    lambda key, payload: robot.put(KEYS.act("r00"), act("r00", wire.decode_sense(payload).tick)))
+    robot.token(KEYS.alive_robot("r00"))
+    stops_within = 1.0  # s: under WORLD_STOP_FIRST (1.5 s); an in-memory world stops in milliseconds
+
+    async def go() -> float:
+        loop = asyncio.get_running_loop()
+        task = asyncio.create_task(world.run())
+        while world.counters["frames_sent"] < 1 and not task.done():
+            await asyncio.sleep(0.005)  # s between looks: the first frame goes out at once
+        world.stop()
+        began = loop.time()
+        await asyncio.wait_for(task, WAIT)
+        return loop.time() - began
+
+    took = asyncio.run(go())
+    assert took < stops_within
+    assert world.world.tick == 1 and world.counters["acts"] == 1 and world.counters["acts_missing"] == 0
