@@ -34,6 +34,11 @@ from swarm.world_membership import WorldMembership
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
+# real time: a tick whose frames would go out more than this part of a period behind the world's clock starts the
+# clock over from now. Catching up (ticks back to back) keeps the rate through a scheduling hiccup of a few ms, but
+# after a stall (a checkpoint of 40 ms at 20 Hz, a loaded machine) it gave robots no time to answer the ticks owed
+SLIP_AFTER = 0.5
+SLIP_SAID_EVERY = 10.0  # s between two lines of the log on the world's clock starting over
 
 
 @dataclass
@@ -78,7 +83,7 @@ class WorldNode(WorldFiles, WorldMembership):
         self.counters = {"frames_sent": 0, "acts": 0, "acts_late": 0, "acts_missing": 0, "acts_unknown_robot": 0,
                          "tokens_unknown_robot": 0, "robots_joined": 0, "robots_left": 0, "robots_reconciled": 0,
                          "ticks_held": 0, "acts_lost_robot_left": 0, "acts_duplicate": 0, "other_worlds_seen": 0,
-                         "heap_trimmed_kb": 0}  # docs/protocol.md has a line for each
+                         "heap_trimmed_kb": 0, "clock_slips": 0, "clock_slipped_ms": 0}  # docs/protocol.md: a line each
         self.received_by_kind: dict[str, int] = {"act": 0, "alive": 0}
         self.rejects = wire.Rejects()
         # seconds a tick, for the summary's percentiles: 8 bytes a tick (a list of floats took 32, which
@@ -87,6 +92,7 @@ class WorldNode(WorldFiles, WorldMembership):
         self.lateness = array("d")
         self.longest_ms: dict[str, float] = {}  # the longest tick_wait and lateness of the run, across restarts
         self._longest_seen: dict[str, int] = {}  # how many of each this process has taken into longest_ms
+        self._slip_said = -float("inf")
         self.missing_ticks: list[tuple[int, int]] = []  # (tick, actions missing), the first MISSING_KEPT, for diagnosis
         self.stopping = asyncio.Event()
         self._run_info = wire.RunInfo(cfg.run_id, json.dumps(cfg.config))
@@ -315,6 +321,11 @@ class WorldNode(WorldFiles, WorldMembership):
                 break
             self._sync_active()
             tick = self.world.tick
+            behind = loop.time() - due
+            slipped = behind if behind > period * SLIP_AFTER else 0.0  # the ticks owed, back to back, would each be
+            if slipped:  # lost to every robot
+                due += slipped
+                self._slipped(tick, slipped)
             self._await_acts(tick, np.flatnonzero(self.world.active).tolist())
             checkpoint = self._checkpoint_due(index)
             self._send_frames(checkpoint)
@@ -324,7 +335,8 @@ class WorldNode(WorldFiles, WorldMembership):
                     await self.stopping.wait()
             except TimeoutError:
                 pass
-            self.lateness.append(max(0.0, loop.time() - due))
+            # a tick whose clock started over is as late as the clock it had: the stall is in lateness_max_ms
+            self.lateness.append(slipped + max(0.0, loop.time() - due))
             with self._acts:  # given up on: an act that comes now is late (see _on_act)
                 self._waiting_tick = -1
                 missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
@@ -332,6 +344,17 @@ class WorldNode(WorldFiles, WorldMembership):
                     self.counters["acts_missing"] += missed
                     self._note_missing(tick, missed)
             self._advance(index, checkpoint)
+
+    def _slipped(self, tick: int, behind: float) -> None:
+        c = self.counters
+        c["clock_slips"] += 1
+        c["clock_slipped_ms"] += round(behind * 1e3)
+        if time.monotonic() >= self._slip_said + SLIP_SAID_EVERY:
+            self._slip_said = time.monotonic()
+            log.warning("tick %d: %.0f ms behind the clock of --tick-hz %g (a stall of the machine or the world): it "
+                        "starts its clock over rather than run the ticks it owes with no time to answer them (slip "
+                        "%d, %.1f s in all)", tick, behind * 1e3, self.cfg.tick_hz, c["clock_slips"],
+                        c["clock_slipped_ms"] / 1e3)
 
     def _publish_observation(self) -> None:
         w = self.world

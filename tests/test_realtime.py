@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from collections.abc import Callable
 
 import pytest
@@ -103,3 +104,22 @@ def test_a_stop_during_a_slow_real_time_tick_ends_that_tick_at_once(clean: Scena
     took = asyncio.run(go())
     assert took < stops_within
     assert world.world.tick == 1 and world.counters["acts"] == 1 and world.counters["acts_missing"] == 0
+
+
+def test_a_world_behind_its_clock_starts_it_over_and_does_not_owe_it_ticks(clean: Scenario) -> None:
+    """A world stalled for 0.5 s at 20 Hz (a checkpoint, a loaded machine, a SIGSTOP) ran the 10 ticks it owed
+    back to back, each given up on as soon as its frames were out: every robot missed all of them (9% of one
+    run's acts, from a 4.4 s stall at its start), and its ticks/s still read 20.0. It starts its clock over
+    instead, each tick keeps at least half its period for the robots to answer, and the slip is counted."""
+    bus = MemoryBus()
+    period, stall = 0.05, 0.5  # s: 20 Hz, as the README's runs; a stall of 10 ticks, well past any scheduling jitter
+    world = world_node(clean, robots=1, steps=8, bus=bus, tick_hz=1 / period)
+    robot, sent = MemoryTransport(bus), []
+    robot.subscribe(KEYS.sense("r00"), lambda key, payload: sent.append(world._loop.time()))
+    robot.token(KEYS.alive_robot("r00"))
+    before_advance(world, lambda index: index == 2 and time.sleep(stall))  # the loop, stalled before tick 2's step
+    asyncio.run(asyncio.wait_for(world.run(), WAIT))
+    gaps = [b - a for a, b in zip(sent[3:], sent[4:], strict=False)]  # between the ticks after the stall
+    assert len(sent) == 8 and min(gaps) > period / 4, gaps  # a quarter: half a period, less a loaded machine's jitter
+    assert world.counters["clock_slips"] >= 1 and world.counters["clock_slipped_ms"] >= stall * 1e3 * 0.9
+    assert max(world.lateness) >= stall * 0.9  # the stall is in lateness_max_ms still (swarm chaos's never_stalled)
