@@ -394,8 +394,9 @@ class WorldNode(WorldFiles, WorldMembership):
         extra.update(_milliseconds("tick_wait", self.tick_wait))
         if self.lateness:
             extra.update(_milliseconds("lateness", self.lateness), tick_hz=self.cfg.tick_hz,
-                         # acts_missing counts from the run's start (a resumed world carries it on): so does the tick
-                         missing_fraction=self.counters["acts_missing"] / max(1, self.world.tick * self.n))
+                         # of the acts asked for (a parked robot is asked none), from the run's start, as a resumed
+                         # world carries both counters on
+                         missing_fraction=self.counters["acts_missing"] / max(1, self.counters["frames_sent"]))
         # last, over _milliseconds' own: the run's longest, not this process's
         extra.update({f"{name}_max_ms": ms for name, ms in self._longest().items()})
         summary = self.recorder.finish(self.empty_robots, extra)

@@ -123,3 +123,16 @@ def test_a_world_behind_its_clock_starts_it_over_and_does_not_owe_it_ticks(clean
     assert len(sent) == 8 and min(gaps) > period / 4, gaps  # a quarter: half a period, less a loaded machine's jitter
     assert world.counters["clock_slips"] >= 1 and world.counters["clock_slipped_ms"] >= stall * 1e3 * 0.9
     assert max(world.lateness) >= stall * 0.9  # the stall is in lateness_max_ms still (swarm chaos's never_stalled)
+
+
+def test_the_missing_fraction_is_of_the_acts_asked_for_not_of_every_robot_every_tick(clean: Scenario) -> None:
+    """r01 never comes (parked the whole run) and r00 never answers: every act the world asked for was missed,
+    which the summary gave as 0.5, counting r01's ticks, where no frame went out, as acts not missed."""
+    bus = MemoryBus()
+    world = world_node(clean, robots=2, steps=4, bus=bus, tick_hz=50.0)
+    world.cfg.start_timeout = 0.2  # s: the world starts without r01 soon
+    robot = MemoryTransport(bus)
+    robot.token(KEYS.alive_robot("r00"))
+    summary = asyncio.run(asyncio.wait_for(world.run(), WAIT))
+    assert world.counters["frames_sent"] == 4 and world.counters["acts_missing"] == 4
+    assert summary["missing_fraction"] == 1.0
