@@ -68,7 +68,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.launcher import LaunchError, Network, run_swarm
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
-    from swarm.run_end import LARGE_MESH, departures_note
+    from swarm.run_end import LARGE_MESH, departures_note, realtime_note
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
     from swarm.zenoh_config import check_zenoh_flags, child_zenoh_flags, endpoint_parts
@@ -139,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 130
     with stop_signals_interrupt():  # the launcher's handlers are gone: a SIGTERM here killed it mid-picture
         draw_report(out)
-    note = departures_note(summary, 0 if args.router or args.connect else spec.robots)
+    note = departures_note(summary, 0 if args.router or args.connect else spec.robots) or realtime_note(summary)
     if summary.get("robots_reporting", spec.robots) < spec.robots:  # a world part, its robots' folders elsewhere
         print(summary_line({**summary, "species": None}, out))
         print(f"note: {summary.get('robots_reporting')} of {spec.robots} robots' folders are here: copy robots/<id>/ "

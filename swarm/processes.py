@@ -131,9 +131,10 @@ def world_main(args: argparse.Namespace) -> int:
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]
         print(json.dumps({k: summary.get(k) for k in keys}))
-        from swarm.run_end import departures_note
+        from swarm.run_end import departures_note, realtime_note
 
-        note = departures_note(summary, 0)  # as `swarm run` ends: a world run by hand on its host is no less a run
+        # as `swarm run` ends: a world run by hand on its host is no less a run
+        note = departures_note(summary, 0) or realtime_note(summary)
         if note is not None:
             print(note, file=sys.stderr, flush=True)
     return 0

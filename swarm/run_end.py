@@ -196,3 +196,29 @@ def departures_note(summary: dict[str, Any], mesh_robots: int) -> str | None:
         line += (f"; a peer mesh of {mesh_robots} robots on one host loses queries on links Zenoh stops reading "
                  "(docs/deploy.md, \"A large mesh on one host\"): --router does not")
     return line
+
+
+REALTIME_MISSING_OK = 0.001  # of the acts asked for: the share a real-time run on a quiet machine keeps under
+
+
+def realtime_note(summary: dict[str, Any]) -> str | None:
+    """One line for the end of a real-time `swarm run` whose robots missed acts or whose world fell behind its
+    clock (none otherwise): its ticks/s alone read as if all went well."""
+    counters = summary.get("world_counters") or {}
+    missing, slips = counters.get("acts_missing", 0), counters.get("clock_slips", 0)
+    if summary.get("mode") != "realtime" or not (missing or slips):
+        return None
+    frames = max(1, counters.get("frames_sent", 0))
+    found = [f"{missing:,} of {frames:,} actions ({missing / frames:.2%}) missed their tick "
+             f"({counters.get('acts_late', 0):,} came late)"] if missing else []
+    if slips:
+        found.append(f"the world fell behind its clock {slips:,} time{'s' * (slips != 1)} and started it over "
+                     f"({counters.get('clock_slipped_ms', 0) / 1e3:.2f} s in all)")
+    ms = [summary.get(f"lateness_{p}_ms") for p in ("p50", "p99")]
+    found += [f"tick lateness p50 {ms[0]:.1f} ms, p99 {ms[1]:.1f} ms"] if None not in ms else []
+    rate = summary.get("steps_per_second")
+    line = (f"note: real time at --tick-hz {summary.get('tick_hz')}: {'; '.join(found)}; "
+            f"{rate if rate is None else format(rate, '.2f')} ticks/s (summary.json counts them)")
+    if missing / frames > REALTIME_MISSING_OK:
+        line += "; a lower --tick-hz, fewer robots or a less loaded machine keep up"
+    return line

@@ -11,7 +11,7 @@ import pytest
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.run_end import LARGE_MESH, departures_note, seed_departures
+from swarm.run_end import LARGE_MESH, departures_note, realtime_note, seed_departures
 from swarm.transport import MemoryBus, MemoryTransport
 from worldsim.scenario import load_scenario
 
@@ -131,3 +131,40 @@ def test_a_world_alone_ends_with_the_note_swarm_run_ends_with(tmp_path: Path, mo
     args = build_parser().parse_args(["world", "--robots", "3", "--steps", "20", "--out", str(tmp_path / "w")])
     assert processes.world_main(args) == 0
     assert "note: this run may not give its seed's trace" in capsys.readouterr().err
+
+
+def realtime(**counters: Any) -> dict[str, Any]:
+    """A finished 20-robot real-time run's summary at 40 Hz, its world counters `counters`."""
+    return {"mode": "realtime", "tick_hz": 40.0, "steps_per_second": 39.7, "lateness_p50_ms": 1.09,
+            "lateness_p99_ms": 9.15, "world_counters": {"frames_sent": 24000, "acts_late": 0, **counters}}
+
+
+def test_a_real_time_run_that_missed_acts_or_fell_behind_says_so() -> None:
+    """It said steps_per_second=40 and nothing more, with 2.25% of its acts missed (or 99.5% at --tick-hz 1e9).
+    Above 0.1% missed it says what keeps up."""
+    note = realtime_note(realtime(acts_missing=540, acts_late=540, clock_slips=6, clock_slipped_ms=410))
+    assert note == ("note: real time at --tick-hz 40.0: 540 of 24,000 actions (2.25%) missed their tick (540 came "
+                    "late); the world fell behind its clock 6 times and started it over (0.41 s in all); tick lateness "
+                    "p50 1.1 ms, p99 9.2 ms; 39.70 ticks/s (summary.json counts them); a lower --tick-hz, fewer robots "
+                    "or a less loaded machine keep up")
+    few = realtime_note(realtime(acts_missing=18, acts_late=18))  # 0.075%: said, with no advice
+    assert few is not None and "18 of 24,000 actions (0.07%)" in few and "keep up" not in few
+    slipped = realtime_note(realtime(clock_slips=1, clock_slipped_ms=91))  # once, no act missed: no advice either
+    assert slipped is not None and "behind its clock 1 time and" in slipped and "keep up" not in slipped
+    assert realtime_note(realtime(acts_missing=0, clock_slips=0)) is None
+    assert realtime_note(summary(acts_missing=5)) is None  # lockstep: departures_note says it
+
+
+def test_a_real_time_world_alone_ends_with_the_same_note(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from swarm import processes
+    from swarm.cli_parser import build_parser
+
+    async def served(factory: object, args: object, stops_with_world: bool = False) -> dict[str, object]:
+        return realtime(acts_missing=540)
+
+    monkeypatch.setattr(processes, "_serve", served)
+    args = build_parser().parse_args(["world", "--robots", "3", "--steps", "20", "--tick-hz", "40", "--out",
+                                      str(tmp_path / "w")])
+    assert processes.world_main(args) == 0
+    assert "note: real time at --tick-hz 40.0: 540 of 24,000 actions (2.25%)" in capsys.readouterr().err
