@@ -54,6 +54,20 @@ def positive_float(text: str) -> float:
     return value
 
 
+# ticks a second real time is asked for at most: lockstep, which waits for every act and no more, ran about 1,200
+# ticks a second with 2 robots on loopback and 400 with 20; above this every act misses its tick
+MAX_TICK_HZ = 1000.0
+
+
+def tick_rate(text: str) -> float:
+    """--tick-hz: above 0, and a rate a world can keep (at 1e9 it ran free and every act missed its tick)."""
+    value = positive_float(text)
+    if value > MAX_TICK_HZ:
+        raise argparse.ArgumentTypeError(f"{text} is above {MAX_TICK_HZ:.0f} ticks a second, faster than robots "
+                                         "answer (without --tick-hz, lockstep runs as fast as they do)")
+    return value
+
+
 def non_negative_float(text: str) -> float:
     """Intervals where 0 means never."""
     value = _float(text)

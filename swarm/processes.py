@@ -20,7 +20,7 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, swarm_name
+from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, swarm_name, tick_rate
 from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
 from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
@@ -264,7 +264,7 @@ def add_pace_arguments(p: argparse.ArgumentParser) -> None:
     """How the world paces its ticks (`swarm world`, and `swarm run` passes them on)."""
     p.add_argument("--deadline", type=positive_float, default=2.0,
                    help="lockstep: seconds to wait for one tick's actions")
-    p.add_argument("--tick-hz", type=positive_float, help="real time at this rate instead of lockstep")
+    p.add_argument("--tick-hz", type=tick_rate, help="real time at this rate (at most 1000) instead of lockstep")
 
 
 def add_world_arguments(p: argparse.ArgumentParser) -> None:

@@ -33,3 +33,15 @@ def test_a_robot_id_outside_the_swarm_is_refused() -> None:
     # nobody listens on and gives up after --world-timeout 1 s (status 3), so the test fails fast, not hangs
     r = swarm("robot", "--id", "r05", "--robots", "5", "-e", f"tcp/127.0.0.1:{free_port()}", "--world-timeout", "1")
     assert "robot r05 is outside a swarm of 5 robots" in one_line_refusal(r)
+
+
+@pytest.mark.parametrize("value, said", [("0", "0 must be above 0"), ("-5", "-5 must be above 0"),
+                                         ("nan", "'nan' is not a finite number"), ("inf", "'inf' is not a finite"),
+                                         ("1e9", "1e9 is above 1000 ticks a second")])
+def test_a_tick_rate_no_world_can_keep_is_refused(tmp_path: Path, value: str, said: str) -> None:
+    """--tick-hz 1e9 ran: the world ticked as fast as it could (1878 ticks/s) and 99.5% of the acts missed their
+    tick, with nothing said. Refused before anything starts, beside --deadline as alone."""
+    r = swarm("run", "--robots", "2", "--steps", "5", "--tick-hz", value, "--deadline", "1", "--out",
+              str(tmp_path / "run"))
+    assert said in one_line_refusal(r)
+    assert not (tmp_path / "run").exists()
