@@ -68,7 +68,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from swarm.launcher import LaunchError, Network, run_swarm
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
-    from swarm.run_end import LARGE_MESH, departures_note, realtime_note
+    from swarm.run_end import LARGE_MESH, departures_note, pace_note, realtime_note
     from swarm.runconfig import RunSpec
     from swarm.supervisor import RestartPolicy
     from swarm.zenoh_config import check_zenoh_flags, child_zenoh_flags, endpoint_parts
@@ -111,6 +111,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                            window=args.restart_window)
     if args.resume and not out.is_dir():  # before prepare_out makes it
         raise UsageError(f"--resume: {out} holds no run to resume (no such folder); run without --resume to start one")
+    if args.resume and (pace := pace_note(out, args.tick_hz)):  # before the world rewrites the run's config.json
+        print(pace, file=sys.stderr)
     prepare_out(out)  # after every flag is checked: a rejected command leaves no folder behind
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:

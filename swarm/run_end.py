@@ -4,6 +4,7 @@ status of a robots part, from its robots' exit codes (`robots_part_status`)."""
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Callable
@@ -222,3 +223,19 @@ def realtime_note(summary: dict[str, Any]) -> str | None:
     if missing / frames > REALTIME_MISSING_OK:
         line += "; a lower --tick-hz, fewer robots or a less loaded machine keep up"
     return line
+
+
+def pace_note(out: Path, tick_hz: float | None) -> str | None:
+    """One line before a `swarm run --resume` at another pace than the run's (its config.json, which the world
+    rewrites as it starts): the pace names no run, so it is taken, but the summary then speaks of the new one."""
+    try:
+        config = json.loads((out / "config.json").read_text())
+        was = config.get("tick_hz") if config.get("mode") == "realtime" else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    if was == tick_hz or not (was is None or isinstance(was, int | float)):
+        return None
+    ran = "in lockstep" if was is None else f"in real time at --tick-hz {was:g}"
+    now = "in lockstep" if tick_hz is None else f"at --tick-hz {tick_hz:g}"
+    keep = "leave out --tick-hz" if was is None else f"give --tick-hz {was:g}"
+    return f"note: --resume: this run ran {ran} (its config.json) and carries on {now}; {keep} to keep its pace"

@@ -11,7 +11,7 @@ import pytest
 from swarm.brain import Body, Brains
 from swarm.params import BrainParams
 from swarm.robot_service import RobotConfig, RobotNode
-from swarm.run_end import LARGE_MESH, departures_note, realtime_note, seed_departures
+from swarm.run_end import LARGE_MESH, departures_note, pace_note, realtime_note, seed_departures
 from swarm.transport import MemoryBus, MemoryTransport
 from worldsim.scenario import load_scenario
 
@@ -168,3 +168,20 @@ def test_a_real_time_world_alone_ends_with_the_same_note(tmp_path: Path, monkeyp
                                       str(tmp_path / "w")])
     assert processes.world_main(args) == 0
     assert "note: real time at --tick-hz 40.0: 540 of 24,000 actions (2.25%)" in capsys.readouterr().err
+
+
+def test_a_resume_at_another_pace_than_the_runs_is_said(tmp_path: Path) -> None:
+    """A real-time run resumed without --tick-hz carried on in lockstep with nothing said, its config.json rewritten
+    as lockstep's and its summary.json a lockstep run's, its acts_missing counted in real time until then."""
+    (tmp_path / "config.json").write_text(json.dumps({"mode": "realtime", "tick_hz": 20.0}))
+    assert pace_note(tmp_path, None) == ("note: --resume: this run ran in real time at --tick-hz 20 (its config.json) "
+                                         "and carries on in lockstep; give --tick-hz 20 to keep its pace")
+    assert pace_note(tmp_path, 40.0) == ("note: --resume: this run ran in real time at --tick-hz 20 (its config.json) "
+                                         "and carries on at --tick-hz 40; give --tick-hz 20 to keep its pace")
+    assert pace_note(tmp_path, 20.0) is None
+    (tmp_path / "config.json").write_text(json.dumps({"mode": "lockstep", "tick_hz": None}))
+    assert pace_note(tmp_path, None) is None
+    assert pace_note(tmp_path, 5.0) == ("note: --resume: this run ran in lockstep (its config.json) and carries on at "
+                                        "--tick-hz 5; leave out --tick-hz to keep its pace")
+    (tmp_path / "config.json").write_text("{")  # torn, or none: nothing to compare with
+    assert pace_note(tmp_path, 5.0) is None and pace_note(tmp_path / "none", 5.0) is None
