@@ -8,7 +8,8 @@ acts and liveliness only.
 
 Acts are taken on the transport's receive threads, under a lock, and the loop is woken once a
 tick, when the last awaited act is in: handing each of N acts to the event loop cost a wake-up and
-a loop turn apiece. Liveliness goes through the loop, in order (a Feed).
+a loop turn apiece. Liveliness goes through the loop, in order (a Feed). The two paces are in
+swarm/world_pace.py, membership in swarm/world_membership.py.
 """
 
 from __future__ import annotations
@@ -29,16 +30,12 @@ from swarm import heap, wire
 from swarm.genome import Genomes
 from swarm.recorder import Recorder, RobotsView, write_json_atomic
 from swarm.transport import Feed, Query, Transport
-from swarm.world_files import DONE, MISSING_KEPT, WorldFiles
+from swarm.world_files import DONE, WorldFiles
 from swarm.world_membership import WorldMembership
+from swarm.world_pace import WorldPace
 from worldsim.world import World
 
 log = logging.getLogger("swarm.world")
-# real time: a tick whose frames would go out more than this part of a period behind the world's clock starts the
-# clock over from now. Catching up (ticks back to back) keeps the rate through a scheduling hiccup of a few ms, but
-# after a stall (a checkpoint of 40 ms at 20 Hz, a loaded machine) it gave robots no time to answer the ticks owed
-SLIP_AFTER = 0.5
-SLIP_SAID_EVERY = 10.0  # s between two lines of the log on the world's clock starting over
 
 
 @dataclass
@@ -59,7 +56,7 @@ class WorldConfig:
     other_world_wait: float = 11.0  # s another world of the swarm may stay before this one refuses to start: a lease
 
 
-class WorldNode(WorldFiles, WorldMembership):
+class WorldNode(WorldFiles, WorldMembership, WorldPace):
     def __init__(self, transport: Transport, world: World, cfg: WorldConfig, genomes: Genomes):
         self.t, self.world, self.cfg = transport, world, cfg
         self.keys = wire.Keys(cfg.swarm)
@@ -273,88 +270,6 @@ class WorldNode(WorldFiles, WorldMembership):
         if checkpoint:
             with self._acts:
                 self._checkpoint()
-
-    async def _lockstep(self, first: int = 0) -> None:
-        for index in range(first, self.cfg.steps):
-            if self.stopping.is_set():
-                break
-            self._sync_active()
-            if not self.present:  # nobody to wait for: hold the clock until a robot is back
-                self.counters["ticks_held"] += 1
-                await self._wait_for_any_robot()
-                if self.stopping.is_set():
-                    break
-                self._sync_active()
-            active = np.flatnonzero(self.world.active).tolist()
-            self._await_acts(self.world.tick, active)
-            began = time.perf_counter()
-            checkpoint = self._checkpoint_due(index)
-            self._send_frames(checkpoint)
-            if active:
-                try:
-                    async with asyncio.timeout(self.cfg.deadline):  # not wait_for (see WorldMembership)
-                        await self._all_in.wait()
-                except TimeoutError:
-                    with self._acts:
-                        self._waiting_tick = -1
-                        self.counters["acts_missing"] += len(self.pending)
-                        self._note_missing(self.world.tick, len(self.pending))
-            self.tick_wait.append(time.perf_counter() - began)
-            self._advance(index, checkpoint)
-
-    def _note_missing(self, tick: int, missed: int) -> None:
-        if len(self.missing_ticks) < MISSING_KEPT:
-            self.missing_ticks.append((tick, missed))
-
-    async def _wait_for_any_robot(self) -> None:
-        log.warning("tick %d: no robot is here; the world holds its clock until one comes (SIGTERM or Ctrl-C "
-                    "stops it)", self.world.tick)
-        while not self.present and not self.stopping.is_set():
-            await asyncio.sleep(0.05)
-
-    async def _realtime(self, first: int = 0) -> None:
-        loop = asyncio.get_running_loop()
-        period = 1.0 / float(self.cfg.tick_hz)
-        due = loop.time()
-        for index in range(first, self.cfg.steps):
-            if self.stopping.is_set():
-                break
-            self._sync_active()
-            tick = self.world.tick
-            behind = loop.time() - due
-            slipped = behind if behind > period * SLIP_AFTER else 0.0  # the ticks owed, back to back, would each be
-            if slipped:  # lost to every robot
-                due += slipped
-                self._slipped(tick, slipped)
-            self._await_acts(tick, np.flatnonzero(self.world.active).tolist())
-            checkpoint = self._checkpoint_due(index)
-            self._send_frames(checkpoint)
-            due += period
-            try:  # a stop ends the tick in hand at once: at a slow --tick-hz the world outslept the launcher's grace
-                async with asyncio.timeout_at(due):
-                    await self.stopping.wait()
-            except TimeoutError:
-                pass
-            # a tick whose clock started over is as late as the clock it had: the stall is in lateness_max_ms
-            self.lateness.append(slipped + max(0.0, loop.time() - due))
-            with self._acts:  # given up on: an act that comes now is late (see _on_act)
-                self._waiting_tick = -1
-                missed = sum(1 for i in self.pending if self.act_tick[i] < tick)
-                if missed:
-                    self.counters["acts_missing"] += missed
-                    self._note_missing(tick, missed)
-            self._advance(index, checkpoint)
-
-    def _slipped(self, tick: int, behind: float) -> None:
-        c = self.counters
-        c["clock_slips"] += 1
-        c["clock_slipped_ms"] += round(behind * 1e3)
-        if time.monotonic() >= self._slip_said + SLIP_SAID_EVERY:
-            self._slip_said = time.monotonic()
-            log.warning("tick %d: %.0f ms behind the clock of --tick-hz %g (a stall of the machine or the world): it "
-                        "starts its clock over rather than run the ticks it owes with no time to answer them (slip "
-                        "%d, %.1f s in all)", tick, behind * 1e3, self.cfg.tick_hz, c["clock_slips"],
-                        c["clock_slipped_ms"] / 1e3)
 
     def _publish_observation(self) -> None:
         w = self.world
