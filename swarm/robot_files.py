@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from typing import BinaryIO
@@ -149,22 +150,29 @@ class RobotFiles:
 
     def leave_other_runs_folder(self) -> None:
         """Before this process writes into its state folder: when what is there is another run's (its save, or
-        robot.json, names another run id), remove it, as a fresh `swarm run` clears its robots' folders. Else its
-        status rows of ticks this run's robot never reports, and its robot.json, were merged as this run's."""
+        robot.json, names another run id), move it aside into `other-run-<id>/` there. Else its status rows of
+        ticks this run's robot never reports, and its robot.json, were merged as this run's. Aside, not deleted:
+        this very robot may be the mistaken one (a mistyped --steps, a package upgraded on one host), which its
+        world then refuses, and the folder's run must survive that (`mv other-run-<id>/* .` brings it back)."""
         folder = self.cfg.state_dir
         if folder is None or self.slots is None or self.checkpoint_slots is None or self.births_log is None:
             return
         theirs = _run_of_folder(self.slots)
         if theirs is None or theirs == self.cfg.run_id:
             return
+        aside = folder / f"other-run-{re.sub(r'[^A-Za-z0-9_-]', '_', theirs)[:64]}"
         print(f"{self.rid}: {folder} holds the state of another run (run id {theirs}, this one {self.cfg.run_id}: "
-              "another seed, steps, scenario, brain or code version); removing its files there, and starting afresh",
-              file=sys.stderr, flush=True)
-        self.slots.remove()
-        self.checkpoint_slots.remove()
+              f"another seed, steps, scenario, brain or code version); its files are moved to {aside}/, and this "
+              "robot starts afresh", file=sys.stderr, flush=True)
+        self.slots.close()
+        self.checkpoint_slots.close()
         self.births_log.close()
+        aside.mkdir(exist_ok=True)
         for name in RUN_FILES:
-            (folder / name).unlink(missing_ok=True)
+            if (folder / name).exists():
+                os.replace(folder / name, aside / name)
+        self.slots, self.checkpoint_slots = brain_slots(folder), checkpoint_slots(folder)
+        self.births_log = BirthsLog(folder)
 
     def _resume(self) -> None:
         slots = self.slots

@@ -4,6 +4,7 @@ merged into this one's results."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from swarm.births_log import BIRTHS_LOG
@@ -50,6 +51,12 @@ def test_a_robot_started_afresh_over_another_runs_folder_leaves_none_of_its_rows
     assert sorted(read_robot(folder).rows) == [0, 100, 200, 300]
     assert run_of(folder, {}) == "run-b" and not (folder / "robot.json").exists()
     assert "run a" not in (folder / BIRTHS_LOG).read_text(errors="replace")
+    # run a's files are aside, not deleted: run b's robot may be the mistaken one (a mistyped flag), which its
+    # world then refuses, and run a must survive that
+    aside = folder / "other-run-run-a"
+    assert (aside / BIRTHS_LOG).read_text() == "a line of run a's lineage\n"
+    assert len((aside / "status.jsonl").read_text().splitlines()) == 9  # its rows of ticks 0 to 800
+    assert json.loads((aside / "robot.json").read_text())["run"] == "run-a" and (aside / "brain-a.state").exists()
 
 
 def test_a_robot_without_resume_also_clears_another_runs_folder(tmp_path: Path) -> None:
