@@ -216,11 +216,12 @@ def cmd_merge(args: argparse.Namespace) -> int:
     spec = load_run_config(config if config.exists() else out / "run_config.json")
     ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
-    if not (out / "trace.npy").exists():  # before anything is written: the pictures are drawn from it
-        raise UsageError(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
     # the world's lock: a world part still running (it holds the lock to the end of its own merge) or a second
     # merge would write summary.json and metrics.csv beside this one; SIGTERM, SIGHUP: as Ctrl-C, each file whole
     with hold_folder(out, WORLD_LOCK, "swarm merge"), stop_signals_interrupt():
+        # before anything is written (the pictures are drawn from it), and under the lock: a running world writes it
+        if not (out / "trace.npy").exists():
+            raise UsageError(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
         try:
             summary = merge_run(out, spec, ids)
         except FileNotFoundError as exc:

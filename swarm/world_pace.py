@@ -17,6 +17,10 @@ log = logging.getLogger("swarm.world")
 # clock over from now. Catching up (ticks back to back) keeps the rate through a scheduling hiccup of a few ms, but
 # after a stall (a checkpoint of 40 ms at 20 Hz, a loaded machine) it gave robots no time to answer the ticks owed
 SLIP_AFTER = 0.5
+# s: and never under this, several times the event loop's timer grain (1 ms) and its wake-up lateness (p50 0.6-1.3
+# ms here): with half a period alone, nearly every tick of --tick-hz 500 or 1000 was taken for a stall (a review:
+# 726 and 2503 slips in 3000 ticks, 363 and 556 ticks/s), where catching up kept the rate
+SLIP_FLOOR = 0.005
 SLIP_SAID_EVERY = 10.0  # s between two lines of the log on the world's clock starting over
 
 
@@ -71,8 +75,8 @@ class WorldPace:
             self._sync_active()
             tick = self.world.tick
             behind = loop.time() - due
-            slipped = behind if behind > period * SLIP_AFTER else 0.0  # the ticks owed, back to back, would each be
-            if slipped:  # lost to every robot
+            slipped = slip_of(behind, period)  # the ticks owed, back to back, would each be lost to every robot
+            if slipped:
                 due += slipped
                 self._slipped(tick, slipped)
             self._await_acts(tick, np.flatnonzero(self.world.active).tolist())
@@ -104,3 +108,9 @@ class WorldPace:
                         "starts its clock over rather than run the ticks it owes with no time to answer them (slip "
                         "%d, %.1f s in all)", tick, behind * 1e3, self.cfg.tick_hz, c["clock_slips"],
                         c["clock_slipped_ms"] / 1e3)
+
+
+def slip_of(behind: float, period: float) -> float:
+    """How far a real-time tick's clock starts over (0: it catches up, the ticks owed back to back): all of
+    `behind` once past half a period, and past SLIP_FLOOR."""
+    return behind if behind > max(period * SLIP_AFTER, SLIP_FLOOR) else 0.0

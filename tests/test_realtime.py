@@ -16,6 +16,7 @@ from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
 from swarm.runconfig import RunSpec
 from swarm.transport import MemoryBus, MemoryTransport
+from swarm.world_pace import slip_of
 from swarm.world_service import WorldConfig, WorldNode
 from worldsim.scenario import Scenario
 from worldsim.world import World
@@ -136,3 +137,11 @@ def test_the_missing_fraction_is_of_the_acts_asked_for_not_of_every_robot_every_
     summary = asyncio.run(asyncio.wait_for(world.run(), WAIT))
     assert world.counters["frames_sent"] == 4 and world.counters["acts_missing"] == 4
     assert summary["missing_fraction"] == 1.0
+
+
+def test_a_high_rates_timer_grain_is_not_taken_for_a_stall() -> None:
+    """With half a period alone, the event loop's own wake-up lateness (about 1 ms) slipped nearly every tick of
+    --tick-hz 500 (period 2 ms): 726 slips in 3000 ticks and 363 ticks/s, where catching up kept 500."""
+    assert slip_of(0.0015, 1 / 500) == 0.0 and slip_of(0.0008, 1 / 1000) == 0.0  # a timer's grain: caught up
+    assert slip_of(0.030, 1 / 500) == 0.030  # a stall (a 30 ms checkpoint): the clock starts over
+    assert slip_of(0.020, 1 / 20) == 0.0 and slip_of(0.026, 1 / 20) == 0.026  # 20 Hz: half its 50 ms period
