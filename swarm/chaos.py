@@ -285,7 +285,7 @@ class ChaosRun:
         finished = early is not None and early["status"] == 0  # the run reached its last tick before the harness
         last_seen = end_membership(members, stopping, summary.get("final_tick"), ended_by_itself=finished)
         lineage = read_lineage(self.out)
-        kept = kept_births(self.log)
+        kept = kept_births(self.log, members)
         report: dict[str, Any] = {
             "swarm_status": status, "summary_written": bool(summary), "ticks_run": summary.get("ticks_run"),
             "final_tick": summary.get("final_tick"), "world_resumes": summary.get("world_resumes"),

@@ -176,14 +176,25 @@ def kill_back_seconds(log: list[dict[str, Any]], members: list[dict[str, Any]]) 
     return back
 
 
-def kept_births(log: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """For each robot killed after the last world kill: what it had saved at the last such kill (how many births,
-    and its last birth's [tick, generation]), which the run's lineage must still hold at the end (its resumed
-    brain carries them on). A kill before a world kill is left out: its robot may go back with the world to a
-    checkpoint before some of those births, to live them again."""
-    last_world_kill = max((e["t"] for e in log if e["event"] == "kill-world"), default=float("-inf"))
-    return {k["target"]: k["saved"] for k in log
-            if k["event"] == "kill-robot" and k.get("saved") and k["t"] > last_world_kill}
+WORLD_BACK_MARGIN = 2.0  # s after a resumed world took in its last robot: its first frames, which return them
+
+
+def kept_births(log: list[dict[str, Any]], members: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """For each robot killed once the world was back from its last kill: what it had saved at the last such kill
+    (how many births, and its last birth's [tick, generation]), which the run's lineage must still hold at the end
+    (its resumed brain carries them on). A kill before that is left out: its robot may go back with the world to
+    a checkpoint before some of those births, to live them again (a review: one killed while the world was down,
+    or still waiting for its robots, goes back too). The world is back at the last of its robots' first joins
+    after its kill (membership.jsonl: a world down takes no one in), and WORLD_BACK_MARGIN."""
+    last_world_kill = max((e["t"] for e in log if e["event"] == "kill-world"), default=None)
+    back = float("-inf")
+    if last_world_kill is not None:
+        first_joins: dict[str, float] = {}
+        for m in members:
+            if m.get("joined") and m.get("t", 0) > last_world_kill:
+                first_joins.setdefault(m["robot"], m["t"])
+        back = max(first_joins.values(), default=float("inf")) + WORLD_BACK_MARGIN
+    return {k["target"]: k["saved"] for k in log if k["event"] == "kill-robot" and k.get("saved") and k["t"] > back}
 
 
 def lineage_problems(lineage: dict[int, list[tuple[int, int, str]]], kept: dict[str, dict[str, Any]],

@@ -122,6 +122,22 @@ def test_a_killed_robot_that_carried_its_lineage_on_passes(tmp_path: Path) -> No
     assert report["lineage_problems"] == {} and report["ok"]["lineage_unbroken"] is True
 
 
+def test_a_robot_killed_before_the_world_is_back_is_not_held_to_its_saved_births() -> None:
+    """A robot killed while the world was down (or waiting for its robots) goes back with it to its checkpoint,
+    and lives the births after it again, differently in a run that is not its seed's: lineage_unbroken held it to
+    them from the world's kill on. It is held once the world has taken its robots in again, and a margin."""
+    from swarm.chaos_verdicts import WORLD_BACK_MARGIN, kept_births
+
+    world_kill = {"event": "kill-world", "target": "world", "t": 60.0}
+    joins = [{"robot": r, "joined": True, "t": t} for r, t in (("r00", 30.0), ("r00", 63.0), ("r01", 64.0),
+                                                               ("r00", 80.0))]  # r00's 80.0: a later return
+    back = 64.0 + WORLD_BACK_MARGIN
+    log = [world_kill, _kill(62.0, "r00", 4), _kill(back - 0.5, "r01", 3), _kill(back + 1.0, "r02", 5)]
+    assert sorted(kept_births(log, joins)) == ["r02"]  # r00 killed while the world was down, r01 as it came back
+    assert sorted(kept_births([_kill(62.0, "r00", 4)], joins)) == ["r00"]  # no world kill: every kill counts
+    assert kept_births([world_kill, _kill(70.0, "r00", 4)], []) == {}  # the world never back: none
+
+
 def test_the_kill_records_the_last_birth_its_robot_saved(tmp_path: Path, clean: Any) -> None:
     from swarm.births_log import BirthsLog
     from swarm.brain import Body, Brains
