@@ -102,14 +102,18 @@ class WorldMembership:
             # the events that came in meanwhile first: a leave still in the feed, behind this answer's token, would
             # not be in _leaves yet, and the take-back pushed below would go in after it, for good
             feed.flush()
+            by_query: set[int] = set()
             for key in list(seen):
                 try:
                     i = self.index.get(k.robot_of(key))
                 except wire.WireError:
                     continue
+                if i is not None:
+                    by_query.add(i)
                 if i is not None and i not in self.present and self._leaves.get(i, 0) == leaves.get(i, 0):
                     self.counters["robots_reconciled"] += 1
                     feed.push_threadsafe((key, True))
+            self.alive_by_query = by_query  # what a robot asking whether its id is taken is told (_serve_run)
 
     async def _wait_for_robots(self) -> None:
         """Up to --start-timeout for every robot (a resumed world: those present at its checkpoint), saying

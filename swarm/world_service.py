@@ -69,6 +69,7 @@ class WorldNode(WorldFiles, WorldMembership, WorldPace):
         self.tool = np.ones(self.n, dtype=np.int64)
         self.act_tick = np.full(self.n, -1, dtype=np.int64)
         self.pending: set[int] = set()
+        self.alive_by_query: set[int] | None = None  # robots whose token the last liveliness query saw (membership)
         self._doubled: set[int] = set()  # robots whose act for a tick came twice (acts_duplicate), said once each
         self.instance = wire.new_world_instance()  # this process's own world token: see _on_world_instance
         self._other_worlds: set[str] = set()
@@ -287,11 +288,19 @@ class WorldNode(WorldFiles, WorldMembership, WorldPace):
             rid = wire.parse_query_robot(q.parameters)
             i = self.index.get(rid) if rid is not None else None
             q.reply(q.key, self._run_reply if i is None else
-                    wire.encode_run(replace(self._run_info, present=i in self.present)))
+                    wire.encode_run(replace(self._run_info, present=self._has_robot(i))))
         except Exception:  # the asker gave up meanwhile
             pass
         finally:
             q.finish()
+
+    def _has_robot(self, i: int) -> bool:
+        """Whether robot i is here, for a robot of its id about to declare itself: present, and its token seen by
+        the last liveliness query too (where one has answered), so that a leave the stream ever lost does not
+        refuse every restart of that robot for good (the take-back only adds robots; a query that missed a live
+        token lets a second process in, as before the check)."""
+        seen = self.alive_by_query
+        return i in self.present and (seen is None or i in seen)
 
     def _finish(self, elapsed: float) -> dict[str, Any]:
         ticks = len(self.tick_wait) or len(self.lateness)

@@ -104,3 +104,18 @@ def test_a_robot_that_finds_no_world_of_its_swarm_names_the_worlds_of_others(
     asyncio.run(asyncio.wait_for(node.run(), LIMIT))
     assert node.gave_up and node.worlds_of_other_swarms == ["right"]
     assert "a world of swarm 'right' is on the network, none of swarm 'wrong'" in capsys.readouterr().err
+
+
+def test_a_robot_the_liveliness_query_no_longer_sees_is_not_taken(clean: Scenario) -> None:
+    """The membership's take-back only adds robots: a leave the liveliness stream ever lost left the robot in
+    `present`, and every restart of it waited a lease and refused, for good. The last liveliness query has the
+    say too, once one has answered."""
+    w = world(clean, MemoryBus())
+    w.present.add(0)
+    assert w._has_robot(0)  # no query answered yet: present alone
+    w.alive_by_query = set()  # the last query saw no token of r00: its leave was lost
+    assert not w._has_robot(0)
+    w.alive_by_query = {0}
+    assert w._has_robot(0)
+    w.present.discard(0)
+    assert not w._has_robot(0)  # gone by the stream: gone
