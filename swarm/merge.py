@@ -28,7 +28,7 @@ from swarm.recorder import (
     write_json_atomic,
     write_lineage,
 )
-from swarm.robot_files import brain_slots
+from swarm.robot_files import brain_slots, saved_run
 from swarm.runconfig import RunSpec
 from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
@@ -160,10 +160,7 @@ def run_of(folder: Path, info: dict[str, Any]) -> str | None:
     its saved brain's; None when neither says."""
     if "run" in info:
         return info["run"]
-    try:
-        return json.loads(str(brain_slots(folder).load()["node"])).get("run")
-    except (StateError, KeyError, ValueError, AttributeError):
-        return None
+    return saved_run(brain_slots(folder))
 
 
 def _view(rows: list[dict[str, Any]], genes: int) -> RobotsView:

@@ -284,15 +284,22 @@ class RobotFiles:
         write_atomic(self.cfg.state_dir / "robot.json", lambda fh: fh.write(text))
 
 
+def saved_run(slots: StateSlots) -> str | None:
+    """The run id a robot's saved brain names; None for no save, one too damaged to read, or one of a version
+    that named no run."""
+    try:
+        node = json.loads(str(slots.load()["node"]))
+    except (StateError, KeyError, ValueError, TypeError):
+        return None
+    return node["run"] if isinstance(node, dict) and isinstance(node.get("run"), str) else None
+
+
 def _run_of_folder(slots: StateSlots) -> str | None:
     """The run id a robot's state folder names: its saved brain's, else its robot.json's; None when neither says
     (nothing there, a save too damaged to read, or one of a version that named no run)."""
-    try:
-        node = json.loads(str(slots.load()["node"]))
-        if isinstance(node, dict) and isinstance(node.get("run"), str):
-            return node["run"]
-    except (StateError, KeyError, ValueError, TypeError):
-        pass
+    theirs = saved_run(slots)
+    if theirs is not None:
+        return theirs
     try:
         info = json.loads((slots.folder / "robot.json").read_text())
     except (OSError, ValueError):

@@ -16,11 +16,12 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 from swarm import wire
 from swarm.runconfig import log_every_of
-from swarm.transport import Reply
+from swarm.transport import Reply, gather_answers
 
 # seconds after a check no world answered before the run is asked again, doubling up to RECHECK_MAX: a check
 # taken on trust (a 100-robot start once outlasted the query's timeout) is not trusted for good. The gate
@@ -131,35 +132,24 @@ class RunCheck:
 
     async def _world_has_me(self) -> bool:
         """Whether a world of this robot's run says it has a robot of its id (a failed query: it does not)."""
-        loop, done, found = asyncio.get_running_loop(), asyncio.Event(), []
-
-        def on_reply(reply: Reply) -> None:
+        replies = await gather_answers(partial(self.t.query, self.keys.run_asking_for(self.rid),
+                                               self.cfg.query_timeout * 4),
+                                       self.cfg.query_timeout * 4 + 1.0)  # a second more: a query whose end never comes
+        for reply in replies or []:
             try:
                 run = wire.decode_run(reply.ok) if reply.ok is not None else None
             except wire.WireError:
-                return
+                continue
             if run is not None and run.run_id == self.cfg.run_id and run.present:
-                found.append(run)
-
-        try:
-            self.t.query(self.keys.run_asking_for(self.rid), self.cfg.query_timeout * 4, on_reply,
-                         lambda: loop.call_soon_threadsafe(done.set))
-            async with asyncio.timeout(self.cfg.query_timeout * 4 + 1.0):  # a query whose end never comes
-                await done.wait()
-        except Exception:
-            return False
-        return bool(found)
+                return True
+        return False
 
     async def look_for_other_swarms(self) -> None:
         """On giving up for want of a world: worlds of other swarms on the network, said in the log. A robot given
         another --swarm than its world's, dialling that very world, said only that it found none."""
-        loop, done, keys = asyncio.get_running_loop(), asyncio.Event(), []
-        try:
-            self.t.alive_now(wire.ANY_WORLD_ALIVE, self.cfg.query_timeout, keys.append,
-                             lambda: loop.call_soon_threadsafe(done.set))
-            async with asyncio.timeout(self.cfg.query_timeout * 4):
-                await done.wait()
-        except Exception:  # a failed look leaves the plain line
+        keys = await gather_answers(partial(self.t.alive_now, wire.ANY_WORLD_ALIVE, self.cfg.query_timeout),
+                                    self.cfg.query_timeout * 4)
+        if keys is None:  # a failed look leaves the plain line
             return
         prefix = f"{wire.PREFIX}/"
         self.worlds_of_other_swarms = sorted({k[len(prefix):].partition("/")[0] for k in keys if k.startswith(prefix)}

@@ -138,6 +138,24 @@ class Feed:
             self.on_items(items)
 
 
+Ask = Callable[[Callable[[Any], None], Callable[[], None]], None]  # ask(on_item, on_done): a query, a liveliness get
+
+
+async def gather_answers(ask: Ask, limit: float) -> list[Any] | None:
+    """Await a callback-style ask (`partial(transport.query or alive_now, key, timeout)`, whose callbacks come on
+    the transport's threads) to its end, `limit` s at most: its items, or None when it failed or never ended. Not
+    wait_for: Python 3.11's returns the result and drops a cancel that comes as what it awaits is done (cpython
+    gh-86296, mended in 3.12), and a task that asked then lived on past the process's end."""
+    loop, done, items = asyncio.get_running_loop(), asyncio.Event(), []
+    try:
+        ask(items.append, lambda: loop.call_soon_threadsafe(done.set))
+        async with asyncio.timeout(limit):
+            await done.wait()
+    except Exception:
+        return None
+    return items
+
+
 class Inbox:
     """A bounded queue for the event loop, fed from transport threads (through a Feed); when full it
     drops the oldest item and counts it."""

@@ -8,10 +8,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from functools import partial
 from typing import Any
 
 from swarm import wire
-from swarm.transport import Feed
+from swarm.transport import Feed, gather_answers
 
 log = logging.getLogger("swarm.world")
 WAIT_SAID_EVERY = 5.0  # s between the log's lines on the robots a starting world still waits for
@@ -84,20 +85,13 @@ class WorldMembership:
         stream lost. A safety net: with a one-worker runtime, Zenoh 1.10 was seen to report a burst
         of token deletions and puts for live peers when a peer paused past its lease came back; if a
         put of such a burst were ever missed, a live robot would otherwise stay parked for good."""
-        k, loop = self.keys, asyncio.get_running_loop()
+        k = self.keys
         while True:
             await asyncio.sleep(RECONCILE_SECONDS)
-            seen: list[str] = []
-            done = asyncio.Event()
             leaves = dict(self._leaves)  # a robot that leaves while the answer is on its way stays out
-            try:
-                self.t.alive_now(k.alive_robots, RECONCILE_SECONDS, seen.append,
-                                 lambda done=done: loop.call_soon_threadsafe(done.set))
-                # not wait_for: Python 3.11's returns the result and drops a cancel that comes as what it awaits is
-                # done (cpython gh-86296, mended in 3.12), and this task then lived on past the world's end
-                async with asyncio.timeout(RECONCILE_SECONDS * 4):
-                    await done.wait()
-            except Exception:  # a failed query changes nothing: the stream's own events still count
+            seen = await gather_answers(partial(self.t.alive_now, k.alive_robots, RECONCILE_SECONDS),
+                                        RECONCILE_SECONDS * 4)
+            if seen is None:  # a failed query changes nothing: the stream's own events still count
                 continue
             # the events that came in meanwhile first: a leave still in the feed, behind this answer's token, would
             # not be in _leaves yet, and the take-back pushed below would go in after it, for good
@@ -153,14 +147,8 @@ class WorldMembership:
     async def _other_worlds_now(self) -> list[str]:
         """The tokens of other worlds of this swarm alive now, by a liveliness query (the stream's events may come
         after the robots' tokens that start the run; a query that fails finds none)."""
-        loop, done, seen = asyncio.get_running_loop(), asyncio.Event(), []
-        try:
-            self.t.alive_now(self.keys.alive_world_instances, RECONCILE_SECONDS, seen.append,
-                             lambda: loop.call_soon_threadsafe(done.set))
-            async with asyncio.timeout(RECONCILE_SECONDS * 4):  # not wait_for (see _reconcile_membership)
-                await done.wait()
-        except Exception:
-            return []
+        seen = await gather_answers(partial(self.t.alive_now, self.keys.alive_world_instances, RECONCILE_SECONDS),
+                                    RECONCILE_SECONDS * 4) or []
         own = self.keys.alive_world_instance(self.instance)
         return sorted(k for k in set(seen) if k != own and self.keys.world_instance_of(k) is not None)
 
