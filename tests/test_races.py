@@ -14,7 +14,7 @@ import pytest
 from memnodes import sense_frame
 from test_node_rules import world_node
 
-from swarm import wire, world_membership
+from swarm import transport, wire, world_membership
 from swarm.brain import Body, Brains
 from swarm.genome import GenomeLayout, Genomes
 from swarm.params import BrainParams
@@ -155,7 +155,8 @@ def test_a_robot_whose_leave_is_still_on_its_way_to_the_loop_is_not_taken_back(c
                 receive.start()
                 receive.join()
 
-        monkeypatch.setattr(world_membership, "asyncio", SimpleNamespace(**{**vars(asyncio), "timeout": timeout}))
+        # the check's wait for its answer (swarm.transport.gather_answers)
+        monkeypatch.setattr(transport, "asyncio", SimpleNamespace(**{**vars(asyncio), "timeout": timeout}))
         task = asyncio.create_task(world._reconcile_membership(feed))
         while armed:
             await asyncio.sleep(0.005)
