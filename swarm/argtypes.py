@@ -54,6 +54,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+MAX_INTERVAL = 3600.0  # s between two views of swarm watch at most: an hour is a view no one waits for
+
+
+def refresh_interval(text: str) -> float:
+    """swarm watch --interval: above 0 and at most MAX_INTERVAL (at 1e300 it died in time.sleep with a traceback)."""
+    value = positive_float(text)
+    if value > MAX_INTERVAL:
+        raise argparse.ArgumentTypeError(f"{text} is above {MAX_INTERVAL:.0f} s (an hour)")
+    return value
+
+
 # ticks a second real time is asked for at most: lockstep, which waits for every act and no more, ran about 1,200
 # ticks a second with 2 robots on loopback and 400 with 20; above this every act misses its tick
 MAX_TICK_HZ = 1000.0

@@ -38,7 +38,29 @@ def sincos_of(angles, sin_out, cos_out):
         sin_out[i], cos_out[i] = sincos(angles[i])
 
 
+def _raise_the_stop(exc: SystemError) -> None:
+    """A Ctrl-C (or a stop signal turned into one, swarm.stop_signals) that comes while a kernel runs may be
+    raised in the Python call the compiled code makes back (numba's unpickling of a constant); numba then
+    raises SystemError "returned a result with an exception set", caused by it, and `swarm sim` ended in a
+    traceback with status 1 instead of its one line and 130. The stop itself, if it is one; any other
+    SystemError goes on as it came, with its cause (`raise ... from None` would have dropped it)."""
+    if isinstance(exc.__cause__, KeyboardInterrupt):
+        raise exc.__cause__ from None
+
+
 def turns(x: np.ndarray, centres: np.ndarray, scale_sq: np.ndarray, neg_inv_width: np.ndarray,
           weights: np.ndarray, bias: np.ndarray, omega_max: float) -> np.ndarray:
-    return rbf_turns(np.ascontiguousarray(x, dtype=np.float64), centres, scale_sq, neg_inv_width, weights, bias,
-                     float(omega_max), np.empty(centres.shape[0]))
+    try:
+        return rbf_turns(np.ascontiguousarray(x, dtype=np.float64), centres, scale_sq, neg_inv_width, weights, bias,
+                         float(omega_max), np.empty(centres.shape[0]))
+    except SystemError as exc:
+        _raise_the_stop(exc)
+        raise
+
+
+def sincos_into(angles: np.ndarray, sin_out: np.ndarray, cos_out: np.ndarray) -> None:
+    try:
+        sincos_of(angles, sin_out, cos_out)
+    except SystemError as exc:
+        _raise_the_stop(exc)
+        raise

@@ -292,10 +292,10 @@ class Brains:
         v = z - self.hist[self._rows, (tick - lag) % m]
         vx, vy = v.real, v.imag
         dist = np.sqrt(vx * vx + vy * vy)
-        from swarm.bank_kernels import sincos_of  # numba: only a bank loads it, never a robot process
+        from swarm.bank_kernels import sincos_into  # numba: only a bank loads it, never a robot process
 
         sh, ch = self._sin_h, self._cos_h
-        sincos_of(np.ascontiguousarray(heading, dtype=np.float64), sh, ch)
+        sincos_into(np.ascontiguousarray(heading, dtype=np.float64), sh, ch)
         moved = dist > 0.0  # not moved: the angle of v is taken as 0, as atan2(0, 0) is
         safe = np.where(moved, dist, 1.0)
         xin = self._x

@@ -71,6 +71,9 @@ class Network(Protocol):
     def packet_loss(self, host: str, fraction: float) -> None: ...
 
 
+SWARM_EXIT_WAIT = 60.0  # s a `swarm run` has to exit once its processes are gone (it merges the robots' results)
+
+
 @dataclass
 class ChaosRun:
     out: Path
@@ -270,7 +273,12 @@ class ChaosRun:
             for name, pid in group.items():
                 exits[name] = time.monotonic() - t0 if _wait_gone(pid, 10.0) else None
         self._event(event="stopped", exit_seconds=exits)
-        proc.wait(60)
+        try:
+            proc.wait(SWARM_EXIT_WAIT)
+        except subprocess.TimeoutExpired:  # the caller's clean-up SIGKILLs it, and the checks fail on its status
+            self._event(event="swarm run did not exit", after_seconds=SWARM_EXIT_WAIT)
+            print(f"chaos: the swarm run had not exited {SWARM_EXIT_WAIT:.0f} s after its processes; killed",
+                  file=sys.stderr, flush=True)
         return exits
 
     # ----------------------------------------------------------------- checks

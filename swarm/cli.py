@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import json
 import os
 import sys
 from collections.abc import Callable
@@ -15,18 +14,30 @@ from swarm.argtypes import non_negative_float
 from swarm.cli_parser import build_parser, command_parser
 from swarm.params import ParamsError
 from swarm.persist import FolderInUse, StateError, hold_folder
-from swarm.runargs import UsageError, default_sweep_out, prepare_out, resolve_run
+from swarm.runargs import (
+    UsageError,
+    default_sweep_out,
+    prepare_out,
+    refuse_a_sweeps_folder,
+    resolve_pace,
+    resolve_run,
+)
 from swarm.stop_signals import say_stopped, stop_signals_interrupt
 from swarm.world_files import WORLD_LOCK, WORLD_WRITER
 from swarm.zenoh_config import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
 
+def _figure(v: float, digits: int = 4) -> str:
+    """A figure in plain digits: whole above 1000 (29260, not 2.926e+04), else `digits` significant ones."""
+    return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.{digits}g}"
+
+
 def summary_line(summary: dict[str, Any], out: Path) -> str:
     keys = ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species", "steps_per_second"]
     def fmt(v: Any) -> str:
         if isinstance(v, float):
-            return f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}"
+            return _figure(v)
         return "-" if v is None else str(v)  # not settled, or not measured (a run stopped before its window)
 
     parts = [f"{k}={fmt(summary[k])}" for k in keys]
@@ -34,15 +45,27 @@ def summary_line(summary: dict[str, Any], out: Path) -> str:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from swarm.engine import simulate
+    from swarm.engine import StoppedRun, simulate
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
 
     scenario, params, steps, out = resolve_run(args)
+    refuse_a_sweeps_folder(out)
     prepare_out(out)
     bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
     with hold_folder(out, WORLD_LOCK, WORLD_WRITER), stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
-        summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar)
+        try:
+            summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar,
+                               keep_on_stop=True)
+        except StoppedRun as stopped:  # the ticks that ran are kept: said, then the stop's own line and status
+            bar.close()
+            print(summary_line(stopped.summary, out))
+            print(f"note: stopped at tick {stopped.summary['steps_run']} of {steps}: summary.json, trace.npy and "
+                  f"lineage.csv cover the ticks that ran (\"interrupted\": true); `swarm report {out}` draws the "
+                  "pictures", file=sys.stderr)
+            raise stopped.stop from None
+        finally:
+            bar.close()
         draw_report(out)
     print(summary_line(summary, out))
     return 0
@@ -83,7 +106,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             ids = wire.parse_robot_ids(args.ids, spec.robots)
         except ValueError as exc:
             raise UsageError(f"--ids: {exc}") from None
-    flags = ["--deadline", str(args.deadline)] + (["--tick-hz", str(args.tick_hz)] if args.tick_hz else [])
+    if args.only == "world" and args.connect and args.mode != "client":  # it was dropped without a word
+        raise UsageError("--only world: -e is where robots connect, and they connect to this world (at its -l "
+                         "endpoint); for a world that dials a router, give --mode client -e ENDPOINT, or --cfg "
+                         "'connect/endpoints:[\"ENDPOINT\"]' in peer mode")
+    flags = ["--tick-hz", str(args.tick_hz)] if args.tick_hz else ["--deadline", str(args.deadline)]
     if spec.robots >= LARGE_MESH and not args.router and args.only == "all" and not args.connect:
         print(f"note: {spec.robots} robot processes in a peer mesh need {spec.robots * (spec.robots + 1) // 2} links; "
               "--router is faster and lighter for large swarms", file=sys.stderr)
@@ -113,6 +140,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(f"--resume: {out} holds no run to resume (no such folder); run without --resume to start one")
     if args.resume and (pace := pace_note(out, args.tick_hz)):  # before the world rewrites the run's config.json
         print(pace, file=sys.stderr)
+    refuse_a_sweeps_folder(out)
     prepare_out(out)  # after every flag is checked: a rejected command leaves no folder behind
     bar = ProgressBar(f"run {scenario.name}", enabled=False if args.quiet or args.only == "robots" else None)
     try:
@@ -164,6 +192,10 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     if any(a == "--out" or a.startswith("--out=") for a in run_args):
         raise UsageError("--out goes before --: swarm chaos --out FOLDER ... -- [swarm run flags]")
     probe = build_parser().parse_args(["run", *run_args])  # the swarm's own flags, checked before anything starts
+    resolve_pace(probe)
+    if probe.only != "all":  # a part alone: its world waited --start-timeout (120 s) for robots that never came
+        raise UsageError(f"--only {probe.only}: swarm chaos runs a whole swarm on this host, world and robots; for a "
+                         "split run's network faults see tests/netns.py and tests/test_multihost.py")
     scenario = load_scenario(probe.scenario).with_overrides(robots=probe.robots)
     ids = [wire.robot_id(i, scenario.robots) for i in range(scenario.robots)]
     try:
@@ -194,54 +226,25 @@ def cmd_chaos(args: argparse.Namespace) -> int:
 
 
 def cmd_merge(args: argparse.Namespace) -> int:
-    from swarm import wire
-    from swarm.merge import merge_run
-    from swarm.report import ReportError, draw_report
-    from swarm.runconfig import load_run_config
+    from swarm.merge import MergeRefused, merge_folder
 
     out = args.folder
-    if not out.is_dir():
-        raise UsageError(f"{out}: no such folder (give the output folder of the world's part)")
-    if not (out / "summary.json").exists():
-        raise UsageError(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
-    # the world writes config.json when it starts: the run its summary.json is of (a run_config.json may be
-    # left from an earlier run in this folder)
-    config = out / "config.json"
     try:
-        engine = json.loads(config.read_text()).get("engine")
-    except (OSError, ValueError, AttributeError):
-        engine = None
-    if engine == "embedded":
-        raise UsageError(f"{out} holds a swarm sim run: it has no robot folders to merge")
-    spec = load_run_config(config if config.exists() else out / "run_config.json")
-    ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
-    missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
-    # the world's lock: a world part still running (it holds the lock to the end of its own merge) or a second
-    # merge would write summary.json and metrics.csv beside this one; SIGTERM, SIGHUP: as Ctrl-C, each file whole
-    with hold_folder(out, WORLD_LOCK, "swarm merge"), stop_signals_interrupt():
-        # before anything is written (the pictures are drawn from it), and under the lock: a running world writes it
-        if not (out / "trace.npy").exists():
-            raise UsageError(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
-        try:
-            summary = merge_run(out, spec, ids)
-        except FileNotFoundError as exc:
-            raise UsageError(f"{out}: cannot merge, {exc.filename} is missing") from None
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise UsageError(f"{out}: cannot merge: {exc}") from None
-        try:
-            draw_report(out)
-        except ReportError as exc:
-            raise UsageError(f"{out}: merged, but the pictures cannot be drawn: {exc}") from None
+        summary, missing = merge_folder(out)
+    except MergeRefused as exc:
+        raise UsageError(str(exc)) from None
     print(summary_line(summary, out))
     if summary["robots_of_another_run"]:
         other = summary["robots_of_another_run"]
         print(f"note: left out {len(other)} robot folders of another run ({', '.join(other[:5])}"
               f"{'...' if len(other) > 5 else ''}): their robot.json "
               "or saved brain names another run id (seed, steps, scenario or brain)", file=sys.stderr)
-    if missing:
-        print(f"note: no folder yet for {len(missing)} robots ({', '.join(missing[:5])}"
-              f"{'...' if len(missing) > 5 else ''}): copy robots/<id>/ "
-              "from their hosts and merge again", file=sys.stderr)
+    rowless = [rid for rid in missing if (out / "robots" / rid).is_dir()]  # a folder copied without its rows
+    for what, rids in (("no folder yet", [rid for rid in missing if rid not in rowless]),
+                       ("a folder but no status.jsonl", rowless)):
+        if rids:
+            print(f"note: {what} for {len(rids)} robots ({', '.join(rids[:5])}{'...' if len(rids) > 5 else ''}): "
+                  "copy robots/<id>/ from their hosts and merge again", file=sys.stderr)
     return 0
 
 
@@ -252,58 +255,17 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    from swarm.watch import (
-        START_WAIT,
-        WORLD_DEFAULT,
-        finished_line,
-        finished_tick,
-        latest_run,
-        run_endpoint,
-        run_gone,
-        run_layout,
-        wait_for_endpoint,
-        watch,
-    )
+    # SIGTERM, SIGHUP (kill, systemd, `timeout`, a closed terminal): as Ctrl-C, the view closes its session and
+    # exits 0; by default either killed it outright, with no clean-up and a status the caller took for a failure
+    from swarm.watch_target import watch_command
 
-    folder = args.run
-    if folder is not None and not folder.is_dir():  # else it waits for a processes.json that cannot come
-        raise UsageError(f"--run {folder}: {'not a folder' if folder.exists() else 'no such folder'}")
-    if folder is None and not args.connect and not args.config:
-        folder = latest_run()
-    args.folder = args.run  # the run watched, if watch knows it: its end ends the watch
-    if folder is not None:
-        tick = finished_tick(folder)
-        if tick is not None:  # nothing to watch: a finished run's world is gone, and its pictures are drawn
-            latest = "" if args.run else " (the latest under runs/; --run FOLDER or -e ENDPOINT watches another)"
-            print(finished_line(folder, tick) + latest)
-            return 0
-        found = run_endpoint(folder)
-        if found is None and not run_gone(folder):  # a run just started: it spawns its processes, then writes it
-            print(f"the run in {folder}/ is starting: waiting up to {START_WAIT:.0f} s for its processes",
-                  file=sys.stderr)
-            found = wait_for_endpoint(folder, START_WAIT)
-        if found is None:
-            if args.run is not None:
-                raise UsageError(f"--run {folder}: no processes.json there (the output folder of a swarm run)")
-        elif not args.connect:
-            endpoint, swarm, tls_dir = found
-            args.connect, args.swarm, args.folder = [endpoint], args.swarm or swarm, folder
-            if tls_dir:  # a --tls-dir run: present its `watch` identity (deploy/make-test-ca.sh makes one)
-                from swarm.endpoints import Network
-
-                args.cfg = [*Network(tls_dir=Path(tls_dir)).identity_cfg("watch"), *args.cfg]
-                args.listen = args.listen or ["tls/127.0.0.1:0"]  # TLS only: no tcp listener
-            args.layout = run_layout(folder)  # its species need its genome layout
-            print(f"watching the run in {folder}/ through {endpoint}", file=sys.stderr)
-    if not args.connect and not args.config:
-        args.connect = [WORLD_DEFAULT]
-    args.swarm = args.swarm or "default"
-    return watch(args)
+    with stop_signals_interrupt():
+        return watch_command(args)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
 
-    from swarm.sweep import SweepError, parse_seeds, sweep
+    from swarm.sweep import SweepError, format_seeds, parse_seeds, sweep
 
     try:
         seeds = parse_seeds(args.seeds)
@@ -320,19 +282,23 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     try:
         # and the folder's world lock, which a sim, world or run into it takes: each would write over the other
         with hold_folder(out, ".sweep.lock", "swarm sweep"), hold_folder(out, WORLD_LOCK, "swarm sweep"):
-            agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done)
+            agg = sweep(scenario, params, seeds, steps, out, jobs, on_done=done, log_every=args.log_every)
     except SweepError as exc:
         raise UsageError(str(exc)) from None
-    except KeyboardInterrupt as exc:  # say what is kept, as swarm run does
-        kept = sum((p / "summary.json").exists() for p in out.glob("seed-*"))
-        stop = KeyboardInterrupt(f"{str(exc) or 'interrupted'}: the {kept} seeds finished are kept in {out}/; "
-                                 f"`swarm report {out}` draws them")
+    except KeyboardInterrupt as exc:  # say what is kept, as swarm run does, and how to carry on
+        kept = [s for s in seeds if all((out / f"seed-{s}" / f).exists() for f in ("summary.json", "lineage.csv"))]
+        rest = [s for s in seeds if s not in kept]
+        carry_on = f"; to carry on, sweep --seeds {format_seeds(rest)} into it (a sweep of the same seeds starts " \
+            "them all over)" if kept and rest else ""
+        stop = KeyboardInterrupt(f"{str(exc) or 'interrupted'}: the {len(kept)} of {len(seeds)} seeds finished are "
+                                 f"kept in {out}/; `swarm report {out}` draws them{carry_on}")
         stop.signum = getattr(exc, "signum", 2)  # type: ignore[attr-defined]
         raise stop from None
     for key in ["steady_dirt_per_cell", "revisit_interval", "steps_to_stable", "species"]:
         if key in agg:
             a = agg[key]
-            print(f"{key:>22}: mean {a['mean']:.4g}  std {a['std']:.3g}  min {a['min']:.4g}  max {a['max']:.4g}")
+            f = _figure
+            print(f"{key:>22}: mean {f(a['mean'])}  std {f(a['std'], 3)}  min {f(a['min'])}  max {f(a['max'])}")
     print(f"table in {out}/sweep.csv, aggregate in {out}/sweep.json")
     return 0
 
@@ -407,6 +373,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.command == "chaos" else ""
         command_parser(parser, args.command).error(f"unrecognized arguments: {' '.join(unknown)}{hint}")
     try:
+        resolve_pace(args)
         return COMMANDS[args.command](args)
     except (UsageError, ScenarioError, ParamsError, ZenohConfigError, StateError, FolderInUse) as exc:
         print(f"swarm: error: {exc}", file=sys.stderr)

@@ -7,7 +7,15 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from swarm import __version__
-from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, seed, swarm_name
+from swarm.argtypes import (
+    non_negative_float,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    refresh_interval,
+    seed,
+    swarm_name,
+)
 from swarm.runargs import OUT_DEFAULT, add_run_arguments
 from worldsim.scenario import list_scenarios
 
@@ -120,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", type=Path, metavar="FOLDER",
                    help="watch the swarm run writing into FOLDER (its endpoint and swarm from FOLDER/processes.json)")
     p.add_argument("--swarm", type=swarm_name, help="swarm name (default: the run's, else default)")
-    p.add_argument("--interval", type=positive_float, default=0.5, help="seconds between refreshes")
+    p.add_argument("--interval", type=refresh_interval, default=0.5,
+                   help="seconds between refreshes (at most 3600; --seconds cuts the last one short)")
     p.add_argument("--seconds", type=positive_float,
                    help=f"stop after this long (with --once: give up, default {ONCE_WAIT:.0f})")
     p.add_argument("--once", action="store_true", help="print one view once the world is seen and every live robot "

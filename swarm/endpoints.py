@@ -110,12 +110,16 @@ class Network:
     router: bool = False  # a Zenoh router on world_listen, the world and every robot its clients
     tls_dir: Path | None = None  # mutual TLS: DIR/ca.pem and DIR/<process name>/{cert,key}.pem
 
-    def resolved(self, world_port: int | None = None) -> Network:
+    def resolved(self, world_port: int | None = None, starts_world: bool = True) -> Network:
         """The endpoints made definite: with no -l, the world listens on loopback on `world_port` (a port the
-        caller holds) or a free one drawn here."""
+        caller holds) or a free one drawn here. With no -e, the children dial the world's (or --router's) listen
+        endpoints only where this launcher starts that world (`starts_world`) and it is their peer, or starts the
+        router: a robots part, or clients of a router of the user's, dial what -c FILE or --cfg names (a
+        --connect would replace it, and a world or router on another host is never on this loopback port)."""
         scheme = "tls" if self.tls_dir else "tcp"
         listen = self.world_listen or (f"{scheme}/127.0.0.1:{world_port or free_port()}",)
-        connect = self.connect or tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen)
+        ours = self.router or (starts_world and not self.client)
+        connect = self.connect or (tuple(e.replace("0.0.0.0", "127.0.0.1") for e in listen) if ours else ())
         robot_listen = self.robot_listen.replace("tcp/", "tls/", 1) if self.tls_dir else self.robot_listen
         return Network(listen, connect, robot_listen, self.zenoh_flags, self.router, self.tls_dir)
 

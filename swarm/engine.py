@@ -9,6 +9,7 @@ life and acts; then the world moves. Judging touches only the judge's embryo, an
 
 from __future__ import annotations
 
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -50,22 +51,47 @@ class Embedded:
         w.step(turn, tool)
 
 
+class StoppedRun(KeyboardInterrupt):
+    """A run stopped early (Ctrl-C, or a stop signal turned into one) whose results so far are written: `summary`
+    is its summary.json, over the ticks that ran, with `interrupted`. `stop` is the interrupt itself."""
+
+    def __init__(self, stop: KeyboardInterrupt, summary: dict[str, Any]) -> None:
+        super().__init__(*stop.args)
+        self.stop, self.summary = stop, summary
+        self.signum = getattr(stop, "signum", signal.SIGINT)  # as swarm.stop_signals.say_stopped reads it
+
+
 def simulate(scenario: Scenario, params: BrainParams, seed: int, steps: int, robots: int | None = None,
-             out: Path | None = None, log_every: int = 100, progress: Progress | None = None) -> dict[str, Any]:
-    """Run `steps` ticks and return summary.json's contents (and write the folder if `out`)."""
+             out: Path | None = None, log_every: int = 100, progress: Progress | None = None,
+             keep_on_stop: bool = False) -> dict[str, Any]:
+    """Run `steps` ticks and return summary.json's contents (and write the folder if `out`). `keep_on_stop`: a stop
+    writes the results of the ticks that ran, marked `interrupted`, and raises StoppedRun (swarm sim's; a sweep's
+    seed stopped must not look finished)."""
     sim = Embedded(scenario, params, seed, robots)
     spec = RunSpec(scenario.with_overrides(robots=sim.world.n), params, seed, steps, log_every)
     config = spec.to_config("embedded")
     rec = Recorder(out, sim.world, steps, log_every, config, sim.brains.genomes)
     rec.begin(robots_view(sim.brains))
-    for index in range(steps):
-        sim.step()
-        rec.record_tick(index)
-        if rec.wants_interval(index):
-            row = rec.record_interval(index, robots_view(sim.brains))
-            if progress is not None:
-                progress(index + 1, steps, row)
-    summary = rec.finish(robots_view(sim.brains))
+    recorded = 0  # ticks whose dirt is in the trace: a stop inside a step leaves that tick out
+    try:
+        for index in range(steps):
+            sim.step()
+            rec.record_tick(index)
+            recorded = index + 1
+            if rec.wants_interval(index):
+                row = rec.record_interval(index, robots_view(sim.brains))
+                if progress is not None:
+                    progress(index + 1, steps, row)
+    except KeyboardInterrupt as stop:
+        if out is None or not keep_on_stop:
+            raise
+        raise StoppedRun(stop, _results(rec, sim, out, recorded, {"interrupted": True})) from None
+    return _results(rec, sim, out, steps)
+
+
+def _results(rec: Recorder, sim: Embedded, out: Path | None, ran: int,
+             extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    summary = rec.finish(robots_view(sim.brains), extra, ran=ran)
     if out is not None:
         write_lineage(out / "lineage.csv", [(b.tick, b.robot, b.generation, *b.parents) for b in sim.brains.births])
     return summary

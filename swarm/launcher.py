@@ -86,7 +86,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     net = net or Network()
     # held to the run's end, as the robots' own: another launcher's draw must not take the world's port
     with HeldPorts(0 if net.world_listen else 1) as world_port:
-        net = net.resolved(world_port.ports[0] if world_port.ports else None)
+        net = net.resolved(world_port.ports[0] if world_port.ports else None, starts_world=part.runs_world)
         names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
         if missing := net.missing_identities(names):
             raise LaunchError(f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make "
@@ -149,7 +149,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
     sup = Supervisor(out / "logs", policy)
     pids_file = out / ("processes.json" if only == "all" else f"processes-{part.name}.json")
     write_pids = lambda: write_json_atomic(pids_file, {  # noqa: E731
-        "endpoint": net.connect[0], "swarm": swarm, "part": part.name,
+        "endpoint": net.connect[0] if net.connect else None, "swarm": swarm, "part": part.name,
         "tls_dir": str(net.tls_dir.resolve()) if net.tls_dir else None,
         "pids": {c.name: c.proc.pid for c in sup.children}, "supervision": sup.report()})
     # SIGHUP too (a closed terminal, an ssh session gone): by default it killed the launcher outright, and the

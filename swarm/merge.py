@@ -16,7 +16,7 @@ import numpy as np
 from swarm import wire
 from swarm.births_log import BirthsLog, report_rows
 from swarm.genome import GenomeLayout, Genomes
-from swarm.persist import StateError, save_npz_atomic
+from swarm.persist import StateError, hold_folder, save_npz_atomic
 from swarm.recorder import (
     RobotsView,
     format_row,
@@ -29,9 +29,11 @@ from swarm.recorder import (
     write_lineage,
 )
 from swarm.robot_files import brain_slots, saved_run
-from swarm.runconfig import RunSpec
+from swarm.runconfig import RunSpec, load_run_config
 from swarm.species import species_sizes
 from swarm.stats import METRIC_COLUMNS
+from swarm.stop_signals import stop_signals_interrupt
+from swarm.world_files import WORLD_LOCK
 
 
 class RobotRecord(NamedTuple):
@@ -234,6 +236,10 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     # metrics.csv: the robots' columns at each interval
     with open(out / "metrics.csv", newline="") as fh:
         metrics = list(csv.DictReader(fh))
+    final, last_row = summary.get("final_tick"), int(metrics[-1]["tick"]) if metrics else 0
+    if isinstance(final, int) and last_row + spec.log_every <= final:  # the world writes a row each interval
+        print(f"note: metrics.csv stops at tick {last_row}, but the world ran to tick {final} (copied in part, or cut "
+              "by a full disk?): its later rows are missing; copy it again and merge again", file=sys.stderr)
     last_deaths = last_updates = 0
     complete = []  # the intervals every robot reported: a robot down then hides its tool, not the split
     for row in metrics:
@@ -253,14 +259,20 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     last = [max(rows.items())[1] for rid, (rows, _) in robots.items() if rows and rid not in behind]
     for which, rows in (("start", first), ("end", last)):
         path = out / f"arena_{which}.npz"
-        if path.exists() and len(rows) == len(ids):
-            try:
-                snap = dict(np.load(path, allow_pickle=False))
-            except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-                raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc})") from None
+        if not path.exists():
+            continue
+        try:
+            snap = dict(np.load(path, allow_pickle=False))
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+            raise ValueError(f"{path} is damaged ({type(exc).__name__}: {exc})") from None
+        if len(rows) == len(ids):
             view = _view(rows, genes)
             snap["species"], snap["tool"] = labels_of(view, genomes, two_task), view.tool
-            save_npz_atomic(path, snap, compressed=True)
+        elif snap.get("species", np.zeros(0)).size:  # an earlier merge's, of robots this one leaves out
+            snap["species"], snap["tool"] = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        else:
+            continue
+        save_npz_atomic(path, snap, compressed=True)
     births = [(b[0], wire.robot_index(rid), *b[1:]) for rid, (_, info) in robots.items()
               for b in info.get("births", [])]
     write_lineage(out / "lineage.csv", births)  # as swarm sim's, from the robots that reported
@@ -297,3 +309,47 @@ def merge_run(out: Path, spec: RunSpec, ids: list[str]) -> dict[str, Any]:
     )
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+class MergeRefused(ValueError):
+    """A folder `swarm merge` cannot merge, said in one line."""
+
+
+def merge_folder(out: Path) -> tuple[dict[str, Any], list[str]]:
+    """`swarm merge DIR`: the robots' folders in `out` merged into its world's summary and metrics, under the
+    world's lock, and the pictures drawn; the summary, and the robots with no status rows there."""
+    from swarm.report import ReportError, draw_report  # matplotlib's: only here
+
+    if not out.is_dir():
+        raise MergeRefused(f"{out}: no such folder (give the output folder of the world's part)")
+    if not (out / "summary.json").exists():
+        raise MergeRefused(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
+    # the world writes config.json when it starts: the run its summary.json is of (a run_config.json may be
+    # left from an earlier run in this folder)
+    config = out / "config.json"
+    try:
+        engine = json.loads(config.read_text()).get("engine")
+    except (OSError, ValueError, AttributeError):
+        engine = None
+    if engine == "embedded":
+        raise MergeRefused(f"{out} holds a swarm sim run: it has no robot folders to merge")
+    spec = load_run_config(config if config.exists() else out / "run_config.json")
+    ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
+    # the world's lock: a world part still running (it holds the lock to the end of its own merge) or a second
+    # merge would write summary.json and metrics.csv beside this one; SIGTERM, SIGHUP: as Ctrl-C, each file whole
+    with hold_folder(out, WORLD_LOCK, "swarm merge"), stop_signals_interrupt():
+        # before anything is written (the pictures are drawn from it), and under the lock: a running world writes it
+        if not (out / "trace.npy").exists():
+            raise MergeRefused(f"{out}: cannot merge, {out / 'trace.npy'} is missing")
+        try:
+            summary = merge_run(out, spec, ids)
+        except FileNotFoundError as exc:
+            raise MergeRefused(f"{out}: cannot merge, {exc.filename} is missing") from None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise MergeRefused(f"{out}: cannot merge: {exc}") from None
+        try:
+            draw_report(out)
+        except ReportError as exc:
+            raise MergeRefused(f"{out}: merged, but the pictures cannot be drawn: {exc}") from None
+    return summary, missing

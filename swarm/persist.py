@@ -14,6 +14,7 @@ import fcntl
 import io
 import json
 import os
+import re
 import struct
 import threading
 import zipfile
@@ -187,6 +188,49 @@ def fsync_folder(folder: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def other_run_folder(folder: Path, run_id: str) -> Path:
+    """Where the files of run `run_id` in `folder` go when a process of another run starts there."""
+    return folder / f"other-run-{re.sub(r'[^A-Za-z0-9_-]', '_', run_id)[:64]}"
+
+
+def move_aside(folder: Path, run_id: str, names: tuple[str, ...]) -> Path:
+    """Move the files `names` of run `run_id` in `folder` into `folder/other-run-<id>/`, and return it: a
+    process about to start another run there must not write over them, nor delete them, since it may be the
+    mistaken one (a mistyped --steps, a package upgraded on one host) and that run must survive it. Never over
+    files moved there before: into `other-run-<id>-2/` and on, then."""
+    base = aside = other_run_folder(folder, run_id)
+    number = 2
+    while any((aside / name).exists() for name in names):
+        aside, number = base.with_name(f"{base.name}-{number}"), number + 1
+    aside.mkdir(exist_ok=True)
+    for name in names:
+        if (folder / name).exists():
+            os.replace(folder / name, aside / name)
+    fsync_folder(folder)
+    return aside
+
+
+def bring_back(folder: Path, run_id: str, names: tuple[str, ...]) -> Path | None:
+    """Run `run_id`'s own files, moved aside by a process of another run (`move_aside`), back into `folder`, each
+    where `folder` has none or an empty one; the folder they came from, or None when there was nothing to bring.
+    The mistaken run's files having gone aside in turn, the run carries on where it was."""
+    aside = other_run_folder(folder, run_id)
+    moved = False
+    for name in names:
+        there = folder / name
+        if (aside / name).exists() and (not there.exists() or there.stat().st_size == 0):
+            os.replace(aside / name, there)
+            moved = True
+    if not moved:
+        return None
+    fsync_folder(folder)
+    try:
+        aside.rmdir()  # when all of it came back
+    except OSError:
+        pass
+    return aside
 
 
 def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray], compressed: bool = False) -> None:

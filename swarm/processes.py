@@ -23,12 +23,20 @@ from typing import TYPE_CHECKING, Any
 from swarm.argtypes import non_negative_float, non_negative_int, positive_float, positive_int, swarm_name, tick_rate
 from swarm.persist import hold_folder
 from swarm.robot_files import ROBOT_LOCK
-from swarm.runargs import UsageError, default_out, prepare_out, resolve_run
+from swarm.runargs import DEADLINE, UsageError, default_out, prepare_out, refuse_a_sweeps_folder, resolve_run
 from swarm.runconfig import RunSpec, load_run_config
 from swarm.stop_signals import STOP_SIGNALS as TERMINAL_SIGNALS
-from swarm.supervisor import PARENT_GONE
-from swarm.world_files import UNRESUMABLE, WORLD_LOCK, WORLD_WRITER, Unresumable, check_checkpoint
-from swarm.zenoh_config import tune_runtime
+from swarm.supervisor import IN_USE, PARENT_GONE
+from swarm.world_files import (
+    CHECKPOINT,
+    UNRESUMABLE,
+    WORLD_LOCK,
+    WORLD_WRITER,
+    Unresumable,
+    check_checkpoint,
+    leave_other_run,
+)
+from swarm.zenoh_config import config_from_args, lease_seconds, tune_runtime
 
 if TYPE_CHECKING:
     from swarm.robot_service import RobotNode
@@ -61,7 +69,7 @@ async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namesp
                  stops_with_world: bool = False) -> Any:
     """Run the node until it ends or a stop signal; `stops_with_world`: a robot, which on PARENT_GONE (its
     launcher was killed) stops once the world has stopped, not in the same instant."""
-    from swarm.zenoh_config import config_from_args
+    from swarm import zenoh_config  # the module's, read here: tests put an in-memory session in its place
     from swarm.zenoh_transport import ZenohTransport
 
     loop = asyncio.get_running_loop()
@@ -83,7 +91,7 @@ async def _serve(node_factory: Callable[[Transport], Any], args: argparse.Namesp
         loop.add_signal_handler(sig, on_signal)
     if stops_with_world:
         loop.add_signal_handler(PARENT_GONE, on_parent_gone)
-    transport = ZenohTransport(config_from_args(args))
+    transport = ZenohTransport(zenoh_config.config_from_args(args))
     try:
         node = node_factory(transport)
         if stop_requested.is_set():
@@ -101,18 +109,20 @@ def world_main(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s world %(levelname)s %(message)s")
     spec = spec_from_args(args)
+    config_from_args(args)  # a mistake in the Zenoh flags is one line before the output folder is made (and locked)
     from swarm.genome import GenomeLayout, Genomes
 
     genomes = Genomes(GenomeLayout(centres=spec.params.centres, memory_max=spec.params.memory_max))
-    out = prepare_out(args.out or default_out(spec.scenario, spec.params, spec.seed, spec.steps,
-                                              "-distributed", resume=args.resume))
+    out = args.out or default_out(spec.scenario, spec.params, spec.seed, spec.steps, "-distributed", resume=args.resume)
+    refuse_a_sweeps_folder(out)
+    prepare_out(out)
     config = spec.to_config("distributed", swarm=args.swarm, mode="realtime" if args.tick_hz else "lockstep",
                             tick_hz=args.tick_hz, deadline=args.deadline)
     cfg = WorldConfig(steps=spec.steps, swarm=args.swarm, deadline=args.deadline, tick_hz=args.tick_hz,
                       start_timeout=args.start_timeout, observe_every=args.observe_every,
                       log_every=spec.log_every, out=out, config=config, checkpoint_every=args.checkpoint_every,
                       resume=args.resume, run_id=spec.run_id,
-                      other_world_wait=(args.lease_ms or 10_000) / 1000 + 1.0)  # a lease (Zenoh's 10 s), and a second
+                      other_world_wait=lease_seconds(args) + 1.0)  # a lease (Zenoh's 10 s), and a second
 
     def factory(transport: Transport) -> WorldNode:
         return WorldNode(transport, World(spec.scenario, spec.seed), cfg, genomes)
@@ -120,14 +130,24 @@ def world_main(args: argparse.Namespace) -> int:
     with hold_folder(out, WORLD_LOCK, WORLD_WRITER):
         try:
             if args.resume:
-                check_checkpoint(out, spec.run_id)
+                aside, back = leave_other_run(out, spec.run_id)
+                if aside is not None:
+                    print(f"swarm world: {out} holds another run's world (this one's run id is {spec.run_id}: another "
+                          f"seed, steps, scenario, brain or code version?); its files are moved to {aside}/"
+                          + ("" if back else " and this run starts at tick 0"), file=sys.stderr, flush=True)
+                if back is not None:
+                    how = ("the run carries on from its checkpoint" if (out / CHECKPOINT).exists() else
+                           "with no checkpoint among them, the run starts at tick 0")
+                    print(f"swarm world: this run's own files, moved to {back}/ by a world of another run, are moved "
+                          f"back: {how}", file=sys.stderr, flush=True)
+                check_checkpoint(out, spec.run_id)  # this run's, if there is one now
             summary = asyncio.run(_serve(factory, args))
         except Unresumable as exc:  # its own status: a supervisor or unit must not restart it in a loop
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
             return UNRESUMABLE
-        except OtherWorld as exc:  # restarted like any failure: the other world may go away
+        except OtherWorld as exc:  # its own status: swarm run does not restart it (a unit does: it may go away)
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
-            return 2
+            return IN_USE
     if summary is not None:  # --quiet silences progress, not the summary line (a unit's journal ends with it)
         keys = ["ticks_run", "steps_per_second", "trace_sha256"]
         print(json.dumps({k: summary.get(k) for k in keys}))
@@ -158,12 +178,14 @@ def robot_main(args: argparse.Namespace) -> int:
         first, last = wire.robot_id(0, spec.robots), wire.robot_id(spec.robots - 1, spec.robots)
         raise UsageError(f"--id {args.id}: a robot of a swarm of {spec.robots} is {rid} (ids {first}..{last})")
     if args.state_dir is not None:
+        config_from_args(args)  # as the world's: said before the folder is made
         prepare_out(args.state_dir, "--state-dir")
     brains = Brains([index], spec.params, Body.of(spec.scenario), spec.seed)
     cfg = RobotConfig(rid=rid, swarm=args.swarm, log_every=spec.log_every, state_dir=args.state_dir,
                       world_timeout=args.world_timeout, query_timeout=args.query_timeout, link_wait=args.link_wait,
                       persist_every=args.persist_every, resume=args.resume, run_id=spec.run_id,
-                      steps=spec.steps, id_wait=(args.lease_ms or 10_000) / 1000 + 1.0)  # a lease, and a second
+                      run_config=spec.to_config("distributed"),
+                      steps=spec.steps, id_wait=lease_seconds(args) + 1.0)  # a lease, and a second
     nodes: list[RobotNode] = []
 
     def factory(transport: Transport) -> RobotNode:
@@ -174,9 +196,9 @@ def robot_main(args: argparse.Namespace) -> int:
     with held:
         try:
             asyncio.run(_serve(factory, args, stops_with_world=True))
-        except IdTaken as exc:  # restarted like any failure: the other process may go away
+        except IdTaken as exc:  # its own status: swarm run does not restart it (a unit does: it may go away)
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)
-            return 2
+            return IN_USE
     if nodes and nodes[0].other_run:
         return RUN_MISMATCH
     if nodes and nodes[0].gave_up:
@@ -262,8 +284,8 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
 
 def add_pace_arguments(p: argparse.ArgumentParser) -> None:
     """How the world paces its ticks (`swarm world`, and `swarm run` passes them on)."""
-    p.add_argument("--deadline", type=positive_float, default=2.0,
-                   help="lockstep: seconds to wait for one tick's actions")
+    p.add_argument("--deadline", type=positive_float,
+                   help=f"lockstep: seconds to wait for one tick's actions (default: {DEADLINE})")
     p.add_argument("--tick-hz", type=tick_rate, help="real time at this rate (at most 1000) instead of lockstep")
 
 

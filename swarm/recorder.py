@@ -17,7 +17,7 @@ import numpy as np
 
 from swarm.genome import Genomes
 from swarm.journal import MARK_KEYS, WORLD_JOURNAL, Journal, append_world_record, read_world_records
-from swarm.persist import write_atomic
+from swarm.persist import save_npz_atomic, write_atomic
 from swarm.species import species_labels, species_sizes
 from swarm.stats import (
     METRIC_COLUMNS,
@@ -29,6 +29,7 @@ from swarm.stats import (
     trace_sha256,
     trailing_mean,
 )
+from swarm.world_files import RESULT_FILES
 from worldsim.dirt import interval_for_dirt
 from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM, ZONE_SWEEP, ZONE_VACUUM
 from worldsim.world import World
@@ -134,12 +135,6 @@ def recovery_steps(trace: np.ndarray, switch: int, window: int = 500, tolerance:
         return 0
     back = np.flatnonzero(ma[out[0]:] <= level)
     return int(out[0] + back[0]) if back.size else None
-
-
-# what a run leaves in its folder: a run that starts there first removes an earlier run's, so a
-# run stopped early never leaves its config and metrics beside another run's summary and trace
-RESULT_FILES = ("summary.json", "metrics.csv", "trace.npy", "lineage.csv", "genomes_end.npz", "arena_start.npz",
-                "arena_end.npz", "arena_start.png", "arena_end.png", "dirt.png")
 
 
 def clear_results(folder: Path) -> None:
@@ -271,11 +266,13 @@ class Recorder:
             out["recovery_steps"] = recovery_steps(trace, s.zone_switch_at)
         return out
 
-    def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None, ran: int | None = None) -> dict[str, Any]:
+        """The summary, and with an output folder the run's files. `ran`: the ticks recorded, when a stop may have
+        come inside a step (the world's tick then counts one whose dirt is not in the trace)."""
         elapsed = time.perf_counter() - self._started
         w, s = self.world, self.world.scenario
         # a run stopped early (Ctrl-C, SIGTERM) is summed up over the ticks it ran, not padded with zeros
-        ran = min(int(w.tick), self.steps)
+        ran = min(int(w.tick) if ran is None else ran, self.steps)
         trace = self.trace[:ran]
         window_start = self.window_start if ran == self.steps else steady_window_start(ran)
         steady = float(trace[window_start:].mean()) if ran else float("nan")
@@ -312,12 +309,14 @@ class Recorder:
         if self.out is not None:
             self._csv_file.close()
             self._journal.close()
-            np.save(self.out / "trace.npy", trace)
+            # each file whole or not at all: one cut short (a sweep's worker terminated, a Ctrl-C) was taken for
+            # a finished run's by swarm report, which then refused the whole sweep as damaged
+            write_atomic(self.out / "trace.npy", lambda fh: np.save(fh, trace))
             if self.start_snapshot is not None:
-                np.savez_compressed(self.out / "arena_start.npz", **self.start_snapshot)
-            np.savez_compressed(self.out / "arena_end.npz", **self.snapshot(robots))
+                save_npz_atomic(self.out / "arena_start.npz", self.start_snapshot, compressed=True)
+            save_npz_atomic(self.out / "arena_end.npz", self.snapshot(robots), compressed=True)
             if len(robots.genome):  # not a world's, which reads no genome: swarm merge writes it from the robots'
-                np.savez_compressed(self.out / "genomes_end.npz", genome=robots.genome, utility=robots.utility,
-                                    tool=robots.tool, species=labels)
+                save_npz_atomic(self.out / "genomes_end.npz", {"genome": robots.genome, "utility": robots.utility,
+                                "tool": robots.tool, "species": labels}, compressed=True)
             write_json_atomic(self.out / "summary.json", summary)
         return summary

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import sys
 from pathlib import Path
 from typing import BinaryIO
@@ -16,7 +15,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.births_log import BIRTHS_LOG, LINEAGE_KEY, BirthsLog, report_rows
-from swarm.persist import StateError, StateSlots, write_atomic
+from swarm.persist import StateError, StateSlots, bring_back, move_aside, other_run_folder, write_atomic
 
 BRAIN_STEM = "brain"  # brain-a.state and brain-b.state
 BRAIN_FILES = (f"{BRAIN_STEM}-a.state", f"{BRAIN_STEM}-b.state")
@@ -153,24 +152,29 @@ class RobotFiles:
         robot.json, names another run id), move it aside into `other-run-<id>/` there. Else its status rows of
         ticks this run's robot never reports, and its robot.json, were merged as this run's. Aside, not deleted:
         this very robot may be the mistaken one (a mistyped --steps, a package upgraded on one host), which its
-        world then refuses, and the folder's run must survive that (`mv other-run-<id>/* .` brings it back)."""
+        world then refuses, and the folder's run must survive that: with --resume, a robot of that run brings its
+        own files back from `other-run-<its id>/` once no run's save is left in the folder."""
         folder = self.cfg.state_dir
         if folder is None or self.slots is None or self.checkpoint_slots is None or self.births_log is None:
             return
         theirs = _run_of_folder(self.slots)
-        if theirs is None or theirs == self.cfg.run_id:
+        away = theirs is not None and theirs != self.cfg.run_id
+        if not away and not (self.cfg.resume and theirs is None and other_run_folder(folder, self.cfg.run_id).is_dir()):
             return
-        aside = folder / f"other-run-{re.sub(r'[^A-Za-z0-9_-]', '_', theirs)[:64]}"
-        print(f"{self.rid}: {folder} holds the state of another run (run id {theirs}, this one {self.cfg.run_id}: "
-              f"another seed, steps, scenario, brain or code version); its files are moved to {aside}/, and this "
-              "robot starts afresh", file=sys.stderr, flush=True)
         self.slots.close()
         self.checkpoint_slots.close()
         self.births_log.close()
-        aside.mkdir(exist_ok=True)
-        for name in RUN_FILES:
-            if (folder / name).exists():
-                os.replace(folder / name, aside / name)
+        if away:
+            aside = move_aside(folder, theirs, RUN_FILES)
+            print(f"{self.rid}: {folder} holds the state of another run (run id {theirs}, this one {self.cfg.run_id}: "
+                  f"another seed, steps, scenario, brain or code version); its files are moved to {aside}/",
+                  file=sys.stderr, flush=True)
+        back = bring_back(folder, self.cfg.run_id, RUN_FILES) if self.cfg.resume else None
+        if back is not None:
+            print(f"{self.rid}: this run's own state, moved to {back}/ by a robot of another run, is moved back and "
+                  "resumed", file=sys.stderr, flush=True)
+        elif away:
+            print(f"{self.rid}: this robot starts afresh", file=sys.stderr, flush=True)
         self.slots, self.checkpoint_slots = brain_slots(folder), checkpoint_slots(folder)
         self.births_log = BirthsLog(folder)
 

@@ -58,6 +58,7 @@ class RobotConfig:
     persist_every: int = 50  # ticks between brain-state saves (also saved at every birth and on the way out)
     resume: bool = False  # carry on from the brain saved in state_dir when there is one
     run_id: str = ""  # the run's (RunSpec.run_id): a saved brain of another run is not resumed
+    run_config: dict[str, Any] | None = None  # the run's config (RunSpec.to_config): a refusal names what differs
     id_wait: float = 11.0  # s the world may have a robot of this id before this one refuses to join: a lease
     steps: int | None = None  # the run's length: a robot resumed past its last tick has nothing to do
 

@@ -5,6 +5,7 @@ status of a robots part, from its robots' exit codes (`robots_part_status`)."""
 from __future__ import annotations
 
 import json
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -133,8 +134,10 @@ def ticks_done(out: Path) -> int:
 
 def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
     """0 when every robot of a robots part left on the world's end; else one line on why they did not, and 2
-    when each found its world running another run (a user mistake: the parts' run flags differ), else 1."""
+    when each found its world running another run (a user mistake: the parts' run flags differ) or its id run by
+    another process (a part started twice), else 1."""
     from swarm.robot_service import RUN_MISMATCH, WORLD_LOST
+    from swarm.supervisor import IN_USE
 
     failed = {rid: code for rid, code in codes.items() if code != 0}
     if not failed:
@@ -144,7 +147,11 @@ def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
     kinds = set(failed.values())
     if kinds == {RUN_MISMATCH}:
         why = ("the world runs another run: start every part with the same --scenario, --robots, --steps, --seed "
-               "and brain flags (the world part's run_config.json has them), and the same version of this code")
+               "and brain flags (the world part's run_config.json has them), and the same version of this code"
+               + _what_differed(out / "logs" / f"{next(iter(failed))}.log"))
+    elif kinds == {IN_USE}:
+        why = ("another process runs as each of them in this swarm already (on another host, or a part started "
+               "twice?): stop those, or give these other --ids or another --swarm")
     elif kinds == {WORLD_LOST}:
         why = ("they found no world within --world-timeout: is the world part up, with the same --swarm (their logs "
                "name the swarms whose worlds they saw), and does -e reach it from this "
@@ -152,7 +159,20 @@ def robots_part_status(codes: dict[str, int | None], out: Path) -> int:
     else:
         why = f"see {out / 'logs'}/"
     print(f"swarm: error: {len(failed)} of {len(codes)} robots of this part failed: {shown}; {why}", file=sys.stderr)
-    return 2 if kinds == {RUN_MISMATCH} else 1
+    return 2 if kinds in ({RUN_MISMATCH}, {IN_USE}) else 1
+
+
+def _what_differed(log: Path) -> str:
+    """What a robot refused for another run found different from the world's run, from its log's line (empty
+    when its log does not say: a world of another codebase sends no config to compare)."""
+    try:
+        text = log.read_text(errors="replace")
+    except OSError:
+        return ""
+    found = re.search(r"the world runs another run \(run id [^,]*, this robot's [^:]*: (.*)\); stopping", text)
+    if found is None or " here, " not in found.group(1):
+        return ""
+    return f"; what differs, here and in the world's run: {found.group(1)}"
 
 
 LARGE_MESH = 50  # robots in one host's peer mesh from which swarm run suggests --router (swarm.cli)

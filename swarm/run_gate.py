@@ -20,7 +20,7 @@ from functools import partial
 from typing import Any
 
 from swarm import wire
-from swarm.runconfig import log_every_of
+from swarm.runconfig import log_every_of, run_differences
 from swarm.transport import Reply, gather_answers
 
 # seconds after a check no world answered before the run is asked again, doubling up to RECHECK_MAX: a check
@@ -33,7 +33,7 @@ ID_LOOK = 0.5  # s between askings of the world whether it has a robot of this o
 
 class IdTaken(RuntimeError):
     """The world has had a robot of this robot's id for a lease before this process declared itself: another
-    process runs as it (`swarm robot` exits with status 2)."""
+    process runs as it (`swarm robot` exits with status 6, swarm.supervisor.IN_USE)."""
 
 
 class RunGate:
@@ -95,6 +95,18 @@ def worlds_log_every(config: str) -> int | None:
         return log_every_of(json.loads(config))
     except ValueError:
         return None
+
+
+def _what_differs(mine: dict[str, Any] | None, config: str | None) -> str:
+    """The run flags that differ between this robot and a world of another run, from its `run` answer's config;
+    the general list when either config is not there to compare (another codebase's world sends none)."""
+    try:
+        found = run_differences(mine, json.loads(config)) if mine and config else []
+    # RecursionError: anyone may answer, and a config nested 20,000 deep (under the 64 KiB cap) raised it on the
+    # receive thread, before the robot of another run stopped: it never did
+    except (ValueError, RecursionError):
+        found = []
+    return "; ".join(found) if found else "another seed, steps, scenario, brain or code version"
 
 
 class RunCheck:
@@ -195,7 +207,7 @@ class RunCheck:
 
     def _ask_run(self, check: int | None) -> None:
         """Query the world's run: for the check `check`, which holds the gate, or (None) again, with it open."""
-        answers: dict[str, str | None] = {"ours": None, "other": None}  # the first run id of each kind
+        answers: dict[str, str | None] = {"ours": None, "other": None}  # run ids, the other's config
         try:
             self.t.query(self.keys.run, self.cfg.query_timeout * 4,
                          lambda reply: self._check_run(reply, check, answers),
@@ -224,8 +236,8 @@ class RunCheck:
             self._reject("run")
             return
         theirs = run.run_id if run is not None else None
-        if theirs and theirs != self.cfg.run_id:
-            answers["other"] = answers["other"] or theirs
+        if theirs and theirs != self.cfg.run_id and answers["other"] is None:
+            answers["other"], answers["other_config"] = theirs, run.config
         if theirs != self.cfg.run_id or answers["ours"] is not None:  # later answers of our run change nothing
             return
         answers["ours"] = theirs
@@ -245,7 +257,8 @@ class RunCheck:
         if theirs is not None and answers["ours"] is None and self.other_run is None:
             self.other_run = theirs
             print(f"{self.rid}: the world runs another run (run id {theirs}, this robot's {self.cfg.run_id}: "
-                  "another seed, steps, scenario, brain or code version); stopping", file=sys.stderr, flush=True)
+                  f"{_what_differs(self.cfg.run_config, answers.get('other_config'))}); stopping", file=sys.stderr,
+                  flush=True)
             self.stop()
         elif theirs is not None and answers["ours"] is not None:
             self._reject("run")

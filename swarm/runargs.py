@@ -208,3 +208,25 @@ def prepare_out(folder: Path, flag: str = "--out") -> Path:
     if not os.access(folder, os.W_OK | os.X_OK):
         raise UsageError(f"{flag} {folder}: this folder is not writable")
     return folder
+
+
+DEADLINE = 2.0  # s, lockstep's default wait for one tick's acts
+
+
+def resolve_pace(args: argparse.Namespace) -> None:
+    """--deadline is lockstep's: with --tick-hz a tick lasts one period whatever it says, so the two together are
+    a mistake said in one line (it was ignored without a word). Fills in lockstep's default."""
+    if getattr(args, "tick_hz", None) and getattr(args, "deadline", None) is not None:
+        raise UsageError("--deadline is lockstep's wait for a tick's acts; in real time (--tick-hz) each tick lasts "
+                         "one period, so give one or the other")
+    if hasattr(args, "deadline") and args.deadline is None:
+        args.deadline = DEADLINE
+
+
+def refuse_a_sweeps_folder(folder: Path) -> None:
+    """A run's results beside a sweep's: `swarm report` drew the run alone from then on, and the next sweep there
+    averaged its seeds with the run's files left at the top."""
+    seed_folders = [d for d in folder.glob("seed-*") if d.is_dir() and d.name.removeprefix("seed-").isdigit()]
+    if (folder / "sweep.json").exists() or (folder / "sweep.csv").exists() or seed_folders:
+        raise UsageError(f"--out {folder}: this folder holds a swarm sweep (sweep.json or seed-<n>/ folders); "
+                         "give a run a folder of its own")

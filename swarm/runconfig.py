@@ -72,6 +72,31 @@ class RunSpec:
         }
 
 
+# what differs, in this order: what the run id hashes (the robot count and policy once, in the scenario's and
+# brain's tables), then the code's version, which is no part of it but says why a trace_version differs
+RUN_KEYS = ("seed", "steps", "trace_version", "scenario", "brain", "version")
+
+
+def run_differences(mine: dict[str, Any], theirs: Any, limit: int = 4) -> list[str]:
+    """What of a run's config differs between this process's (`mine`) and another's (`theirs`, any JSON), as
+    short `key: here, there` strings, nested tables by dotted key (`brain.max_age`), at most `limit` and then a
+    count: a refusal that names the flag to mend, not only two run ids."""
+    if not isinstance(theirs, dict) or not all(key in theirs for key in ("seed", "steps", "scenario")):
+        return []  # not a config of this package's runs (another codebase's world): nothing to name
+    found: list[str] = []
+
+    def walk(prefix: str, a: Any, b: Any) -> None:
+        if isinstance(a, dict) and isinstance(b, dict):
+            for key in sorted(set(a) | set(b)):
+                walk(f"{prefix}.{key}", a.get(key), b.get(key))
+        elif a != b:
+            found.append(f"{prefix.lstrip('.')}: {json.dumps(a)} here, {json.dumps(b)} there")
+
+    for key in RUN_KEYS:
+        walk(key, mine.get(key), theirs.get(key))
+    return found[:limit] + ([f"{len(found) - limit} more"] if len(found) > limit else [])
+
+
 def log_every_of(config: Any) -> int | None:
     """The status interval a run's config gives, if it gives a good one (a positive integer): it is no part of
     the run id, so a resume and a robot read it from the run's own config, not from their flags."""

@@ -54,6 +54,9 @@ def rss_mb(pid: int) -> float | None:
     return None
 
 
+IN_USE = 6  # exit status of a world beside another world of its swarm, or of a robot whose id runs already
+
+
 @dataclass(frozen=True)
 class RestartPolicy:
     on_failure: bool = True
@@ -62,10 +65,12 @@ class RestartPolicy:
     backoff: float = 0.2  # seconds before the first restart: a killed robot is back well within 5 s
     backoff_max: float = 4.0
     # exit statuses no restart can help: 4, a robot started for another run than its world's
-    # (swarm.robot_service.RUN_MISMATCH); 5, a world whose checkpoint is damaged (swarm.world_files.UNRESUMABLE).
-    # Marked dead at once instead of failing max_restarts times. Not 2: it is also a robot that could not
-    # reach its router yet, which the next try fixes
-    final_statuses: frozenset[int] = frozenset({4, 5})
+    # (swarm.robot_service.RUN_MISMATCH); 5, a world whose checkpoint is damaged (swarm.world_files.UNRESUMABLE);
+    # 6, a world beside another world of its swarm, or a robot whose id another process runs (IN_USE: each
+    # waited a lease and a second for the other's token to go, so the other is there; restarted, a part beside
+    # it tried every 12-14 s for ever, with nothing on its terminal). Marked dead at once instead of failing
+    # max_restarts times. Not 2: it is also a robot that could not reach its router yet, which the next try fixes
+    final_statuses: frozenset[int] = frozenset({4, 5, 6})
 
     @classmethod
     def never(cls) -> RestartPolicy:

@@ -20,6 +20,7 @@ import numpy as np
 from swarm.params import BrainParams
 from swarm.persist import partial_writes, write_atomic
 from swarm.recorder import clear_results, write_json_atomic
+from swarm.runconfig import TRACE_VERSION
 from swarm.stats import MIN_TOOL_GROUP
 from swarm.stop_signals import stop_signals_interrupt
 from worldsim.scenario import Scenario
@@ -53,6 +54,17 @@ def parse_seeds(text: str) -> list[int]:
     if twice := sorted(s for s, n in Counter(seeds).items() if n > 1):
         raise ValueError(f"seed {twice[0]} is given twice in {text!r}: two runs of it would share one folder")
     return seeds
+
+
+def format_seeds(seeds: list[int]) -> str:
+    """A seed list as --seeds takes it, runs of consecutive seeds as ranges: [1, 2, 3, 7] is '1-3,7'."""
+    parts: list[str] = []
+    for s in sorted(seeds):
+        if parts and s == int(parts[-1].rpartition("-")[2]) + 1:
+            parts[-1] = f"{parts[-1].partition('-')[0]}-{s}"
+        else:
+            parts.append(str(s))
+    return ",".join(parts)
 
 
 HELD_WHILE_STARTING = {signal.SIGINT, signal.SIGHUP, signal.SIGTERM}  # by the parent, while its workers start
@@ -127,12 +139,12 @@ def _restore(handlers: dict[int, Any]) -> None:
             signal.signal(sig, handler)
 
 
-def _one(job: tuple[Scenario, BrainParams, int, int, Path]) -> dict[str, Any]:
+def _one(job: tuple[Scenario, BrainParams, int, int, Path, int]) -> dict[str, Any]:
     from swarm.engine import simulate
     from swarm.report import draw_report
 
-    scenario, params, seed, steps, out = job
-    summary = simulate(scenario, params, seed, steps, out=out)
+    scenario, params, seed, steps, out, log_every = job
+    summary = simulate(scenario, params, seed, steps, out=out, log_every=log_every)
     draw_report(out)
     if "tool_counts" in summary:
         tools = summary["tool_counts"]
@@ -170,19 +182,26 @@ class SweepError(ValueError):
     """A sweep that cannot start as asked (its folder holds seeds of another configuration)."""
 
 
-def _result_key(scenario: dict[str, Any], steps: Any, brain: Any) -> dict[str, Any]:
+def _result_key(scenario: dict[str, Any], steps: Any, brain: Any, trace_version: Any, log_every: Any) -> dict[str, Any]:
     """What a seed's result depends on besides its seed: not the scenario's description, nor its brain
-    defaults (the brain parameters they gave are in `brain`)."""
+    defaults (the brain parameters they gave are in `brain`), but the code's TRACE_VERSION (a seed run by a
+    version whose traces differ is another result) and the interval of its metrics rows (split_tick and
+    zones_halved_tick are counted in them, and the sweep's plot averages the seeds' rows tick by tick)."""
     world = {k: v for k, v in scenario.items() if k not in ("description", "brain")}
-    return json.loads(json.dumps({"scenario": world, "steps": steps, "brain": brain}))
+    return json.loads(json.dumps({"scenario": world, "steps": steps, "brain": brain, "trace_version": trace_version,
+                                  "log_every": log_every}))
 
 
-def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: list[int], steps: int) -> None:
+def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
+                    log_every: int) -> None:
     """Nothing of an earlier sweep in this folder may be drawn or averaged as this one's. A folder that
     holds seeds of another configuration is refused (nothing is deleted: give another --out). Seeds
     of this configuration stay, and `swarm report` draws them with this sweep's; this sweep's own
     seeds lose their old results now, not only when each starts (a stopped sweep never reaches some)."""
-    this = _result_key(scenario.to_dict(), steps, params.to_dict())
+    if (out / "config.json").exists() or (out / "trace.npy").exists():  # swarm report would draw the run alone
+        raise SweepError(f"{out} holds a run (its config.json or trace.npy), not a sweep: give the sweep a folder "
+                         "of its own")
+    this = _result_key(scenario.to_dict(), steps, params.to_dict(), TRACE_VERSION, log_every)
     other = []
     for d in sorted(out.glob("seed-*")):
         number = d.name.removeprefix("seed-")
@@ -193,11 +212,13 @@ def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: l
         except (OSError, ValueError):
             continue  # not a finished run's folder of ours: not ours to judge
         if isinstance(config, dict) and config.get("engine") == "embedded" and \
-                _result_key(config.get("scenario") or {}, config.get("steps"), config.get("brain")) != this:
+                _result_key(config.get("scenario") or {}, config.get("steps"), config.get("brain"),
+                            config.get("trace_version"), config.get("log_every")) != this:
             other.append(d.name)
     if other:
         raise SweepError(f"{out} holds {len(other)} seed folders of another configuration ({', '.join(other[:3])}"
-                         f"{'...' if len(other) > 3 else ''}: other steps, robots, scenario or brain parameters); "
+                         f"{'...' if len(other) > 3 else ''}: other steps, robots, scenario or brain parameters, "
+                         "--log-every, or another version of the code, whose traces differ); "
                          "give another --out, or remove them")
     for name in ("sweep.csv", "sweep.json", "sweep_dirt.png"):
         (out / name).unlink(missing_ok=True)
@@ -207,13 +228,14 @@ def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: l
 
 
 def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int, out: Path, jobs: int,
-          on_done: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+          on_done: Callable[[dict[str, Any]], None] | None = None, log_every: int = 100) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
-    _prepare_folder(out, scenario, params, seeds, steps)
-    work = [(scenario, params, s, steps, out / f"seed-{s}") for s in seeds]
+    _prepare_folder(out, scenario, params, seeds, steps, log_every)
+    work = [(scenario, params, s, steps, out / f"seed-{s}", log_every) for s in seeds]
     rows: list[dict[str, Any]] = []
     # SIGTERM, SIGHUP as Ctrl-C: a sweep killed outright left its workers writing seed folders, and its own
     # picture's temporary file
+    jobs = min(jobs, len(work))  # a worker more than there are seeds would start, load numba and sit idle
     with stop_signals_interrupt():
         if jobs <= 1:
             _collect(map(_one, work), rows, on_done)

@@ -7,6 +7,7 @@ any host that reaches the swarm and never slows the run down.
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import threading
 import time
@@ -17,7 +18,7 @@ import numpy as np
 
 from swarm import wire
 from swarm.genome import GenomeLayout, Genomes
-from swarm.persist import lock_held
+from swarm.persist import lock_held, read_json
 from swarm.species import species_labels
 from swarm.transport import Transport
 from swarm.world_files import DONE, WORLD_LOCK
@@ -25,6 +26,7 @@ from swarm.world_files import DONE, WORLD_LOCK
 GLYPHS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ"
 TOOLS = {1: "sweep", 2: "vacuum"}
 MAX_ROWS = 40  # arena rows drawn at most: a frame claiming a huge arena still fits the terminal
+MAX_TABLE = 40  # robots' rows of a view drawn for no terminal (--once, a pipe) at most, and a line for the rest
 # robots whose reports are kept at most: species cost n^2 to find, and 20,000 made-up ids (a fuzzer's) held watch
 # at 400 MB past its --seconds. Ten times the largest swarm this package has been run with
 MAX_WATCHED = 1000
@@ -51,9 +53,21 @@ def run_endpoint(folder: Path) -> tuple[str, str, str | None] | None:
     for name in ("processes.json", "processes-world.json"):
         try:
             info = json.loads((folder / name).read_text())
+            if info["endpoint"] is None:  # a part whose processes dial what its -c FILE or --cfg names
+                continue
             return str(info["endpoint"]), str(info.get("swarm", "default")), info.get("tls_dir")
         except (OSError, ValueError, KeyError, TypeError):
             continue
+    return None
+
+
+def swarm_of_configured_run(folder: Path) -> str | None:
+    """The swarm name of a run in `folder` whose processes dial what its own -c FILE or --cfg names (its processes
+    file has no endpoint for a watch to dial), else None."""
+    for name in ("processes.json", "processes-world.json"):
+        info = read_json(folder / name)
+        if isinstance(info, dict) and "endpoint" in info and info["endpoint"] is None:
+            return str(info.get("swarm", "default"))
     return None
 
 
@@ -198,11 +212,22 @@ class Watcher:
         for h in self._handles:
             h.close()
 
-    def render(self, width: int = 44) -> str:
+    def render(self, width: int = 44, screen: tuple[int, int] | None = None) -> str:
+        """The view; with `screen` (a terminal's columns and the lines it may fill), drawn to fit it: the arena
+        narrowed and shortened, and the robots' table cut with a line that says so. Drawn whole, 61 lines for
+        the default 20 robots, a redraw scrolled its first lines, the run's header among them, off a 24-line
+        terminal, and a terminal narrower than the arena wrapped each of its rows in two."""
         with self.lock:
             world, robots, history = self.world, dict(self.robots), list(self.history)
         if world is None:
             return f"waiting for the world on {self.keys.observe_world} ..."
+        columns, height = screen if screen is not None else (0, 0)
+        if columns:
+            width = max(1, min(width, columns - 2))
+
+        def rows_of(line: str) -> int:  # terminal rows a line takes: a long one wraps
+            return max(1, -(-len(line) // columns)) if columns else 1
+
         labels = {}
         if robots:
             ids = sorted(robots)
@@ -217,8 +242,22 @@ class Watcher:
                  + (f"  ({self.rejected} payloads dropped: bad, or not the world's robots')" if self.rejected else "")]
         if len(history) > 1:
             lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
+        # a single-task world sends no dirt by zone, and there any tool cleans: its robots' tools mean nothing
+        two_task = world.dirt_sweep is not None
+        tool_header = f" {'tool':>6}" if two_task else ""
+        table = [f"{'robot':<6} {'species':>7}{tool_header} {'gen':>4} {'utility':>8} {'energy':>7} {'queries':>8}"]
+        for rid in sorted(robots):
+            s = robots[rid]
+            util = f"{s.utility:8.2f}" if s.utility is not None else "       -"
+            tool = f" {TOOLS.get(s.tool, '?'):>6}" if two_task else ""
+            table.append(f"{rid:<6} {labels.get(rid, '?'):>7}{tool} {s.generation:>4} {util} {s.energy:7.0f} "
+                         f"{s.counters.get('queries_made', 0):>8}")
+        max_rows = MAX_ROWS
+        left = height - sum(map(rows_of, lines)) - 2  # the screen's lines below the header, but the arena's borders
+        if height:  # the arena gets half of them at least, or all the table leaves
+            max_rows = max(1, min(MAX_ROWS, max(left // 2, left - sum(map(rows_of, table)))))
         # any arena a frame may claim (its sizes are only bounded by the wire) fits the terminal
-        scale = max(1, int(np.ceil(world.width / width)), int(np.ceil(world.height / MAX_ROWS)))
+        scale = max(1, int(np.ceil(world.width / width)), int(np.ceil(world.height / max_rows)))
         w, h = (max(1, int(np.ceil(max(0, side) / scale))) for side in (world.width, world.height))  # a column a cell
         grid = [[" "] * w for _ in range(h)]
         for rid, (x, y), live in zip(world.robots, world.pos.tolist(), world.active.tolist(), strict=True):
@@ -226,18 +265,17 @@ class Watcher:
             grid[cy][cx] = GLYPHS[labels.get(rid, 0) % len(GLYPHS)] if live else "."
         lines.append("+" + "-" * w + "+")
         lines += ["|" + "".join(row) + "|" for row in reversed(grid)]
-        lines.append("+" + "-" * w + "+  letters: species, '.': parked")
-        # a single-task world sends no dirt by zone, and there any tool cleans: its robots' tools mean nothing
-        two_task = world.dirt_sweep is not None
-        tool_header = f" {'tool':>6}" if two_task else ""
-        lines.append(f"{'robot':<6} {'species':>7}{tool_header} {'gen':>4} {'utility':>8} {'energy':>7} {'queries':>8}")
-        for rid in sorted(robots)[:40]:
-            s = robots[rid]
-            util = f"{s.utility:8.2f}" if s.utility is not None else "       -"
-            tool = f" {TOOLS.get(s.tool, '?'):>6}" if two_task else ""
-            lines.append(f"{rid:<6} {labels.get(rid, '?'):>7}{tool} {s.generation:>4} {util} {s.energy:7.0f} "
-                         f"{s.counters.get('queries_made', 0):>8}")
-        return "\n".join(lines)
+        legend = "  letters: species, '.': parked"
+        lines.append("+" + "-" * w + "+" + (legend if not columns or w + 2 + len(legend) <= columns else ""))
+        # the table: the header and as many rows as the screen has lines for, else MAX_TABLE; a line for the rest
+        kept = 1 + MAX_TABLE
+        if height:
+            kept, used = 1, rows_of(table[0])
+            while kept < len(table) and used + rows_of(table[kept]) + (kept + 1 < len(table)) <= left - h:
+                used, kept = used + rows_of(table[kept]), kept + 1
+        if kept < len(table):
+            table = table[:kept] + [f"... and {len(table) - kept} robots more"]
+        return "\n".join(lines + table)
 
 
 def sparkline(values: list[float]) -> str:
@@ -282,6 +320,7 @@ def watch(args: Any) -> int:
     transport = ZenohTransport(config_from_args(args))
     watcher = Watcher(transport, args.swarm, getattr(args, "layout", None))
     interactive = sys.stdout.isatty() and not args.once
+    follows = folder is not None and getattr(args, "follow", False)  # its endpoint is the run's processes file's
     started = time.monotonic()
     limit = args.seconds or (ONCE_WAIT if args.once else None)
     end = started + limit if limit else None
@@ -290,9 +329,24 @@ def watch(args: Any) -> int:
     wait_rows = ONCE_ROWS_WAIT
     try:
         while True:
-            time.sleep(args.interval)
+            # never past --seconds' end: an --interval longer than it ran past it (--interval 1000 --seconds 2: 1000 s)
+            left = end - time.monotonic() if end else args.interval
+            time.sleep(min(args.interval, left) if left > 0 else args.interval)
             now = time.monotonic()
             world = watcher.world
+            # a run resumed (or started anew) into the folder listens on a port of its own: a watch started on the
+            # stopped run, or on the processes file before its new one, waited on the old endpoint for ever
+            moved = run_endpoint(folder) if follows and (world is None or now - watcher.last_frame > HINT_AFTER) \
+                else None
+            if moved is not None and moved[0] not in args.connect:
+                print(f"swarm watch: the run in {folder}/ now listens on {moved[0]}: watching it there",
+                      file=sys.stderr, flush=True)
+                watcher.close()
+                transport.close()
+                args.connect = [moved[0]]
+                transport = ZenohTransport(config_from_args(args))
+                watcher = Watcher(transport, args.swarm, getattr(args, "layout", None))
+                continue
             if world is not None and args.once:
                 if first_frame is None:  # read now: a world writes its config.json before its first frame
                     first_frame, wait_rows = now, rows_wait(folder)
@@ -307,7 +361,9 @@ def watch(args: Any) -> int:
             else:  # the world's last frame may never come: a watch started late, or a frame lost
                 finished = finished_tick(folder) if folder is not None else None
             if not args.once:
-                view = watcher.render()
+                # on a terminal, fitted to it: a line for the note below and one for the cursor the print leaves
+                screen = shutil.get_terminal_size()
+                view = watcher.render(screen=(screen.columns, screen.lines - 2) if interactive else None)
                 if world is not None and now - watcher.last_frame > HINT_AFTER:
                     view += f"\nlast world frame {now - watcher.last_frame:.0f} s ago"
                 print("\x1b[H\x1b[2J" + view if interactive else view + "\n", flush=True)

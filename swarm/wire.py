@@ -188,7 +188,10 @@ def unpack_array(obj: Any, what: str) -> np.ndarray:
     dtype, shape, data = obj["dtype"], obj["shape"], obj["data"]
     if type(dtype) is not str or dtype not in ALLOWED_DTYPES:
         raise WireError(f"{what}: dtype {dtype!r} not allowed")
-    if not isinstance(shape, list) or len(shape) > 4 or not all(type(d) is int and 0 <= d for d in shape):
+    # each dimension bounded too: an empty array with one of 2**62 passed the count, and numpy's reshape raised a
+    # ValueError, not a WireError, on a receive thread (a traceback in swarm watch for each, none counted)
+    if not isinstance(shape, list) or len(shape) > 4 or \
+            not all(type(d) is int and 0 <= d <= MAX_ARRAY_ITEMS for d in shape):
         raise WireError(f"{what}: bad shape {shape!r}")
     count = math.prod(shape)
     if count > MAX_ARRAY_ITEMS or not isinstance(data, bytes) or len(data) != count * np.dtype(dtype).itemsize:
@@ -478,7 +481,9 @@ def decode_world(raw: bytes) -> WorldFrame:
     mode = _get(o, "mode", str, w)
     if mode not in ("lockstep", "realtime"):
         raise WireError(f"world: unknown mode {mode[:20]!r}")
-    return WorldFrame(tick=_int(o, "tick", w), steps=_int(o, "steps", w), total_dirt=_num(o, "total_dirt", w, 0.0),
+    steps = _int(o, "steps", w)
+    # ticks run so far, of the run's steps: a frame past them told swarm watch a run had finished that had not
+    return WorldFrame(tick=_int(o, "tick", w, 0, steps), steps=steps, total_dirt=_num(o, "total_dirt", w, 0.0),
                       cells=_int(o, "cells", w), width=_int(o, "width", w), height=_int(o, "height", w),
                       robots=robots, pos=pos, active=active, dirt_sweep=_opt_num(o, "dirt_sweep", w),
                       dirt_vacuum=_opt_num(o, "dirt_vacuum", w), mode=mode)

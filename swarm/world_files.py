@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from swarm.journal import MARK_KEYS, WORLD_JOURNAL, Journal, JournalDamaged, read_world_records
-from swarm.persist import StateError, fsync_folder, load_npz, save_npz_atomic
+from swarm.persist import StateError, bring_back, fsync_folder, load_npz, move_aside, read_json, save_npz_atomic
 
 log = logging.getLogger("swarm.world")
 CHECKPOINT = "world_checkpoint.npz"
@@ -55,6 +55,44 @@ def check_checkpoint(out: Path, run_id: str | None = None) -> None:
                 read_world_records(Journal(out / WORLD_JOURNAL), state)
         except (StateError, KeyError, ValueError, TypeError, AttributeError) as exc:
             raise Unresumable(path, exc) from None
+
+
+# what a run leaves in its folder: a run that starts there first removes an earlier run's, so a
+# run stopped early never leaves its config and metrics beside another run's summary and trace
+RESULT_FILES = ("summary.json", "metrics.csv", "trace.npy", "lineage.csv", "genomes_end.npz", "arena_start.npz",
+                "arena_end.npz", "arena_start.png", "arena_end.png", "dirt.png")
+# a world's files of a run, with its results: what a world of another run moves aside (`leave_other_run`)
+WORLD_RUN_FILES = (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE, "config.json", *RESULT_FILES)
+
+
+def _run_in(out: Path) -> str | None:
+    """The run id of the world's files in `out`: its checkpoint's, else its end mark's, else its config.json's
+    (a run stopped before its first checkpoint); None when none says."""
+    try:
+        with np.load(out / CHECKPOINT) as state:
+            node = json.loads(str(state["node.meta"]))
+        if isinstance(node, dict) and isinstance(node.get("run"), str):
+            return node["run"]
+    except (OSError, EOFError, zipfile.BadZipFile, KeyError, ValueError, TypeError, AttributeError):
+        pass
+    for name, key in ((DONE, "run"), ("config.json", "run_id")):
+        info = read_json(out / name)
+        if isinstance(info, dict) and isinstance(info.get(key), str):
+            return info[key]
+    return None
+
+
+def leave_other_run(out: Path, run_id: str) -> tuple[Path | None, Path | None]:
+    """With --resume, before the world writes into `out`: when the world's files there are another run's, move
+    them aside into `other-run-<id>/`; then, when none of any run's is left, bring this run's own back from
+    `other-run-<its id>/` if a world of another run put them there. Returns (the folder moved to, the folder
+    brought back from), None for each not done. Else a world started with one flag mistyped (or a package
+    upgraded on one host) deleted the checkpoint and results of the run it was meant to carry on, and the run
+    started again with the right flags began at tick 0 beside its own checkpoint."""
+    theirs = _run_in(out)
+    aside = move_aside(out, theirs, WORLD_RUN_FILES) if theirs is not None and theirs != run_id else None
+    back = bring_back(out, run_id, WORLD_RUN_FILES) if _run_in(out) is None else None
+    return aside, back
 
 
 def _done_mark(out: Path) -> dict | None:

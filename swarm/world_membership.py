@@ -23,7 +23,7 @@ OTHER_WORLD_LOOK = 0.5  # s between looks, by a liveliness query, at the other w
 
 class OtherWorld(RuntimeError):
     """Another world of this swarm is on the network, and has outlasted a lease, as this world is about to start
-    its run: a user's mistake (`swarm world` or `swarm run` exits with status 2)."""
+    its run: a user's mistake (`swarm world` or `swarm run` exits with status 6, swarm.supervisor.IN_USE)."""
 
 
 class WorldMembership:

@@ -21,6 +21,10 @@ SLIP_AFTER = 0.5
 # ms here): with half a period alone, nearly every tick of --tick-hz 500 or 1000 was taken for a stall (a review:
 # 726 and 2503 slips in 3000 ticks, 363 and 556 ticks/s), where catching up kept the rate
 SLIP_FLOOR = 0.005
+# s a real-time tick stopped in the middle still waits for the acts on their way (they come within milliseconds),
+# well under the 1.5 s a launcher gives its world to stop (swarm.launcher WORLD_STOP_FIRST): a Ctrl-C counted the
+# tick in hand's acts not yet in as missed, and the end's note said acts were missed
+STOP_ACTS_WAIT = 0.5
 SLIP_SAID_EVERY = 10.0  # s between two lines of the log on the world's clock starting over
 
 
@@ -83,9 +87,12 @@ class WorldPace:
             checkpoint = self._checkpoint_due(index)
             self._send_frames(checkpoint)
             due += period
-            try:  # a stop ends the tick in hand at once: at a slow --tick-hz the world outslept the launcher's grace
+            try:  # a stop ends the tick in hand early: at a slow --tick-hz the world outslept the launcher's grace
                 async with asyncio.timeout_at(due):
                     await self.stopping.wait()
+                if self.pending:  # stopped: but the acts on their way are not missed ones
+                    async with asyncio.timeout_at(min(due, loop.time() + STOP_ACTS_WAIT)):
+                        await self._all_in.wait()
             except TimeoutError:
                 pass
             # a tick whose clock started over is as late as the clock it had: the stall is in lateness_max_ms

@@ -197,6 +197,10 @@ class WorldNode(WorldFiles, WorldMembership, WorldPace):
             if self._done_already():
                 t.put(k.control, wire.encode_control(wire.Control("end", self.cfg.steps)))
                 return None
+            # before the wait for robots too: a second world part saw the first's robots and waited for the rest
+            # its whole --start-timeout (120 s) before it refused; after it as well, for a world that came meanwhile
+            # or that this one's links reached only later
+            await self._refuse_beside_another_world()
             await self._wait_for_robots()
             await self._refuse_beside_another_world()
             self.recorder = Recorder(self.cfg.out, self.world, self.cfg.steps, self.cfg.log_every, self.cfg.config,

@@ -156,6 +156,16 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     return conf
 
 
+def lease_seconds(args: argparse.Namespace) -> float:
+    """The link lease the flags give (--lease-ms, or `transport/link/tx/lease` in -c or --cfg; Zenoh's 10 s):
+    how long a killed process's liveliness token may linger, which the world's and a robot's identity checks
+    wait out. Read from --lease-ms alone, a lease of 30 s set with --cfg was waited 11 s."""
+    try:
+        return float(json.loads(config_from_args(args).get_json("transport/link/tx/lease"))) / 1000
+    except (ValueError, TypeError, ZenohConfigError):  # refused by the session's own config later, in one line
+        return (args.lease_ms or 10_000) / 1000
+
+
 TOP_LEVEL_KINDS = {list: "a list", str: "a string", bool: "a boolean", int: "a number", float: "a number",
                    type(None): "null"}
 

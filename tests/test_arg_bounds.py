@@ -44,6 +44,10 @@ def test_a_world_listening_on_every_address_is_dialled_on_the_loopback() -> None
     assert net.connect == ("tcp/127.0.0.1:7447", "tcp/10.0.0.5:7448")
     given = Network(world_listen=("tcp/0.0.0.0:7447",), connect=("tcp/192.0.2.7:7447",)).resolved()
     assert given.connect == ("tcp/192.0.2.7:7447",)  # a connect given is kept as it is
+    # no world of this launcher to dial (a robots part; clients of the user's own router): -c FILE or --cfg decides
+    assert Network().resolved(starts_world=False).connect == ()
+    assert Network(zenoh_flags=("--mode", "client", "--config", "client.json5")).resolved().connect == ()
+    assert Network(router=True).resolved(starts_world=False).connect != ()  # its own router, on this host
 
 
 @pytest.mark.parametrize("flags, client", [(("--mode", "client"), True), (("--mode", "peer"), False), ((), False),

@@ -64,7 +64,7 @@ def _chaos(out: Path, *run_args: str) -> subprocess.CompletedProcess:
 
 def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal_is_one_line(tmp_path: Path) -> None:
     """An earlier run's processes.json lists pids that others may hold by now (here a live `sleep`):
-    the harness must not take them for its swarm's. Its swarm refused (no -e for --only robots) is
+    the harness must not take them for its swarm's. Its swarm refused (--ids without --only robots) is
     that swarm's own line, not a traceback."""
     out = tmp_path / "chaos"
     out.mkdir()
@@ -72,9 +72,9 @@ def test_chaos_signals_no_process_of_an_earlier_runs_file_and_its_swarms_refusal
     try:
         (out / "processes.json").write_text(json.dumps({"pids": {"world": bystander.pid, "r00": bystander.pid}}))
         (out / "metrics.csv").write_text("tick\n")
-        r = _chaos(out, "--only", "robots")
+        r = _chaos(out, "--ids", "r00")
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
-        assert "the swarm run exited with status 2 before it started: --only robots: give the world part" \
+        assert "the swarm run exited with status 2 before it started: --ids picks the robots of one host" \
             in r.stderr, r.stderr
         assert bystander.poll() is None  # neither killed, nor stopped
     finally:

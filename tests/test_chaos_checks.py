@@ -280,3 +280,35 @@ def test_a_pause_that_would_outlast_the_duration_is_refused() -> None:
     with pytest.raises(ScheduleError, match="58 s"):  # the pause drawn after 40 s ends by 40 + 3 + 15
         make_schedule(1, 50.0, ROBOTS, pause_every=40.0, pause_seconds=15.0)
     assert len(make_schedule(1, 58.0, ROBOTS, pause_every=40.0, pause_seconds=15.0)) == 1
+
+
+STUCK_SWARM = """
+import json, os, signal, subprocess, sys, time
+out = sys.argv[sys.argv.index("--out") + 1]
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a swarm run that does not exit once its processes are gone
+world = subprocess.Popen([sys.executable, "-c", "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_DFL); "
+                          "time.sleep(600)", "swarm.cli", "--out", out])  # SIG_IGN outlives exec: undone
+open(os.path.join(out, "metrics.csv"), "w").write("tick\\n")
+json.dump({"pids": {"world": world.pid}}, open(os.path.join(out, "processes.json"), "w"))
+world.wait()
+while True:
+    time.sleep(0.1)
+"""
+
+
+def test_a_swarm_run_that_does_not_exit_after_its_processes_fails_the_checks_without_a_traceback(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The harness waited 60 s for `swarm run` to exit once its world and robots were gone, and then ended in a
+    TimeoutExpired traceback, with no report. Now it says so, kills it, and its checks fail on its status."""
+    import sys
+
+    import swarm.chaos
+
+    monkeypatch.setattr(swarm.chaos, "SWARM_EXIT_WAIT", 1.0)  # s: the stand-in never exits; no need for 60
+    out = tmp_path / "chaos"
+    run = ChaosRun(out, [], [], back_within=0.0, robots=[],
+                   command=[sys.executable, "-c", STUCK_SWARM, "swarm.cli", "--out", str(out)])
+    report = run.run(0.5)
+    assert any(e["event"] == "swarm run did not exit" for e in run.log)
+    assert report["swarm_status"] == -9 and report["ok"]["completed"] is False
+    assert json.loads((out / "chaos_report.json").read_text())["swarm_status"] == -9

@@ -15,8 +15,9 @@ SUMMARY_KEYS = {
 }
 
 
-def swarm(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "swarm.cli", *args], capture_output=True, text=True, timeout=timeout)
+def swarm(*args: str, timeout: float = 300, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "swarm.cli", *args], capture_output=True, text=True, timeout=timeout,
+                          cwd=cwd)
 
 
 def test_sim_writes_the_whole_output_folder(tmp_path: Path) -> None:
@@ -135,9 +136,12 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], mess
     files = {"BAD_TYPE_TOML": str(tmp_path / "bad_type.toml"), "BAD_KEY_TOML": str(tmp_path / "bad_key.toml"),
              "A_FILE": str(tmp_path / "a_file"), "A_FILE/sub": str(tmp_path / "a_file" / "sub"), "TMP": str(tmp_path),
              "NEG_TOML": str(tmp_path / "neg.toml"), "NOT_A_CONFIG": str(tmp_path / "summary.json")}
-    r = swarm(*[files.get(a, a) for a in args])
+    here = tmp_path / "cwd"  # a command's default --out is under runs/ here: a mistake must leave none of it
+    here.mkdir()
+    r = swarm(*[files.get(a, a) for a in args], cwd=here)
     assert r.returncode == 2
     assert message in r.stderr
+    assert not (here / "runs").exists(), sorted(str(f) for f in (here / "runs").rglob("*"))
     assert r.stdout == "" or args[0] == "router", r.stdout  # nothing half-printed before the error (a table's header)
     assert "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr  # no usage block before it

@@ -45,3 +45,41 @@ def test_a_tick_rate_no_world_can_keep_is_refused(tmp_path: Path, value: str, sa
               str(tmp_path / "run"))
     assert said in one_line_refusal(r)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("command", ["run", "world", "chaos"])
+def test_a_deadline_beside_a_tick_rate_is_refused(tmp_path: Path, command: str) -> None:
+    """--deadline is lockstep's; in real time it was ignored without a word. `swarm chaos` passes its swarm's
+    flags (after --) to the same check."""
+    pace = ["--tick-hz", "20", "--deadline", "1"]
+    args = ["chaos", "--duration", "5", "--out", str(tmp_path / "chaos"), "--", *pace] if command == "chaos" \
+        else [command, *pace, "--out", str(tmp_path / "run")]
+    said = one_line_refusal(swarm(*args))
+    assert "--deadline is lockstep's wait for a tick's acts; in real time (--tick-hz)" in said
+    assert not (tmp_path / "run").exists() and not (tmp_path / "chaos").exists()
+
+
+@pytest.mark.parametrize("part", ["world", "robots"])
+def test_chaos_of_one_part_of_a_swarm_is_refused(tmp_path: Path, part: str) -> None:
+    """`swarm chaos -- --only world` started a world alone and waited 120 s for robots that never came."""
+    said = one_line_refusal(swarm("chaos", "--duration", "5", "--out", str(tmp_path / "chaos"), "--", "--only", part,
+                                  "-e", "tcp/127.0.0.1:7447"))
+    assert f"--only {part}: swarm chaos runs a whole swarm on this host" in said
+    assert not (tmp_path / "chaos").exists()
+
+
+def test_a_watch_of_a_run_that_dials_by_its_own_config_says_to_give_that_config(tmp_path: Path) -> None:
+    """A run whose processes dial what its -c FILE names keeps no endpoint in its processes file: `swarm watch
+    --run DIR` waited 20 s and then said there was no processes.json there, beside the file."""
+    import json
+
+    (tmp_path / "processes.json").write_text(json.dumps({"endpoint": None, "swarm": "site", "pids": {}}))
+    said = one_line_refusal(swarm("watch", "--run", str(tmp_path), "--seconds", "5"))
+    assert "its processes dial what the run's own -c FILE (or --cfg) names" in said and "--swarm site" in said
+
+
+def test_a_peer_world_part_given_an_endpoint_to_dial_is_refused(tmp_path: Path) -> None:
+    """`swarm run --only world -e X` in peer mode dropped the -e without a word: the world never dialled X."""
+    said = one_line_refusal(swarm("run", "--only", "world", "-e", "tcp/127.0.0.1:7447", "--out", str(tmp_path / "w")))
+    assert "--only world: -e is where robots connect, and they connect to this world" in said
+    assert not (tmp_path / "w").exists()

@@ -153,3 +153,42 @@ def test_the_note_of_missing_folders_lists_them_without_an_ellipsis_when_it_list
     shutil.rmtree(out / "robots" / "r02")
     status, err, _ = _merge(out, capsys)
     assert status == 0 and "no folder yet for 1 robots (r02):" in err
+
+
+def test_a_folder_copied_without_its_status_rows_is_not_called_missing(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """r01's folder there with its robot.json and saves, its status.jsonl not copied: the note said there was no
+    folder for it, sending the user to look for a folder that is there."""
+    out = _copy(gathered, tmp_path)
+    (out / "robots" / "r01" / "status.jsonl").unlink()
+    status, err, _ = _merge(out, capsys)
+    assert status == 0 and "a folder but no status.jsonl for 1 robots (r01):" in err and "no folder yet" not in err
+
+
+def test_a_merge_of_fewer_robots_after_a_fuller_one_keeps_no_species_of_the_fuller(
+        gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Merged whole, then again with r01's folder gone: the arena files kept the fuller merge's species (the end
+    picture coloured by robots this merge left out), where genomes_end.npz and the summary had dropped them."""
+    import numpy as np
+
+    out = _copy(gathered, tmp_path)
+    assert main(["merge", str(out)]) == 0
+    assert np.load(out / "arena_end.npz")["species"].size == 3
+    shutil.rmtree(out / "robots" / "r01")
+    status, _, summary = _merge(out, capsys)
+    assert status == 0 and summary["robots_reporting"] == 2
+    for which in ("start", "end"):
+        assert np.load(out / f"arena_{which}.npz")["species"].size == 0, which  # unknown: drawn in one colour
+    assert main(["report", str(out)]) == 0  # and the pictures are still drawn
+
+
+def test_a_world_metrics_csv_cut_short_is_named(gathered: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """The world's metrics.csv copied in part (its row of tick 20 gone): merged into fewer rows, without a word."""
+    out = _copy(gathered, tmp_path)
+    lines = (out / "metrics.csv").read_text().splitlines(keepends=True)
+    (out / "metrics.csv").write_text("".join(lines[:-1]))
+    status, err, _ = _merge(out, capsys)
+    assert status == 0 and "note: metrics.csv stops at tick 10, but the world ran to tick 20" in err
+    status, err, _ = _merge(_copy(gathered, tmp_path / "whole"), capsys)
+    assert status == 0 and "metrics.csv stops" not in err

@@ -107,6 +107,33 @@ def test_a_stop_during_a_slow_real_time_tick_ends_that_tick_at_once(clean: Scena
     assert world.world.tick == 1 and world.counters["acts"] == 1 and world.counters["acts_missing"] == 0
 
 
+def test_a_stop_in_the_middle_of_a_real_time_tick_still_takes_the_acts_on_their_way(clean: Scenario) -> None:
+    """A Ctrl-C between a tick's frames and its robots' acts ended the tick at once and counted those acts as
+    missed, and the end's note then said acts were missed. r00 acts 0.2 s after its frame (a robot under load);
+    the stop comes in between."""
+    bus = MemoryBus()
+    world = world_node(clean, robots=1, steps=5, bus=bus, tick_hz=0.1)  # 10 s a tick: the stop lands inside it
+    robot = MemoryTransport(bus)
+    answer_after = 0.2  # s: well after the stop, well within the world's STOP_ACTS_WAIT (0.5 s)
+
+    def on_frame(key: str, payload: bytes) -> None:
+        tick = wire.decode_sense(payload).tick
+        threading.Timer(answer_after, robot.put, args=(KEYS.act("r00"), act("r00", tick))).start()
+
+    robot.subscribe(KEYS.sense("r00"), on_frame)
+    robot.token(KEYS.alive_robot("r00"))
+
+    async def go() -> None:
+        task = asyncio.create_task(world.run())
+        while world.counters["frames_sent"] < 1 and not task.done():
+            await asyncio.sleep(0.005)  # s between looks: the first frame goes out at once
+        world.stop()
+        await asyncio.wait_for(task, WAIT)
+
+    asyncio.run(go())
+    assert world.world.tick == 1 and world.counters["acts"] == 1 and world.counters["acts_missing"] == 0
+
+
 def test_a_world_behind_its_clock_starts_it_over_and_does_not_owe_it_ticks(clean: Scenario) -> None:
     """A world stalled for 0.5 s at 20 Hz (a checkpoint, a loaded machine, a SIGSTOP) ran the 10 ticks it owed
     back to back, each given up on as soon as its frames were out: every robot missed all of them (9% of one

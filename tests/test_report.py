@@ -201,3 +201,30 @@ def test_a_sigterm_while_a_picture_is_drawn_is_one_line_and_leaves_no_temporary_
     assert done.returncode == 143, done.stderr
     assert done.stderr.strip() == "swarm: stopped by SIGTERM", done.stderr
     assert not list(run_dir.glob(".*.tmp")) and not list(run_dir.glob("*.png"))
+
+
+def test_a_seed_stopped_while_its_arrays_are_written_leaves_none_half_written(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run's last arrays (trace.npy, arena_*.npz, genomes_end.npz) were written in place: a seed stopped among
+    them (Ctrl-C, a sweep's worker terminated) left an arena file that looked present, and `swarm report` refused
+    the whole sweep as damaged. Here the stop comes in the middle of arena_start.npz, its first array written."""
+    from numpy.lib import format as npy_format
+
+    real_write, calls = npy_format.write_array, []
+
+    def stopped_at_the_third_array(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        if len(calls) == 3:  # trace.npy, then arena_start.npz's first array ("tick"), then the stop
+            raise KeyboardInterrupt
+        return real_write(*args, **kwargs)
+
+    monkeypatch.setattr(npy_format, "write_array", stopped_at_the_third_array)
+    out = tmp_path / "sweep"
+    with pytest.raises(KeyboardInterrupt):
+        sweep(load_scenario("clean").with_overrides(robots=2), BrainParams(), [1, 2], 30, out, jobs=1)
+    monkeypatch.undo()
+    assert len(calls) == 3
+    seed = out / "seed-1"
+    assert np.load(seed / "trace.npy").size == 30  # written whole before the stop
+    assert not (seed / "arena_start.npz").exists() and not list(seed.glob(".*.tmp"))  # the one stopped: not there
+    assert (out / "sweep_dirt.png") in draw_report(out)  # the seed's trace is whole: drawn, not refused

@@ -358,3 +358,19 @@ def test_a_run_answer_that_does_not_decode_is_counted_and_taken_as_no_answer(cle
     assert node.rejects["run"] == 1 and node.other_run is None and node.run_gate.is_open()
     node.stop()
     thread.join(WAIT)
+
+
+def test_a_deeply_nested_config_in_another_runs_answer_still_stops_the_robot(clean: Scenario) -> None:
+    """The refusal names what differs, from the config in the answer: one nested 20,000 deep (40 KB, under the
+    64 KiB cap) raised RecursionError on the receive thread, and the robot of another run never stopped."""
+    from swarm.params import BrainParams
+    from swarm.runconfig import RunSpec
+
+    bus = MemoryBus()
+    HeldWorld(bus, "run-a", '{"seed": ' + "[" * 20000 + "]" * 20000 + "}").release().set()
+    node, acts, thread = robot(clean, bus)
+    node.cfg.run_config = RunSpec(clean, BrainParams(), 1, 100).to_config("distributed")
+    node._world_seen(True)
+    node._on_sense("sense", sense_frame(0))
+    thread.join(WAIT)
+    assert not thread.is_alive() and node.other_run == "run-a" and node.stopping.is_set() and acts == []

@@ -302,3 +302,104 @@ def test_a_sweep_stopped_while_it_writes_its_table_leaves_none_half_written(
         sweep_module.sweep(scenario, base_params(scenario), [1, 2], 50, out, jobs=1)
     assert len(calls) == 3 and not (out / "sweep.csv").exists()
     assert not list(out.glob(".*.tmp"))
+
+
+def test_log_every_sets_each_seeds_metrics_rows(tmp_path: Path) -> None:
+    """`swarm sweep --log-every` was accepted and ignored: every seed's metrics.csv had a row every 100 ticks."""
+    import csv
+    import json
+
+    from swarm.cli import main
+
+    out = tmp_path / "sweep"
+    assert main(["sweep", "--robots", "2", "--steps", "50", "--seeds", "1", "--jobs", "1", "--log-every", "10",
+                 "--quiet", "--out", str(out)]) == 0
+    with open(out / "seed-1" / "metrics.csv", newline="") as fh:
+        assert [int(r["tick"]) for r in csv.DictReader(fh)] == [10, 20, 30, 40, 50]
+    assert json.loads((out / "seed-1" / "config.json").read_text())["log_every"] == 10
+
+
+def test_a_sweep_into_a_folder_of_seeds_run_by_another_version_of_the_code_is_refused(tmp_path: Path) -> None:
+    """A seed's trace depends on the code's TRACE_VERSION too: seeds 11-20 added after an upgrade to a folder of
+    seeds 1-10 run before it were drawn and averaged together by `swarm report`, two versions' traces as one."""
+    import json
+
+    from swarm.params import BrainParams
+    from swarm.runconfig import TRACE_VERSION
+    from swarm.sweep import SweepError, sweep
+    from worldsim.scenario import load_scenario
+
+    scenario = load_scenario("clean").with_overrides(robots=2)
+    out = tmp_path / "sweep"
+    sweep(scenario, BrainParams(), [1], 30, out, jobs=1)
+    config = out / "seed-1" / "config.json"
+    older = {**json.loads(config.read_text()), "trace_version": TRACE_VERSION - 1}
+    config.write_text(json.dumps(older))
+    with pytest.raises(SweepError, match="another version of the code"):
+        sweep(scenario, BrainParams(), [2], 30, out, jobs=1)
+    assert not (out / "seed-2").exists() and (out / "seed-1" / "trace.npy").exists()  # nothing run, nothing deleted
+    config.write_text(json.dumps({k: v for k, v in older.items() if k != "trace_version"}))  # before it was written
+    with pytest.raises(SweepError, match="another version of the code"):
+        sweep(scenario, BrainParams(), [2], 30, out, jobs=1)
+
+
+def test_a_run_and_a_sweep_do_not_share_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A sim into a sweep's folder (or a sweep into a sim's) wrote its files beside the other's, and `swarm report`
+    drew the run alone from then on, the sweep's plot never again. Each is refused in one line, nothing written."""
+    from swarm.cli import main
+
+    small = ["--robots", "2", "--steps", "30", "--quiet"]
+    run, swept = tmp_path / "run", tmp_path / "sweep"
+    assert main(["sim", *small, "--out", str(run)]) == 0
+    assert main(["sweep", *small, "--seeds", "1", "--jobs", "1", "--out", str(swept)]) == 0
+    capsys.readouterr()
+    def files() -> dict[Path, int]:  # not the lock files, which the refused command held (their pid in them)
+        return {p: p.stat().st_mtime_ns for p in [*run.rglob("*"), *swept.rglob("*")] if p.suffix != ".lock"}
+
+    before = files()
+    assert main(["sweep", *small, "--seeds", "1", "--jobs", "1", "--out", str(run)]) == 2
+    assert "holds a run" in capsys.readouterr().err and not (run / "seed-1").exists()
+    assert main(["sim", *small, "--out", str(swept)]) == 2
+    assert "holds a swarm sweep" in capsys.readouterr().err and not (swept / "config.json").exists()
+    assert files() == before
+
+
+def test_a_stopped_sweep_says_which_seeds_to_run_to_carry_on(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    """A stopped sweep said its finished seeds were kept, but the same command again starts every seed over: the
+    line now names the seeds left, and a sweep of those into the folder carries on (swarm report draws all)."""
+    from swarm.cli import main
+    from swarm.report import draw_report
+
+    real_one = sweep_module._one
+
+    def stopped_at_the_second_seed(job: tuple) -> dict:
+        if job[2] == 2:
+            raise KeyboardInterrupt
+        return real_one(job)
+
+    monkeypatch.setattr(sweep_module, "_one", stopped_at_the_second_seed)
+    out = tmp_path / "sweep"
+    small = ["--robots", "2", "--steps", "30", "--jobs", "1", "--quiet", "--out", str(out)]
+    assert main(["sweep", "--seeds", "1-3", *small]) == 130
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "the 1 of 3 seeds finished are kept in" in last and "sweep --seeds 2-3 into it" in last, last
+    monkeypatch.undo()
+    assert main(["sweep", "--seeds", "2-3", *small]) == 0
+    assert {p.parent.name for p in draw_report(out) if p.name == "dirt.png"} == {"seed-1", "seed-2", "seed-3"}
+
+
+def test_a_sweep_of_another_log_every_into_the_folder_is_refused(tmp_path: Path) -> None:
+    """Seeds of two --log-every in one folder: their split_tick and zones_halved_tick are counted in rows of two
+    sizes, and the sweep's plot averaged the seeds' zone rows index by index, at ticks that differ."""
+    from swarm.params import BrainParams
+    from swarm.sweep import SweepError, sweep
+    from worldsim.scenario import load_scenario
+
+    scenario = load_scenario("clean").with_overrides(robots=2)
+    out = tmp_path / "sweep"
+    sweep(scenario, BrainParams(), [1], 30, out, jobs=1, log_every=10)
+    with pytest.raises(SweepError, match="--log-every"):
+        sweep(scenario, BrainParams(), [2], 30, out, jobs=1)
+    sweep(scenario, BrainParams(), [2], 30, out, jobs=1, log_every=10)  # the same: joins seed 1
+    assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2"}

@@ -5,47 +5,17 @@ import argparse
 import json
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from procs import folder_holder, free_port
+from watch_helpers import QUICK, run_folder, watch, watch_argv
 
 from swarm import wire
 from swarm.transport import MemoryBus, MemoryTransport
 from swarm.watch import Watcher, latest_run, wait_for_endpoint
-from swarm.world_files import DONE
-
-QUICK = 60  # s a watch that should end on its own gets before the test calls it hung
-
-
-def run_folder(folder: Path, finished_at: int | None = None, exist_ok: bool = False) -> Path:
-    """A `swarm run` output folder as watch reads it; with `finished_at`, one whose world reached its end."""
-    folder.mkdir(parents=True, exist_ok=exist_ok)
-    (folder / "processes.json").write_text(json.dumps({"endpoint": f"tcp/127.0.0.1:{free_port()}",
-                                                       "swarm": "default", "pids": {}}))
-    if finished_at is not None:
-        (folder / DONE).write_text(json.dumps({"run": "0123456789abcdef", "final_tick": finished_at}))
-        (folder / "summary.json").write_text(json.dumps({"final_tick": finished_at}))
-    return folder
-
-
-def watch_argv(*args: str, once_wait: float | None = None) -> list[str]:
-    """`swarm watch ARGS` as a command; `once_wait` stands in for ONCE_WAIT, to test it in seconds."""
-    code = "import sys; import swarm.watch; from swarm.cli import main\n"
-    if once_wait is not None:
-        code += f"swarm.watch.ONCE_WAIT = {once_wait}\n"
-    code += "sys.exit(main(sys.argv[1:]))"
-    return [sys.executable, "-c", code, "watch", *args]
-
-
-def watch(*args: str, cwd: Path | None = None, once_wait: float | None = None
-          ) -> subprocess.CompletedProcess[str]:
-    """`swarm watch ARGS` as a real process, run to its end."""
-    return subprocess.run(watch_argv(*args, once_wait=once_wait), capture_output=True, text=True, timeout=QUICK,
-                          cwd=cwd)
 
 
 @pytest.mark.parametrize("once", [["--once"], []])

@@ -113,10 +113,11 @@ statuses = st.builds(wire.Status, robot=rids, tick=ticks, utility=maybe, energy=
                      tool=st.integers(0, 2), deaths=ticks, embryo_updates=ticks, genome=genomes,
                      counters=st.dictionaries(st.text(max_size=20), st.integers(-2**63, 2**63 - 1), max_size=64),
                      final=st.booleans())
-worlds = st.integers(0, 12).flatmap(lambda n: st.builds(
-    wire.WorldFrame, tick=ticks, steps=ticks, total_dirt=positive, cells=ticks, width=ticks, height=ticks,
-    robots=st.lists(rids, min_size=n, max_size=n), pos=arrays("<f8", (n, 2), elements=finite),
-    active=arrays("|b1", (n,)), dirt_sweep=maybe, dirt_vacuum=maybe, mode=st.sampled_from(["lockstep", "realtime"])))
+worlds = st.tuples(st.integers(0, 12), ticks).flatmap(lambda n_steps: st.builds(  # a frame's tick is of its steps
+    wire.WorldFrame, tick=st.integers(0, n_steps[1]), steps=st.just(n_steps[1]), total_dirt=positive, cells=ticks,
+    width=ticks, height=ticks, robots=st.lists(rids, min_size=n_steps[0], max_size=n_steps[0]),
+    pos=arrays("<f8", (n_steps[0], 2), elements=finite), active=arrays("|b1", (n_steps[0],)), dirt_sweep=maybe,
+    dirt_vacuum=maybe, mode=st.sampled_from(["lockstep", "realtime"])))
 controls = st.builds(wire.Control, cmd=st.sampled_from(["start", "end"]), tick=ticks)
 
 # kind: (encode, decode, valid messages, the type of each field)

@@ -2,6 +2,7 @@
 the first and refuses the second with a WireError (tests/test_wire.py holds the round trips and the
 property tests)."""
 
+import dataclasses
 import math
 from typing import Any
 
@@ -77,6 +78,22 @@ def test_an_array_of_rank_4_is_taken_and_one_of_rank_5_is_refused() -> None:
     assert wire.unpack_array(wire.pack_array(np.zeros((1, 2, 1, 2))), "x").shape == (1, 2, 1, 2)
     with pytest.raises(wire.WireError, match="bad shape"):
         wire.unpack_array(wire.pack_array(np.zeros((1, 2, 1, 2, 1))), "x")
+
+
+@pytest.mark.parametrize("dtype", ["<f8", "|b1"])
+def test_an_empty_array_with_a_dimension_over_a_million_is_refused(dtype: str) -> None:
+    """Its count (0) passed, and numpy's reshape raised a ValueError where every caller catches WireError."""
+    assert wire.unpack_array({"dtype": dtype, "shape": [0, 10**6, 10**6, 10**6], "data": b""}, "x").size == 0
+    for shape in ([0, 10**6 + 1], [0, 2**62], [0, 2**63, 2], [2**62, 0]):
+        with pytest.raises(wire.WireError, match="bad shape"):
+            wire.unpack_array({"dtype": dtype, "shape": shape, "data": b""}, "x")
+
+
+def test_a_world_frame_of_its_last_tick_is_taken_and_one_past_its_steps_is_refused() -> None:
+    frame = wire.WorldFrame(100, 100, 1.0, 16, 4, 4, ["r00"], np.zeros((1, 2)), np.ones(1, dtype=bool))
+    assert wire.decode_world(wire.encode_world(frame)).tick == 100
+    with pytest.raises(wire.WireError, match="'tick'=101 out of range"):
+        wire.decode_world(wire.encode_world(dataclasses.replace(frame, tick=101)))
 
 
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])

@@ -295,3 +295,22 @@ def test_a_users_zenoh_runtime_setting_is_left_as_it_is(monkeypatch: pytest.Monk
     monkeypatch.delenv("ZENOH_RUNTIME")  # monkeypatch restores the caller's value after the test
     tune_runtime()
     assert os.environ["ZENOH_RUNTIME"] == DEFAULT_RUNTIME
+
+
+def test_the_lease_the_identity_checks_wait_out_is_the_one_the_session_gets(tmp_path: Path) -> None:
+    """A robot and a world wait a lease and a second for a killed process's token to go: the lease was read from
+    --lease-ms alone, so one of 30 s given with --cfg or -c was waited 11 s."""
+    from swarm.zenoh_config import lease_seconds
+
+    def lease(*argv: str) -> float:
+        p = argparse.ArgumentParser()
+        add_zenoh_arguments(p)
+        return lease_seconds(p.parse_args(list(argv)))
+
+    assert lease() == 10.0  # Zenoh's
+    assert lease("--lease-ms", "2000") == 2.0
+    assert lease("--cfg", "transport/link/tx/lease:30000") == 30.0
+    conf = tmp_path / "z.json5"
+    conf.write_text('{mode: "peer", transport: {link: {tx: {lease: 25000}}}}')
+    assert lease("-c", str(conf)) == 25.0
+    assert lease("--cfg", "transport/link/tx/lease:30000", "--lease-ms", "2000") == 30.0  # --cfg last, as the session
