@@ -55,11 +55,14 @@ def positive_float(text: str) -> float:
 
 
 MAX_INTERVAL = 3600.0  # s between two views of swarm watch at most: an hour is a view no one waits for
+MIN_INTERVAL = 0.05  # s at least: 20 redraws a second is past what an eye reads; at 1e-7 watch spun a core redrawing
 
 
 def refresh_interval(text: str) -> float:
-    """swarm watch --interval: above 0 and at most MAX_INTERVAL (at 1e300 it died in time.sleep with a traceback)."""
+    """swarm watch --interval: MIN_INTERVAL to MAX_INTERVAL (at 1e300 it died in time.sleep with a traceback)."""
     value = positive_float(text)
+    if value < MIN_INTERVAL:
+        raise argparse.ArgumentTypeError(f"{text} is below {MIN_INTERVAL} s (20 views a second)")
     if value > MAX_INTERVAL:
         raise argparse.ArgumentTypeError(f"{text} is above {MAX_INTERVAL:.0f} s (an hour)")
     return value

@@ -1,22 +1,35 @@
 """Embedded-engine speed: steps per second for swarms of several sizes. For more robots than the
-scenario's, the arena grows to keep the scenario's cells per robot (the paper's density)."""
+scenario's, the arena grows to keep the scenario's cells per robot (the paper's density), its zones and
+walls with it."""
 
 from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 from swarm.engine import Embedded
 from swarm.params import BrainParams
-from worldsim.scenario import Scenario
+from worldsim.scenario import Rect, Scenario
 
 
 def scaled(scenario: Scenario, robots: int) -> Scenario:
+    """The scenario with `robots`, in an arena grown to its density: every zone's and wall's edges scale with
+    the arena's (a two-task scenario scaled up had lost its zones, and so its two tasks, with no word)."""
     if robots <= scenario.robots:
         return scenario.with_overrides(robots=robots)
     f = math.sqrt(robots / scenario.robots)
-    return scenario.with_overrides(robots=robots, width=round(scenario.width * f),
-                                   height=round(scenario.height * f), zones=(), walls=())
+    width, height = round(scenario.width * f), round(scenario.height * f)
+
+    def grown(r: Rect) -> Rect:
+        def edge(v: int, old: int, new: int) -> int:
+            return min(new, round(v * new / old))
+
+        return replace(r, x0=edge(r.x0, scenario.width, width), x1=edge(r.x1, scenario.width, width),
+                       y0=edge(r.y0, scenario.height, height), y1=edge(r.y1, scenario.height, height))
+
+    return scenario.with_overrides(robots=robots, width=width, height=height,
+                                   zones=tuple(map(grown, scenario.zones)), walls=tuple(map(grown, scenario.walls)))
 
 
 def measure(scenario: Scenario, robots: int, steps: int, seed: int = 1, policy: str = "evolve") -> dict:

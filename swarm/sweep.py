@@ -253,7 +253,9 @@ def sweep(scenario: Scenario, params: BrainParams, seeds: list[int], steps: int,
             w.writerow({k: (" ".join(map(str, r[k])) if isinstance(r.get(k), list) else r.get(k)) for k in TABLE_KEYS})
         write_atomic(out / "sweep.csv", lambda fh: fh.write(table.getvalue().encode()))  # whole, or none
         agg = aggregate(rows)
-        agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds)
+        # what the figures are of, as each seed's config.json has it: a sweep.json read alone named no robot count
+        agg.update(scenario=scenario.name, policy=params.policy, affinity=params.affinity, steps=steps, seeds=seeds,
+                   robots=scenario.robots, log_every=log_every, brain=params.to_dict(), trace_version=TRACE_VERSION)
         write_json_atomic(out / "sweep.json", agg)
         from swarm.report import plot_sweep, sweep_title
 

@@ -31,6 +31,25 @@ def test_swarm_bench_runs_a_swarm_bigger_than_the_scenarios_arena_in_a_bigger_on
     assert [(row[0], row[1]) for row in rows] == [("20", "44x36"), ("1000", "311x255")]
 
 
+def test_a_two_task_scenario_scaled_up_keeps_its_zones_and_walls_in_proportion() -> None:
+    """`swarm bench --scenario two-zones-separate --robots 100` ran in a bigger arena without zones or walls:
+    one task, not the scenario's two, and no word."""
+    from swarm.bench import scaled
+    from worldsim.scenario import load_scenario
+
+    base = load_scenario("two-zones-separate")
+    big = scaled(base, 100)
+    assert (big.width, big.height) == (98, 80) and big.two_task
+    assert [z.kind for z in big.zones] == [z.kind for z in base.zones] and len(big.walls) == len(base.walls)
+    for old, new in zip((*base.zones, *base.walls), (*big.zones, *big.walls), strict=True):
+        # each edge at the same fraction of the arena, to a cell
+        assert abs(new.x0 / big.width - old.x0 / base.width) <= 1 / big.width
+        assert abs(new.x1 / big.width - old.x1 / base.width) <= 1 / big.width
+        assert abs(new.y1 / big.height - old.y1 / base.height) <= 1 / big.height
+    door = big.walls[1].y0 - big.walls[0].y1
+    assert door >= 4  # the wall keeps a door, grown with the arena
+
+
 @pytest.mark.slow
 def test_distributed_bench_prints_both_harnesses(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_distributed.py"), "--robots", "5",

@@ -48,7 +48,7 @@ def test_a_stop_signal_ends_a_live_watch_at_once_with_status_0_and_no_traceback(
 
 def test_seconds_ends_a_watch_whose_interval_is_longer_and_an_absurd_interval_is_one_line() -> None:
     """--interval 1000 --seconds 2 slept the whole 1000 s before it looked at the clock; --interval 1e300 died in
-    time.sleep with a traceback."""
+    time.sleep with a traceback; --interval 1e-7 spun a core redrawing."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"  # nothing there: the watch waits, which is what --seconds bounds
     began = time.monotonic()
     r = watch("-e", endpoint, "--interval", "1000", "--seconds", "2")
@@ -57,6 +57,9 @@ def test_seconds_ends_a_watch_whose_interval_is_longer_and_an_absurd_interval_is
     r = watch("-e", endpoint, "--interval", "1e300")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "argument --interval: 1e300 is above 3600 s" in r.stderr
+    r = watch("-e", endpoint, "--interval", "1e-7")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "argument --interval: 1e-7 is below 0.05 s" in r.stderr
 
 
 def test_a_frame_with_an_empty_array_of_a_huge_dimension_is_counted_not_a_traceback() -> None:
