@@ -142,8 +142,6 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
             t.liveliness(k.alive_world, lambda key, alive: self._on_world_token(key, alive, loop.call_soon_threadsafe)),
         ]
         self._remember(self.last_tick)  # the state "at the end of tick -1" (or the resumed tick), for peers
-        if self.last_tick == -1:  # the start is a checkpoint too: a world restarted before its first one
-            self.save_checkpoint(-1)  # starts over at tick 0, and robots past it go back here with it
         self._warm_up()
         tasks = [asyncio.create_task(self._watch_control()),
                  asyncio.create_task(self._watch_world()),  # a world never seen is given up on while we wait
@@ -157,6 +155,10 @@ class RobotNode(PeerExchange, RobotFiles, RunCheck):
             for h in reversed(self._handles):
                 h.close()
             raise
+        # the start is a checkpoint too: a world restarted before its first one starts over at tick 0, and robots
+        # past it go back here with it. Saved once the id is ours: a refused robot leaves its folder as it found it
+        if self.last_tick == -1:
+            self.save_checkpoint(-1)
         if not self.stopping.is_set():
             # the token goes last: once peers see it, every subscription of ours is up, and every link we dial
             self._handles += [t.subscribe(k.sense(self.rid), self._on_sense), t.token(k.alive_robot(self.rid))]

@@ -5,6 +5,7 @@ for r00 beside it (docs/protocol.md, the `run` reply's `present`)."""
 from __future__ import annotations
 
 import asyncio
+from pathlib import Path
 
 import pytest
 from memnodes import DEADLINE, SETTLE, START
@@ -37,17 +38,22 @@ def world(clean: Scenario, bus: MemoryBus) -> WorldNode:
                                  run_id=s.run_id), Genomes(GenomeLayout()))
 
 
-def r00(clean: Scenario, bus: MemoryBus) -> RobotNode:
+def r00(clean: Scenario, bus: MemoryBus, state_dir: Path | None = None) -> RobotNode:
     s = spec(clean)
     return RobotNode(MemoryTransport(bus), Brains([0], BrainParams(), Body.of(s.scenario), 1),
-                     RobotConfig(rid="r00", run_id=s.run_id, steps=STEPS, id_wait=WAIT, world_timeout=2))
+                     RobotConfig(rid="r00", run_id=s.run_id, steps=STEPS, id_wait=WAIT, world_timeout=2,
+                                 state_dir=state_dir))
 
 
-def test_a_second_process_as_a_robot_the_world_has_refuses_and_never_acts(clean: Scenario) -> None:
+def test_a_second_process_as_a_robot_the_world_has_refuses_and_never_acts(clean: Scenario, tmp_path: Path) -> None:
     """A user's audit: a second `swarm robot --id r00` started mid-run (4 robots, seed 1) acted beside the first,
-    the world took whichever act came first (17,337 ticks of 20,000 twice), and the trace was not the seed's."""
+    the world took whichever act came first (17,337 ticks of 20,000 twice), and the trace was not the seed's.
+    Its state folder stays as it found it: it had held a checkpoint state and an empty births.log, which a
+    `--resume` of that folder would have taken up."""
     bus = MemoryBus()
-    w, first, second = world(clean, bus), r00(clean, bus), r00(clean, bus)
+    second_folder = tmp_path / "second"
+    second_folder.mkdir()
+    w, first, second = world(clean, bus), r00(clean, bus), r00(clean, bus, second_folder)
     acts: list[bytes] = []
 
     async def go() -> None:
@@ -64,6 +70,7 @@ def test_a_second_process_as_a_robot_the_world_has_refuses_and_never_acts(clean:
 
     asyncio.run(asyncio.wait_for(go(), LIMIT))
     assert acts == [] and second.counters["frames"] == 0
+    assert sorted(p.name for p in second_folder.iterdir()) == []
     assert w.counters["acts_duplicate"] == 0 and w.world.tick > 5
 
 
