@@ -88,6 +88,21 @@ def test_a_scenario_files_errors_name_the_file_whatever_name_it_gives_itself(tmp
         assert what in str(err.value) and "'x'" not in str(err.value)
 
 
+def test_a_scenario_path_that_is_no_text_file_is_one_error_line(tmp_path: Path) -> None:
+    """A binary .toml file was a UnicodeDecodeError traceback, an existing file of another name 'no scenario file'."""
+    from worldsim.scenario import ScenarioError, load_scenario
+
+    (tmp_path / "bin.toml").write_bytes(b"\xfa\x00\x81 width = 44\n")
+    (tmp_path / "folder.toml").mkdir()
+    (tmp_path / "clean.txt").write_text("width = 44\n")
+    for path, message in ((tmp_path / "bin.toml", "is not valid TOML: not UTF-8 text (byte 0)"),
+                          (tmp_path / "folder.toml", ": cannot read it (Is a directory)"),
+                          (tmp_path / "clean.txt", ": not a .toml file")):
+        with pytest.raises(ScenarioError, match=r"^scenario file ") as err:
+            load_scenario(str(path))
+        assert f"{path}{message}" in str(err.value) or f"{path} {message}" in str(err.value)
+
+
 @pytest.mark.parametrize("changes, message", [
     ({"radius": 0.5}, "radius must be in (0, 0.5) cells"),
     ({"radius": 0.0}, "radius must be in (0, 0.5) cells"),

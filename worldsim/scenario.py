@@ -154,14 +154,25 @@ def _rects(raw: list[dict[str, Any]], default_kind: str) -> tuple[Rect, ...]:
     return tuple(out)
 
 
+def _read_scenario(path: Path, where: str) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:  # TOML is UTF-8: a binary file, or one saved in another encoding
+        raise ScenarioError(f"{where} is not valid TOML: not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:
+        raise ScenarioError(f"{where}: cannot read it ({exc.strerror or exc})") from None
+
+
 def load_scenario(name_or_path: str) -> Scenario:
     """Load a shipped scenario by name, or any TOML file by path."""
     path = Path(name_or_path)
     if path.suffix == ".toml" and path.exists():
-        text, name = path.read_text(), path.stem
         where = f"scenario file {name_or_path}"  # the file to fix, whatever name it gives itself
+        text, name = _read_scenario(path, where), path.stem
     else:
         entry = _scenario_dir() / f"{name_or_path}.toml"
+        if not entry.is_file() and len(path.parts) > 1 and path.is_file():
+            raise ScenarioError(f"scenario file {name_or_path}: not a .toml file (a scenario file's name ends so)")
         if not entry.is_file() and (path.suffix == ".toml" or len(path.parts) > 1):
             raise ScenarioError(f"no scenario file {name_or_path}")
         if not entry.is_file():
