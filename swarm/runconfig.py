@@ -116,5 +116,7 @@ def load_run_config(path: Path) -> RunSpec:
         raise
     except FileNotFoundError:
         raise ScenarioError(f"run config {path} does not exist") from None
+    except OSError as exc:  # a folder, say: one line that names the flag's file
+        raise ScenarioError(f"run config {path}: cannot read it ({exc.strerror or exc})") from None
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, ParamsError) as exc:
         raise ScenarioError(f"run config {path} is not a valid config.json: {exc}") from None

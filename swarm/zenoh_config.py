@@ -176,7 +176,7 @@ def config_from_file(path: Path) -> zenoh.Config:
     import zenoh
 
     if not path.is_file():
-        raise ZenohConfigError(f"zenoh config file {path} does not exist")
+        raise ZenohConfigError(f"zenoh config file {path} " + ("is not a file" if path.exists() else "does not exist"))
     try:  # plain JSON says its top-level type cheaply; Zenoh takes a list as a struct's fields in order
         top = json.loads(path.read_text(encoding="utf-8"))
     except (ValueError, OSError):

@@ -90,6 +90,8 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["sim", "--scenario", "missing.toml"], "no scenario file missing.toml"),
     (["sim", "--scenario", "NEG_TOML"], "arena -3x36 must be between"),
     (["world", "--run-config", "NOT_A_CONFIG"], "is not a run's config.json"),
+    (["world", "--run-config", "TMP"], "cannot read it (Is a directory)"),  # said only 'Is a directory'
+    (["world", "-c", "TMP"], "is not a file"),  # said the folder does not exist
     (["world", "--run-config", "NOT_A_CONFIG", "--robots", "7"], "gives the run: leave out --robots"),
     (["run", "--out", "A_FILE/sub"], "a file is in the way"),
     (["sim", "--policy", "random", "--param", "policy=evolve"], "disagree: give one"),
