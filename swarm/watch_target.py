@@ -53,7 +53,9 @@ def watch_command(args: argparse.Namespace) -> int:
             found = wait_for_endpoint(folder, START_WAIT)
         if found is None:
             if args.run is not None and configured is None:
-                raise UsageError(f"--run {folder}: no processes.json there (the output folder of a swarm run)")
+                there = [n for n in ("processes.json", "processes-world.json") if (folder / n).is_file()]
+                raise UsageError(f"--run {folder}: its {there[0]} names no endpoint (damaged?)" if there else
+                                 f"--run {folder}: no processes.json there (the output folder of a swarm run)")
         elif not args.connect:
             endpoint, swarm, tls_dir = found
             args.connect, args.swarm, args.folder = [endpoint], args.swarm or swarm, folder

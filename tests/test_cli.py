@@ -96,6 +96,7 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["run", "--out", "A_FILE/sub"], "a file is in the way"),
     (["sim", "--policy", "random", "--param", "policy=evolve"], "disagree: give one"),
     (["watch", "--run", "TMP"], "no processes.json there"),
+    (["watch", "--run", "DAMAGED_RUN"], "its processes.json names no endpoint (damaged?)"),  # said none was there
     (["run", "-l", "tcp/127.0.0.1:99999"], "the port must be a number from 0 to 65535"),  # Zenoh's check passes it
     (["run", "-l", "tcp/192.0.2.1:7447"], "cannot listen on tcp/192.0.2.1:7447"),  # not this host's address
     (["run", "-e", "tcp/foo"], "cannot connect to tcp/foo: give a host and a port"),  # Zenoh's check passes it
@@ -135,9 +136,12 @@ def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], mess
     (tmp_path / "a_file").write_text("")
     (tmp_path / "neg.toml").write_text("width = -3\n")
     (tmp_path / "summary.json").write_text('{"scenario": "clean", "seed": 1}')
+    (tmp_path / "damaged").mkdir()
+    (tmp_path / "damaged" / "processes.json").write_bytes(b"\xfa{\"endp")
     files = {"BAD_TYPE_TOML": str(tmp_path / "bad_type.toml"), "BAD_KEY_TOML": str(tmp_path / "bad_key.toml"),
              "A_FILE": str(tmp_path / "a_file"), "A_FILE/sub": str(tmp_path / "a_file" / "sub"), "TMP": str(tmp_path),
-             "NEG_TOML": str(tmp_path / "neg.toml"), "NOT_A_CONFIG": str(tmp_path / "summary.json")}
+             "NEG_TOML": str(tmp_path / "neg.toml"), "NOT_A_CONFIG": str(tmp_path / "summary.json"),
+             "DAMAGED_RUN": str(tmp_path / "damaged")}
     here = tmp_path / "cwd"  # a command's default --out is under runs/ here: a mistake must leave none of it
     here.mkdir()
     r = swarm(*[files.get(a, a) for a in args], cwd=here)
