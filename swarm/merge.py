@@ -79,7 +79,7 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
     path = folder / "status.jsonl"
     genome, generation = None, None  # of the last row that held one: a row holds it only when it changed
     if path.exists():
-        for line in path.read_text().splitlines():
+        for line in path.read_text(errors="replace").splitlines():  # damaged bytes: their lines are left out
             row = _status_row(line, genes)
             if row is None:
                 skipped += 1

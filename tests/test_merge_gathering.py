@@ -103,6 +103,20 @@ def test_a_robot_folder_that_stops_before_the_worlds_end_is_named_and_left_out_o
     assert not (out / "genomes_end.npz").exists()
 
 
+def test_a_status_file_with_damaged_bytes_loses_only_their_lines(gathered: Path, tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    """A byte of r01's status.jsonl not UTF-8 (a bad sector, a copy gone wrong) refused the whole merge, and the
+    gathering at the end of a `swarm run`, with 'utf-8' codec can't decode and no file named."""
+    out = _copy(gathered, tmp_path)
+    path = out / "robots" / "r01" / "status.jsonl"
+    first, *rest = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(first[:20] + b"\xfa\xfb" + first[22:] + b"".join(rest))
+    status, err, summary = _merge(out, capsys)
+    # the damaged row held r01's genome, so its next row, which only names it, is left out too
+    assert status == 0 and "note: robots/r01/status.jsonl: 2 line(s) left out" in err
+    assert summary["robots_reporting"] == 3 and summary["robot_status_lines_left_out"] == {"r01": 2}
+
+
 def test_merge_says_in_one_line_what_is_wrong_with_the_worlds_files(
         gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Were tracebacks: no trace.npy, or one cut short (ReportError), a damaged arena_end.npz, a summary.json that
