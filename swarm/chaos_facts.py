@@ -80,13 +80,15 @@ def read_lineage(out: Path) -> dict[int, list[tuple[int, int, str]]]:
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
     try:
-        lines = path.read_text().splitlines()
+        lines = path.read_text(errors="replace").splitlines()  # damaged bytes: their lines are left out
     except OSError:
         return []
     rows = []
     for line in lines:
         try:
-            rows.append(json.loads(line))
+            row = json.loads(line)
         except json.JSONDecodeError:
             continue
+        if isinstance(row, dict):  # a line that is JSON but no row (a number left by damage) is left out too
+            rows.append(row)
     return rows
