@@ -63,9 +63,9 @@ def genome_checks(out: Path, kills: list[dict[str, Any]]) -> list[dict[str, Any]
 
 def read_lineage(out: Path) -> dict[int, list[tuple[int, int, str]]]:
     """The run's lineage.csv (what its merge hands over), by robot index: (tick, generation, mother) of each birth
-    in order; a row that does not read is a birth with generation -1, so it breaks its robot's line."""
+    in order; a row that does not read is left out, so its robot's generations skip one: a break the check sees."""
     try:
-        text = (out / "lineage.csv").read_text()
+        text = (out / "lineage.csv").read_text(errors="replace")  # damaged bytes: their row is left out
     except OSError:
         return {}
     births: dict[int, list[tuple[int, int, str]]] = {}

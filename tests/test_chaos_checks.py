@@ -314,11 +314,14 @@ def test_a_swarm_run_that_does_not_exit_after_its_processes_fails_the_checks_wit
     assert json.loads((out / "chaos_report.json").read_text())["swarm_status"] == -9
 
 
-def test_a_damaged_jsonl_file_loses_only_its_damaged_lines(tmp_path: Path) -> None:
+def test_a_damaged_jsonl_or_lineage_file_loses_only_its_damaged_lines(tmp_path: Path) -> None:
     """membership.jsonl with bytes that are not UTF-8 (or a line that is JSON but no row) was a traceback of chaos's
     checks (UnicodeDecodeError, then 'int' object has no attribute 'get'), not a verdict."""
-    from swarm.chaos_facts import read_jsonl
+    from swarm.chaos_facts import read_jsonl, read_lineage
 
     path = tmp_path / "membership.jsonl"
     path.write_bytes(b'{"robot": "r00", "joined": true}\n{"robot": "r\xfa1"\n3\n{"robot": "r02", "joined": true}\n')
     assert [row["robot"] for row in read_jsonl(path)] == ["r00", "r02"]
+    (tmp_path / "lineage.csv").write_bytes(b"tick,robot,generation,parent_a,parent_b\n"
+                                           b"5,1,1,r00,r02\n\xfa7,1,2,r01,r00\n")
+    assert read_lineage(tmp_path) == {1: [(5, 1, "r00")]}  # the damaged row is left out: r01's line breaks there
