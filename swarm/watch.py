@@ -235,10 +235,13 @@ class Watcher:
             g = self.genomes
             if len({x.size for x in genomes}) == 1 and genomes[0].size == g.layout.size:
                 labels = dict(zip(ids, species_labels(np.stack(genomes), g).tolist(), strict=True))
+        # a parked robot (dead, paused, gone) keeps its last row, marked, but is no species of the live swarm
+        parked = {rid for rid, live in zip(world.robots, world.active.tolist(), strict=True) if not live}
+        live_species = {label for rid, label in labels.items() if rid not in parked}
         lines = [f"swarm {self.keys.swarm}  {world.mode}  tick {world.tick}/{world.steps}  "
                  f"total dirt {world.total_dirt:,.0f} ({world.total_dirt / max(world.cells, 1):.1f} a cell)  "
                  f"robots {int(world.active.sum())}/{len(world.robots)} live  "
-                 f"species {len(set(labels.values())) if labels else '?'}"
+                 f"species {len(live_species) if labels else '?'}"
                  + (f"  ({self.rejected} payloads dropped: bad, or not the world's robots')" if self.rejected else "")]
         if len(history) > 1:
             lines.append("dirt " + sparkline([d for _, d in history[-60:]]))
@@ -251,7 +254,8 @@ class Watcher:
             util = f"{s.utility:8.2f}" if s.utility is not None else "       -"
             tool = f" {TOOLS.get(s.tool, '?'):>6}" if two_task else ""
             table.append(f"{rid:<6} {labels.get(rid, '?'):>7}{tool} {s.generation:>4} {util} {s.energy:7.0f} "
-                         f"{s.counters.get('queries_made', 0):>8}")
+                         f"{s.counters.get('queries_made', 0):>8}" + (f"  parked (its row of tick {s.tick})"
+                                                                        if rid in parked else ""))
         max_rows = MAX_ROWS
         left = height - sum(map(rows_of, lines)) - 2  # the screen's lines below the header, but the arena's borders
         if height:  # the arena gets half of them at least, or all the table leaves

@@ -185,6 +185,28 @@ def test_a_view_has_every_live_robot_once_each_has_reported_and_a_parked_one_is_
     watcher.close()
 
 
+def test_a_parked_robots_row_says_so_and_its_species_is_not_counted() -> None:
+    """A robot killed mid-run kept its row as if live, and its species in the header's count."""
+    bus = MemoryBus()
+    watcher, world = Watcher(MemoryTransport(bus), "default"), MemoryTransport(bus)
+    keys = wire.Keys("default")
+    frame = wire.WorldFrame(tick=40, steps=100, total_dirt=5.0, cells=4, width=2, height=2, robots=["r00", "r01"],
+                            pos=np.array([[0.5, 0.5], [1.5, 1.5]]), active=np.array([True, True]))
+    world.put(keys.observe_world, wire.encode_world(frame))
+    for rid, genes in (("r00", np.zeros(88)), ("r01", np.full(88, 5.0))):  # far apart: two species
+        world.put(keys.observe_robot(rid), wire.encode_status(wire.Status(
+            robot=rid, tick=29, utility=1.0, energy=300.0, generation=1, tool=1, deaths=0, embryo_updates=0,
+            genome=genes)))
+    assert "species 2" in watcher.render().splitlines()[0] and "parked (" not in watcher.render()
+    frame.active = np.array([True, False])  # r01 is killed: the world parks it
+    world.put(keys.observe_world, wire.encode_world(frame))
+    view = watcher.render().splitlines()
+    assert "species 1" in view[0] and "robots 1/2 live" in view[0]
+    assert [line.endswith("parked (its row of tick 29)") for line in view if line.startswith(("r00", "r01"))] == \
+        [False, True]
+    watcher.close()
+
+
 @pytest.mark.slow
 def test_watch_once_on_a_real_time_run_shows_every_robot_s_row(tmp_path: Path) -> None:
     """A robot reports every --log-every ticks (100: 5 s at 20 Hz), so the first world frame came with no robot
