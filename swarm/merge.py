@@ -8,6 +8,7 @@ import csv
 import json
 import sys
 import zipfile
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -61,9 +62,16 @@ def _status_row(line: str, genes: int | None) -> dict[str, Any] | None:
     if not all(_is_number(row.get(key)) for key in ROW_NUMBERS) or not (row.get("utility") is None
                                                                        or _is_number(row["utility"])):
         return None
-    genome = row.get("genome", [])
-    if not isinstance(genome, list) or "genome" in row and genes is not None and len(genome) != genes:
-        return None
+    if "genome" in row:  # kept as an array: 0.7 KB a genome against 2.8 as a list of floats (a week-long run at 20 Hz
+        genome = row["genome"]  # has some 120,000 rows a robot, a fifth of them with a genome)
+        if not isinstance(genome, list) or genes is not None and len(genome) != genes:
+            return None
+        try:
+            row["genome"] = np.array(genome, dtype=np.float64)
+        except (TypeError, ValueError):  # an element that is no number: damage
+            return None
+        if row["genome"].ndim != 1 or not np.isfinite(row["genome"]).all():  # nested lists, or NaN/Infinity
+            return None
     return row
 
 
@@ -78,8 +86,9 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
     skipped = 0
     path = folder / "status.jsonl"
     genome, generation = None, None  # of the last row that held one: a row holds it only when it changed
-    if path.exists():
-        for line in path.read_text(errors="replace").splitlines():  # damaged bytes: their lines are left out
+    lines = open(path, encoding="utf-8", errors="replace") if path.exists() else nullcontext(())
+    with lines as each:  # line by line (a long run's file is tens of MB); damaged bytes: their lines are left out
+        for line in each:
             row = _status_row(line, genes)
             if row is None:
                 skipped += 1

@@ -117,6 +117,23 @@ def test_a_status_file_with_damaged_bytes_loses_only_their_lines(gathered: Path,
     assert summary["robots_reporting"] == 3 and summary["robot_status_lines_left_out"] == {"r01": 2}
 
 
+@pytest.mark.parametrize("bad", ["x", float("nan"), [1.0]])
+def test_a_status_row_whose_genome_holds_no_number_is_left_out(bad: object, gathered: Path, tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """A genome element that is a string refused the merge with numpy's "ufunc 'divide' not supported"; a NaN
+    (json reads NaN) was merged into the species without a word."""
+    out = _copy(gathered, tmp_path)
+    path = out / "robots" / "r01" / "status.jsonl"
+    first, *rest = path.read_text().splitlines(keepends=True)
+    row = json.loads(first)
+    row["genome"][3] = bad
+    path.write_text(json.dumps(row) + "\n" + "".join(rest))
+    status, err, summary = _merge(out, capsys)
+    # its next row only names that genome: it is left out with it
+    assert status == 0 and "note: robots/r01/status.jsonl: 2 line(s) left out" in err
+    assert summary["robot_status_lines_left_out"] == {"r01": 2}
+
+
 def test_merge_says_in_one_line_what_is_wrong_with_the_worlds_files(
         gathered: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """Were tracebacks: no trace.npy, or one cut short (ReportError), a damaged arena_end.npz, a summary.json that
