@@ -112,10 +112,33 @@ def read_robot(folder: Path, genes: int | None = None) -> RobotRecord:
         if info.get("robot") != folder.name or not isinstance(info.get("counters"), dict):
             raise ValueError(f"{folder / 'robot.json'} is not robot {folder.name}'s (it names no such robot, or "
                              "has no counters)")
+        wrong = _report_shape_error(info)
+        if wrong:
+            raise ValueError(f"{folder / 'robot.json'} is damaged ({wrong})")
     saved = saved_report(folder, info)
     if saved is not None:
         return RobotRecord(rows, saved, skipped, from_save=True)
     return RobotRecord(rows, info, skipped)
+
+
+def _is_birth(b: Any) -> bool:
+    return (isinstance(b, list) and len(b) == 4 and _is_number(b[0], whole=True) and _is_number(b[1], whole=True)
+            and isinstance(b[2], str) and isinstance(b[3], str))
+
+
+def _report_shape_error(info: dict[str, Any]) -> str | None:
+    """What in a robot.json is not of the shape its robot writes (merge would put it into lineage.csv and the
+    summary's counters as it is: a `births` of "abc" was three births), else None."""
+    if not all(_is_number(v, whole=True) for v in info["counters"].values()):
+        return "its counters are not all whole numbers"
+    births = info.get("births", [])
+    if not isinstance(births, list) or not all(map(_is_birth, births)):
+        return "its births are not a list of [tick, generation, parent_a, parent_b]"
+    for key in ("peers_answered", "peers_unanswered"):
+        peers = info.get(key, {})
+        if not isinstance(peers, dict) or not all(_is_number(v, whole=True) for v in peers.values()):
+            return f"its {key} is not a count by peer"
+    return None
 
 
 def saved_report(folder: Path, info: dict[str, Any]) -> dict[str, Any] | None:

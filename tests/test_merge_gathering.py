@@ -161,6 +161,23 @@ def test_merge_says_in_one_line_what_is_wrong_with_the_worlds_files(
     assert "summary.json" in err and err.count("\n") == 1
 
 
+@pytest.mark.parametrize("field, value, said", [
+    ("births", [5], "its births are not a list of [tick, generation, parent_a, parent_b]"),  # was a TypeError
+    ("births", "abc", "its births are not a list"),  # was three births in lineage.csv: 'a', 'b' and 'c'
+    ("births", [[7, 1, "r0.0"]], "its births are not a list"),
+    ("counters", {"queries_made": "lots"}, "its counters are not all whole numbers"),  # was in the summary so
+    ("peers_answered", [1], "its peers_answered is not a count by peer"),
+])
+def test_a_robot_json_not_of_its_robots_shape_is_named(field: str, value: object, said: str, gathered: Path,
+                                                      tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = _copy(gathered, tmp_path)
+    path = out / "robots" / "r01" / "robot.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), field: value}))
+    assert main(["merge", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"robots/r01/robot.json is damaged ({said}" in err and err.count("\n") == 1
+
+
 def test_merge_refuses_a_folder_whose_world_part_is_still_running(gathered: Path, tmp_path: Path,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     """The world's part holds .world.lock to the end of its own merge (it waits up to 10 s for robot.json
