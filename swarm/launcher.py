@@ -39,7 +39,16 @@ from swarm.run_end import (
 from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of
 from swarm.stop_signals import Stopped
 from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
-from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, UNRESUMABLE, WORLD_LOCK, Unresumable, check_checkpoint
+from swarm.world_files import (
+    CHECKPOINT,
+    DONE,
+    MEMBERSHIP,
+    UNRESUMABLE,
+    WORLD_LOCK,
+    Unresumable,
+    check_checkpoint,
+    note_stopped_run,
+)
 
 PARTS = ("all", "world", "robots")
 WORLD_LISTEN_WAIT = 10.0  # s for a whole swarm's world to listen before its robots start (it takes ~0.5 alone)
@@ -132,6 +141,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
                 raise LaunchError(str(exc), status=UNRESUMABLE) from None
     else:
         if part.runs_world:
+            note_stopped_run(out, spec.run_id, spec.steps)
             clear_results(out)
             for stale in (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE):
                 (out / stale).unlink(missing_ok=True)

@@ -35,6 +35,7 @@ from swarm.world_files import (
     Unresumable,
     check_checkpoint,
     leave_other_run,
+    note_stopped_run,
 )
 from swarm.zenoh_config import config_from_args, lease_seconds, tune_runtime
 
@@ -141,6 +142,8 @@ def world_main(args: argparse.Namespace) -> int:
                     print(f"swarm world: this run's own files, moved to {back}/ by a world of another run, are moved "
                           f"back: {how}", file=sys.stderr, flush=True)
                 check_checkpoint(out, spec.run_id)  # this run's, if there is one now
+            else:
+                note_stopped_run(out, spec.run_id, spec.steps)
             summary = asyncio.run(_serve(factory, args))
         except Unresumable as exc:  # its own status: a supervisor or unit must not restart it in a loop
             print(f"swarm: error: {exc}", file=sys.stderr, flush=True)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import time
 import zipfile
 from pathlib import Path
@@ -65,7 +66,7 @@ RESULT_FILES = ("summary.json", "metrics.csv", "trace.npy", "lineage.csv", "geno
 WORLD_RUN_FILES = (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE, "config.json", *RESULT_FILES)
 
 
-def _run_in(out: Path) -> str | None:
+def run_in(out: Path) -> str | None:
     """The run id of the world's files in `out`: its checkpoint's, else its end mark's, else its config.json's
     (a run stopped before its first checkpoint); None when none says."""
     try:
@@ -89,9 +90,9 @@ def leave_other_run(out: Path, run_id: str) -> tuple[Path | None, Path | None]:
     brought back from), None for each not done. Else a world started with one flag mistyped (or a package
     upgraded on one host) deleted the checkpoint and results of the run it was meant to carry on, and the run
     started again with the right flags began at tick 0 beside its own checkpoint."""
-    theirs = _run_in(out)
+    theirs = run_in(out)
     aside = move_aside(out, theirs, WORLD_RUN_FILES) if theirs is not None and theirs != run_id else None
-    back = bring_back(out, run_id, WORLD_RUN_FILES) if _run_in(out) is None else None
+    back = bring_back(out, run_id, WORLD_RUN_FILES) if run_in(out) is None else None
     return aside, back
 
 
@@ -108,6 +109,19 @@ def finished_already(out: Path, run_id: str) -> bool:
     """Whether run `run_id` reached its last tick in `out`."""
     info = _done_mark(out)
     return info is not None and info.get("run") == run_id
+
+
+def note_stopped_run(out: Path, run_id: str, steps: int) -> None:
+    """Say so when a start without --resume clears this very run, stopped before its end with a checkpoint to
+    carry on from (a Ctrl-C, a crash, a power loss): run again with the same flags, it started over from tick 0
+    without a word, where `--resume` would have carried it on."""
+    if not (out / CHECKPOINT).exists() or run_in(out) != run_id or finished_already(out, run_id):
+        return
+    summary = read_json(out / "summary.json")
+    tick = summary.get("final_tick") if isinstance(summary, dict) else None
+    at = f" at tick {tick} of {steps}" if isinstance(tick, int) and not isinstance(tick, bool) else ""
+    print(f"note: {out}/ held this run, stopped{at}; started without --resume, it starts over from tick 0 "
+          "(`--resume` carries a stopped run on from its last checkpoint)", file=sys.stderr, flush=True)
 
 
 class WorldFiles:
