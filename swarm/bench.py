@@ -36,12 +36,15 @@ def measure(scenario: Scenario, robots: int, steps: int, seed: int = 1, policy: 
     """The scenario's own brain defaults (as `swarm sim`), with `policy`."""
     s = scaled(scenario, robots)
     sim = Embedded(s, BrainParams.from_dict(scenario.brain).with_overrides(policy=policy), seed)
-    for _ in range(min(50, steps)):  # warm up: compile the world's kernels, fill caches
-        sim.step()
-    start = time.perf_counter()
-    for _ in range(steps):
+    def tick() -> None:  # what a recorded run does a tick
         sim.step()
         sim.world.total_dirt()
+
+    for _ in range(min(50, steps)):  # warm up: the very ticks timed, so every kernel is compiled or loaded first
+        tick()  # (total_dirt's kernel was loaded inside the timing: at --steps 100, half the first size's time)
+    start = time.perf_counter()
+    for _ in range(steps):
+        tick()
     elapsed = time.perf_counter() - start
     return {"robots": robots, "arena": f"{s.width}x{s.height}", "steps": steps,
             "seconds": elapsed, "steps_per_second": steps / elapsed}

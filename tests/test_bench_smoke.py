@@ -4,6 +4,7 @@
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -168,3 +169,24 @@ def test_the_soak_follows_every_process_of_a_run_and_prints_its_growth(tmp_path:
         assert figures["growth"][name]["end"] > 0, figures
     processes = {line.split(",")[2] for line in (tmp_path / "soak.csv").read_text().splitlines()[1:]}
     assert processes == {"world", "r00", "r01", "r02"}, processes
+
+
+def test_the_bench_times_no_first_call_of_a_kernel(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The warm-up stepped the world but never summed its dirt, so total_dirt's kernel was loaded (or compiled)
+    inside the timed loop: `swarm bench --robots 2,2 --steps 100` gave the first size half the second's speed."""
+    from swarm import bench
+    from worldsim.scenario import load_scenario
+    from worldsim.world import World
+
+    total_dirt = World.total_dirt
+    calls = []
+
+    def slow_first_call(world: World) -> float:  # as a kernel's first call is: loaded, or compiled
+        calls.append(1)
+        if len(calls) == 1:
+            time.sleep(0.5)
+        return total_dirt(world)
+
+    monkeypatch.setattr(World, "total_dirt", slow_first_call)
+    r = bench.measure(load_scenario("clean"), 2, 20)
+    assert len(calls) > 20 and r["seconds"] < 0.4
