@@ -58,9 +58,26 @@ def load_arena(path: Path) -> dict[str, np.ndarray]:
         missing = [k for k in ARENA_KEYS if k not in arena]
     if missing:
         raise ReportError(f"{path} is damaged (no {', '.join(missing)})")
-    if arena["dirt"].ndim != 2 or arena["pos"].ndim != 2 or arena["pos"].shape[1:] != (2,):
-        raise ReportError(f"{path} is damaged (dirt is not a grid or pos not x, y pairs)")
+    if problem := _arena_problem(arena):
+        raise ReportError(f"{path} is damaged ({problem})")
     return arena
+
+
+def _arena_problem(arena: dict[str, np.ndarray]) -> str | None:
+    """What in an arena's arrays plot_arena cannot draw (each was a traceback: a d_max of three numbers, species
+    that are text, an `active` of another length, an empty grid), or None."""
+    dirt, pos = arena["dirt"], arena["pos"]
+    if dirt.ndim != 2 or 0 in dirt.shape or pos.ndim != 2 or pos.shape[1:] != (2,):
+        return "dirt is not a grid or pos not x, y pairs"
+    if not all(a.dtype.kind in "biuf" for a in arena.values()):
+        return "not all of its arrays are numbers"
+    if any(arena[k].ndim != 0 for k in ("d_max", "tick", "two_task") if k in arena):
+        return "d_max, tick or two_task is not one number"
+    if any(arena[k].ndim != 1 for k in ("species", "tool") if k in arena):  # their length may differ: not merged
+        return "species or tool is not one value a robot"
+    if "active" in arena and arena["active"].shape != (len(pos),):
+        return "active is not one flag a robot"
+    return None
 
 
 def read_json(path: Path) -> Any:

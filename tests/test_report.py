@@ -228,3 +228,24 @@ def test_a_seed_stopped_while_its_arrays_are_written_leaves_none_half_written(
     assert np.load(seed / "trace.npy").size == 30  # written whole before the stop
     assert not (seed / "arena_start.npz").exists() and not list(seed.glob(".*.tmp"))  # the one stopped: not there
     assert (out / "sweep_dirt.png") in draw_report(out)  # the seed's trace is whole: drawn, not refused
+
+
+@pytest.mark.parametrize("damage", ["d_max of three numbers", "species as text", "active of another length",
+                                    "an empty grid"])
+def test_an_arena_of_arrays_it_cannot_draw_is_named(run_dir: Path, capsys: pytest.CaptureFixture[str],
+                                                    damage: str) -> None:
+    """An arena_end.npz that reads as a zip of the right names, but whose arrays are of the wrong shape or kind,
+    was a traceback from the drawing (TypeError, ValueError, IndexError, ZeroDivisionError), not one line."""
+    path = run_dir / "arena_end.npz"
+    with np.load(path) as snap:
+        arena = {k: snap[k] for k in snap.files}
+    if damage == "d_max of three numbers":
+        arena["d_max"] = np.zeros(3)
+    elif damage == "species as text":
+        arena["species"] = np.array(["a"] * len(arena["pos"]))
+    elif damage == "active of another length":
+        arena["active"] = np.ones(len(arena["pos"]) + 3, dtype=bool)
+    else:
+        arena["dirt"], arena["pos"] = np.zeros((0, 0)), np.zeros((0, 2))
+    np.savez(path, **arena)
+    assert f"{path} is damaged" in _report_error(run_dir, capsys)
