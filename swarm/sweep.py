@@ -201,6 +201,10 @@ def _prepare_folder(out: Path, scenario: Scenario, params: BrainParams, seeds: l
     if (out / "config.json").exists() or (out / "trace.npy").exists():  # swarm report would draw the run alone
         raise SweepError(f"{out} holds a run (its config.json or trace.npy), not a sweep: give the sweep a folder "
                          "of its own")
+    # a seed's folder that cannot be one: found only when its seed's turn came, after the seeds before it had run
+    if blocked := [f"seed-{s}" for s in seeds if (out / f"seed-{s}").exists() and not (out / f"seed-{s}").is_dir()]:
+        raise SweepError(f"{out}: a file is in the way of the seed folder {', '.join(blocked[:3])}"
+                         f"{'...' if len(blocked) > 3 else ''}: remove it, or give another --out")
     this = _result_key(scenario.to_dict(), steps, params.to_dict(), TRACE_VERSION, log_every)
     other = []
     for d in sorted(out.glob("seed-*")):

@@ -403,3 +403,19 @@ def test_a_sweep_of_another_log_every_into_the_folder_is_refused(tmp_path: Path)
         sweep(scenario, BrainParams(), [2], 30, out, jobs=1)
     sweep(scenario, BrainParams(), [2], 30, out, jobs=1, log_every=10)  # the same: joins seed 1
     assert {d.name for d in out.glob("seed-*")} == {"seed-1", "seed-2"}
+
+
+def test_a_file_in_the_way_of_a_seed_folder_is_refused_before_any_seed_runs(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A file named seed-2 in the folder was found only when seed 2's turn came: after seed 1 had run (hours, in a
+    long sweep), the sweep ended with `File exists` and status 1, as if the machine had failed."""
+    from swarm.cli import main
+
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "seed-2").write_text("not a folder")
+    assert main(["sweep", "--robots", "2", "--steps", "30", "--seeds", "1-2", "--jobs", "1", "--quiet",
+                 "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "a file is in the way of the seed folder seed-2" in err, err
+    assert not (out / "seed-1").exists()
