@@ -110,6 +110,11 @@ def test_a_scenario_path_that_is_no_text_file_is_one_error_line(tmp_path: Path) 
     ({"walls": (Rect(0, 0, 44, 35),), "robots": 23}, "23 robots do not fit in 44 free cells (at most 22)"),
     ({"width": 4.5}, "scenario field width must be an integer, got 4.5"),
     ({"width": 3}, "arena 3x36 must be between 4 and 4096 cells a side"),
+    ({"sense_range": float("nan")}, "sense_range must be a finite number (got nan)"),
+    ({"d_max": float("inf")}, "d_max must be a finite number (got inf)"),
+    ({"meet_range": -1.0}, "meet_range must not be negative (got -1.0)"),
+    ({"tau_c": 1e308}, "tau_c must be at most 1000000 steps"),
+    ({"initial_age_max": -5}, "initial_age_max must be from 0 to 1,000,000,000 steps (got -5)"),
 ])
 def test_a_scenario_out_of_its_bounds_is_refused_with_the_reason(changes: dict[str, Any], message: str) -> None:
     with pytest.raises(ScenarioError) as err:
@@ -128,3 +133,32 @@ def test_a_scenario_at_its_bounds_is_taken() -> None:
 def test_a_world_with_a_sweep_or_a_vacuum_zone_is_a_two_task_world(kinds: tuple[str, ...], two_task: bool) -> None:
     zones = tuple(Rect(0, 10 * i, 44, 10 * i + 10, kind) for i, kind in enumerate(kinds))
     assert load_scenario("clean").with_overrides(zones=zones).two_task is two_task
+
+
+@pytest.mark.parametrize("body, message", [("zones = 5\n", "zones must be an array of tables ([[zones]]), got 5"),
+                                           ("walls = {x0 = 1}\n", "walls must be an array of tables ([[walls]])"),
+                                           ("brain = 5\n", "brain must be a table ([brain]), got 5")])
+def test_a_scenario_files_zones_walls_and_brain_of_another_shape_are_named(tmp_path: Path, body: str,
+                                                                           message: str) -> None:
+    """`zones = 5` or `brain = 5` in a scenario file was a TypeError traceback (a number iterated)."""
+    path = tmp_path / "odd.toml"
+    path.write_text(body)
+    with pytest.raises(ScenarioError, match=rf"^scenario file {path}: ") as err:
+        load_scenario(str(path))
+    assert message in str(err.value)
+
+
+def test_out_of_range_world_numbers_in_a_scenario_file_are_one_line_not_a_crash_or_a_quiet_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """tau_c = 1e308 was an OverflowError traceback, initial_age_max = -5 a ValueError one; meet_range = -1 ran as
+    a range of 1 (the world squares it) and sense_range = nan as no sensing at all, without a word."""
+    from swarm.cli import main
+
+    for body in ("tau_c = 1e308\n", "initial_age_max = -5\n", "meet_range = -1.0\n", "sense_range = nan\n"):
+        path = tmp_path / "odd.toml"
+        path.write_text(body)
+        assert main(["sim", "--scenario", str(path), "--robots", "2", "--steps", "5", "--quiet",
+                     "--out", str(tmp_path / "out")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"swarm: error: scenario file {path}: ") and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "out").exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from importlib import resources
@@ -16,6 +17,10 @@ TOOL_SWEEP, TOOL_VACUUM = ZONE_SWEEP, ZONE_VACUUM
 
 class ScenarioError(ValueError):
     """A scenario that does not exist or does not make sense; the message says which and why."""
+
+
+MAX_TAU_C = 1e6  # steps: the dirt field tabulates 6.2 tau_c levels (50 MB here); a larger one is a typo
+MAX_INITIAL_AGE = 10**9  # steps: a cell's age is int64 arithmetic, which one near 2**63 would overflow
 
 
 @dataclass(frozen=True)
@@ -100,6 +105,10 @@ class Scenario:
         unknown = set(raw) - {f.name for f in fields(cls)}
         if unknown:
             raise ScenarioError(f"unknown scenario keys {sorted(unknown)}")
+        for key, kind, what in (("zones", list, "an array of tables ([[zones]])"), ("brain", dict, "a table ([brain])"),
+                                ("walls", list, "an array of tables ([[walls]])")):
+            if not isinstance(raw.get(key, kind()), kind):  # else a TypeError traceback, iterating a number
+                raise ScenarioError(f"{key} must be {what}, got {raw[key]!r}")
         raw["zones"] = _rects(raw.get("zones", []), "any")
         raw["walls"] = _rects(raw.get("walls", []), "wall")
         try:
@@ -117,8 +126,18 @@ class Scenario:
             problems.append(f"robots must be at least 1 (got {self.robots})")
         if self.steps < 1:
             problems.append(f"steps must be at least 1 (got {self.steps})")
+        # TOML has nan and inf, which every comparison below lets through
+        problems += [f"{f.name} must be a finite number (got {getattr(self, f.name)!r})" for f in fields(self)
+                     if f.type == "float" and not math.isfinite(getattr(self, f.name))]
         if self.d_max <= 0 or self.tau_c <= 0:
             problems.append("d_max and tau_c must be positive")
+        if self.tau_c > MAX_TAU_C:
+            problems.append(f"tau_c must be at most {MAX_TAU_C:.0f} steps (got {self.tau_c})")
+        if not 0 <= self.initial_age_max <= MAX_INITIAL_AGE:
+            problems.append(f"initial_age_max must be from 0 to {MAX_INITIAL_AGE:,} steps (got {self.initial_age_max})")
+        for name in ("sense_range", "meet_range", "omega_max"):  # the world squares a range: -1 meant 1
+            if getattr(self, name) < 0:
+                problems.append(f"{name} must not be negative (got {getattr(self, name)})")
         if not 0 < self.radius < 0.5:
             problems.append("radius must be in (0, 0.5) cells")
         if not 0 < self.speed <= 1.0:
