@@ -74,3 +74,12 @@ def test_the_split_tick_is_the_first_row_from_which_each_tool_has_min_tool_group
     one, one_task = record("clean", 200, 100, lambda _: robots(least, least))
     assert "split_tick" not in one_task and "tool_counts" not in one_task
     assert all(r["robots_sweep"] is None and r["robots_vacuum"] is None for r in one.rows)
+
+
+def test_a_run_stopped_before_its_first_tick_has_no_dirt_equivalent_interval() -> None:
+    """With no tick run the steady dirt is null, but its dirt-equivalent interval came out as 1.0 steps (the
+    bisection's floor, every comparison of nan being false): a run stopped while its first tick compiled the
+    world's kernels wrote a cleaning period it never measured."""
+    world = World(load_scenario("clean").with_overrides(robots=2), seed=1)
+    summary = Recorder(None, world, 50, 10, {}, GENOMES).finish(robots(2, 0), ran=0)
+    assert summary["steady_dirt_per_cell"] is None and summary["dirt_equivalent_interval"] is None

@@ -27,7 +27,10 @@ def periodic_mean_dirt(interval: float, d_max: float, tau_c: float) -> float:
 
 def interval_for_dirt(mean_dirt: float, d_max: float, tau_c: float) -> float:
     """The cleaning period whose periodic mean dirt equals `mean_dirt` (bisection), the paper's
-    way of turning a dirt level into "every cell is explored every N steps"."""
+    way of turning a dirt level into "every cell is explored every N steps". No level (nan: a run stopped
+    before its first tick) has no period: every comparison below is false for nan, which made it 1.0."""
+    if math.isnan(mean_dirt):
+        return math.nan
     lo, hi = 1.0, 20.0 * tau_c
     if mean_dirt >= periodic_mean_dirt(hi, d_max, tau_c):
         return math.inf
