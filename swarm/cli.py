@@ -384,6 +384,10 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:  # the machine's doing (a full disk, a folder taken away), not a mistake in the flags
         print(f"swarm: error: {os_error_line(exc, getattr(args, 'out', None))}", file=sys.stderr)
         return 1
+    except MemoryError as exc:  # a run larger than the machine (bench --robots 100000: 149 GiB), not a traceback
+        print(f"swarm: error: not enough memory{f': {exc}' if str(exc) else ''} (fewer robots, a smaller arena or a "
+              "smaller --param centres needs less)", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:  # Ctrl-C, or a stop signal a command turned into one (swarm.stop_signals.Stopped)
         return say_stopped(exc)
 

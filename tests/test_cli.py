@@ -438,3 +438,23 @@ def test_python_dash_m_swarm_is_the_swarm_command() -> None:
     failed: the package had no __main__."""
     r = subprocess.run([sys.executable, "-m", "swarm", "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and r.stdout.startswith("swarm "), r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("args", [["bench", "--robots", "5", "--steps", "5"],
+                                  ["sim", "--robots", "2", "--steps", "5", "--quiet", "--out", "OUT"]])
+def test_a_run_too_large_for_the_memory_is_one_line(args: list[str], tmp_path: Path,
+                                                    monkeypatch: pytest.MonkeyPatch,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """`swarm bench --robots 100000` (the world's pairs of robots: 149 GiB) and `swarm sim --param centres=1e9`
+    (a genome of 14e9 genes) were numpy's MemoryError traceback. The allocation is made to fail here: with memory
+    overcommitted, the real one may succeed and the kernel kill the process later instead."""
+    from swarm.cli import main
+    from worldsim import world
+
+    def too_large(*_args: object, **_kwargs: object) -> None:
+        raise MemoryError("Unable to allocate 149. GiB for an array with shape (9999900000, 2) and data type int64")
+
+    monkeypatch.setattr(world.World, "__init__", too_large)
+    assert main([str(tmp_path / "out") if a == "OUT" else a for a in args]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("swarm: error: not enough memory: Unable to allocate 149. GiB") and err.count("\n") == 1, err
