@@ -139,7 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p, dials_every_peer=True)
     p = sub.add_parser("sweep", help="run many seeds of one configuration and tabulate them")
     add_run_arguments(p, out_default="runs/sweep-<scenario>-<policy>-affinity-<on|off>[-r<robots>][-n<steps>]"
-                      "[-x<hash>]", with_seed=False)
+                      "[-x<hash>]", with_seed=False,  # a sweep draws no progress bar: --quiet drops its seeds' lines
+                      quiet_help="no summary line for each seed as it finishes, only the sweep's figures at the end")
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
     p.add_argument("--jobs", type=positive_int, help="parallel runs (default: one per core)")
     p = sub.add_parser("merge", help="merge robots' folders (robots/<id>/, copied from their hosts) into a run")

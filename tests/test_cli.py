@@ -405,6 +405,8 @@ def test_help_names_each_flags_default_and_every_argument_has_help(monkeypatch: 
                                 ("robot", "--world-timeout", "30.0"), ("bench", "--policy", "evolve")]:
         assert help_of(name, flag).endswith(f"(default: {default})"), (name, flag)
     assert "no effect" in help_of("robot", "--quiet")
+    # a sweep draws no progress bar; its --quiet said "no progress bar, only the summary line"
+    assert "progress bar" not in help_of("sweep", "--quiet") and "each seed" in help_of("sweep", "--quiet")
 
 
 def test_the_summary_line_shows_a_figure_not_measured_as_a_dash_not_as_none() -> None:
