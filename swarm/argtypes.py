@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from pathlib import Path
 
 
 def _int(text: str, what: str = "an integer") -> int:
@@ -37,6 +38,14 @@ def non_negative_int(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} must be 0 or more")
     return value
+
+
+def folder_path(text: str) -> Path:
+    """A folder to write into: an empty one (`--out "$OUT"`, the variable unset) was Path(""), the current folder,
+    whose summary.json, metrics.csv and other files of a run's names a run then cleared and wrote over."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty folder name (give a folder, or leave the flag out)")
+    return Path(text)
 
 
 def seed(text: str) -> int:

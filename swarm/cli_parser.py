@@ -8,6 +8,7 @@ from typing import Any, NoReturn
 
 from swarm import __version__
 from swarm.argtypes import (
+    folder_path,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -98,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pause-seconds", type=positive_float, default=15.0, help="how long a pause lasts")
     p.add_argument("--kill-world-at", default="", help="SIGKILL the world at these seconds, e.g. 30,90")
     p.add_argument("--back-within", type=positive_float, default=5.0, help="seconds a killed robot may take to be back")
-    p.add_argument("--out", type=Path, help="output folder (default runs/chaos-s<seed>)")
+    p.add_argument("--out", type=folder_path, help="output folder (default runs/chaos-s<seed>)")
     p.add_argument("run_args", nargs=argparse.REMAINDER, help="-- then the flags of swarm run")
     p = sub.add_parser("router", help="a Zenoh router (for sites where not every host reaches every other)")
     add_zenoh_arguments(p, listen_default=["tcp/127.0.0.1:7447"], mode_default="router")
@@ -144,9 +145,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", default="1-10", help="seed list, e.g. 1-10 or 1,4,9 (default 1-10)")
     p.add_argument("--jobs", type=positive_int, help="parallel runs (default: one per core)")
     p = sub.add_parser("merge", help="merge robots' folders (robots/<id>/, copied from their hosts) into a run")
-    p.add_argument("folder", type=Path, help="the run folder of the world's part")
+    p.add_argument("folder", type=folder_path, help="the run folder of the world's part")
     p = sub.add_parser("report", help="redraw the plots of a run folder")
-    p.add_argument("folder", type=Path, help="the output folder (--out) of a swarm sim, run, world or sweep")
+    p.add_argument("folder", type=folder_path, help="the output folder (--out) of a swarm sim, run, world or sweep")
     p = sub.add_parser("bench", help="embedded steps per second for several swarm sizes")
     p.add_argument("--scenario", default="clean", help=f"a shipped scenario ({', '.join(list_scenarios())}) "
                    "or a .toml file; for more robots than it has, its arena grows to keep its cells per robot")

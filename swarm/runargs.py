@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any, Literal, overload
 
-from swarm.argtypes import positive_int, seed
+from swarm.argtypes import folder_path, positive_int, seed
 from swarm.params import BrainParams, ParamsError
 from swarm.runconfig import RunSpec
 from worldsim.scenario import Scenario, ScenarioError, list_scenarios, load_scenario
@@ -54,7 +54,7 @@ def add_run_arguments(p: argparse.ArgumentParser, out_default: str | None = OUT_
         p.add_argument("--seed", type=seed, default=1, help="master seed (default: 1)")
     if out_default is not None:
         parts = OUT_PARTS if "-x<hash>" in out_default else ""
-        p.add_argument("--out", type=Path, help=f"output folder (default: {out_default}{parts})")
+        p.add_argument("--out", type=folder_path, help=f"output folder (default: {out_default}{parts})")
     p.add_argument("--policy", choices=["evolve", "random"],
                    help="evolve: ASiCo with EBR; random: random turning, no evolution (baseline); default: evolve")
     p.add_argument("--affinity", choices=["on", "off"],

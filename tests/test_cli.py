@@ -129,6 +129,10 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["router", "-l", "tcp/127.0.0.1"], "cannot listen on tcp/127.0.0.1: give an address"),
     (["robot", "--id", "r00", "-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1: give a host and a port"),
     (["watch", "--once", "-e", "tcp/127.0.0.1"], "cannot connect to tcp/127.0.0.1"),  # it waited 30 s
+    # `--out "$OUT"` with OUT unset: the current folder, whose summary.json and metrics.csv the run wrote over
+    (["sim", "--out", "", "--steps", "5"], "argument --out: an empty folder name"),
+    (["sweep", "--out", " ", "--steps", "5"], "argument --out: an empty folder name"),
+    (["report", ""], "argument folder: an empty folder name"),
 ])
 def test_user_mistakes_get_one_clear_line_and_no_traceback(args: list[str], message: str, tmp_path: Path) -> None:
     (tmp_path / "bad_type.toml").write_text('width = "wide"\n')
