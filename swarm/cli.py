@@ -23,7 +23,7 @@ from swarm.runargs import (
     resolve_run,
 )
 from swarm.stop_signals import say_stopped, stop_signals_interrupt
-from swarm.world_files import WORLD_LOCK, WORLD_WRITER
+from swarm.world_files import WORLD_LOCK, WORLD_STATE_FILES, WORLD_WRITER
 from swarm.zenoh_config import ZenohConfigError
 from worldsim.scenario import ScenarioError, list_scenarios, load_scenario
 
@@ -54,6 +54,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     prepare_out(out)
     bar = ProgressBar(f"sim {scenario.name}", enabled=False if args.quiet else None)
     with hold_folder(out, WORLD_LOCK, WORLD_WRITER), stop_signals_interrupt():  # SIGTERM, SIGHUP: as Ctrl-C
+        # a distributed run's world files there go with its results: its checkpoint left beside the sim's results
+        # would be taken up by a `swarm run --resume` of the folder (the robots' own folders stay, and a fresh
+        # `swarm run` clears them)
+        for stale in (*WORLD_STATE_FILES, "run_config.json", "processes.json"):
+            (out / stale).unlink(missing_ok=True)
         try:
             summary = simulate(scenario, params, args.seed, steps, out=out, log_every=args.log_every, progress=bar,
                                keep_on_stop=True)

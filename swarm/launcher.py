@@ -22,7 +22,6 @@ from typing import Any
 
 from swarm import wire
 from swarm.endpoints import HeldPorts, LaunchError, Network, accepts_tcp
-from swarm.journal import WORLD_JOURNAL
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
 from swarm.robot_files import ROBOT_LOCK, RUN_FILES
@@ -40,11 +39,10 @@ from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of
 from swarm.stop_signals import Stopped
 from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import (
-    CHECKPOINT,
     DONE,
-    MEMBERSHIP,
     UNRESUMABLE,
     WORLD_LOCK,
+    WORLD_STATE_FILES,
     Unresumable,
     check_checkpoint,
     note_stopped_run,
@@ -143,7 +141,7 @@ def _run_part(spec: RunSpec, out: Path, swarm: str, world_flags: list[str], robo
         if part.runs_world:
             note_stopped_run(out, spec.run_id, spec.steps)
             clear_results(out)
-            for stale in (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE):
+            for stale in WORLD_STATE_FILES:
                 (out / stale).unlink(missing_ok=True)
         if only == "robots":  # robots of this very run, started afresh beside a world that may be running it
             _note_saved_robots(out, part.ids, spec.run_id)

@@ -64,6 +64,8 @@ RESULT_FILES = ("summary.json", "metrics.csv", "trace.npy", "lineage.csv", "geno
                 "arena_end.npz", "arena_start.png", "arena_end.png", "dirt.png")
 # a world's files of a run, with its results: what a world of another run moves aside (`leave_other_run`)
 WORLD_RUN_FILES = (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE, "config.json", *RESULT_FILES)
+# what a world keeps of a run to carry it on, and its end mark: a run started afresh in the folder removes them
+WORLD_STATE_FILES = (CHECKPOINT, WORLD_JOURNAL, MEMBERSHIP, DONE)
 
 
 def run_in(out: Path) -> str | None:

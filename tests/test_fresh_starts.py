@@ -1,18 +1,21 @@
-"""A `swarm run` started without --resume into the folder of this very run, stopped before its end: it starts
-over from tick 0, and says so (run again with the same flags after a Ctrl-C or a crash, it had cleared the run's
-checkpoint and every robot's saves without a word)."""
+"""Fresh starts into a used folder. A `swarm run` started without --resume into the folder of this very run,
+stopped before its end: it starts over from tick 0, and says so (run again with the same flags after a Ctrl-C or a
+crash, it had cleared the run's checkpoint and every robot's saves without a word). A `swarm sim` there takes the
+distributed run's world files with its results."""
 
 from __future__ import annotations
 
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
 import pytest
+from procs import swarm_cmd
 
 from swarm.params import BrainParams
 from swarm.runconfig import RunSpec
-from swarm.world_files import CHECKPOINT, DONE, note_stopped_run
+from swarm.world_files import CHECKPOINT, DONE, MEMBERSHIP, WORLD_JOURNAL, note_stopped_run
 from worldsim.scenario import Scenario
 
 
@@ -55,3 +58,21 @@ def test_a_stopped_run_without_a_readable_summary_is_noted_without_a_tick(spec: 
     stopped_run(tmp_path, spec.run_id, final_tick=None)  # a power loss: no summary written
     note_stopped_run(tmp_path, spec.run_id, spec.steps)
     assert "held this run, stopped; started without --resume" in capsys.readouterr().err
+
+
+def test_a_sim_into_a_distributed_runs_folder_takes_its_world_files_too(tmp_path: Path) -> None:
+    """They stayed beside the sim's results: `swarm run --resume` of the folder would then take up the old run's
+    checkpoint under the sim's summary and trace."""
+    out = tmp_path / "run"
+    stopped_run(out, "0123456789abcdef")
+    for name in (DONE, MEMBERSHIP, WORLD_JOURNAL, "run_config.json", "processes.json"):
+        (out / name).write_text("{}")
+    r = subprocess.run(swarm_cmd("sim", "--robots", "3", "--steps", "20", "--out", str(out), "--quiet"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    left = {CHECKPOINT, DONE, MEMBERSHIP, WORLD_JOURNAL, "run_config.json", "processes.json"} & \
+        {p.name for p in out.iterdir()}
+    assert left == set() and (out / "summary.json").exists()
+    again = subprocess.run(swarm_cmd("run", "--robots", "3", "--steps", "20", "--out", str(out), "--resume"),
+                           capture_output=True, text=True, timeout=120)
+    assert again.returncode == 2 and "holds no run to resume" in again.stderr, again.stderr
