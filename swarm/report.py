@@ -253,7 +253,8 @@ def _sweep_info(folder: Path) -> tuple[list[int], str]:
     seeds = info.get("seeds") if isinstance(info, dict) else None
     if not isinstance(seeds, list) or not all(isinstance(x, int) for x in seeds):
         raise ReportError(f"{folder / 'sweep.json'} is damaged (no list of seeds)")
-    title = sweep_title(str(info.get("scenario", "")), str(info.get("policy", "")), bool(info.get("affinity", True)))
+    affinity = info.get("affinity", True) not in (False, "off", "false", 0)  # a hand-edited "off" is off
+    title = sweep_title(str(info.get("scenario", "")), str(info.get("policy", "")), affinity)
     return sorted({*seeds, *_seed_folders(folder)}), title
 
 

@@ -249,3 +249,15 @@ def test_an_arena_of_arrays_it_cannot_draw_is_named(run_dir: Path, capsys: pytes
         arena["dirt"], arena["pos"] = np.zeros((0, 0)), np.zeros((0, 2))
     np.savez(path, **arena)
     assert f"{path} is damaged" in _report_error(run_dir, capsys)
+
+
+@pytest.mark.parametrize("affinity, said", [(False, "off"), ("off", "off"), (True, "on"), ("on", "on")])
+def test_a_sweeps_title_reads_its_affinity_as_written(affinity: object, said: str, tmp_path: Path) -> None:
+    """A sweep.json edited by hand to "affinity": "off" was titled affinity on (bool("off") is true)."""
+    import json
+
+    from swarm.report import _sweep_info
+
+    (tmp_path / "sweep.json").write_text(json.dumps({"scenario": "clean", "policy": "evolve", "affinity": affinity,
+                                                     "seeds": [1, 2]}))
+    assert _sweep_info(tmp_path) == ([1, 2], f"clean, evolve, affinity {said}")
