@@ -152,6 +152,11 @@ class Recorder:
         self.window_start = steady_window_start(steps)
         self._last_deaths = self._last_updates = 0
         self._started = time.perf_counter()
+        # (time.perf_counter(), ticks recorded) at the end of the first tick recorded: steps_per_second counts from
+        # there, as the progress bar does, since the first tick also loads the compiled kernels (numba: 0.1-0.3 s,
+        # which made a sweep worker's first seed 2-3 times slower than the others)
+        self._first_tick: tuple[float, int] | None = None
+        self._ticks_recorded = 0
         self.rows: list[dict[str, Any]] = []
         # the trace and rows are journaled as they grow, for checkpoints (see swarm.journal)
         self._journal = Journal(out / WORLD_JOURNAL) if out is not None else None
@@ -224,6 +229,9 @@ class Recorder:
     def record_tick(self, index: int) -> None:
         """Call after the world stepped to tick index + 1."""
         self.trace[index] = self.world.total_dirt()
+        self._ticks_recorded += 1
+        if self._first_tick is None:
+            self._first_tick = (time.perf_counter(), self._ticks_recorded)
         if index + 1 == self.window_start:
             self.world.start_revisit_window()
 
@@ -266,10 +274,17 @@ class Recorder:
             out["recovery_steps"] = recovery_steps(trace, s.zone_switch_at)
         return out
 
+    def _rate(self, now: float, ran: int, elapsed: float) -> float | None:
+        """Ticks a second from the end of the first tick on; over the whole run for a run of one tick."""
+        if self._first_tick is not None and self._ticks_recorded > self._first_tick[1] and now > self._first_tick[0]:
+            return (self._ticks_recorded - self._first_tick[1]) / (now - self._first_tick[0])
+        return ran / elapsed if elapsed > 0 else None
+
     def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None, ran: int | None = None) -> dict[str, Any]:
         """The summary, and with an output folder the run's files. `ran`: the ticks recorded, when a stop may have
         come inside a step (the world's tick then counts one whose dirt is not in the trace)."""
-        elapsed = time.perf_counter() - self._started
+        now = time.perf_counter()
+        elapsed = now - self._started
         w, s = self.world, self.world.scenario
         # a run stopped early (Ctrl-C, SIGTERM) is summed up over the ticks it ran, not padded with zeros
         ran = min(int(w.tick) if ran is None else ran, self.steps)
@@ -298,7 +313,7 @@ class Recorder:
             "steps_to_stable": steps_to_stable(trace, steady) if ran else None,
             "species": int(labels.max() + 1) if labels.size else 0,
             "species_sizes": species_sizes(labels),
-            "steps_per_second": ran / elapsed if elapsed > 0 else None,
+            "steps_per_second": self._rate(now, ran, elapsed),
             "wall_seconds": elapsed,
             "trace_sha256": trace_sha256(trace),
             "deaths": robots.deaths,

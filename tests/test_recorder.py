@@ -6,10 +6,13 @@ from __future__ import annotations
 import csv
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 from swarm.genome import GenomeLayout, Genomes
+from swarm.params import BrainParams
 from swarm.recorder import Recorder, RobotsView, write_lineage
 from swarm.stats import MIN_TOOL_GROUP
 from worldsim.scenario import TOOL_SWEEP, TOOL_VACUUM, load_scenario
@@ -83,3 +86,22 @@ def test_a_run_stopped_before_its_first_tick_has_no_dirt_equivalent_interval() -
     world = World(load_scenario("clean").with_overrides(robots=2), seed=1)
     summary = Recorder(None, world, 50, 10, {}, GENOMES).finish(robots(2, 0), ran=0)
     assert summary["steady_dirt_per_cell"] is None and summary["dirt_equivalent_interval"] is None
+
+
+def test_steps_per_second_counts_from_the_end_of_the_first_tick(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first tick also loads the compiled kernels (0.1-0.3 s): counted in, a sweep worker's first seed showed
+    2-3 times slower than the others. A clock scripted here: a first tick of 10 s, then 1 s a tick."""
+    from swarm.engine import Embedded, robots_view
+    from swarm.recorder import Recorder
+
+    clock = [0.0]
+    monkeypatch.setattr("swarm.recorder.time", SimpleNamespace(perf_counter=lambda: clock[0]))
+    sim = Embedded(load_scenario("clean").with_overrides(robots=3), BrainParams(), 1)
+    rec = Recorder(None, sim.world, 3, 100, {}, sim.brains.genomes)
+    rec.begin(robots_view(sim.brains))
+    for index, took in enumerate((10.0, 1.0, 1.0)):
+        sim.step()
+        clock[0] += took
+        rec.record_tick(index)
+    summary = rec.finish(robots_view(sim.brains), ran=3)
+    assert summary["steps_per_second"] == 1.0 and summary["wall_seconds"] == 12.0  # was 3 ticks in 12 s: 0.25
