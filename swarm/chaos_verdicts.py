@@ -19,7 +19,10 @@ def _completed(r: dict[str, Any]) -> bool:
 
 def _pause_ok(p: dict[str, Any], back_within: float) -> bool:
     """Marked absent and back within `back_within` of SIGCONT; or never absent, which only a pause
-    shorter than the lease (plus 2 s for the lease's own checks) may be."""
+    shorter than the lease (plus 2 s for the lease's own checks) may be, or one while the world was down
+    (no world to mark it absent), which must be back as a pause that was marked is."""
+    if p["absent_after"] is None and p.get("world_down"):
+        return p["back_after_continue"] is not None and p["back_after_continue"] <= back_within
     if p["absent_after"] is None:
         paused = p.get("paused_seconds")
         return paused is not None and paused <= p.get("lease_seconds", 10.0) + LEASE_CHECKS
@@ -128,6 +131,9 @@ def pause_checks(log: list[dict[str, Any]], members: list[dict[str, Any]], lease
     restarted process may well be back before it)."""
     pauses = []
     stopping = next((e["t"] for e in log if e["event"] == "stopping"), float("inf"))
+    # each world kill, and when the world was back: its first robot's join after the kill (a world down logs nobody)
+    world_down_spans = [(k["t"], next((m["t"] for m in members if m["joined"] and m["t"] > k["t"]), float("inf")))
+                        for k in log if k["event"] == "kill-world"]
     for p in (e for e in log if e["event"] == "pause"):
         cont = next((e["t"] for e in log if e["event"] == "continue" and e["target"] == p["target"]
                      and e["t"] > p["t"]), None)
@@ -148,10 +154,18 @@ def pause_checks(log: list[dict[str, Any]], members: list[dict[str, Any]], lease
         left = None if already_absent else next(
             (m["t"] for m in mine if not m["joined"] and p["t"] < m["t"] <= latest), None)
         rejoin = next((m["t"] for m in mine if m["joined"] and end and m["t"] > end), None)
+        # a world killed before the robot's leave could be seen (seen: a pause 9 ms before a world kill, never
+        # marked absent, failed for lasting longer than the lease): back once the restarted world takes it in
+        down_since = next((kill for kill, back in world_down_spans
+                           if kill < p["t"] + lease + LEASE_CHECKS and back > p["t"]), None)
+        world_down = down_since is not None and not already_absent and left is None
+        if world_down and end is not None:
+            taken_in = next((m["t"] for m in mine if m["joined"] and m["t"] > down_since), None)
+            rejoin = taken_in and max(taken_in, end)
         pauses.append({"robot": p["target"], "absent_after": 0.0 if already_absent else
                        (left and round(left - p["t"], 3)), "already_absent": already_absent,
                        "back_after_continue": rejoin and end and round(rejoin - end, 3),
-                       "ended_by": "kill" if killed else "continue",
+                       "ended_by": "kill" if killed else "continue", "world_down": world_down,
                        "paused_seconds": end and round(end - p["t"], 3), "lease_seconds": lease})
     return pauses
 

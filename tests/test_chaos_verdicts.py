@@ -298,3 +298,23 @@ def test_a_short_pause_is_not_blamed_for_a_leave_from_a_later_kill_or_the_harnes
     assert long_pause["absent_after"] == 10.1 and long_pause["back_after_continue"] == 0.1  # a pause's own, still
     ok, _ = verdicts(_facts(pauses=[killed_later, long_pause, stopped]), DEADLINE, BACK_WITHIN)
     assert ok["paused_robots_back"]
+
+
+def test_a_pause_the_world_was_killed_in_is_back_when_the_restarted_world_takes_it_in() -> None:
+    """Seen in an audit (`swarm chaos --duration 25 --pause-every 12 --pause-seconds 4 --kill-world-at 14`, lease
+    2 s): r03 paused at 13.991 s, the world killed at 14.0 s, so no world marked it absent; its restarted world took
+    it in 0.007 s after its SIGCONT, and paused_robots_back failed it for a pause longer than the lease + 2 s."""
+    lease = 2.0
+    log = [{"event": "pause", "target": "r03", "t": 13.991}, {"event": "kill-world", "target": "world", "t": 14.0},
+           {"event": "continue", "target": "r03", "t": 17.998}, {"event": "pause", "target": "r01", "t": 30.0},
+           {"event": "continue", "target": "r01", "t": 34.5}]
+    members = [{"robot": "r00", "joined": True, "t": 15.4}, {"robot": "r03", "joined": True, "t": 18.005}]
+    down, unseen = pause_checks(log, members, lease)
+    assert down["world_down"] and down["absent_after"] is None and down["back_after_continue"] == 0.007
+    assert verdicts(_facts(pauses=[down]), DEADLINE, BACK_WITHIN)[0]["paused_robots_back"]
+    # a world up all along that never marked a pause longer than the lease absent still fails it
+    assert not unseen["world_down"]
+    assert not verdicts(_facts(pauses=[unseen]), DEADLINE, BACK_WITHIN)[0]["paused_robots_back"]
+    # killed in the pause and never back: not back
+    never = pause_checks(log[:3], [], lease)[0]
+    assert never["world_down"] and not verdicts(_facts(pauses=[never]), DEADLINE, BACK_WITHIN)[0]["paused_robots_back"]
