@@ -122,13 +122,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.only == "robots" and not args.connect and not args.config and not args.cfg:
         raise UsageError("--only robots: give the world part's endpoint with -e ENDPOINT (its "
                          "processes-world.json has it)")
-    if args.only == "world" and not args.listen and not args.config and args.mode != "client":
-        print("note: the world part listens on loopback only; give -l tcp/<this host's address>:7447 for robots on "
-              "other hosts", file=sys.stderr)
     if args.router and args.mode not in (None, "client"):
         raise UsageError(f"--router makes the world and every robot a client of its router: drop --mode {args.mode}")
     if args.router and args.only != "all":
         raise UsageError("--router runs a router for a whole swarm on this host; with --only, start `swarm router`")
+    if args.only == "world" and not args.listen and not args.config and args.mode != "client":
+        print("note: the world part listens on loopback only; give -l tcp/<this host's address>:7447 for robots on "
+              "other hosts", file=sys.stderr)
     # clients (of --router's router, or --mode client) listen on nothing
     listening = 0 if args.only == "world" or args.router or args.mode == "client" else len(ids or ()) or spec.robots
     port = endpoint_parts(args.robot_listen)[2]
@@ -196,7 +196,10 @@ def cmd_chaos(args: argparse.Namespace) -> int:
     run_args = [a for a in args.run_args if a != "--"]
     if any(a == "--out" or a.startswith("--out=") for a in run_args):
         raise UsageError("--out goes before --: swarm chaos --out FOLDER ... -- [swarm run flags]")
-    probe = build_parser().parse_args(["run", *run_args])  # the swarm's own flags, checked before anything starts
+    parser = build_parser()
+    probe, unknown = parser.parse_known_args(["run", *run_args])  # its swarm run flags, checked before any start
+    if unknown:  # in swarm run's name: swarm's own --help lists none of its flags
+        command_parser(parser, "run").error(f"unrecognized arguments after --: {' '.join(unknown)}")
     resolve_pace(probe)
     if probe.only != "all":  # a part alone: its world waited --start-timeout (120 s) for robots that never came
         raise UsageError(f"--only {probe.only}: swarm chaos runs a whole swarm on this host, world and robots; for a "

@@ -109,6 +109,11 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["run", "--only", "robots"], "give the world part's endpoint with -e"),  # else they dial a random port
     (["router", "--mode", "client"], "swarm router runs as a router: drop --mode client"),
     (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
+    # a note that the world part listens on loopback only came first, of a part that was then refused
+    (["run", "--router", "--only", "world"], "with --only, start `swarm router`"),
+    # swarm run's flags, unknown: it said '(see swarm --help)', which lists none of them
+    (["chaos", "--duration", "3", "--", "--robts", "3"],
+     "swarm run: error: unrecognized arguments after --: --robts 3 (see swarm run --help)"),
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
     (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
     (["sim", "--param", "max_age=NaN"], "max_age must be a finite number, got nan"),  # was a traceback
