@@ -93,7 +93,7 @@ def cmd_robot(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from swarm import wire
-    from swarm.launcher import LaunchError, Network, run_swarm
+    from swarm.launcher import LaunchError, Network, missing_identities_line, part_of, run_swarm
     from swarm.progress import ProgressBar
     from swarm.report import draw_report
     from swarm.run_end import LARGE_MESH, departures_note, pace_note, realtime_note
@@ -141,6 +141,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                   zenoh_flags=tuple(child_zenoh_flags(args)), router=args.router, tls_dir=args.tls_dir)
     policy = RestartPolicy(on_failure=args.restart == "on-failure", max_restarts=args.max_restarts,
                            window=args.restart_window)
+    if missing := missing_identities_line(net, part_of(spec, args.only, ids)):  # before prepare_out makes the folder
+        raise UsageError(missing)
     if args.resume and not out.is_dir():  # before prepare_out makes it
         raise UsageError(f"--resume: {out} holds no run to resume (no such folder); run without --resume to start one")
     if args.resume and (pace := pace_note(out, args.tick_hz)):  # before the world rewrites the run's config.json

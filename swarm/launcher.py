@@ -75,6 +75,22 @@ class Part:
         return self.only
 
 
+def part_of(spec: RunSpec, only: str, robot_ids: list[str] | None) -> Part:
+    """The part of the run that `only` and `robot_ids` (None: all of them) give."""
+    all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    return Part(only, (robot_ids or all_ids) if only != "world" else [])
+
+
+def missing_identities_line(net: Network, part: Part) -> str | None:
+    """What a --tls-dir lacks for the processes of `part` (and its router), or None: said before the run's
+    folder is made, so a command refused for it leaves none behind."""
+    names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
+    if missing := net.missing_identities(names):
+        return (f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make them with "
+                "deploy/make-test-ca.sh DIR ROBOTS or your own CA")
+    return None
+
+
 def _python_cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *args]
 
@@ -89,15 +105,13 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     if only not in PARTS:
         raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
     all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
-    part = Part(only, (robot_ids or all_ids) if only != "world" else [])
+    part = part_of(spec, only, robot_ids)
     net = net or Network()
     # held to the run's end, as the robots' own: another launcher's draw must not take the world's port
     with HeldPorts(0 if net.world_listen else 1) as world_port:
         net = net.resolved(world_port.ports[0] if world_port.ports else None, starts_world=part.runs_world)
-        names = (["world"] if part.runs_world else []) + part.ids + (["router"] if net.router else [])
-        if missing := net.missing_identities(names):
-            raise LaunchError(f"--tls-dir {net.tls_dir}: no {missing[0]} (and {len(missing) - 1} more files); make "
-                              "them with deploy/make-test-ca.sh DIR ROBOTS or your own CA")
+        if missing := missing_identities_line(net, part):
+            raise LaunchError(missing)
         policy = policy or RestartPolicy()
         out.mkdir(parents=True, exist_ok=True)
         what = f"swarm run{'' if only == 'all' else ' --only ' + only}"

@@ -111,6 +111,7 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["run", "--router", "--mode", "peer"], "client of its router: drop --mode peer"),  # not 5 restarts of all
     # a note that the world part listens on loopback only came first, of a part that was then refused
     (["run", "--router", "--only", "world"], "with --only, start `swarm router`"),
+    (["run", "--tls-dir", "TMP", "--robots", "3"], "ca.pem (and 8 more files)"),  # it left an empty run folder
     # swarm run's flags, unknown: it said '(see swarm --help)', which lists none of them
     (["chaos", "--duration", "3", "--", "--robts", "3"],
      "swarm run: error: unrecognized arguments after --: --robts 3 (see swarm run --help)"),
