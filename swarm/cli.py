@@ -145,7 +145,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise UsageError(missing)
     if args.resume and not out.is_dir():  # before prepare_out makes it
         raise UsageError(f"--resume: {out} holds no run to resume (no such folder); run without --resume to start one")
-    if args.resume and (pace := pace_note(out, args.tick_hz)):  # before the world rewrites the run's config.json
+    if args.resume and (pace := pace_note(out, args.tick_hz, spec.run_id)):  # before the world rewrites config.json
         print(pace, file=sys.stderr)
     refuse_a_sweeps_folder(out)
     prepare_out(out)  # after every flag is checked: a rejected command leaves no folder behind

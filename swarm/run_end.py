@@ -245,12 +245,15 @@ def realtime_note(summary: dict[str, Any]) -> str | None:
     return line
 
 
-def pace_note(out: Path, tick_hz: float | None) -> str | None:
+def pace_note(out: Path, tick_hz: float | None, run_id: str | None = None) -> str | None:
     """One line before a `swarm run --resume` at another pace than the run's (its config.json, which the world
-    rewrites as it starts): the pace names no run, so it is taken, but the summary then speaks of the new one."""
+    rewrites as it starts): the pace names no run, so it is taken, but the summary then speaks of the new one.
+    With `run_id`, only of that run: a folder of another run is refused, and "this run ... carries on" misled."""
     try:
         config = json.loads((out / "config.json").read_text())
         was = config.get("tick_hz") if config.get("mode") == "realtime" else None
+        if run_id is not None and config.get("run_id") != run_id:
+            return None
     except (OSError, ValueError, AttributeError):
         return None
     if was == tick_hz or not (was is None or isinstance(was, int | float)):

@@ -185,3 +185,20 @@ def test_a_resume_at_another_pace_than_the_runs_is_said(tmp_path: Path) -> None:
                                         "--tick-hz 5; leave out --tick-hz to keep its pace")
     (tmp_path / "config.json").write_text("{")  # torn, or none: nothing to compare with
     assert pace_note(tmp_path, 5.0) is None and pace_note(tmp_path / "none", 5.0) is None
+
+
+def test_a_resume_of_a_folder_of_another_run_is_refused_with_no_note_on_its_pace(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Seen in an audit: `swarm run --resume --seed 2` into a real-time run of seed 1 said first that "this run ran
+    in real time ... and carries on in lockstep", then refused the folder as another run's."""
+    from swarm.cli import main
+    from swarm.runconfig import TRACE_VERSION
+
+    held = "0123456789abcdef"  # seed 1's, say
+    (tmp_path / "run_config.json").write_text(json.dumps({"run_id": held, "trace_version": TRACE_VERSION}))
+    (tmp_path / "config.json").write_text(json.dumps({"run_id": held, "mode": "realtime", "tick_hz": 20.0}))
+    status = main(["run", "--resume", "--robots", "3", "--steps", "20", "--seed", "2", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1, err
+    assert err[0].startswith(f"swarm: error: --resume: {tmp_path} holds another run (run id {held}")
+    assert pace_note(tmp_path, None, held) and pace_note(tmp_path, None, "another") is None
