@@ -9,10 +9,12 @@ from typing import Any, TextIO
 
 
 class ProgressBar:
-    def __init__(self, label: str, enabled: bool | None = None, stream: TextIO = sys.stderr):
-        self.label, self.stream = label, stream
+    def __init__(self, label: str, enabled: bool | None = None, stream: TextIO | None = None):
+        # sys.stderr as it is now, not as it was at import: a default argument kept the stream of whoever imported
+        # this first (under pytest, one test's capture, closed by the next test that made a bar)
+        self.label, self.stream = label, stream if stream is not None else sys.stderr
         if enabled is None:
-            enabled = stream.isatty() and not os.environ.get("CI")
+            enabled = self.stream.isatty() and not os.environ.get("CI")
         self.enabled = enabled
         self._start = time.perf_counter()
         self._first: tuple[float, int] | None = None  # the first tick seen: the rate counts from it, not start-up

@@ -1,6 +1,7 @@
 """The terminal progress bar: a summary printed after it starts a line of its own."""
 
 import io
+import sys
 
 import pytest
 
@@ -39,3 +40,12 @@ def test_the_rate_counts_from_the_first_tick_not_from_start_up(monkeypatch: pyte
     bar(100, 2000, {})
     bar(600, 2000, {})
     assert "    500 steps/s" in out.getvalue().split("\r")[-1]
+
+
+def test_a_bar_writes_to_stderr_as_it_is_when_made_not_as_it_was_at_import(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The default stream was bound at import: under pytest one test's capture, closed by the time a later test made
+    a bar (`ValueError: I/O operation on closed file` in a test that only ran `swarm run --resume`)."""
+    now = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", now)
+    ProgressBar("sim clean", enabled=True)(5, 10)
+    assert "sim clean [" in now.getvalue() and "5/10" in now.getvalue()
