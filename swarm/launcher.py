@@ -35,7 +35,7 @@ from swarm.run_end import (
     ticks_done,
     wait_for_robot_reports,
 )
-from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of
+from swarm.runconfig import TRACE_VERSION, RunSpec, log_every_of, run_differences
 from swarm.stop_signals import Stopped
 from swarm.supervisor import PARENT_GONE, Child, RestartPolicy, Supervisor, last_error
 from swarm.world_files import (
@@ -320,8 +320,10 @@ def _check_resumable(run_config: Path, spec: RunSpec) -> int:
                           f"version {version}, this one {TRACE_VERSION}), whose saved states would not carry the "
                           "same run on: start it over, without --resume")
     if held != spec.run_id:
+        differ = run_differences(spec.to_config("distributed"), config)
         raise LaunchError(f"--resume: {run_config.parent} holds another run (run id {held}, these flags give "
-                          f"{spec.run_id}): give the flags it was started with (its config is {run_config})")
+                          f"{spec.run_id}" + (f"; {'; '.join(differ)}" if differ else "")
+                          + f"): give the flags it was started with (its config is {run_config})")
     return log_every_of(config) or spec.log_every
 
 

@@ -353,7 +353,8 @@ def merge_folder(out: Path) -> tuple[dict[str, Any], list[str]]:
     from swarm.report import ReportError, draw_report  # matplotlib's: only here
 
     if not out.is_dir():
-        raise MergeRefused(f"{out}: no such folder (give the output folder of the world's part)")
+        what = "not a folder" if out.exists() else "no such folder"  # a file: its run's config.json, say
+        raise MergeRefused(f"{out}: {what} (give the output folder of the world's part)")
     if not (out / "summary.json").exists():
         raise MergeRefused(f"{out} has no summary.json: merge into the folder of the world's part after it finished")
     # the world writes config.json when it starts: the run its summary.json is of (a run_config.json may be

@@ -116,6 +116,7 @@ def test_report_redraws_the_plots(tmp_path: Path) -> None:
     (["chaos", "--duration", "3", "--", "--robts", "3"],
      "swarm run: error: unrecognized arguments after --: --robts 3 (see swarm run --help)"),
     (["merge", "/nonexistent/folder"], "/nonexistent/folder: no such folder"),
+    (["merge", "A_FILE"], "a_file: not a folder (give the output folder"),  # said 'no such folder'
     (["bench", "--robots", "5,0"], "robots must be at least 1 (got 0)"),
     (["sim", "--param", "max_age=NaN"], "max_age must be a finite number, got nan"),  # was a traceback
     (["sim", "--param", "max_age=1e30"], "max_age must be at most 1,000,000,000"),  # was an OverflowError

@@ -202,3 +202,17 @@ def test_a_resume_of_a_folder_of_another_run_is_refused_with_no_note_on_its_pace
     assert status == 2 and len(err) == 1, err
     assert err[0].startswith(f"swarm: error: --resume: {tmp_path} holds another run (run id {held}")
     assert pace_note(tmp_path, None, held) and pace_note(tmp_path, None, "another") is None
+
+
+def test_a_resume_refused_for_another_run_names_the_flags_that_differ(tmp_path: Path,
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    """It named two run ids only; the robot's refusal for the same mistake names the flag to mend."""
+    from swarm.cli import main
+    from swarm.runconfig import RunSpec
+
+    started = RunSpec(load_scenario("clean").with_overrides(robots=3), BrainParams(), 1, 20)
+    (tmp_path / "run_config.json").write_text(json.dumps(started.to_config("distributed", swarm="default")))
+    status = main(["run", "--resume", "--robots", "3", "--steps", "20", "--seed", "2", "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and f"run id {started.run_id}" in err[0], err
+    assert "; seed: 2 here, 1 there" in err[0]  # (and the brain built here, with affinity on: the scenario has it off)
