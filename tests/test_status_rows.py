@@ -48,7 +48,7 @@ def test_a_new_process_writes_its_genome_again_and_rows_of_the_old_format_still_
            "genome": [0.25] * 3, "final": False, "resumed": False}
     (tmp_path / "status.jsonl").write_text(json.dumps(old) + "\n")
     rows = read_robot(tmp_path).rows
-    assert rows[7]["genome"] == [0.25] * 3
+    assert rows[7]["genome"].tolist() == [0.25] * 3  # kept as an array (swarm.merge._status_row)
 
 
 def test_rows_whose_genome_row_is_lost_say_nothing(clean: Scenario, tmp_path: Path) -> None:
@@ -123,4 +123,4 @@ def test_lines_that_hold_no_status_row_are_left_out_and_counted(clean: Scenario,
     (tmp_path / "status.jsonl").write_text("\n".join(damaged) + "\n")
     record = read_robot(tmp_path, genes)
     assert sorted(record.rows) == [9, 10] and record.skipped == 8
-    assert record.rows[10]["genome"] == good[0]["genome"]
+    assert record.rows[10]["genome"].tolist() == good[0]["genome"]
