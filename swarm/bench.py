@@ -13,6 +13,11 @@ from swarm.params import BrainParams
 from worldsim.scenario import Rect, Scenario
 
 
+def _scaled_edge(v: int, old: int, new: int) -> int:
+    """A rectangle's edge at `v` of a side `old` cells long, on that side grown to `new`."""
+    return min(new, round(v * new / old))
+
+
 def scaled(scenario: Scenario, robots: int) -> Scenario:
     """The scenario with `robots`, in an arena grown to its density: every zone's and wall's edges scale with
     the arena's (a two-task scenario scaled up had lost its zones, and so its two tasks, with no word)."""
@@ -22,11 +27,9 @@ def scaled(scenario: Scenario, robots: int) -> Scenario:
     width, height = round(scenario.width * f), round(scenario.height * f)
 
     def grown(r: Rect) -> Rect:
-        def edge(v: int, old: int, new: int) -> int:
-            return min(new, round(v * new / old))
-
-        return replace(r, x0=edge(r.x0, scenario.width, width), x1=edge(r.x1, scenario.width, width),
-                       y0=edge(r.y0, scenario.height, height), y1=edge(r.y1, scenario.height, height))
+        x0, x1 = (_scaled_edge(v, scenario.width, width) for v in (r.x0, r.x1))
+        y0, y1 = (_scaled_edge(v, scenario.height, height) for v in (r.y0, r.y1))
+        return replace(r, x0=x0, x1=x1, y0=y0, y1=y1)
 
     return scenario.with_overrides(robots=robots, width=width, height=height,
                                    zones=tuple(map(grown, scenario.zones)), walls=tuple(map(grown, scenario.walls)))

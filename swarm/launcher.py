@@ -20,7 +20,6 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from swarm import wire
 from swarm.endpoints import HeldPorts, LaunchError, Network, accepts_tcp
 from swarm.persist import HELD_LOCK_ENV, hold_folder, read_json
 from swarm.recorder import clear_results, write_json_atomic
@@ -77,8 +76,7 @@ class Part:
 
 def part_of(spec: RunSpec, only: str, robot_ids: list[str] | None) -> Part:
     """The part of the run that `only` and `robot_ids` (None: all of them) give."""
-    all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
-    return Part(only, (robot_ids or all_ids) if only != "world" else [])
+    return Part(only, (robot_ids or spec.robot_ids) if only != "world" else [])
 
 
 def missing_identities_line(net: Network, part: Part) -> str | None:
@@ -104,7 +102,7 @@ def run_swarm(spec: RunSpec, out: Path, swarm: str = "default", world_flags: lis
     with --resume (the world from its checkpoint, each robot from its saved brain)."""
     if only not in PARTS:
         raise LaunchError(f"--only must be one of {', '.join(PARTS)}")
-    all_ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    all_ids = spec.robot_ids
     part = part_of(spec, only, robot_ids)
     net = net or Network()
     # held to the run's end, as the robots' own: another launcher's draw must not take the world's port

@@ -367,7 +367,7 @@ def merge_folder(out: Path) -> tuple[dict[str, Any], list[str]]:
     if engine == "embedded":
         raise MergeRefused(f"{out} holds a swarm sim run: it has no robot folders to merge")
     spec = load_run_config(config if config.exists() else out / "run_config.json")
-    ids = [wire.robot_id(i, spec.robots) for i in range(spec.robots)]
+    ids = spec.robot_ids
     missing = [rid for rid in ids if not (out / "robots" / rid / "status.jsonl").exists()]
     # the world's lock: a world part still running (it holds the lock to the end of its own merge) or a second
     # merge would write summary.json and metrics.csv beside this one; SIGTERM, SIGHUP: as Ctrl-C, each file whole

@@ -152,10 +152,10 @@ class Recorder:
         self.window_start = steady_window_start(steps)
         self._last_deaths = self._last_updates = 0
         self._started = time.perf_counter()
-        # (time.perf_counter(), ticks recorded) at the end of the first tick recorded: steps_per_second counts from
-        # there, as the progress bar does, since the first tick also loads the compiled kernels (numba: 0.1-0.3 s,
-        # which made a sweep worker's first seed 2-3 times slower than the others)
-        self._first_tick: tuple[float, int] | None = None
+        # time.perf_counter() at the end of the first tick recorded: steps_per_second counts from there, as the
+        # progress bar does, since the first tick also loads the compiled kernels (numba: 0.1-0.3 s, which made a
+        # sweep worker's first seed 2-3 times slower than the others)
+        self._first_tick_at: float | None = None
         self._ticks_recorded = 0
         self.rows: list[dict[str, Any]] = []
         # the trace and rows are journaled as they grow, for checkpoints (see swarm.journal)
@@ -230,8 +230,8 @@ class Recorder:
         """Call after the world stepped to tick index + 1."""
         self.trace[index] = self.world.total_dirt()
         self._ticks_recorded += 1
-        if self._first_tick is None:
-            self._first_tick = (time.perf_counter(), self._ticks_recorded)
+        if self._first_tick_at is None:
+            self._first_tick_at = time.perf_counter()
         if index + 1 == self.window_start:
             self.world.start_revisit_window()
 
@@ -276,8 +276,8 @@ class Recorder:
 
     def _rate(self, now: float, ran: int, elapsed: float) -> float | None:
         """Ticks a second from the end of the first tick on; over the whole run for a run of one tick."""
-        if self._first_tick is not None and self._ticks_recorded > self._first_tick[1] and now > self._first_tick[0]:
-            return (self._ticks_recorded - self._first_tick[1]) / (now - self._first_tick[0])
+        if self._first_tick_at is not None and self._ticks_recorded > 1 and now > self._first_tick_at:
+            return (self._ticks_recorded - 1) / (now - self._first_tick_at)
         return ran / elapsed if elapsed > 0 else None
 
     def finish(self, robots: RobotsView, extra: dict[str, Any] | None = None, ran: int | None = None) -> dict[str, Any]:

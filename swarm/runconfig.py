@@ -14,6 +14,7 @@ from typing import Any
 
 from swarm import __version__
 from swarm.params import BrainParams, ParamsError
+from swarm.wire import robot_id
 from worldsim.scenario import Scenario, ScenarioError
 
 
@@ -52,6 +53,11 @@ class RunSpec:
     @property
     def robots(self) -> int:
         return self.scenario.robots
+
+    @property
+    def robot_ids(self) -> list[str]:
+        """Every robot's id in this run, r00 first (padded to the swarm's size: swarm.wire.robot_id)."""
+        return [robot_id(i, self.robots) for i in range(self.robots)]
 
     @property
     def run_id(self) -> str:
