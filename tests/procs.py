@@ -25,6 +25,11 @@ def swarm_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "swarm.cli", *args]
 
 
+def swarm(*args: str, timeout: float = 300, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """`swarm ARGS` as a real process, run to its end."""
+    return subprocess.run(swarm_cmd(*args), capture_output=True, text=True, timeout=timeout, cwd=cwd)
+
+
 @contextmanager
 def running(*args: str, log: Path) -> Iterator[subprocess.Popen]:
     with open(log, "wb") as fh:
